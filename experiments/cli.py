@@ -1,0 +1,79 @@
+"""The ``impep`` command line.
+
+Sub-commands live one per module in :mod:`experiments.commands` and are discovered at start-up;
+each module's ``register(subparsers)`` adds its parser. Errors of impep's own types
+(:class:`models.errors.ImpepError`) are printed as one line on stderr, without a traceback, and
+the process exits with status 2; argparse usage errors also exit 2; Ctrl-C exits 130 after the
+command has saved what it recorded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+import sys
+from collections.abc import Sequence
+
+from models.errors import ImpepError
+
+__all__ = ["build_parser", "main", "version"]
+
+EXIT_OK = 0
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+
+
+def version() -> str:
+    """The installed version of the ``impep`` distribution."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as dist_version
+
+    try:
+        return dist_version("impep")
+    except PackageNotFoundError:  # running from a source tree that is not installed
+        return "0+unknown"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser with every discovered sub-command."""
+    import experiments.commands as commands
+
+    parser = argparse.ArgumentParser(
+        prog="impep",
+        description=(
+            "impep: Bayesian models of 3D structure and motion perception (Ferreira 2010) for "
+            "psychophysics experiments, model fits and the IMPEP robot head."
+        ),
+    )
+    parser.add_argument("--version", action="version", version=f"impep {version()}")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
+        if info.name.startswith("_"):
+            continue
+        module = importlib.import_module(f"experiments.commands.{info.name}")
+        module.register(subparsers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the CLI and return its exit status (the console script exits with it)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "func", None) is None:
+        parser.print_help()
+        return EXIT_USAGE
+    try:
+        status = args.func(args)
+    except ImpepError as exc:
+        print(f"impep {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print(f"impep {args.command}: interrupted; everything recorded so far is saved",
+              file=sys.stderr)
+        return EXIT_INTERRUPTED
+    return EXIT_OK if status is None else int(status)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,132 @@
+"""``impep doctor``: what this installation has and what it can drive.
+
+One line per check, ``OK`` or ``--`` with the reason: Python, each required package, the JAX
+backend and its devices, the OpenCV build, and which hardware back ends load. Exits 0 when
+every required package imports (missing hardware back ends are normal on a workstation), 1
+otherwise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import platform
+import sys
+import warnings
+from dataclasses import dataclass
+
+__all__ = ["Check", "run_checks", "register"]
+
+# (import name, distribution name) of what impep needs to run.
+_REQUIRED = (
+    ("numpy", "numpy"),
+    ("scipy", "scipy"),
+    ("pandas", "pandas"),
+    ("statsmodels", "statsmodels"),
+    ("pingouin", "pingouin"),
+    ("emcee", "emcee"),
+    ("arviz", "arviz"),
+    ("jax", "jax"),
+    ("cv2", "opencv-python-headless"),
+    ("pydantic", "pydantic"),
+    ("rich", "rich"),
+    ("matplotlib", "matplotlib"),
+    ("rerun", "rerun-sdk"),
+    ("sofar", "sofar"),
+    ("distributed", "distributed"),
+)
+
+
+@dataclass(frozen=True)
+class Check:
+    """One line of the doctor's report."""
+
+    name: str
+    ok: bool
+    detail: str
+    required: bool = True
+
+
+def _package(module: str, dist: str) -> Check:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # e.g. ArviZ's refactor notice on import
+            importlib.import_module(module)
+    except Exception as exc:  # noqa: BLE001 - the reason is the report
+        return Check(dist, False, f"cannot import {module}: {exc}")
+    try:
+        return Check(dist, True, version(dist))
+    except PackageNotFoundError:
+        return Check(dist, True, "imported (version unknown)")
+
+
+def _jax() -> Check:
+    try:
+        import jax
+        import jax.numpy as jnp
+
+        value = float(jax.jit(lambda x: (x * x).sum())(jnp.arange(4.0)))
+        devices = ", ".join(str(d) for d in jax.devices())
+        ok = value == 14.0
+        return Check("jax backend", ok, f"{jax.default_backend()} ({devices}); jit "
+                     + ("works" if ok else f"gave {value}, expected 14"))
+    except Exception as exc:  # noqa: BLE001
+        return Check("jax backend", False, str(exc))
+
+
+def _opencv() -> Check:
+    try:
+        import os
+
+        import cv2
+
+        cascade = os.path.join(cv2.data.haarcascades, "haarcascade_frontalface_default.xml")
+        if not os.path.exists(cascade):
+            return Check("opencv build", False,
+                         f"OpenCV {cv2.__version__} lacks the Haar cascades (face saliency); "
+                         "install opencv-python-headless>=4.10,<5")
+        threads = cv2.getNumThreads()
+        return Check("opencv build", True,
+                     f"OpenCV {cv2.__version__}, {threads} threads, Haar cascades present")
+    except Exception as exc:  # noqa: BLE001
+        return Check("opencv build", False, str(exc))
+
+
+def run_checks() -> list[Check]:
+    """All checks of the report, in the order printed."""
+    from hardware.backends import backend_status
+
+    checks = [Check("python", sys.version_info >= (3, 11),
+                    f"{platform.python_version()} ({sys.executable})")]
+    checks += [_package(module, dist) for module, dist in _REQUIRED]
+    checks += [_jax(), _opencv()]
+    for status in backend_status():
+        checks.append(Check(f"backend {status.name}", status.ok,
+                            f"{status.detail} [{status.serves}]", required=False))
+    return checks
+
+
+def _run(args: argparse.Namespace) -> int:
+    from experiments.cli import version
+
+    print(f"impep {version()}")
+    checks = run_checks()
+    width = max(len(c.name) for c in checks)
+    for check in checks:
+        mark = "OK" if check.ok else "--"
+        print(f"{mark}  {check.name:<{width}}  {check.detail}")
+    failed = [c.name for c in checks if c.required and not c.ok]
+    if failed:
+        print(f"missing or broken: {', '.join(failed)}; reinstall with `make test` or "
+              "`pip install -e .`", file=sys.stderr)
+        return 1
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``impep doctor``."""
+    parser = subparsers.add_parser("doctor", help="check this installation and its back ends",
+                                   description=__doc__)
+    parser.set_defaults(func=_run)
