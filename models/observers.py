@@ -1,0 +1,1288 @@
+"""Simulated observers for the psychophysics tasks of thesis ch. 3 (the ideal observer of Fig. 2.2).
+
+An observer stands in for a person inside the same experimental procedure (sec. 2.1, Fig. 2.2):
+it receives the parameters of a trial's stimulus and answers with a *response time line*, the
+list of "A answered", "B answered" and "no answer" intervals of sec. 3.2.2, exactly like the
+key-held Q/P reports of a subject. Two observers cover the six experiments of ch. 3:
+
+:class:`BistableCoherenceObserver`
+    Reports the coherence of the Alais et al. (1998) aperture stimulus or of a plaid (sec. 3.2.1,
+    Exps 1-3; the pre-run and the second context experiment of sec. 3.2.2). Its percept
+    alternates between coherent (A, key Q) and incoherent (B, key P) with gamma-distributed
+    dwell times (the standard renewal model of bistable perception); the share of coherent time
+    falls with the angular separation of the two gratings (Fig. 3.1b) and with the asymmetry of
+    the pair about the global motion axis (the -68/-45 exception of sec. 3.2.1), and rises with a
+    direction prior: horizontal > vertical, and right > left for discontinuous (aperture) cues
+    only (sec. 3.3). Near perfect ambiguity it more often pauses with no answer.
+
+:class:`AudioVisualDirectionObserver`
+    Judges the direction of amplitude-panned auditory motion (first context experiment of sec.
+    3.2.2; A = right-to-left, key Q; B = left-to-right, key P) from the rate of change of the
+    interaural level difference the panning implies (eq. 3.1, sec. 2.2.2), with a visual-context
+    prior of adjustable weight that acts while its (hidden, bistable) visual percept is coherent
+    -- visual dominance, Fig. 3.4 -- and reports visual coherence in the second context
+    experiment with an auditory influence that is zero by default (Fig. 3.6).
+
+Both take parameters as frozen dataclasses, draw from an explicit ``numpy.random.Generator``,
+give a log-likelihood ``loglik(params, trials, responses)`` of recorded time lines for fitting
+(emcee in :mod:`analysis`), and define a population distribution from which
+``impep run --participants N`` draws each simulated subject's parameters.
+
+Conventions
+-----------
+* Times are seconds from stimulus onset; a trial's response window is ``[0, duration_s]``.
+* Response states are ``"A"``, ``"B"``, ``"both"`` (both keys held) and ``"none"``. The
+  observers never answer ``"both"``; their likelihoods treat a recorded ``"both"`` as no answer.
+* Directions are the global motion directions of the display: ``"left"``, ``"right"``,
+  ``"up"``, ``"down"``. Leftward is positive (the X axis of the egocentric frame points left).
+* The interaural level difference is ``ild_db = 20 log10(g_l / g_r)`` (positive: louder on the
+  left), sampled at ``audio_times_s``; its rate of change is the motion evidence.
+
+References
+----------
+Ferreira (2010), sec. 2.1 (Figs 2.1-2.2), sec. 2.2.2, sec. 3.2.1 (Figs 3.1-3.2), sec. 3.2.2
+(eq. 3.1, Figs 3.3-3.6), sec. 3.3. Alais, van der Smagt, van den Berg & van de Grind (1998),
+Local and global factors affecting the coherent motion of gratings presented in multiple
+apertures, Vision Research 38. Levelt (1967) and Brascamp et al. (2005) for gamma-distributed
+dominance durations of bistable percepts.
+
+Examples
+--------
+>>> import numpy as np
+>>> from models.observers import BistableCoherenceObserver, ObserverTrial
+>>> trial = ObserverTrial(orientation_deg=(-45.0, 45.0), visual_direction="right")
+>>> observer = BistableCoherenceObserver()
+>>> timeline = observer.simulate(trial, np.random.default_rng(1))
+>>> timeline[0].start_s, round(timeline[-1].end_s, 6)
+(0.0, 30.0)
+>>> {interval.state for interval in timeline} <= {"A", "B", "none"}
+True
+>>> bool(np.isfinite(observer.loglik(observer.params, [trial], [timeline])))
+True
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any, ClassVar, Literal, NamedTuple
+
+import numpy as np
+from scipy import special
+
+from models.errors import ConfigError, check_range
+
+__all__ = [
+    "Interval",
+    "ObserverTrial",
+    "BistableCoherenceParams",
+    "AudioVisualDirectionParams",
+    "BistableCoherenceObserver",
+    "AudioVisualDirectionObserver",
+    "PopulationDistribution",
+    "orientation_features",
+    "coherence_log_odds",
+    "ild_rate",
+    "audio_visual_congruence",
+    "RESPONSE_STATES",
+    "DIRECTIONS",
+    "MAX_MOTION_RATE_DB_S",
+    "INITIAL_PERCEPT_PROBABILITY",
+    "LAPSE_PROBABILITY",
+]
+
+RESPONSE_STATES = ("A", "B", "both", "none")
+DIRECTIONS = ("left", "right", "up", "down")
+
+#: An ILD change faster than this (dB/s) is a jump of the source (the restart of a one-direction
+#: sweep, sec. 3.2.2), not motion: the observer gives it no direction evidence. 20 dB/s is about
+#: 50 deg/s of panned motion for the thesis set-up, 25 times the 2 deg/s of the stimuli.
+MAX_MOTION_RATE_DB_S = 20.0
+
+#: Probability that a trial's time line starts with a percept already reported at onset (a key
+#: held from before) rather than with the reaction latency; keeps the likelihood of such
+#: recordings finite. Both simulation and likelihood use it.
+INITIAL_PERCEPT_PROBABILITY = 0.01
+
+#: Per-bin probability, in the discrete-time likelihood of the auditory-direction task, of an
+#: observed report change that the model does not explain (a lapse). A robustness floor of the
+#: likelihood only; simulated observers do not lapse.
+LAPSE_PROBABILITY = 1e-4
+
+_A, _B, _N = 0, 1, 2  # internal state codes; "both" is coded as _N
+_CODE = {"A": _A, "B": _B, "none": _N, "both": _N}
+_STATE_NAME = ("A", "B", "none")
+_REPORTS = ("visual_coherence", "audio_direction")
+
+
+class Interval(NamedTuple):
+    """One interval of a response time line: ``state`` held from ``start_s`` to ``end_s``.
+
+    ``state`` is ``"A"``, ``"B"``, ``"both"`` or ``"none"``; times are seconds from stimulus
+    onset.
+    """
+
+    start_s: float
+    end_s: float
+    state: str
+
+
+@dataclass(frozen=True, eq=False)
+class ObserverTrial:
+    """What an observer is shown in one trial (the stimulus parameters, not its frames).
+
+    Parameters
+    ----------
+    duration_s : float
+        Length of the response window (the 30 s stimulus of Fig. 3.3), s, > 0.
+    report : {"visual_coherence", "audio_direction"}
+        What the observer reports: coherence of the visual motion (A = coherent, B = incoherent;
+        sec. 3.2.1 and the second context experiment) or the auditory motion direction
+        (A = right-to-left, B = left-to-right; first context experiment of sec. 3.2.2).
+    orientation_deg : (float, float) or None
+        Orientations of the two gratings relative to the global motion axis, deg, each in
+        [-90, 90] (``(-45, 45)`` is the symmetric +-45 condition, ``(-23, 45)`` the asymmetric
+        -23/+45); ``None`` when no visual stimulus is shown.
+    visual_direction : {"left", "right", "up", "down"} or None
+        Global (coherent) motion direction of the visual stimulus; ``None`` without one.
+    stimulus_kind : {"aperture", "plaid"}
+        Discontinuous aperture array (Exps 1-2, context experiments) or contiguous plaid
+        (Exp. 3); the right > left prior applies to discontinuous cues only (sec. 3.3).
+    audio_times_s, audio_ild_db : array or None
+        The interaural level difference implied by the panning, dB (positive: louder on the
+        left), sampled at increasing times (s); ``None`` without sound.
+
+    Raises
+    ------
+    ConfigError
+        On an unknown report, direction or kind, an angle out of range, a visual report without
+        a visual stimulus, or malformed audio samples.
+    """
+
+    duration_s: float = 30.0
+    report: Literal["visual_coherence", "audio_direction"] = "visual_coherence"
+    orientation_deg: tuple[float, float] | None = None
+    visual_direction: Literal["left", "right", "up", "down"] | None = None
+    stimulus_kind: Literal["aperture", "plaid"] = "aperture"
+    audio_times_s: np.ndarray | None = None
+    audio_ild_db: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        check_range("duration_s", self.duration_s, low=0.0, low_inclusive=False)
+        if self.report not in _REPORTS:
+            raise ConfigError(f"report must be one of {_REPORTS}, got {self.report!r}")
+        if self.stimulus_kind not in ("aperture", "plaid"):
+            raise ConfigError(
+                f"stimulus_kind must be 'aperture' or 'plaid', got {self.stimulus_kind!r}")
+        if (self.orientation_deg is None) != (self.visual_direction is None):
+            raise ConfigError("orientation_deg and visual_direction must both be given (a visual "
+                              "stimulus) or both be None (no visual stimulus), got "
+                              f"{self.orientation_deg!r} and {self.visual_direction!r}")
+        if self.orientation_deg is not None:
+            if len(self.orientation_deg) != 2:
+                raise ConfigError("orientation_deg must be a pair of angles, got "
+                                  f"{self.orientation_deg!r}")
+            for angle in self.orientation_deg:
+                check_range("orientation_deg", angle, low=-90.0, high=90.0)
+            object.__setattr__(self, "orientation_deg",
+                               (float(self.orientation_deg[0]), float(self.orientation_deg[1])))
+        if self.visual_direction is not None and self.visual_direction not in DIRECTIONS:
+            raise ConfigError(f"visual_direction must be one of {DIRECTIONS}, got "
+                              f"{self.visual_direction!r}")
+        if self.report == "visual_coherence" and self.orientation_deg is None:
+            raise ConfigError("a visual_coherence report needs a visual stimulus "
+                              "(orientation_deg and visual_direction)")
+        if (self.audio_times_s is None) != (self.audio_ild_db is None):
+            raise ConfigError("audio_times_s and audio_ild_db must both be given or both be None")
+        if self.audio_times_s is not None:
+            times = np.asarray(self.audio_times_s, dtype=float)
+            ild = np.asarray(self.audio_ild_db, dtype=float)
+            if times.ndim != 1 or times.shape != ild.shape or times.size < 2:
+                raise ConfigError("audio_times_s and audio_ild_db must be 1-D arrays of the same "
+                                  f"length >= 2, got shapes {times.shape} and {ild.shape}")
+            if not (np.all(np.isfinite(times)) and np.all(np.isfinite(ild))):
+                raise ConfigError("audio_times_s and audio_ild_db must be finite")
+            if np.any(np.diff(times) <= 0):
+                raise ConfigError("audio_times_s must be strictly increasing")
+            times.setflags(write=False)
+            ild.setflags(write=False)
+            object.__setattr__(self, "audio_times_s", times)
+            object.__setattr__(self, "audio_ild_db", ild)
+
+    @property
+    def has_visual(self) -> bool:
+        """Whether a visual stimulus is shown."""
+        return self.orientation_deg is not None
+
+    @property
+    def has_audio(self) -> bool:
+        """Whether a sound is played."""
+        return self.audio_times_s is not None
+
+
+# --------------------------------------------------------------------------------------------
+# Parameters
+
+
+_TRANSFORM_NAMES = ("identity", "log", "logit")
+
+
+class _Parameters:
+    """Flat-vector helpers shared by the parameter dataclasses (for emcee and populations).
+
+    Each subclass lists ``_TRANSFORMS`` (field -> "identity" | "log" | "logit", the map to the
+    unconstrained real line) and ``_NESTED`` (field -> parameter class, flattened with a
+    ``"field."`` prefix).
+    """
+
+    _TRANSFORMS: ClassVar[dict[str, str]] = {}
+    _NESTED: ClassVar[dict[str, type]] = {}
+
+    @classmethod
+    def names(cls) -> tuple[str, ...]:
+        """Flat parameter names, nested ones prefixed (``"visual.mean_dwell_s"``)."""
+        out: list[str] = []
+        for f in fields(cls):  # type: ignore[arg-type]
+            if f.name in cls._NESTED:
+                out += [f"{f.name}.{n}" for n in cls._NESTED[f.name].names()]
+            else:
+                out.append(f.name)
+        return tuple(out)
+
+    @classmethod
+    def transforms(cls) -> dict[str, str]:
+        """Flat name -> transform to the unconstrained scale."""
+        out: dict[str, str] = {}
+        for f in fields(cls):  # type: ignore[arg-type]
+            if f.name in cls._NESTED:
+                out.update({f"{f.name}.{n}": t
+                            for n, t in cls._NESTED[f.name].transforms().items()})
+            else:
+                out[f.name] = cls._TRANSFORMS[f.name]
+        return out
+
+    def flat(self) -> dict[str, float]:
+        """Flat name -> value."""
+        out: dict[str, float] = {}
+        for f in fields(self):  # type: ignore[arg-type]
+            value = getattr(self, f.name)
+            if f.name in self._NESTED:
+                out.update({f"{f.name}.{n}": v for n, v in value.flat().items()})
+            else:
+                out[f.name] = float(value)
+        return out
+
+    @classmethod
+    def from_flat(cls, values: Mapping[str, float]):
+        """Build from a flat name -> value mapping (missing names keep their defaults).
+
+        Raises
+        ------
+        ConfigError
+            On an unknown name or an invalid value.
+        """
+        unknown = set(values) - set(cls.names())
+        if unknown:
+            raise ConfigError(f"unknown {cls.__name__} parameter(s) {sorted(unknown)}; "
+                              f"known: {list(cls.names())}")
+        kwargs: dict[str, Any] = {}
+        for f in fields(cls):  # type: ignore[arg-type]
+            if f.name in cls._NESTED:
+                prefix = f"{f.name}."
+                sub = {k[len(prefix):]: v for k, v in values.items() if k.startswith(prefix)}
+                kwargs[f.name] = cls._NESTED[f.name].from_flat(sub)
+            elif f.name in values:
+                kwargs[f.name] = float(values[f.name])
+        return cls(**kwargs)
+
+    def to_unconstrained(self) -> np.ndarray:
+        """The parameters on the unconstrained real line (order of :meth:`names`)."""
+        transforms = self.transforms()
+        return np.array([_forward(transforms[n], v) for n, v in self.flat().items()])
+
+    @classmethod
+    def from_unconstrained(cls, vector: Sequence[float] | np.ndarray):
+        """Inverse of :meth:`to_unconstrained`.
+
+        Raises
+        ------
+        ConfigError
+            When the vector has the wrong length or maps to invalid parameters.
+        """
+        vector = np.asarray(vector, dtype=float)
+        names = cls.names()
+        if vector.shape != (len(names),):
+            raise ConfigError(f"{cls.__name__} vector must have {len(names)} entries "
+                              f"({', '.join(names)}), got shape {vector.shape}")
+        transforms = cls.transforms()
+        return cls.from_flat({n: _inverse(transforms[n], x) for n, x in zip(names, vector,
+                                                                             strict=True)})
+
+    def replace(self, **changes: Any):
+        """A copy with some fields changed (validated)."""
+        return replace(self, **changes)  # type: ignore[type-var]
+
+    def as_dict(self) -> dict[str, Any]:
+        """Nested plain dict (JSON-serialisable)."""
+        return asdict(self)  # type: ignore[call-overload]
+
+
+def _forward(transform: str, value: float) -> float:
+    if transform == "log":
+        return math.log(value)
+    if transform == "logit":
+        return math.log(value / (1.0 - value))
+    return float(value)
+
+
+def _inverse(transform: str, x: float) -> float:
+    if transform == "log":
+        return float(math.exp(min(x, 700.0)))
+    if transform == "logit":
+        return float(special.expit(x))
+    return float(x)
+
+
+def _check_fields(params: _Parameters) -> None:
+    for name, transform in params._TRANSFORMS.items():
+        value = getattr(params, name)
+        if transform == "log":
+            check_range(name, value, low=0.0, low_inclusive=False)
+        elif transform == "logit":
+            check_range(name, value, low=0.0, high=1.0, low_inclusive=False,
+                        high_inclusive=False)
+        else:
+            check_range(name, value)
+
+
+@dataclass(frozen=True)
+class BistableCoherenceParams(_Parameters):
+    """Parameters of :class:`BistableCoherenceObserver` (defaults: a typical subject).
+
+    The coherence log-odds of a trial (:func:`coherence_log_odds`) is
+
+    ``eta = coherence_bias - separation_slope * sep / 90 - asymmetry_slope * asym / 90
+    + horizontal_bias * [left or right] + rightward_bias * [right, aperture stimulus]
+    + audio_weight * congruence``
+
+    with ``sep`` and ``asym`` from :func:`orientation_features` (deg). Coherent and incoherent
+    dwell times are gamma distributed with shape ``dwell_shape`` and means
+    ``mean_dwell_s * exp(+-eta / 2)``, so that the coherent share of the answered time is
+    ``sigmoid(eta)``. After each percept the observer pauses with no answer with probability
+    ``uncertain_max * 4 p (1 - p)``, ``p = sigmoid(eta)`` (most often at perfect ambiguity), for
+    a gamma time of mean ``none_dwell_s`` and shape ``none_shape`` -- the same distribution as
+    the reaction latency that opens every trial.
+
+    The defaults make +-45 and -23/+45 about 50 % coherent for leftward motion, the most
+    ambiguous conditions of the thesis (sec. 3.2.1), coherence fall with separation
+    (0 deg: 92 %, +-90 deg: 12 % for leftward motion; Fig. 3.1b), -68/-45 less coherent than its
+    small separation alone predicts, and right > left > up = down (sec. 3.3).
+
+    Parameters
+    ----------
+    coherence_bias : float
+        Log-odds of coherence for a single orientation (zero separation) moving vertically.
+    separation_slope : float
+        Decrease of the log-odds per 90 deg of angular separation between the gratings, > 0.
+    asymmetry_slope : float
+        Decrease of the log-odds per 90 deg of the pair's bisector offset from the global axis,
+        > 0.
+    horizontal_bias : float
+        Log-odds added for horizontal (left/right) global motion (horizontal > vertical prior).
+    rightward_bias : float
+        Further log-odds for rightward motion of discontinuous (aperture) stimuli (right > left).
+    mean_dwell_s : float
+        Geometric mean of the coherent and incoherent mean dwell times, s, > 0.
+    dwell_shape : float
+        Gamma shape of the dwell times, > 0 (about 3-5 in bistable perception).
+    uncertain_max : float
+        Probability of a no-answer pause after a percept at perfect ambiguity, in (0, 1).
+    none_dwell_s : float
+        Mean of the no-answer pauses and of the initial reaction latency, s, > 0.
+    none_shape : float
+        Gamma shape of those pauses, > 0.
+    audio_weight : float
+        Log-odds added per unit of audio-visual direction congruence (auditory context on visual
+        coherence; 0 by default, Fig. 3.6).
+
+    Raises
+    ------
+    ConfigError
+        When a value is outside its range.
+    """
+
+    coherence_bias: float = 2.0
+    separation_slope: float = 2.5
+    asymmetry_slope: float = 5.0
+    horizontal_bias: float = 0.5
+    rightward_bias: float = 0.4
+    mean_dwell_s: float = 4.0
+    dwell_shape: float = 4.0
+    uncertain_max: float = 0.3
+    none_dwell_s: float = 1.0
+    none_shape: float = 2.0
+    audio_weight: float = 0.0
+
+    _TRANSFORMS: ClassVar[dict[str, str]] = {
+        "coherence_bias": "identity", "separation_slope": "log", "asymmetry_slope": "log",
+        "horizontal_bias": "identity", "rightward_bias": "identity", "mean_dwell_s": "log",
+        "dwell_shape": "log", "uncertain_max": "logit", "none_dwell_s": "log",
+        "none_shape": "log", "audio_weight": "identity",
+    }
+
+    def __post_init__(self) -> None:
+        _check_fields(self)
+
+
+@dataclass(frozen=True)
+class AudioVisualDirectionParams(_Parameters):
+    """Parameters of :class:`AudioVisualDirectionObserver` (defaults: a typical subject).
+
+    At each decision the log-odds of reporting leftward (A, right-to-left) motion is
+
+    ``lambda = ild_rate_sensitivity_s_per_db * r(t - reaction_s)
+    + visual_weight * s_v * [visual percept coherent] + leftward_bias``
+
+    with ``r`` the ILD rate (dB/s, :func:`ild_rate`) and ``s_v`` = +1 for leftward, -1 for
+    rightward global visual motion (0 for vertical or no visual stimulus). It answers no answer
+    with probability ``uncertain_max * 4 q (1 - q)``, ``q = sigmoid(lambda)``, else A with
+    probability ``q``. Decisions are taken ``reaction_s`` after the sound starts, after each
+    change of the perceived auditory direction, at each switch of the visual percept, and
+    spontaneously at ``redecision_rate_hz``.
+
+    Parameters
+    ----------
+    visual : BistableCoherenceParams
+        The (hidden) bistable visual percept; also used for visual-coherence reports.
+    ild_rate_sensitivity_s_per_db : float
+        Log-odds per dB/s of ILD change, s/dB, > 0. The thesis set-up gives about 0.8 dB/s at
+        2 deg/s, so the default 4 makes the sound's direction clear (about 95 % correct without
+        a visual context; sec. 3.2.2: "subjects could in fact easily determine its direction").
+    visual_weight : float
+        Weight of the coherent visual motion direction (visual dominance, Fig. 3.4), log-odds.
+    leftward_bias : float
+        Response bias toward "right-to-left", log-odds.
+    reaction_s : float
+        Reaction lag of the auditory judgement, s, > 0.
+    uncertain_max : float
+        Probability of no answer at a perfectly ambiguous decision, in (0, 1).
+    redecision_rate_hz : float
+        Rate of spontaneous re-decisions, 1/s, > 0.
+
+    Raises
+    ------
+    ConfigError
+        When a value is outside its range.
+    """
+
+    visual: BistableCoherenceParams = field(default_factory=BistableCoherenceParams)
+    ild_rate_sensitivity_s_per_db: float = 4.0
+    visual_weight: float = 2.0
+    leftward_bias: float = 0.0
+    reaction_s: float = 0.5
+    uncertain_max: float = 0.2
+    redecision_rate_hz: float = 0.1
+
+    _TRANSFORMS: ClassVar[dict[str, str]] = {
+        "ild_rate_sensitivity_s_per_db": "log", "visual_weight": "identity",
+        "leftward_bias": "identity", "reaction_s": "log", "uncertain_max": "logit",
+        "redecision_rate_hz": "log",
+    }
+    _NESTED: ClassVar[dict[str, type]] = {"visual": BistableCoherenceParams}
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.visual, BistableCoherenceParams):
+            raise ConfigError("visual must be a BistableCoherenceParams, got "
+                              f"{type(self.visual).__name__}")
+        _check_fields(self)
+
+
+# --------------------------------------------------------------------------------------------
+# Stimulus features
+
+
+def orientation_features(orientation_deg: tuple[float, float]) -> tuple[float, float]:
+    """Angular separation and asymmetry of a grating pair, deg.
+
+    Parameters
+    ----------
+    orientation_deg : (float, float)
+        Orientations of the two gratings relative to the global motion axis, deg.
+
+    Returns
+    -------
+    separation_deg : float
+        ``|a - b|``, in [0, 180]: the "angular separation between the gratings" of sec. 3.2.1.
+    asymmetry_deg : float
+        ``|a + b| / 2``: offset of the pair's bisector from the global axis (0 for the
+        symmetric conditions; 56.5 for -68/-45, whose coherence is lower than its 23 deg
+        separation predicts -- the exception the thesis notes).
+
+    Examples
+    --------
+    >>> orientation_features((-45, 45))
+    (90.0, 0.0)
+    >>> orientation_features((-68, -45))
+    (23.0, 56.5)
+    """
+    a, b = float(orientation_deg[0]), float(orientation_deg[1])
+    return abs(a - b), abs(a + b) / 2.0
+
+
+def _direction_sign(direction: str | None) -> float:
+    return {"left": 1.0, "right": -1.0}.get(direction or "", 0.0)
+
+
+def ild_rate(trial: ObserverTrial, times_s: np.ndarray | float) -> np.ndarray:
+    """Rate of change of the trial's ILD at the given times, dB/s (positive: moving left).
+
+    The ILD samples are joined by straight lines; the rate is that of the segment containing
+    each time, 0 outside the sampled span and without sound. A segment faster than
+    :data:`MAX_MOTION_RATE_DB_S` is a jump of the source (the restart of a one-direction sweep,
+    sec. 3.2.2), not motion: it carries on the rate of the segment before it, so a restarting
+    sweep is perceived as one continuous motion.
+
+    Parameters
+    ----------
+    trial : ObserverTrial
+        The trial (its ``audio_times_s`` and ``audio_ild_db``).
+    times_s : array_like
+        Query times, s.
+
+    Returns
+    -------
+    numpy.ndarray
+        Rates, same shape as ``times_s``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> t = np.array([0.0, 1.0, 2.0, 2.05, 3.0])
+    >>> trial = ObserverTrial(orientation_deg=(0, 0), visual_direction="left",
+    ...                       audio_times_s=t, audio_ild_db=np.array([0.0, 1, 2, 0, 1]))
+    >>> ild_rate(trial, [0.5, 2.02, 2.5, 5.0]).round(3).tolist()
+    [1.0, 1.0, 1.053, 0.0]
+    """
+    times = np.asarray(times_s, dtype=float)
+    if not trial.has_audio:
+        return np.zeros_like(times)
+    rates = _segment_rates(trial)
+    t = trial.audio_times_s
+    segment = np.searchsorted(t, times, side="right") - 1
+    inside = (segment >= 0) & (segment < rates.size)
+    return np.where(inside, rates[np.clip(segment, 0, rates.size - 1)], 0.0)
+
+
+def _segment_rates(trial: ObserverTrial) -> np.ndarray:
+    """Per-sample-segment ILD rates with jump segments carrying the previous rate."""
+    t, ild = trial.audio_times_s, trial.audio_ild_db
+    rates = np.diff(ild) / np.diff(t)
+    jump = np.abs(rates) > MAX_MOTION_RATE_DB_S
+    if jump.any():
+        index = np.where(jump, 0, np.arange(rates.size))
+        np.maximum.accumulate(index, out=index)
+        rates = np.where(jump & (index == 0) & jump[0], 0.0, rates[index])
+    return rates
+
+
+def audio_visual_congruence(trial: ObserverTrial) -> float:
+    """Mean agreement, in [-1, 1], of the auditory and the global visual motion direction.
+
+    Time average over the sampled sound of ``sign(ILD rate) * s_v`` (``s_v`` = +1 leftward,
+    -1 rightward visual motion, 0 vertical); 0 without sound or visual stimulus. One-direction
+    sweeps give +-1, the alternating 5 s sweeps of sec. 3.2.2 about 0.
+    """
+    if not (trial.has_audio and trial.has_visual):
+        return 0.0
+    t = trial.audio_times_s
+    mid = 0.5 * (t[1:] + t[:-1])
+    weights = np.diff(t)
+    signs = np.sign(ild_rate(trial, mid))
+    return float(np.sum(signs * weights) / trial.duration_s
+                 * _direction_sign(trial.visual_direction))
+
+
+def coherence_log_odds(params: BistableCoherenceParams, trial: ObserverTrial) -> float:
+    """The coherence log-odds ``eta`` of a trial (formula in :class:`BistableCoherenceParams`).
+
+    Examples
+    --------
+    >>> p = BistableCoherenceParams()
+    >>> round(coherence_log_odds(p, ObserverTrial(orientation_deg=(-45, 45),
+    ...                                           visual_direction="left")), 6)
+    0.0
+    >>> coherence_log_odds(p, ObserverTrial(orientation_deg=(-45, 45), visual_direction="up"))
+    -0.5
+    """
+    if not trial.has_visual:
+        raise ConfigError("coherence_log_odds needs a trial with a visual stimulus")
+    return float(_eta(params, *_trial_features(trial)))
+
+
+def _trial_features(trial: ObserverTrial) -> tuple[float, float, float, float, float]:
+    separation, asymmetry = orientation_features(trial.orientation_deg)
+    horizontal = float(trial.visual_direction in ("left", "right"))
+    rightward = float(trial.visual_direction == "right" and trial.stimulus_kind == "aperture")
+    return separation, asymmetry, horizontal, rightward, audio_visual_congruence(trial)
+
+
+def _eta(p: BistableCoherenceParams, separation, asymmetry, horizontal, rightward, congruence):
+    return (p.coherence_bias - p.separation_slope * np.asarray(separation) / 90.0
+            - p.asymmetry_slope * np.asarray(asymmetry) / 90.0
+            + p.horizontal_bias * np.asarray(horizontal)
+            + p.rightward_bias * np.asarray(rightward) + p.audio_weight * np.asarray(congruence))
+
+
+def _rng(rng: int | np.random.Generator | None) -> np.random.Generator:
+    return rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+
+
+def _merged(intervals: list[Interval]) -> list[Interval]:
+    out: list[Interval] = []
+    for interval in intervals:
+        if interval.end_s <= interval.start_s:
+            continue
+        if out and out[-1].state == interval.state:
+            out[-1] = Interval(out[-1].start_s, interval.end_s, interval.state)
+        else:
+            out.append(interval)
+    return out
+
+
+def _as_intervals(response: Any) -> list[tuple[float, float, str]]:
+    """Accept a sequence of (start, end, state) or an object with ``.intervals``."""
+    items = getattr(response, "intervals", response)
+    return [(float(i[0]), float(i[1]), str(i[2])) for i in items]
+
+
+# --------------------------------------------------------------------------------------------
+# Bistable coherence observer
+
+
+def _simulate_bistable(p: BistableCoherenceParams, eta: float, duration: float,
+                       rng: np.random.Generator) -> list[Interval]:
+    prob = float(special.expit(eta))
+    gap = p.uncertain_max * 4.0 * prob * (1.0 - prob)
+    means = (p.mean_dwell_s * math.exp(eta / 2.0), p.mean_dwell_s * math.exp(-eta / 2.0))
+    if rng.random() < INITIAL_PERCEPT_PROBABILITY:
+        state = _A if rng.random() < prob else _B
+    else:
+        state = _N
+    t, out = 0.0, []
+    while t < duration:
+        if state == _N:
+            dwell = rng.gamma(p.none_shape, p.none_dwell_s / p.none_shape)
+        else:
+            dwell = rng.gamma(p.dwell_shape, means[state] / p.dwell_shape)
+        end = min(t + dwell, duration)
+        out.append(Interval(t, end, _STATE_NAME[state]))
+        t = end
+        if state == _N:
+            state = _A if rng.random() < prob else _B
+        else:
+            state = _N if rng.random() < gap else 1 - state
+    return _merged(out)
+
+
+@dataclass(frozen=True)
+class _BistableData:
+    """Responses of visual-coherence trials as flat arrays (see :func:`_prepare_bistable`)."""
+
+    n_trials: int
+    separation: np.ndarray  # per trial
+    asymmetry: np.ndarray
+    horizontal: np.ndarray
+    rightward: np.ndarray
+    congruence: np.ndarray
+    trial: np.ndarray  # per interval: trial number 0..n_trials-1
+    state: np.ndarray  # per interval: _A, _B, _N
+    previous: np.ndarray  # per interval: previous state or -1 for the first
+    dwell: np.ndarray  # per interval: duration, s
+    censored: np.ndarray  # per interval: True when it runs to the end of the trial
+
+
+def _coded_intervals(response: Any, duration: float) -> list[tuple[int, float, bool]]:
+    """(state code, dwell, censored) after mapping both->none, clipping and merging."""
+    coded: list[list] = []
+    for start, end, state in _as_intervals(response):
+        if state not in _CODE:
+            raise ConfigError(f"response state must be one of {RESPONSE_STATES}, got {state!r}")
+        start, end = max(start, 0.0), min(end, duration)
+        if end - start <= 1e-9:
+            continue
+        code = _CODE[state]
+        if coded and coded[-1][0] == code:
+            coded[-1][1] += end - start
+            coded[-1][2] = end
+        else:
+            coded.append([code, end - start, end])
+    if not coded:
+        raise ConfigError("a response time line must cover part of the trial, got none")
+    return [(c, d, bool(e >= duration - 1e-6)) for c, d, e in coded]
+
+
+def _prepare_bistable(trials: Sequence[ObserverTrial], responses: Sequence[Any]) -> _BistableData:
+    features, trial_ids, states, previous, dwells, censored = [], [], [], [], [], []
+    for n, (trial, response) in enumerate(zip(trials, responses, strict=True)):
+        features.append(_trial_features(trial))
+        last = -1
+        for code, dwell, cens in _coded_intervals(response, trial.duration_s):
+            trial_ids.append(n)
+            states.append(code)
+            previous.append(last)
+            dwells.append(dwell)
+            censored.append(cens)
+            last = code
+    f = np.array(features, dtype=float).reshape(-1, 5)
+    return _BistableData(len(trials), f[:, 0], f[:, 1], f[:, 2], f[:, 3], f[:, 4],
+                         np.array(trial_ids, dtype=int), np.array(states, dtype=int),
+                         np.array(previous, dtype=int), np.array(dwells, dtype=float),
+                         np.array(censored, dtype=bool))
+
+
+def _gamma_logpdf_or_logsf(x, shape, mean, censored):
+    scale = mean / shape
+    logpdf = ((shape - 1.0) * np.log(x) - x / scale - special.gammaln(shape)
+              - shape * np.log(scale))
+    with np.errstate(divide="ignore"):
+        logsf = np.log(np.maximum(special.gammaincc(shape, x / scale), 1e-300))
+    return np.where(censored, logsf, logpdf)
+
+
+def _bistable_loglik(p: BistableCoherenceParams, data: _BistableData) -> np.ndarray:
+    """Per-trial log-likelihood of the semi-Markov response process (exact, see the observer)."""
+    if data.state.size == 0:
+        return np.zeros(data.n_trials)
+    eta = _eta(p, data.separation, data.asymmetry, data.horizontal, data.rightward,
+               data.congruence)[data.trial]
+    log_p, log_q = special.log_expit(eta), special.log_expit(-eta)
+    log_gap = math.log(p.uncertain_max * 4.0) + log_p + log_q
+    log_no_gap = np.log1p(-np.exp(log_gap))
+    state, prev = data.state, data.previous
+    perceptual = np.where(state == _A, log_p, log_q)
+    log_eps = math.log(INITIAL_PERCEPT_PROBABILITY)
+    trans = np.select(
+        [prev == -1, prev == _N],
+        [np.where(state == _N, math.log1p(-INITIAL_PERCEPT_PROBABILITY), log_eps + perceptual),
+         perceptual],
+        default=np.where(state == _N, log_gap, log_no_gap))
+    mean = np.select([state == _A, state == _B],
+                     [p.mean_dwell_s * np.exp(eta / 2.0), p.mean_dwell_s * np.exp(-eta / 2.0)],
+                     default=p.none_dwell_s)
+    shape = np.where(state == _N, p.none_shape, p.dwell_shape)
+    dwell = _gamma_logpdf_or_logsf(data.dwell, shape, mean, data.censored)
+    return np.bincount(data.trial, weights=trans + dwell, minlength=data.n_trials)
+
+
+class BistableCoherenceObserver:
+    """Bistable coherent/incoherent motion percepts with gamma dwell times (sec. 3.2.1, 3.3).
+
+    The response process is a semi-Markov chain over A (coherent), B (incoherent) and no
+    answer: a trial opens with no answer for a gamma reaction latency (or, with probability
+    :data:`INITIAL_PERCEPT_PROBABILITY`, with a percept already reported); from no answer the
+    percept becomes coherent with probability ``p = sigmoid(eta)``; a percept is followed by the
+    other one, or by a no-answer pause with probability ``uncertain_max * 4 p (1 - p)``. Dwell
+    times are gamma distributed (see :class:`BistableCoherenceParams`); the trial end censors
+    the last one.
+
+    :meth:`loglik` is the exact log-likelihood of recorded time lines under this process:
+    the sum over intervals of the log transition probability and the log gamma density of the
+    dwell (the log survival function for the censored last interval). It is smooth in every
+    parameter and vectorised over all intervals of all trials (about a millisecond for a
+    12-subject study).
+
+    Parameters
+    ----------
+    params : BistableCoherenceParams, optional
+        This observer's parameters (default: the typical subject).
+    seed : int or numpy.random.Generator, optional
+        Source of randomness of :meth:`simulate` when no ``rng`` is passed there.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> observer = BistableCoherenceObserver(seed=3)
+    >>> easy = ObserverTrial(orientation_deg=(0, 0), visual_direction="right")
+    >>> hard = ObserverTrial(orientation_deg=(-90, 90), visual_direction="right")
+    >>> def coherent(trial):
+    ...     runs = [observer.simulate(trial) for _ in range(20)]
+    ...     return np.mean([sum(i.end_s - i.start_s for i in r if i.state == "A") for r in runs])
+    >>> bool(coherent(easy) > coherent(hard))
+    True
+    """
+
+    params_type: ClassVar[type] = BistableCoherenceParams
+    reports: ClassVar[tuple[str, ...]] = ("visual_coherence",)
+
+    def __init__(self, params: BistableCoherenceParams | None = None, *,
+                 seed: int | np.random.Generator | None = None):
+        self.params = BistableCoherenceParams() if params is None else params
+        if not isinstance(self.params, BistableCoherenceParams):
+            raise ConfigError("params must be BistableCoherenceParams, got "
+                              f"{type(self.params).__name__}")
+        self._rng = _rng(seed)
+
+    def simulate(self, trial: ObserverTrial,
+                 rng: int | np.random.Generator | None = None) -> list[Interval]:
+        """One trial's response time line (covers ``[0, trial.duration_s]``, states A/B/none).
+
+        Parameters
+        ----------
+        trial : ObserverTrial
+            A visual-coherence trial.
+        rng : int or numpy.random.Generator, optional
+            Randomness for this trial (default: the observer's own generator).
+
+        Raises
+        ------
+        ConfigError
+            When the trial asks for another report.
+        """
+        if trial.report != "visual_coherence":
+            raise ConfigError("BistableCoherenceObserver reports visual coherence only, the trial"
+                              f" asks for {trial.report!r}; use AudioVisualDirectionObserver")
+        generator = self._rng if rng is None else _rng(rng)
+        return _simulate_bistable(self.params, coherence_log_odds(self.params, trial),
+                                  trial.duration_s, generator)
+
+    @staticmethod
+    def prepare(trials: Sequence[ObserverTrial], responses: Sequence[Any]) -> _BistableData:
+        """Pre-process trials and time lines once for repeated :meth:`loglik_prepared` calls."""
+        for trial in trials:
+            if trial.report != "visual_coherence":
+                raise ConfigError("BistableCoherenceObserver.loglik takes visual-coherence trials"
+                                  f" only, got {trial.report!r}")
+        return _prepare_bistable(trials, responses)
+
+    @staticmethod
+    def loglik_prepared(params: BistableCoherenceParams, data: _BistableData, *,
+                        pointwise: bool = False) -> float | np.ndarray:
+        """:meth:`loglik` on data from :meth:`prepare` (the fast path for samplers)."""
+        values = _bistable_loglik(params, data)
+        return values if pointwise else float(values.sum())
+
+    @classmethod
+    def loglik(cls, params: BistableCoherenceParams, trials: Sequence[ObserverTrial],
+               responses: Sequence[Any], *, pointwise: bool = False) -> float | np.ndarray:
+        """Log-likelihood of recorded time lines given parameters (see the class docstring).
+
+        Parameters
+        ----------
+        params : BistableCoherenceParams
+            Parameters to evaluate.
+        trials : sequence of ObserverTrial
+            The trials, one per time line.
+        responses : sequence
+            Per trial, a sequence of ``(start_s, end_s, state)`` (or an object with
+            ``.intervals``, such as ``experiments.responses.ResponseTimeline``).
+        pointwise : bool
+            Return the per-trial values (for LOO/WAIC) instead of their sum.
+
+        Returns
+        -------
+        float or numpy.ndarray
+            The total log-likelihood, or one value per trial.
+        """
+        return cls.loglik_prepared(params, cls.prepare(trials, responses), pointwise=pointwise)
+
+    @staticmethod
+    def population() -> PopulationDistribution:
+        """The default population of subjects (means: the typical subject)."""
+        return PopulationDistribution(BistableCoherenceParams(), _BISTABLE_POPULATION_SD)
+
+
+# --------------------------------------------------------------------------------------------
+# Audio-visual direction observer
+
+
+def _alternating_renewal(p: BistableCoherenceParams, eta: float, duration: float,
+                         rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Hidden coherent (True) / incoherent percept: switch times and the state after each."""
+    prob = float(special.expit(eta))
+    means = (p.mean_dwell_s * math.exp(eta / 2.0), p.mean_dwell_s * math.exp(-eta / 2.0))
+    coherent = rng.random() < prob
+    times, states, t = [0.0], [coherent], 0.0
+    while True:
+        mean = means[0] if coherent else means[1]
+        t += rng.gamma(p.dwell_shape, mean / p.dwell_shape)
+        if t >= duration:
+            break
+        coherent = not coherent
+        times.append(t)
+        states.append(coherent)
+    return np.array(times), np.array(states)
+
+
+def _decision_probabilities(lam: np.ndarray, uncertain_max: float) -> np.ndarray:
+    """(..., 3) probabilities of A (leftward), B (rightward), none at log-odds ``lam``."""
+    q = special.expit(lam)
+    none = uncertain_max * 4.0 * q * (1.0 - q)
+    return np.stack([(1.0 - none) * q, (1.0 - none) * (1.0 - q), none], axis=-1)
+
+
+def _simulate_direction(p: AudioVisualDirectionParams, trial: ObserverTrial,
+                        rng: np.random.Generator) -> list[Interval]:
+    duration, lag = trial.duration_s, p.reaction_s
+    sign_v = _direction_sign(trial.visual_direction)
+    if trial.has_visual:
+        eta = coherence_log_odds(p.visual, trial)
+        switch_times, coherent_after = _alternating_renewal(p.visual, eta, duration, rng)
+    else:
+        switch_times, coherent_after = np.array([0.0]), np.array([False])
+    events = [lag]
+    if trial.has_audio:
+        t = trial.audio_times_s
+        signs = np.sign(_segment_rates(trial))
+        changes = t[1:-1][np.diff(signs) != 0]
+        events += list(changes + lag)
+    events += list(switch_times[1:])
+    n_spontaneous = rng.poisson(p.redecision_rate_hz * duration)
+    events += list(rng.uniform(0.0, duration, n_spontaneous))
+    events = np.unique(np.array([e for e in events if lag <= e < duration]))
+    out = [Interval(0.0, min(lag, duration), "none")]
+    if events.size:
+        state_index = np.searchsorted(switch_times, events, side="right") - 1
+        coherent = coherent_after[state_index]
+        lam = (p.ild_rate_sensitivity_s_per_db * ild_rate(trial, events - lag)
+               + p.visual_weight * sign_v * coherent + p.leftward_bias)
+        probs = _decision_probabilities(lam, p.uncertain_max)
+        draws = (rng.random(events.size)[:, None] > np.cumsum(probs, axis=1)).sum(axis=1)
+        ends = np.append(events[1:], duration)
+        out += [Interval(float(s), float(e), _STATE_NAME[min(int(c), 2)])
+                for s, e, c in zip(events, ends, draws, strict=True)]
+    return _merged(out)
+
+
+@dataclass(frozen=True)
+class _DirectionData:
+    """Auditory-direction trials binned for the forward algorithm."""
+
+    n_trials: int
+    bin_s: float
+    observed: np.ndarray  # (n, J) report codes at bin centres; -1 = past the trial's end
+    centres: np.ndarray  # (J,) bin centres, s
+    trial_objects: tuple[ObserverTrial, ...]
+    features: np.ndarray  # (n, 5) visual features for eta
+    has_visual: np.ndarray  # (n,)
+    sign_v: np.ndarray  # (n,)
+    rate_cache: dict = field(default_factory=dict)  # reaction_s -> structure()
+
+    def structure(self, lag: float) -> dict[str, np.ndarray]:
+        """Arrays of the forward algorithm that depend on the data and ``lag`` only (cached).
+
+        ``rate`` (ILD rate at ``t_j - lag``), ``active`` (decisions possible: ``t_j >= lag``),
+        ``audio_event`` (perceived auditory direction changes, or first decision), ``obs`` (the
+        report, none in padding), ``pad`` and ``hold`` (probability of the observed report
+        given no decision).
+        """
+        key = float(lag)
+        if key not in self.rate_cache:
+            if len(self.rate_cache) > 8:
+                self.rate_cache.clear()
+            n = self.n_trials
+            rate = np.stack([ild_rate(trial, self.centres - key)
+                             for trial in self.trial_objects]).reshape(n, self.centres.size)
+            active = (self.centres >= key)[None, :]
+            sign = np.where(active, np.sign(rate), 0.0)
+            previous_sign = np.hstack([np.zeros((n, 1)), sign[:, :-1]])
+            first = active & ~np.hstack([np.zeros((1, 1), dtype=bool), active[:, :-1]])
+            pad = self.observed < 0
+            obs = np.where(pad, _N, self.observed)
+            previous = np.hstack([np.full((n, 1), _N), obs[:, :-1]])
+            hold = (np.where(obs == previous, 1.0 - LAPSE_PROBABILITY, 0.0)
+                    + LAPSE_PROBABILITY / 3.0)
+            self.rate_cache[key] = {
+                "rate": rate, "active": active, "pad": pad, "obs": obs, "hold": hold,
+                "audio_event": active & ((sign != previous_sign) | first),
+                "is_a": obs == _A, "is_b": obs == _B,
+            }
+        return self.rate_cache[key]
+
+
+def _observed_codes(response: Any, duration: float, centres: np.ndarray) -> np.ndarray:
+    """Report code at each bin centre (none in gaps; -1 past the trial's end)."""
+    items = sorted(_as_intervals(response))
+    for _, _, state in items:
+        if state not in _CODE:
+            raise ConfigError(f"response state must be one of {RESPONSE_STATES}, got {state!r}")
+    starts = np.array([i[0] for i in items])
+    ends = np.array([i[1] for i in items])
+    codes = np.array([_CODE[i[2]] for i in items], dtype=int)
+    index = np.searchsorted(starts, centres, side="right") - 1
+    safe = np.clip(index, 0, max(len(items) - 1, 0))
+    covered = (index >= 0) & (centres < ends[safe]) if len(items) else np.zeros_like(centres,
+                                                                                   dtype=bool)
+    observed = np.where(covered, codes[safe] if len(items) else _N, _N)
+    return np.where(centres < duration, observed, -1)
+
+
+def _prepare_direction(trials: Sequence[ObserverTrial], responses: Sequence[Any],
+                       bin_s: float) -> _DirectionData:
+    n_bins = max((int(round(t.duration_s / bin_s)) for t in trials), default=0)
+    centres = (np.arange(n_bins) + 0.5) * bin_s
+    observed = np.stack([_observed_codes(r, t.duration_s, centres)
+                         for t, r in zip(trials, responses, strict=True)]) if trials else \
+        np.zeros((0, 0), dtype=int)
+    features = np.array([_trial_features(t) if t.has_visual else (0.0,) * 5 for t in trials],
+                        dtype=float).reshape(-1, 5)
+    return _DirectionData(
+        len(trials), bin_s, observed, centres, tuple(trials), features,
+        np.array([t.has_visual for t in trials], dtype=bool),
+        np.array([_direction_sign(t.visual_direction) for t in trials]))
+
+
+def _chain_loglik(m00, m01, m10, m11, initial0, initial1) -> np.ndarray:
+    """log(initial @ M_0 @ M_1 @ ... @ 1) per trial for 2x2 matrices given entry-wise.
+
+    Each ``mXY`` is (n, J): entry (from X, to Y) of the J matrices of each of n trials. The
+    product is taken as a tree of pairwise products (log2 J vectorised levels), rescaled at
+    each level against underflow. Written by hand because NumPy has no associative scan and
+    stacked 2x2 ``matmul`` is dominated by per-matrix overhead.
+    """
+    n = m00.shape[0]
+    log_scale = np.zeros(n)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        while m00.shape[1] > 1:
+            if m00.shape[1] % 2:
+                one, zero = np.ones((n, 1)), np.zeros((n, 1))
+                m00, m01, m10, m11 = (np.hstack([m00, one]), np.hstack([m01, zero]),
+                                      np.hstack([m10, zero]), np.hstack([m11, one]))
+            a00, a01, a10, a11 = m00[:, 0::2], m01[:, 0::2], m10[:, 0::2], m11[:, 0::2]
+            b00, b01, b10, b11 = m00[:, 1::2], m01[:, 1::2], m10[:, 1::2], m11[:, 1::2]
+            m00, m01 = a00 * b00 + a01 * b10, a00 * b01 + a01 * b11
+            m10, m11 = a10 * b00 + a11 * b10, a10 * b01 + a11 * b11
+            scale = np.maximum(np.maximum(m00, m01), np.maximum(m10, m11))
+            scale = np.where(scale > 0, scale, 1.0)
+            m00, m01, m10, m11 = m00 / scale, m01 / scale, m10 / scale, m11 / scale
+            log_scale += np.log(scale).sum(axis=1)
+        if m00.shape[1] == 0:
+            return np.log(initial0 + initial1)
+        total = initial0 * (m00[:, 0] + m01[:, 0]) + initial1 * (m10[:, 0] + m11[:, 0])
+        return np.log(total) + log_scale
+
+
+def _direction_loglik(p: AudioVisualDirectionParams, data: _DirectionData) -> np.ndarray:
+    """Per-trial log-likelihood of auditory-direction time lines (forward algorithm)."""
+    n, n_bins = data.observed.shape
+    if n == 0:
+        return np.zeros(0)
+    dt = data.bin_s
+    arrays = data.structure(p.reaction_s)
+    rate, active, audio_event = arrays["rate"], arrays["active"], arrays["audio_event"]
+    pad, hold, is_a, is_b = arrays["pad"], arrays["hold"], arrays["is_a"], arrays["is_b"]
+    # hidden visual percept: 0 = coherent, 1 = incoherent (always 1 without a visual stimulus)
+    eta = _eta(p.visual, *data.features.T)
+    prob = special.expit(eta)
+    leave_c = -np.expm1(-dt / (p.visual.mean_dwell_s * np.exp(eta / 2.0)))
+    leave_i = -np.expm1(-dt / (p.visual.mean_dwell_s * np.exp(-eta / 2.0)))
+    leave_c = np.where(data.has_visual, leave_c, 0.0)[:, None]
+    leave_i = np.where(data.has_visual, leave_i, 0.0)[:, None]
+    base = p.ild_rate_sensitivity_s_per_db * rate + p.leftward_bias
+
+    def observed_probability(lam):  # P(observed report | a decision at log-odds lam)
+        q = special.expit(lam)
+        none = p.uncertain_max * 4.0 * q * (1.0 - q)
+        return np.where(is_a, (1.0 - none) * q, np.where(is_b, (1.0 - none) * (1.0 - q), none))
+
+    d_c = observed_probability(base + p.visual_weight * data.sign_v[:, None])
+    d_i = observed_probability(base)
+    spontaneous = -np.expm1(-p.redecision_rate_hz * dt)
+    keep = np.where(active, 1.0 - spontaneous, 1.0) * hold
+    stay_c = np.where(audio_event, d_c, keep + np.where(active, spontaneous * d_c, 0.0))
+    stay_i = np.where(audio_event, d_i, keep + np.where(active, spontaneous * d_i, 0.0))
+    to_c = np.where(active, d_c, hold)  # a switch of the visual percept triggers a decision
+    to_i = np.where(active, d_i, hold)
+    m00 = np.where(pad, 1.0, (1.0 - leave_c) * stay_c)
+    m01 = np.where(pad, 0.0, leave_c * to_i)
+    m10 = np.where(pad, 0.0, leave_i * to_c)
+    m11 = np.where(pad, 1.0, (1.0 - leave_i) * stay_i)
+    initial0 = np.where(data.has_visual, prob, 0.0)
+    return _chain_loglik(m00, m01, m10, m11, initial0, 1.0 - initial0)
+
+
+class AudioVisualDirectionObserver:
+    """Auditory motion direction from panned sound with a visual-context prior (sec. 3.2.2).
+
+    Auditory-direction trials: the observer derives the motion direction from the rate of
+    change of the ILD implied by the amplitude panning (:func:`ild_rate`); a hidden bistable
+    visual percept (the :class:`BistableCoherenceObserver` process of ``params.visual``, gamma
+    dwells) adds ``visual_weight`` toward the global visual direction while it is coherent --
+    the asymmetric visual dominance of Fig. 3.4. Decisions and their probabilities are given in
+    :class:`AudioVisualDirectionParams`; between decisions the report is held.
+
+    Visual-coherence trials (the second context experiment): the bistable process of
+    ``params.visual``, whose ``audio_weight`` (0 by default: Fig. 3.6) adds the audio-visual
+    congruence to the coherence log-odds.
+
+    :meth:`loglik` for auditory-direction trials is the forward-algorithm likelihood of the
+    report sampled every ``bin_s`` (0.1 s) under the discrete-time version of the process: the
+    hidden visual percept is a two-state Markov chain with the same mean dwells (an
+    exponential approximation of the gamma dwells, which only shifts the timing of the
+    visually triggered decisions), a report is redrawn at auditory direction changes, at visual
+    switches and spontaneously, and held otherwise (with a lapse floor of
+    :data:`LAPSE_PROBABILITY`). It is smooth in every parameter except ``reaction_s``, on which
+    it is piecewise constant at the bin resolution -- hold that one fixed when sampling. The
+    2x2 products run as vectorised tree reductions (a few ms for a 12-subject study).
+    Visual-coherence trials use the exact likelihood of :class:`BistableCoherenceObserver`.
+
+    Parameters
+    ----------
+    params : AudioVisualDirectionParams, optional
+        This observer's parameters (default: the typical subject).
+    seed : int or numpy.random.Generator, optional
+        Source of randomness of :meth:`simulate` when no ``rng`` is passed there.
+    """
+
+    params_type: ClassVar[type] = AudioVisualDirectionParams
+    reports: ClassVar[tuple[str, ...]] = ("visual_coherence", "audio_direction")
+    bin_s: ClassVar[float] = 0.1
+
+    def __init__(self, params: AudioVisualDirectionParams | None = None, *,
+                 seed: int | np.random.Generator | None = None):
+        self.params = AudioVisualDirectionParams() if params is None else params
+        if not isinstance(self.params, AudioVisualDirectionParams):
+            raise ConfigError("params must be AudioVisualDirectionParams, got "
+                              f"{type(self.params).__name__}")
+        self._rng = _rng(seed)
+
+    def simulate(self, trial: ObserverTrial,
+                 rng: int | np.random.Generator | None = None) -> list[Interval]:
+        """One trial's response time line (covers ``[0, trial.duration_s]``, states A/B/none).
+
+        Parameters
+        ----------
+        trial : ObserverTrial
+            An auditory-direction or a visual-coherence trial.
+        rng : int or numpy.random.Generator, optional
+            Randomness for this trial (default: the observer's own generator).
+        """
+        generator = self._rng if rng is None else _rng(rng)
+        if trial.report == "visual_coherence":
+            return _simulate_bistable(self.params.visual,
+                                      coherence_log_odds(self.params.visual, trial),
+                                      trial.duration_s, generator)
+        return _simulate_direction(self.params, trial, generator)
+
+    @classmethod
+    def prepare(cls, trials: Sequence[ObserverTrial], responses: Sequence[Any]) -> dict:
+        """Pre-process trials and time lines once for repeated :meth:`loglik_prepared` calls."""
+        trials, responses = list(trials), list(responses)
+        if len(trials) != len(responses):
+            raise ConfigError(f"got {len(trials)} trials but {len(responses)} responses")
+        visual = [n for n, t in enumerate(trials) if t.report == "visual_coherence"]
+        audio = [n for n, t in enumerate(trials) if t.report == "audio_direction"]
+        return {
+            "n_trials": len(trials),
+            "visual_index": np.array(visual, dtype=int),
+            "audio_index": np.array(audio, dtype=int),
+            "visual": _prepare_bistable([trials[n] for n in visual],
+                                        [responses[n] for n in visual]),
+            "audio": _prepare_direction([trials[n] for n in audio],
+                                        [responses[n] for n in audio], cls.bin_s),
+        }
+
+    @staticmethod
+    def loglik_prepared(params: AudioVisualDirectionParams, data: dict, *,
+                        pointwise: bool = False) -> float | np.ndarray:
+        """:meth:`loglik` on data from :meth:`prepare` (the fast path for samplers)."""
+        values = np.zeros(data["n_trials"])
+        values[data["visual_index"]] = _bistable_loglik(params.visual, data["visual"])
+        values[data["audio_index"]] = _direction_loglik(params, data["audio"])
+        return values if pointwise else float(values.sum())
+
+    @classmethod
+    def loglik(cls, params: AudioVisualDirectionParams, trials: Sequence[ObserverTrial],
+               responses: Sequence[Any], *, pointwise: bool = False) -> float | np.ndarray:
+        """Log-likelihood of recorded time lines given parameters (see the class docstring).
+
+        Parameters and returns as :meth:`BistableCoherenceObserver.loglik`.
+        """
+        return cls.loglik_prepared(params, cls.prepare(trials, responses), pointwise=pointwise)
+
+    @staticmethod
+    def population() -> PopulationDistribution:
+        """The default population of subjects (means: the typical subject)."""
+        sd = {f"visual.{k}": v for k, v in _BISTABLE_POPULATION_SD.items()}
+        sd.update(_DIRECTION_POPULATION_SD)
+        return PopulationDistribution(AudioVisualDirectionParams(), sd)
+
+
+# --------------------------------------------------------------------------------------------
+# Populations
+
+#: Between-subject SD of each parameter on its unconstrained scale (log for positive
+#: parameters, logit for probabilities). Chosen so that simulated groups spread like the
+#: thesis's 11-15 subjects: individual most-ambiguous conditions differ (sec. 3.2.2), and the
+#: group effects of Figs 3.1c and 3.4 stay visible.
+_BISTABLE_POPULATION_SD = {
+    "coherence_bias": 0.5, "separation_slope": 0.2, "asymmetry_slope": 0.2,
+    "horizontal_bias": 0.3, "rightward_bias": 0.3, "mean_dwell_s": 0.3, "dwell_shape": 0.2,
+    "uncertain_max": 0.5, "none_dwell_s": 0.3, "none_shape": 0.2, "audio_weight": 0.1,
+}
+_DIRECTION_POPULATION_SD = {
+    "ild_rate_sensitivity_s_per_db": 0.3, "visual_weight": 0.5, "leftward_bias": 0.3,
+    "reaction_s": 0.2, "uncertain_max": 0.5, "redecision_rate_hz": 0.3,
+}
+
+
+@dataclass(frozen=True)
+class PopulationDistribution:
+    """Independent normal distribution of subjects' parameters on the unconstrained scale.
+
+    Parameters
+    ----------
+    mean : BistableCoherenceParams or AudioVisualDirectionParams
+        The population-mean subject (its unconstrained vector is the normal's mean).
+    sd : mapping of str to float
+        Between-subject SD per flat parameter name (on the unconstrained scale, >= 0); names not
+        given have SD 0 (fixed in the population).
+
+    Examples
+    --------
+    >>> population = BistableCoherenceObserver.population()
+    >>> subjects = population.draw(12, rng=7)
+    >>> len(subjects), subjects[0] == population.draw(12, rng=7)[0]
+    (12, True)
+    """
+
+    mean: Any
+    sd: Mapping[str, float]
+
+    def __post_init__(self) -> None:
+        names = self.mean.names()
+        unknown = set(self.sd) - set(names)
+        if unknown:
+            raise ConfigError(f"population sd names unknown parameters {sorted(unknown)}")
+        for name, value in self.sd.items():
+            check_range(f"sd[{name}]", value, low=0.0)
+
+    @property
+    def sd_vector(self) -> np.ndarray:
+        """SDs in the order of ``mean.names()``."""
+        return np.array([float(self.sd.get(n, 0.0)) for n in self.mean.names()])
+
+    def draw(self, n: int, rng: int | np.random.Generator | None = None) -> list:
+        """``n`` subjects' parameters, independently drawn.
+
+        Parameters
+        ----------
+        n : int
+            Number of subjects, >= 1.
+        rng : int or numpy.random.Generator
+            Seed or generator.
+        """
+        check_range("n", n, low=1)
+        generator = _rng(rng)
+        centre, spread = self.mean.to_unconstrained(), self.sd_vector
+        draws = centre + spread * generator.standard_normal((int(n), centre.size))
+        return [type(self.mean).from_unconstrained(row) for row in draws]
+
+    def logpdf(self, params: Any) -> float:
+        """Log density of one subject's parameters on the unconstrained scale (fixed ones
+        ignored)."""
+        x, centre, spread = params.to_unconstrained(), self.mean.to_unconstrained(), self.sd_vector
+        free = spread > 0
+        z = (x[free] - centre[free]) / spread[free]
+        return float(-0.5 * np.sum(z * z) - np.sum(np.log(spread[free]))
+                     - 0.5 * free.sum() * math.log(2 * math.pi))
