@@ -99,11 +99,12 @@ def test_ild_frequency_dependence_and_antisymmetry():
 # --- fractional delay ------------------------------------------------------------------------
 
 
-def test_fractional_delay_integer_is_an_exact_shift():
+def test_fractional_delay_integer_is_a_shift():
     x = _noise(500)
     y = fractional_delay(x, 7.0)
-    np.testing.assert_allclose(y[7:], x[:-7], atol=1e-12)
-    np.testing.assert_allclose(y[:7], 0.0, atol=1e-12)
+    np.testing.assert_allclose(y[7:], x[:-7], atol=1e-7)   # Farrow fit error ~4e-9 per tap
+    np.testing.assert_allclose(y[:7], 0.0, atol=1e-7)
+    np.testing.assert_allclose(fractional_delay(x, 600.0), 0.0, atol=1e-12)  # all beyond the end
 
 
 @pytest.mark.parametrize("delay", [0.25, 3.5, 12.8, -2.3])
@@ -113,6 +114,22 @@ def test_fractional_delay_of_a_sine(delay):
     y = fractional_delay(np.sin(2 * np.pi * f * n / fs), delay)
     expected = np.sin(2 * np.pi * f * (n - delay) / fs)
     np.testing.assert_allclose(y[100:-100], expected[100:-100], atol=2e-3)
+
+
+def test_farrow_delay_equals_the_direct_windowed_sinc():
+    import scipy.special
+
+    x = _noise(300, seed=9)
+    delay = 20 + 15 * np.sin(np.arange(300) / 25.0) - 40 * (np.arange(300) > 250)
+    h = 16
+    expected = np.zeros(300)
+    for n in range(300):
+        k = np.arange(np.floor(n - delay[n]) - h + 1, np.floor(n - delay[n]) + h + 1)
+        d = k - (n - delay[n])
+        w = np.sinc(d) * scipy.special.i0(8.0 * np.sqrt(np.clip(1 - (d / h) ** 2, 0, 1)))
+        inside = (k >= 0) & (k < 300)
+        expected[n] = np.sum(w[inside] * x[k[inside].astype(int)]) / w.sum()
+    np.testing.assert_allclose(fractional_delay(x, delay), expected, atol=1e-7)
 
 
 def test_time_varying_delay_gives_the_doppler_shift():
