@@ -1,0 +1,494 @@
+"""The BIDS column schema and file layout of impep session data (written once, read everywhere).
+
+:mod:`experiments.data` writes session data with these columns and names and
+:mod:`analysis.load` reads them back, so what is written is what is read (DESIGN sec. 2). The
+layout is BIDS 1.10 ``beh`` data:
+
+``<root>/dataset_description.json``, ``README``, ``.bidsignore``,
+``participants.tsv`` + ``participants.json``,
+``sub-<label>/ses-<label>/beh/sub-<label>_ses-<label>_task-<task>_run-<n>_events.tsv``
+(:data:`EVENTS_COLUMNS`: ``onset`` and ``duration`` first, then ``trial_type`` -- fixation,
+stimulus and one ``response`` row per response-state interval of sec. 3.2.2),
+``..._run-<n>_beh.tsv`` (:data:`BEH_COLUMNS`: one row per trial with its conditions,
+percentages of A/B/both/none time and switches), JSON sidecars describing every column
+(``..._task-<task>_events.json`` / ``_beh.json`` without the run entity, so that they apply to
+every run by BIDS inheritance), and, in the session folder and listed in ``.bidsignore``, the
+protocol copy ``..._protocol.toml``, the trial list ``..._trials.json``, the crash journal
+``..._journal.jsonl`` and the experiment summary ``..._summary.json``.
+
+Missing values are written ``n/a`` (BIDS). Times are seconds; percentages are of the full
+trial length (sec. 3.2.2).
+
+Examples
+--------
+>>> from analysis.schema import BEH_COLUMNS, format_row, names, run_file
+>>> names(BEH_COLUMNS)[:4]
+('trial', 'run', 'block', 'trial_in_run')
+>>> run_file("data", "01", "1", "prerunambiguity", 1, "beh").as_posix()
+'data/sub-01/ses-1/beh/sub-01_ses-1_task-prerunambiguity_run-1_beh.tsv'
+>>> from analysis.schema import EVENTS_COLUMNS
+>>> format_row(EVENTS_COLUMNS, {"onset": 1.0, "duration": 0.5, "trial_type": "response",
+...                             "trial": 1, "response": "none"})
+'1.000000\\t0.500000\\tresponse\\t1\\tnone\\tn/a\\n'
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any, Literal
+
+from models.errors import ConfigError, DataError
+
+__all__ = [
+    "BIDS_VERSION",
+    "NA",
+    "Column",
+    "EVENTS_COLUMNS",
+    "BEH_COLUMNS",
+    "PARTICIPANTS_COLUMNS",
+    "CONDITION_COLUMNS",
+    "VISUAL_DIRECTIONS",
+    "AUDIO_MOTIONS",
+    "REPORTS",
+    "BIDSIGNORE",
+    "names",
+    "column",
+    "sidecar",
+    "header",
+    "format_row",
+    "parse_row",
+    "read_table",
+    "check_label",
+    "subject_dir",
+    "session_dir",
+    "beh_dir",
+    "run_file",
+    "task_sidecar",
+    "session_file",
+    "stem",
+]
+
+BIDS_VERSION = "1.10.0"
+NA = "n/a"
+
+VISUAL_DIRECTIONS = ("left", "right", "up", "down", "none")
+AUDIO_MOTIONS = ("none", "alternating-lr", "alternating-rl", "lr", "rl")
+REPORTS = ("visual_coherence", "audio_direction")
+
+_LABEL = re.compile(r"^[A-Za-z0-9]+$")
+
+
+@dataclass(frozen=True)
+class Column:
+    """One TSV column: name, type, unit and the description written into the JSON sidecar.
+
+    Parameters
+    ----------
+    name : str
+        Column name (snake_case; BIDS's ``onset``/``duration``/``trial_type`` where they
+        apply).
+    dtype : {"int", "float", "str"}
+        Value type.
+    description : str
+        What the column holds (written as ``Description``).
+    unit : str or None
+        Unit of a numeric column (``Units``): ``"s"``, ``"%"``, ``"deg"``.
+    levels : mapping of str to str, optional
+        Allowed values of a categorical column and their meanings (``Levels``).
+    long_name : str or None
+        Short human-readable name (``LongName``).
+    nullable : bool
+        Whether ``n/a`` is allowed.
+    """
+
+    name: str
+    dtype: Literal["int", "float", "str"]
+    description: str
+    unit: str | None = None
+    levels: Mapping[str, str] | None = None
+    long_name: str | None = None
+    nullable: bool = True
+
+    def __post_init__(self) -> None:
+        if self.levels is not None:
+            object.__setattr__(self, "levels", MappingProxyType(dict(self.levels)))
+
+    def format(self, value: Any) -> str:
+        """The TSV text of ``value`` (``n/a`` for None/NaN).
+
+        Raises
+        ------
+        ConfigError
+            For a value of the wrong type, not among the levels, or missing where not nullable.
+        """
+        if value is None or (isinstance(value, float) and math.isnan(value)):
+            if not self.nullable:
+                raise ConfigError(f"column {self.name!r} must have a value, got {value!r}")
+            return NA
+        if self.dtype == "int":
+            if isinstance(value, bool) or not float(value).is_integer():
+                raise ConfigError(f"column {self.name!r} must be an integer, got {value!r}")
+            return str(int(value))
+        if self.dtype == "float":
+            number = float(value)
+            if not math.isfinite(number):
+                raise ConfigError(f"column {self.name!r} must be finite, got {value!r}")
+            return f"{number:.6f}"
+        text = str(value)
+        if any(c in text for c in "\t\n\r"):
+            raise ConfigError(f"column {self.name!r} may not contain tabs or newlines: {text!r}")
+        if self.levels is not None and text not in self.levels:
+            raise ConfigError(f"column {self.name!r} must be one of {list(self.levels)}, "
+                              f"got {text!r}")
+        return text
+
+    def parse(self, text: str) -> Any:
+        """The value of a TSV field (None for ``n/a``).
+
+        Raises
+        ------
+        ValueError
+            When the text is not of the column's type or level set.
+        """
+        if text == NA:
+            if not self.nullable:
+                raise ValueError(f"column {self.name!r} may not be n/a")
+            return None
+        if self.dtype == "int":
+            return int(text)
+        if self.dtype == "float":
+            return float(text)
+        if self.levels is not None and text not in self.levels:
+            raise ValueError(f"column {self.name!r} must be one of {list(self.levels)}, "
+                             f"got {text!r}")
+        return text
+
+    def sidecar_entry(self) -> dict[str, Any]:
+        """The column's BIDS sidecar object (LongName, Description, Units, Levels)."""
+        entry: dict[str, Any] = {}
+        if self.long_name:
+            entry["LongName"] = self.long_name
+        entry["Description"] = self.description
+        if self.unit:
+            entry["Units"] = self.unit
+        if self.levels:
+            entry["Levels"] = dict(self.levels)
+        return entry
+
+    @property
+    def pandas_dtype(self) -> str:
+        """The pandas dtype the reader uses (nullable integers, floats, strings)."""
+        return {"int": "Int64", "float": "float64", "str": "string"}[self.dtype]
+
+
+_RESPONSE_LEVELS = {
+    "A": "answer A held (key A down alone; its meaning is given per task in the sidecar)",
+    "B": "answer B held (key B down alone)",
+    "both": "both response keys held at once",
+    "none": "no answer (no response key held): the subject was unsure",
+}
+
+EVENTS_COLUMNS: tuple[Column, ...] = (
+    Column("onset", "float", "Start of the period, seconds from the start of the run (the "
+           "nominal schedule: trials follow each other without gaps, fixation then stimulus).",
+           unit="s", nullable=False),
+    Column("duration", "float", "Length of the period.", unit="s", nullable=False),
+    Column("trial_type", "str", "Kind of period.", nullable=False, levels={
+        "fixation": "fixation point / cue before the stimulus (Fig. 3.3)",
+        "stimulus": "stimulus presentation, throughout which the subject responds",
+        "response": "one interval of the response time line (state in column response)",
+    }),
+    Column("trial", "int", "Trial number within the session (1-based, order of the trial "
+           "list); joins the rows of _beh.tsv.", nullable=False),
+    Column("response", "str", "Response state of a response interval (sec. 3.2.2); n/a on "
+           "fixation and stimulus rows.", levels=_RESPONSE_LEVELS),
+    Column("key", "str", "Response key(s) held during the interval (n/a when none).",
+           long_name="held keys"),
+)
+
+BEH_COLUMNS: tuple[Column, ...] = (
+    Column("trial", "int", "Trial number within the session (1-based, order of the trial "
+           "list saved before the first trial).", nullable=False),
+    Column("run", "int", "Run number (1-based).", nullable=False),
+    Column("block", "int", "Block (random sequence) number within the run (1-based).",
+           nullable=False),
+    Column("trial_in_run", "int", "Trial number within the run (1-based).", nullable=False),
+    Column("attempt", "int", "1 for a trial recorded at the first try; k > 1 when k - 1 "
+           "earlier attempts were interrupted (crash, kill or Ctrl-C) and discarded; their "
+           "partial data are kept in the session journal.", nullable=False),
+    Column("onset", "float", "Trial start (fixation onset), seconds from the start of the "
+           "run on the nominal schedule.", unit="s", nullable=False),
+    Column("duration", "float", "Trial length: fixation plus stimulus.", unit="s",
+           nullable=False),
+    Column("stimulus_onset", "float", "Stimulus onset, seconds from the start of the run.",
+           unit="s", nullable=False),
+    Column("stimulus_duration", "float", "Stimulus (response window) length.", unit="s",
+           nullable=False),
+    Column("condition", "str", "The trial's condition: factor=level pairs joined by ';'.",
+           nullable=False),
+    Column("orientation", "str", "Grating orientation condition a/b: orientations of the two "
+           "gratings relative to the global motion axis, deg (e.g. -45/+45 is the symmetric "
+           "+-45 condition, -23/+45 asymmetric); n/a without a visual stimulus."),
+    Column("orientation_a_deg", "float", "Orientation of the first grating relative to the "
+           "global motion axis.", unit="deg"),
+    Column("orientation_b_deg", "float", "Orientation of the second grating.", unit="deg"),
+    Column("visual_direction", "str", "Global (coherent) visual motion direction.",
+           levels={d: f"global motion {d}" if d != "none" else "no visual stimulus"
+                   for d in VISUAL_DIRECTIONS}),
+    Column("audio_motion", "str", "Auditory motion of the amplitude-panned noise (sec. 3.2.2).",
+           levels={
+               "none": "no sound",
+               "alternating-lr": "5 s left-to-right and right-to-left sweeps alternating, "
+                                 "starting left-to-right",
+               "alternating-rl": "the mirrored condition, starting right-to-left",
+               "lr": "left-to-right sweeps only, the path restarting",
+               "rl": "right-to-left sweeps only, the path restarting",
+           }),
+    Column("visual_stimulus", "str", "Visual stimulus generator.", levels={
+        "aperture_array": "Alais et al. (1998) 4x4 aperture gratings (stimuli.gratings)",
+        "plaid": "two overlapping gratings in one aperture (stimuli.gratings)",
+        "none": "no visual stimulus",
+    }),
+    Column("report", "str", "What the subject reported.", nullable=False, levels={
+        "visual_coherence": "A = coherent global motion, B = incoherent (more than one motion)",
+        "audio_direction": "A = right-to-left auditory motion, B = left-to-right",
+    }),
+    Column("percent_a", "float", "Time with answer A, relative to the full trial (stimulus) "
+           "length.", unit="%", nullable=False),
+    Column("percent_b", "float", "Time with answer B, relative to the full trial length.",
+           unit="%", nullable=False),
+    Column("percent_both", "float", "Time with both keys held.", unit="%", nullable=False),
+    Column("percent_none", "float", "Time with no answer.", unit="%", nullable=False),
+    Column("switches", "int", "Changes between answers A and B (no-answer periods between "
+           "them skipped).", nullable=False),
+    Column("first_response", "float", "Latency of the first A or B answer from stimulus "
+           "onset; n/a when there was none.", unit="s"),
+    Column("dropped_frames", "int", "Frames shown late (interval > 1.5 nominal periods), as "
+           "the presentation backend measured; n/a when the backend shows no frames."),
+    Column("backend", "str", "Presentation backend that ran the trial (simulated, replay, "
+           "window, browser, ...).", nullable=False),
+    Column("trial_seed", "int", "Seed of the trial's own randomness (stimulus noise, "
+           "simulated observer), derived from the session seed and the trial number.",
+           nullable=False),
+)
+
+PARTICIPANTS_COLUMNS: tuple[Column, ...] = (
+    Column("participant_id", "str", "Pseudonymous participant label.", nullable=False),
+    Column("age", "int", "Age at recording.", unit="year"),
+    Column("sex", "str", "Sex as reported.", levels={
+        "M": "male", "F": "female", "O": "other"}),
+    Column("observer", "str", "Who answered: a person, or a simulated observer of "
+           "models.observers (sec. 2.1, Fig. 2.2: observers are interchangeable).",
+           nullable=False, levels={
+               "human": "a person",
+               "bistable-coherence": "models.observers.BistableCoherenceObserver",
+               "audio-visual-direction": "models.observers.AudioVisualDirectionObserver",
+           }),
+    Column("observer_seed", "int", "Seed from which a simulated observer's parameters were "
+           "drawn; n/a for people."),
+    Column("observer_parameters", "str", "A simulated observer's parameters as a JSON object "
+           "(flat names of models.observers, e.g. visual.mean_dwell_s); n/a for people."),
+)
+
+#: The condition columns of _beh.tsv, i.e. the protocol factors they hold.
+CONDITION_COLUMNS = ("orientation", "visual_direction", "audio_motion")
+
+#: Patterns of the files impep keeps beside the BIDS data (written into ``.bidsignore``).
+BIDSIGNORE = ("*_protocol.toml", "*_trials.json", "*_journal.jsonl", "*_summary.json",
+              "*.lock")
+
+
+def names(columns: Sequence[Column]) -> tuple[str, ...]:
+    """The column names, in order."""
+    return tuple(c.name for c in columns)
+
+
+def column(columns: Sequence[Column], name: str) -> Column:
+    """The column called ``name`` (``KeyError`` if absent)."""
+    for c in columns:
+        if c.name == name:
+            return c
+    raise KeyError(name)
+
+
+def sidecar(columns: Sequence[Column], *, levels: Mapping[str, Mapping[str, str]] | None = None,
+            extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The JSON sidecar of a TSV file: one entry per column, then ``extra`` keys.
+
+    Parameters
+    ----------
+    columns : sequence of Column
+        The file's columns.
+    levels : mapping, optional
+        Per column, levels replacing the schema's (e.g. the task's meaning of A and B).
+    extra : mapping, optional
+        Further top-level keys (``TaskName``, ``Instructions``, ...), written first.
+    """
+    out: dict[str, Any] = dict(extra or {})
+    for c in columns:
+        entry = c.sidecar_entry()
+        if levels and c.name in levels:
+            entry["Levels"] = dict(levels[c.name])
+        out[c.name] = entry
+    return out
+
+
+def header(columns: Sequence[Column]) -> str:
+    """The TSV header line (with its newline)."""
+    return "\t".join(names(columns)) + "\n"
+
+
+def format_row(columns: Sequence[Column], row: Mapping[str, Any]) -> str:
+    """One TSV line (with its newline); absent keys are ``n/a``.
+
+    Raises
+    ------
+    ConfigError
+        For a key that is not a column or a value the column refuses.
+    """
+    unknown = set(row) - set(names(columns))
+    if unknown:
+        raise ConfigError(f"not columns of this file: {sorted(unknown)}")
+    return "\t".join(c.format(row.get(c.name)) for c in columns) + "\n"
+
+
+def parse_row(columns: Sequence[Column], fields: Sequence[str],
+              header_names: Sequence[str]) -> dict[str, Any]:
+    """Values of one TSV line split into ``fields`` under ``header_names``.
+
+    Columns of the schema are typed; other columns are kept as text.
+
+    Raises
+    ------
+    ValueError
+        On a wrong field count or a value the column refuses.
+    """
+    if len(fields) != len(header_names):
+        raise ValueError(f"expected {len(header_names)} fields, got {len(fields)}")
+    known = {c.name: c for c in columns}
+    return {name: known[name].parse(text) if name in known else (None if text == NA else text)
+            for name, text in zip(header_names, fields, strict=True)}
+
+
+def read_table(path: str | Path, columns: Sequence[Column], *,
+               required: Iterable[str] | None = None):
+    """Read a TSV file of this schema into a typed pandas DataFrame.
+
+    Parameters
+    ----------
+    path : str or Path
+        The TSV file.
+    columns : sequence of Column
+        Its schema; schema columns get their dtype, other columns stay strings.
+    required : iterable of str, optional
+        Columns that must be in the header (default: the schema's non-nullable ones).
+
+    Raises
+    ------
+    DataError
+        Naming the file and line: a missing file, a missing required column, a wrong field
+        count or a malformed value. A last line without its newline (a write cut short by a
+        crash) is reported as such.
+    """
+    import pandas as pd
+
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise DataError("file not found", path=str(path)) from None
+    if not text:
+        raise DataError("empty file (no header line)", path=str(path), line=1)
+    lines = text.split("\n")
+    if lines[-1] == "":
+        lines.pop()
+    elif len(lines) > 1:
+        raise DataError("the last line has no newline (a write cut short?)", path=str(path),
+                        line=len(lines))
+    header_names = lines[0].split("\t")
+    required = [c.name for c in columns if not c.nullable] if required is None else list(required)
+    missing = [n for n in required if n not in header_names]
+    if missing:
+        raise DataError(f"missing columns {missing}", path=str(path), line=1)
+    rows = []
+    for number, line in enumerate(lines[1:], start=2):
+        try:
+            rows.append(parse_row(columns, line.split("\t"), header_names))
+        except ValueError as exc:
+            raise DataError(str(exc), path=str(path), line=number) from None
+    frame = pd.DataFrame(rows, columns=header_names)
+    known = {c.name: c for c in columns}
+    for name in header_names:
+        if name in known:
+            frame[name] = frame[name].astype(known[name].pandas_dtype)
+    return frame
+
+
+def check_label(kind: str, label: str) -> str:
+    """Return ``label`` if it is a valid pseudonymous BIDS label (letters and digits only).
+
+    Raises
+    ------
+    ConfigError
+        Naming ``kind`` (participant, session, task) and the offending label.
+
+    Examples
+    --------
+    >>> check_label("participant", "01")
+    '01'
+    >>> check_label("participant", "Jane Doe")
+    Traceback (most recent call last):
+    ...
+    models.errors.ConfigError: participant label must be letters and digits only (a pseudonym \
+such as 01 or P07, no spaces, dashes, underscores or names), got 'Jane Doe'
+    """
+    if not isinstance(label, str) or not _LABEL.match(label):
+        raise ConfigError(f"{kind} label must be letters and digits only (a pseudonym such as "
+                          f"01 or P07, no spaces, dashes, underscores or names), got {label!r}")
+    return label
+
+
+def stem(subject: str, session: str, task: str, run: int | None = None) -> str:
+    """The BIDS file-name stem ``sub-<s>_ses-<s>_task-<t>[_run-<n>]``."""
+    out = f"sub-{subject}_ses-{session}_task-{task}"
+    return out if run is None else f"{out}_run-{int(run)}"
+
+
+def subject_dir(root: str | Path, subject: str) -> Path:
+    """``<root>/sub-<subject>``."""
+    return Path(root) / f"sub-{subject}"
+
+
+def session_dir(root: str | Path, subject: str, session: str) -> Path:
+    """``<root>/sub-<subject>/ses-<session>``."""
+    return subject_dir(root, subject) / f"ses-{session}"
+
+
+def beh_dir(root: str | Path, subject: str, session: str) -> Path:
+    """``<root>/sub-<subject>/ses-<session>/beh``."""
+    return session_dir(root, subject, session) / "beh"
+
+
+def run_file(root: str | Path, subject: str, session: str, task: str, run: int,
+             suffix: Literal["events", "beh"]) -> Path:
+    """A run's ``_events.tsv`` or ``_beh.tsv``."""
+    return beh_dir(root, subject, session) / f"{stem(subject, session, task, run)}_{suffix}.tsv"
+
+
+def task_sidecar(root: str | Path, subject: str, session: str, task: str,
+                 suffix: Literal["events", "beh"]) -> Path:
+    """The sidecar ``..._task-<t>_<suffix>.json`` that applies to every run (inheritance)."""
+    return beh_dir(root, subject, session) / f"{stem(subject, session, task)}_{suffix}.json"
+
+
+def session_file(root: str | Path, subject: str, session: str, task: str,
+                 suffix: Literal["protocol.toml", "trials.json", "journal.jsonl",
+                                 "summary.json"]) -> Path:
+    """impep's own files in the session folder (listed in ``.bidsignore``)."""
+    return session_dir(root, subject, session) / f"{stem(subject, session, task)}_{suffix}"
+
