@@ -174,7 +174,8 @@ def rotation_from_verticals(v_imu, v_cam) -> VerticalsRotation:
     q = vectors[:, -1]
     q = q if q[0] >= 0 else -q
     rotation = quaternion_to_rotation(q)
-    cosines = np.clip(np.einsum("ij,nj,ni->n", rotation, a, b), -1.0, 1.0)
-    residuals = np.arccos(cosines)
+    rotated = a @ rotation.T
+    residuals = np.arctan2(np.linalg.norm(np.cross(rotated, b), axis=1),
+                           np.einsum("ni,ni->n", rotated, b))  # accurate near 0, unlike arccos
     return VerticalsRotation(quaternion=q / np.linalg.norm(q), rotation=rotation,
                              residuals=residuals)
