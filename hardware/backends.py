@@ -1,23 +1,30 @@
 """Which device back ends can load on this machine, each with a reason when it cannot.
 
 pyusb's rule: a backend that fails to load says why and is skipped; nothing here raises.
-``impep doctor`` and ``impep devices`` print :func:`backend_status`.
+``impep doctor`` and ``impep devices`` print :func:`backend_status` and :func:`driver_status`
+(every real driver of :mod:`hardware`, the device kind it serves and whether its back end
+loads).
 
 Examples
 --------
 >>> statuses = backend_status()
 >>> sorted(s.name for s in statuses)[:2]
-['hidapi', 'opencv-videoio']
+['hidapi', 'linux-sysfs']
 >>> all(isinstance(s.ok, bool) and s.detail for s in statuses)
+True
+>>> sorted({d.backend for d in driver_status()}) == sorted(
+...     {"pyusb/libusb", "pyserial", "hidapi", "opencv-videoio", "portaudio"})
 True
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import os
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-__all__ = ["BackendStatus", "backend_status"]
+__all__ = ["BackendStatus", "DRIVERS", "DriverSpec", "DriverStatus", "backend_status",
+           "driver_status"]
 
 
 @dataclass(frozen=True)
@@ -40,6 +47,46 @@ class BackendStatus:
     ok: bool
     detail: str
     serves: str
+
+
+@dataclass(frozen=True)
+class DriverSpec:
+    """A real driver of impep: what it drives and which back end it needs."""
+
+    name: str
+    kind: str
+    backend: str
+    entry_point: str
+    description: str
+
+
+@dataclass(frozen=True)
+class DriverStatus:
+    """A driver and whether its back end loads here."""
+
+    driver: str
+    kind: str
+    backend: str
+    ok: bool
+    detail: str
+    entry_point: str
+
+
+#: Every real driver (the simulated twins live in :mod:`hardware.sim`).
+DRIVERS: tuple[DriverSpec, ...] = (
+    DriverSpec("xsens-usb", "imu", "pyusb/libusb", "hardware.xsens.XsensMTi.usb",
+               "Xsens MTi, native USB (vendor 0x2639), MT binary protocol"),
+    DriverSpec("xsens-serial", "imu", "pyserial", "hardware.xsens.XsensMTi.serial",
+               "Xsens MTi behind an FTDI USB-serial converter or on a UART"),
+    DriverSpec("hid-keys", "keys", "hidapi", "hardware.hid_keys.HidResponseKeys",
+               "keyboard or USB response pad (HID boot-keyboard reports)"),
+    DriverSpec("opencv", "stereo", "opencv-videoio", "hardware.cameras.OpenCVStereoCamera",
+               "stereo pair: two cameras or one side-by-side stream"),
+    DriverSpec("sounddevice", "audio", "portaudio", "hardware.audio_input.SounddeviceInput",
+               "binaural microphones, two channels at 44.1/48 kHz"),
+    DriverSpec("dynamixel", "head", "pyserial", "hardware.pan_tilt.DynamixelPanTilt.serial",
+               "pan-tilt head of Dynamixel X-series servos, Protocol 2.0"),
+)
 
 
 def _pyusb() -> str:
@@ -80,15 +127,22 @@ def _portaudio() -> str:
 
 def _opencv() -> str:
     import cv2
+    from cv2 import videoio_registry
 
-    info = cv2.getBuildInformation()
-    backends = []
-    for name in ("V4L/V4L2", "FFMPEG", "GStreamer"):
-        for line in info.splitlines():
-            if line.strip().startswith(name + ":") and "YES" in line:
-                backends.append(name)
-                break
-    return f"OpenCV {cv2.__version__}, video I/O: {', '.join(backends) or 'none'}"
+    cameras = [videoio_registry.getBackendName(b) for b in videoio_registry.getCameraBackends()]
+    files = [videoio_registry.getBackendName(b) for b in videoio_registry.getStreamBackends()]
+    if not cameras and not files:
+        raise RuntimeError(f"OpenCV {cv2.__version__} has no video I/O back end")
+    return (f"OpenCV {cv2.__version__}, cameras: {', '.join(cameras) or 'none'}; "
+            f"files: {', '.join(files) or 'none'}")
+
+
+def _sysfs() -> str:
+    root = "/sys/bus/usb/devices"
+    if not os.path.isdir(root):
+        raise RuntimeError(f"{root} does not exist (not Linux, or sysfs not mounted); "
+                           "USB listing falls back to pyusb")
+    return f"{root} ({len(os.listdir(root))} entries)"
 
 
 _CHECKS: tuple[tuple[str, str, Callable[[], str]], ...] = (
@@ -97,6 +151,7 @@ _CHECKS: tuple[tuple[str, str, Callable[[], str]], ...] = (
     ("pyserial", "Xsens MTi over FTDI serial, Dynamixel pan-tilt head", _pyserial),
     ("portaudio", "binaural microphones, stimulus audio", _portaudio),
     ("opencv-videoio", "stereo cameras", _opencv),
+    ("linux-sysfs", "USB devices listing without libusb", _sysfs),
 )
 
 
@@ -110,3 +165,22 @@ def backend_status() -> list[BackendStatus]:
             reason = str(exc) or type(exc).__name__
             statuses.append(BackendStatus(name, False, reason, serves))
     return statuses
+
+
+def driver_status(backends: Sequence[BackendStatus] | None = None) -> list[DriverStatus]:
+    """Every real driver with the load status of its back end; never raises.
+
+    Parameters
+    ----------
+    backends : sequence of BackendStatus or None
+        Statuses already computed (:func:`backend_status` is called when None).
+    """
+    by_name = {b.name: b for b in (backends if backends is not None else backend_status())}
+    out = []
+    for spec in DRIVERS:
+        backend = by_name.get(spec.backend)
+        ok = backend is not None and backend.ok
+        detail = backend.detail if backend is not None else "back end not checked"
+        out.append(DriverStatus(spec.name, spec.kind, spec.backend, ok, detail,
+                                spec.entry_point))
+    return out

@@ -1,7 +1,8 @@
 """``impep doctor``: what this installation has and what it can drive.
 
 One line per check, ``OK`` or ``--`` with the reason: Python, each required package, the JAX
-backend and its devices, the OpenCV build, and which hardware back ends load. Exits 0 when
+backend and its devices, the OpenCV build, which hardware back ends and drivers load, and the
+connected devices an impep driver would take (the listing of ``impep devices``). Exits 0 when
 every required package imports (missing hardware back ends are normal on a workstation), 1
 otherwise.
 """
@@ -96,15 +97,24 @@ def _opencv() -> Check:
 
 def run_checks() -> list[Check]:
     """All checks of the report, in the order printed."""
-    from hardware.backends import backend_status
+    from hardware.discovery import discover
 
     checks = [Check("python", sys.version_info >= (3, 11),
                     f"{platform.python_version()} ({sys.executable})")]
     checks += [_package(module, dist) for module, dist in _REQUIRED]
     checks += [_jax(), _opencv()]
-    for status in backend_status():
+    report = discover()  # the same listing as `impep devices`
+    for status in report.backends:
         checks.append(Check(f"backend {status.name}", status.ok,
                             f"{status.detail} [{status.serves}]", required=False))
+    for driver in report.drivers:
+        checks.append(Check(f"driver {driver.driver}", driver.ok,
+                            f"{driver.kind} via {driver.backend}", required=False))
+    matched = ", ".join(f"{d.match.driver} at {d.address}" for d in report.matched)
+    checks.append(Check("devices", bool(report.matched),
+                        f"{len(report.devices)} connected, {len(report.matched)} with an impep "
+                        f"driver{': ' + matched if matched else ''} (details: impep devices)",
+                        required=False))
     return checks
 
 
