@@ -87,6 +87,8 @@ __all__ = [
     "shipped_protocols",
     "parse_orientation",
     "format_orientation",
+    "visual_params_class",
+    "RESERVED_VISUAL_PARAMS",
 ]
 
 FACTOR_NAMES = ("orientation", "visual_direction", "audio_motion")
@@ -147,12 +149,16 @@ class Instructions(_Model):
 class VisualStimulus(_Model):
     """Visual stimulus: a :mod:`stimuli.gratings` generator and its keyword arguments.
 
-    The per-trial orientation pair and global direction come from the trial's conditions; the
-    ``params`` are the generator's other keyword arguments (checked against its signature
-    when :mod:`stimuli.gratings` provides it).
+    The per-trial orientation pair (``angles_deg``), global direction (``direction``) and
+    duration (``duration_s``, the protocol's ``timing.stimulus_s``) come from the trial; the
+    ``params`` are the other fields of :class:`stimuli.gratings.ApertureArrayParams` or
+    :class:`stimuli.gratings.PlaidParams` (validated by building them). ``exact_timing``
+    refuses a display on which the stimulus frame rate cannot be shown exactly
+    (:func:`stimuli.display.frame_schedule`).
     """
 
     generator: Literal["aperture_array", "plaid"]
+    exact_timing: bool = True
     params: dict[str, Any] = Field(default_factory=dict)
 
 
@@ -573,39 +579,50 @@ def _check_semantics(p: Protocol, label: str) -> None:
     _check_stimulus_api(p, label)
 
 
-def _check_stimulus_api(p: Protocol, label: str) -> None:
-    """Check stimulus parameters against the :mod:`stimuli` API (when it is installed)."""
-    import importlib
-    import inspect
+#: Stimulus fields set per trial by the runner, not by ``stimulus.visual.params``.
+RESERVED_VISUAL_PARAMS = ("angles_deg", "direction", "duration_s")
 
+
+def visual_params_class(generator: str) -> type:
+    """The :mod:`stimuli.gratings` parameter class of a visual generator."""
+    from stimuli import gratings
+
+    return {"aperture_array": gratings.ApertureArrayParams, "plaid": gratings.PlaidParams}[
+        generator]
+
+
+def _check_stimulus_api(p: Protocol, label: str) -> None:
+    """Check the stimulus against the :mod:`stimuli` API: display preset, grating parameters
+    (by building them) and the frame schedule."""
+    import dataclasses
+
+    from stimuli.display import DISPLAY_PRESETS, frame_schedule
+
+    if p.stimulus.display not in DISPLAY_PRESETS:
+        _fail(label, "stimulus.display", f"unknown display preset {p.stimulus.display!r} "
+              f"(known: {', '.join(sorted(DISPLAY_PRESETS))})")
+    visual = p.stimulus.visual
+    if visual is None:
+        return
+    cls = visual_params_class(visual.generator)
+    allowed = [f.name for f in dataclasses.fields(cls) if f.name not in RESERVED_VISUAL_PARAMS]
+    for key in visual.params:
+        if key in RESERVED_VISUAL_PARAMS:
+            _fail(label, f"stimulus.visual.params.{key}", "set per trial from the conditions "
+                  "and timing; remove it here")
+        if key not in allowed:
+            _fail(label, f"stimulus.visual.params.{key}", f"not a parameter of "
+                  f"stimuli.gratings.{cls.__name__} (allowed: {', '.join(allowed)})")
     try:
-        display_module = importlib.import_module("stimuli.display")
-    except ImportError:
-        display_module = None
-    if display_module is not None and hasattr(display_module, "PRESETS"):
-        presets = display_module.PRESETS
-        if p.stimulus.display not in presets:
-            _fail(label, "stimulus.display", f"unknown display preset {p.stimulus.display!r} "
-                  f"(known: {', '.join(sorted(presets))})")
-    for part, module_name in (("visual", "stimuli.gratings"), ("audio", "stimuli.audio")):
-        spec = getattr(p.stimulus, part)
-        if spec is None or not spec.params:
-            continue
-        try:
-            module = importlib.import_module(module_name)
-        except ImportError:
-            continue
-        function = getattr(module, spec.generator, None)
-        if function is None:
-            continue
-        parameters = inspect.signature(function).parameters
-        if any(v.kind is inspect.Parameter.VAR_KEYWORD for v in parameters.values()):
-            continue
-        for key in spec.params:
-            if key not in parameters:
-                _fail(label, f"stimulus.{part}.params.{key}", f"not a parameter of "
-                      f"{module_name}.{spec.generator} (its parameters: "
-                      f"{', '.join(parameters)})")
+        params = cls(duration_s=p.timing.stimulus_s, **visual.params)
+    except (ConfigError, TypeError, ValueError) as exc:
+        _fail(label, "stimulus.visual.params", str(exc))
+    display = DISPLAY_PRESETS[p.stimulus.display]
+    try:
+        frame_schedule(display, params.fps, exact=visual.exact_timing)
+    except ConfigError as exc:
+        field = "stimulus.visual.params.fps" if "fps" in visual.params else "stimulus.display"
+        _fail(label, field, f"impossible timing: {exc}")
 
 
 def _to_toml(data: dict[str, Any], prefix: str = "") -> str:
