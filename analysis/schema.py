@@ -221,9 +221,10 @@ BEH_COLUMNS: tuple[Column, ...] = (
     Column("attempt", "int", "1 for a trial recorded at the first try; k > 1 when k - 1 "
            "earlier attempts were interrupted (crash, kill or Ctrl-C) and discarded; their "
            "partial data are kept in the session journal.", nullable=False),
-    Column("onset", "float", "Trial start (fixation onset), seconds from the start of the "
-           "run on the nominal schedule.", unit="s", nullable=False),
-    Column("duration", "float", "Trial length: fixation plus stimulus.", unit="s",
+    Column("trial_onset", "float", "Trial start (fixation onset), seconds from the start of "
+           "the run on the nominal schedule (BIDS keeps onset/duration for _events.tsv).",
+           unit="s", nullable=False),
+    Column("trial_duration", "float", "Trial length: fixation plus stimulus.", unit="s",
            nullable=False),
     Column("stimulus_onset", "float", "Stimulus onset, seconds from the start of the run.",
            unit="s", nullable=False),

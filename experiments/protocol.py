@@ -29,10 +29,11 @@ all of a run's trials; ``"none"``: the factorial order);
 ``meaning_a``, ``meaning_b``, ``mode = "hold"``;
 ``[instructions]`` ``text``, ``rest``, ``end``;
 ``[stimulus]`` ``display`` (a :mod:`stimuli.display` preset), ``[stimulus.visual]``
-``generator`` (``aperture_array`` | ``plaid``) and ``params``, ``[stimulus.audio]``
-``generator = "panned_motion"``, ``level_db_spl``, ``speed_deg_s``, ``segment_s``,
-``loudspeaker_separation_cm``, ``listening_distance_cm``, ``sample_rate_hz``, ``noise``,
-``params``;
+``generator`` (``aperture_array`` | ``plaid``), ``exact_timing`` and ``params`` (fields of
+:class:`stimuli.gratings.ApertureArrayParams` / ``PlaidParams``), ``[stimulus.audio]``
+``generator = "panned_noise"`` and ``params`` (fields of :class:`stimuli.audio.PannedNoiseParams`:
+``speed_deg_s``, ``segment_s``, ``level_db_spl``, ``calibration_db_spl``,
+``loudspeaker_separation_cm``, ``listening_distance_cm``, ``sample_rate_hz``, ``noise``, ...);
 ``[depends_on]`` ``protocol`` (name or path), ``select = "most-balanced"``,
 ``factor = "orientation"``;
 ``[simulation]`` ``observer`` (``bistable-coherence`` | ``audio-visual-direction``).
@@ -55,7 +56,6 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
-import math
 import re
 import tomllib
 import typing
@@ -89,6 +89,7 @@ __all__ = [
     "format_orientation",
     "visual_params_class",
     "RESERVED_VISUAL_PARAMS",
+    "RESERVED_AUDIO_PARAMS",
 ]
 
 FACTOR_NAMES = ("orientation", "visual_direction", "audio_motion")
@@ -163,26 +164,16 @@ class VisualStimulus(_Model):
 
 
 class AudioStimulus(_Model):
-    """Amplitude-panned broadband noise (sec. 3.2.2, eq. 3.1).
+    """Auditory stimulus: amplitude-panned broadband noise (sec. 3.2.2, eq. 3.1).
 
-    ``theta0`` of the tangent law is the half-angle of the loudspeakers seen from the listener:
-    ``atan(separation / 2 / distance)`` (56 cm apart at 36 cm in the thesis: 37.9 deg).
+    The per-trial motion (``motion``, from the trial's ``audio_motion``) and duration
+    (``duration_s``, the protocol's ``timing.stimulus_s``) come from the trial; ``params`` are
+    the other fields of :class:`stimuli.audio.PannedNoiseParams` (validated by building them
+    for every motion the protocol uses).
     """
 
-    generator: Literal["panned_motion"] = "panned_motion"
-    level_db_spl: float = Field(60.0, ge=0.0, le=110.0)
-    speed_deg_s: float = Field(2.0, gt=0.0, le=180.0)
-    segment_s: float = Field(5.0, gt=0.0, le=600.0)
-    loudspeaker_separation_cm: float = Field(56.0, gt=0.0, le=1000.0)
-    listening_distance_cm: float = Field(36.0, gt=0.0, le=1000.0)
-    sample_rate_hz: int = Field(44100, ge=8000, le=192000)
-    noise: Literal["white", "pink"] = "white"
+    generator: Literal["panned_noise"] = "panned_noise"
     params: dict[str, Any] = Field(default_factory=dict)
-
-    @property
-    def theta0(self) -> float:
-        """Loudspeaker half-angle of the tangent law, rad."""
-        return math.atan2(self.loudspeaker_separation_cm / 2.0, self.listening_distance_cm)
 
 
 class Stimulus(_Model):
@@ -565,10 +556,6 @@ def _check_semantics(p: Protocol, label: str) -> None:
     if p.response.key_a == p.response.key_b:
         _fail(label, "response.key_b", f"must differ from key_a ({p.response.key_a!r})")
     # timing
-    if audio is not None:
-        if audio.segment_s > p.timing.stimulus_s:
-            _fail(label, "stimulus.audio.segment_s", f"impossible timing: a {audio.segment_s:g} s "
-                  f"sweep does not fit in the {p.timing.stimulus_s:g} s stimulus")
     expected = p.timing.expected_total_min
     if expected is not None:
         actual = p.total_duration_s / 60.0
@@ -581,6 +568,8 @@ def _check_semantics(p: Protocol, label: str) -> None:
 
 #: Stimulus fields set per trial by the runner, not by ``stimulus.visual.params``.
 RESERVED_VISUAL_PARAMS = ("angles_deg", "direction", "duration_s")
+#: Audio fields set per trial by the runner, not by ``stimulus.audio.params``.
+RESERVED_AUDIO_PARAMS = ("motion", "duration_s")
 
 
 def visual_params_class(generator: str) -> type:
@@ -601,6 +590,7 @@ def _check_stimulus_api(p: Protocol, label: str) -> None:
     if p.stimulus.display not in DISPLAY_PRESETS:
         _fail(label, "stimulus.display", f"unknown display preset {p.stimulus.display!r} "
               f"(known: {', '.join(sorted(DISPLAY_PRESETS))})")
+    _check_audio_api(p, label)
     visual = p.stimulus.visual
     if visual is None:
         return
@@ -623,6 +613,39 @@ def _check_stimulus_api(p: Protocol, label: str) -> None:
     except ConfigError as exc:
         field = "stimulus.visual.params.fps" if "fps" in visual.params else "stimulus.display"
         _fail(label, field, f"impossible timing: {exc}")
+
+
+def _check_audio_api(p: Protocol, label: str) -> None:
+    import dataclasses
+
+    from stimuli.audio import PannedNoiseParams
+
+    audio = p.stimulus.audio
+    if audio is None:
+        return
+    allowed = [f.name for f in dataclasses.fields(PannedNoiseParams)
+               if f.name not in RESERVED_AUDIO_PARAMS]
+    for key in audio.params:
+        if key in RESERVED_AUDIO_PARAMS:
+            _fail(label, f"stimulus.audio.params.{key}", "set per trial from the conditions "
+                  "and timing; remove it here")
+        if key not in allowed:
+            _fail(label, f"stimulus.audio.params.{key}", "not a parameter of "
+                  f"stimuli.audio.PannedNoiseParams (allowed: {', '.join(allowed)})")
+    motions = p.factors["audio_motion"].levels if "audio_motion" in p.factors else [
+        p.fixed.get("audio_motion", "none")]
+    for motion in motions:
+        if motion == "none":
+            continue
+        try:
+            params = PannedNoiseParams(motion=motion, duration_s=p.timing.stimulus_s,
+                                       **audio.params)
+        except (ConfigError, TypeError, ValueError) as exc:
+            _fail(label, "stimulus.audio.params", f"for audio_motion {motion!r}: {exc}")
+        segment = params.trajectory().segment
+        if segment > p.timing.stimulus_s:
+            _fail(label, "stimulus.audio.params.segment_s", f"impossible timing: a {segment:g} s "
+                  f"sweep does not fit in the {p.timing.stimulus_s:g} s stimulus")
 
 
 def _to_toml(data: dict[str, Any], prefix: str = "") -> str:

@@ -341,8 +341,8 @@ def _means(rows: Sequence[Mapping[str, Any]]) -> dict[str, float]:
     return out
 
 
-def summarise(rows: Iterable[Mapping[str, Any]],
-              factors: Sequence[str] = ()) -> ExperimentSummary:
+def summarise(rows: Iterable[Mapping[str, Any]], factors: Sequence[str] = (), *,
+              levels: Mapping[str, Sequence[str]] | None = None) -> ExperimentSummary:
     """Summarise trials: overall means and means per condition.
 
     Parameters
@@ -353,6 +353,9 @@ def summarise(rows: Iterable[Mapping[str, Any]],
         ``_beh.tsv`` or ``ResponseTimeline.summary()`` merged with the trial's conditions).
     factors : sequence of str
         Condition columns to group by, in order.
+    levels : mapping, optional
+        Per factor, the order of its levels (the protocol's); conditions are listed in that
+        order (unlisted levels last, in order of appearance), else in order of appearance.
 
     Returns
     -------
@@ -377,8 +380,14 @@ def summarise(rows: Iterable[Mapping[str, Any]],
     groups: dict[tuple, list] = {}
     for row in rows:
         groups.setdefault(tuple(row[f] for f in factors), []).append(row)
+    order = levels or {}
+
+    def rank(key: tuple) -> tuple:
+        return tuple(list(order[f]).index(v) if f in order and v in order[f] else len(order.get(f,
+                     ())) for f, v in zip(factors, key, strict=True))
+
     by_condition = []
-    for key, members in groups.items():
+    for key, members in sorted(groups.items(), key=lambda item: rank(item[0])):
         entry: dict[str, Any] = dict(zip(factors, key, strict=True))
         entry["n_trials"] = len(members)
         entry.update(_means(members))

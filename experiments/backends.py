@@ -1,0 +1,414 @@
+"""Presentation backends: who is shown the trials and answers them (Fig. 2.2).
+
+The runner (:mod:`experiments.runner`) presents every trial through a :class:`Backend` and gets
+a :class:`~experiments.responses.ResponseTimeline` back. The observer behind the backend is
+interchangeable (sec. 2.1, Fig. 2.2): a person in front of a screen, or a model. Backends here:
+
+``simulated``
+    A simulated observer of :mod:`models.observers` answers from the trial's stimulus
+    parameters alone (no frames are rendered). Time is compressed: a 30 s trial takes
+    microseconds, unless ``time_scale`` asks for wall-clock pacing (1.0 = real time).
+``replay``
+    Re-plays the response time lines recorded in a BIDS dataset (``replay_from``), trial by
+    trial (for tests and for re-deriving outputs).
+
+Other backends (the lab's ``window`` and ``browser`` presentation, the IMPEP head) register
+themselves with :func:`register_backend` -- from a module of their own, an entry point of the
+group ``impep.backends`` (value ``"module:factory"``), or the package
+``experiments.presentation`` (imported, if present, the first time a backend is looked up) --
+so that this module never needs to change for them.
+
+A factory takes ``(context, options)``: the :class:`SessionContext` and a mapping of
+backend-specific options (from the CLI), and returns a :class:`Backend`.
+
+Examples
+--------
+>>> from experiments.backends import available_backends
+>>> sorted(available_backends())[:2]
+['replay', 'simulated']
+"""
+
+from __future__ import annotations
+
+import importlib
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from models.errors import ConfigError, DataError
+from models.observers import (
+    AudioVisualDirectionObserver,
+    AudioVisualDirectionParams,
+    BistableCoherenceObserver,
+    BistableCoherenceParams,
+)
+
+if TYPE_CHECKING:
+    from experiments.protocol import Protocol as ExperimentProtocol
+    from experiments.responses import ResponseTimeline
+    from experiments.runner import Trial, TrialStimulus
+
+__all__ = [
+    "Backend",
+    "BackendBase",
+    "SessionContext",
+    "SimulatedBackend",
+    "ReplayBackend",
+    "OBSERVERS",
+    "make_observer",
+    "register_backend",
+    "available_backends",
+    "create_backend",
+]
+
+#: Simulated observer kinds: name -> (observer class, parameter class).
+OBSERVERS: dict[str, tuple[type, type]] = {
+    "bistable-coherence": (BistableCoherenceObserver, BistableCoherenceParams),
+    "audio-visual-direction": (AudioVisualDirectionObserver, AudioVisualDirectionParams),
+}
+
+
+def make_observer(kind: str, parameters: Mapping[str, float] | None = None):
+    """A simulated observer of ``kind`` with flat ``parameters`` (defaults: typical subject).
+
+    Raises
+    ------
+    ConfigError
+        For an unknown kind or parameter.
+    """
+    if kind not in OBSERVERS:
+        raise ConfigError(f"unknown simulated observer {kind!r} (known: {', '.join(OBSERVERS)})")
+    observer_cls, params_cls = OBSERVERS[kind]
+    params = params_cls.from_flat(dict(parameters or {}))
+    return observer_cls(params)
+
+
+@dataclass(frozen=True)
+class SessionContext:
+    """What a backend knows about the session it serves.
+
+    Attributes
+    ----------
+    protocol : experiments.protocol.Protocol
+        The protocol.
+    participant, session : str
+        BIDS labels.
+    dataset_root : Path
+        The dataset being written.
+    seed : int
+        The session seed.
+    observer : dict or None
+        ``{"kind", "parameters"}`` of the simulated observer (simulated sessions only).
+    """
+
+    protocol: ExperimentProtocol
+    participant: str
+    session: str
+    dataset_root: Path
+    seed: int
+    observer: Mapping[str, Any] | None = None
+
+
+@runtime_checkable
+class Backend(Protocol):
+    """The presentation interface the runner drives.
+
+    ``start`` once before the first trial, ``calibrate`` after it (returns what was measured,
+    logged in the session journal), ``instruct`` with the protocol's instructions, then
+    ``present`` for each trial (``rest`` between runs and blocks), and ``stop`` at the end --
+    also after an error or Ctrl-C.
+    """
+
+    name: str
+
+    def start(self, context: SessionContext) -> None:
+        """Open devices, windows or servers."""
+
+    def calibrate(self) -> Mapping[str, Any]:
+        """Measure what the session needs (refresh interval, audio latency); JSON-able."""
+
+    def instruct(self, text: str) -> None:
+        """Show the instructions and wait until the subject is ready."""
+
+    def present(self, trial: Trial, stimulus: TrialStimulus) -> ResponseTimeline:
+        """Show one trial (fixation, then stimulus) and return the response time line."""
+
+    def rest(self, seconds: float, text: str) -> None:
+        """A rest between runs or blocks."""
+
+    def stop(self) -> None:
+        """Release everything ``start`` opened."""
+
+
+class BackendBase:
+    """Convenience base: hooks that a backend without devices does not need.
+
+    ``start`` keeps the context, ``calibrate`` reports nothing measured, ``instruct`` and
+    ``rest`` record what would have been shown (``self.shown``), ``stop`` does nothing to
+    release.
+    """
+
+    name = "base"
+
+    def __init__(self) -> None:
+        self.context: SessionContext | None = None
+        self.shown: list[tuple[str, str]] = []
+
+    def start(self, context: SessionContext) -> None:
+        self.context = context
+
+    def calibrate(self) -> Mapping[str, Any]:
+        return {"backend": self.name, "measured": {}}
+
+    def instruct(self, text: str) -> None:
+        self.shown.append(("instructions", text))
+
+    def rest(self, seconds: float, text: str) -> None:
+        self.shown.append(("rest", text))
+
+    def stop(self) -> None:
+        self.context = None
+
+
+class SimulatedBackend(BackendBase):
+    """A :mod:`models.observers` observer answers each trial (time-compressed).
+
+    Each trial's randomness comes from its own ``trial.seed``, so a re-run of an interrupted
+    trial, or a resumed session, gives the answers an uninterrupted session would have.
+
+    Parameters
+    ----------
+    observer : BistableCoherenceObserver or AudioVisualDirectionObserver
+        Who answers.
+    time_scale : float
+        Wall-clock seconds per stimulus second (0: as fast as possible; 1: real time), >= 0.
+    sleep : callable
+        ``time.sleep`` (replaceable in tests).
+    """
+
+    name = "simulated"
+
+    def __init__(self, observer, *, time_scale: float = 0.0,
+                 sleep: Callable[[float], None] = time.sleep):
+        super().__init__()
+        if time_scale < 0 or not np.isfinite(time_scale):
+            raise ConfigError(f"time_scale must be >= 0, got {time_scale!r}")
+        self.observer = observer
+        self.time_scale = float(time_scale)
+        self._sleep = sleep
+
+    def present(self, trial: Trial, stimulus: TrialStimulus) -> ResponseTimeline:
+        from experiments.responses import ResponseTimeline
+
+        observer_trial = stimulus.observer_trial()
+        reports = getattr(self.observer, "reports", ())
+        if observer_trial.report not in reports:
+            raise ConfigError(f"the simulated {type(self.observer).__name__} cannot report "
+                              f"{observer_trial.report}; choose another observer")
+        self._wait((stimulus.fixation_s + stimulus.duration_s) * self.time_scale)
+        intervals = self.observer.simulate(observer_trial, np.random.default_rng(trial.seed))
+        return ResponseTimeline.from_intervals(intervals, stimulus.duration_s)
+
+    def rest(self, seconds: float, text: str) -> None:
+        super().rest(seconds, text)
+        self._wait(seconds * self.time_scale)
+
+    def _wait(self, seconds: float) -> None:
+        # in slices, so that Ctrl-C and signals are handled promptly
+        end = time.monotonic() + seconds
+        while (left := end - time.monotonic()) > 0:
+            self._sleep(min(left, 0.05))
+
+
+class ReplayBackend(BackendBase):
+    """Re-plays recorded response time lines from a BIDS dataset.
+
+    Trials are matched by session trial number; the recorded trial must have the same
+    conditions as the one being presented.
+
+    Parameters
+    ----------
+    source_root : str or Path
+        Dataset that holds the recording.
+    participant, session, task : str
+        Whose recording (the session being run, by default, in :func:`create_backend`).
+
+    Raises
+    ------
+    DataError
+        When the recording is missing or malformed.
+    """
+
+    name = "replay"
+
+    def __init__(self, source_root: str | Path, participant: str, session: str, task: str):
+        super().__init__()
+        from experiments.data import Dataset, SessionRecorder
+
+        self.source_root = Path(source_root)
+        recorder = SessionRecorder(Dataset(self.source_root), participant, session, task)
+        rows = recorder.beh_rows()
+        if not rows:
+            raise DataError(f"no recorded trials of sub-{participant} ses-{session} "
+                            f"task-{task} to replay", path=str(recorder.beh_folder))
+        self._beh = {int(r["trial"]): r for r in rows}
+        self._events: dict[int, list[dict]] = {}
+        for run in sorted({int(r["run"]) for r in rows}):
+            for row in recorder.events_rows(run):
+                self._events.setdefault(int(row["trial"]), []).append(row)
+
+    def present(self, trial: Trial, stimulus: TrialStimulus) -> ResponseTimeline:
+        from experiments.responses import ResponseTimeline
+
+        row = self._beh.get(trial.number)
+        if row is None:
+            raise DataError(f"trial {trial.number} was not recorded in the replayed session",
+                            path=str(self.source_root))
+        if row["condition"] != trial.condition:
+            raise DataError(f"trial {trial.number}: recorded condition {row['condition']!r} is "
+                            f"not the presented {trial.condition!r}", path=str(self.source_root))
+        onset, duration = float(row["stimulus_onset"]), float(row["stimulus_duration"])
+        intervals = sorted((r["onset"] - onset, r["onset"] - onset + r["duration"],
+                            r["response"]) for r in self._events.get(trial.number, [])
+                           if r["trial_type"] == "response")
+        return ResponseTimeline.from_intervals(_snapped(intervals, duration), duration,
+                                               meta={"replayed_from": str(self.source_root)})
+
+
+def _snapped(intervals: list[tuple[float, float, str]], duration: float,
+             tolerance: float = 5e-6) -> list[tuple[float, float, str]]:
+    """Undo the microsecond rounding of the TSV: join neighbours, snap to 0 and the end."""
+    out: list[tuple[float, float, str]] = []
+    for start, end, state in intervals:
+        if out and abs(start - out[-1][1]) < tolerance:
+            start = out[-1][1]
+        elif not out and abs(start) < tolerance:
+            start = 0.0
+        out.append((start, end, state))
+    if out and abs(out[-1][1] - duration) < tolerance:
+        out[-1] = (out[-1][0], duration, out[-1][2])
+    return out
+
+
+BackendFactory = Callable[[SessionContext, Mapping[str, Any]], Backend]
+
+
+@dataclass
+class _Entry:
+    factory: BackendFactory
+    description: str
+    observer: str | None = field(default=None)
+
+
+_REGISTRY: dict[str, _Entry] = {}
+_PLUGINS_LOADED = False
+
+
+def register_backend(name: str, factory: BackendFactory, *, description: str = "",
+                     observer: str | None = "human", replace: bool = False) -> None:
+    """Make a backend available to the runner and to ``impep run --backend NAME``.
+
+    Parameters
+    ----------
+    name : str
+        Backend name (lower case, letters, digits and dashes).
+    factory : callable
+        ``factory(context, options) -> Backend``.
+    description : str
+        One line for ``impep run --list-backends``.
+    observer : str or None
+        Who answers through it, as written in ``participants.tsv`` (``"human"``); None when the
+        runner decides (simulated observers, replays).
+    replace : bool
+        Allow replacing an existing registration.
+
+    Raises
+    ------
+    ConfigError
+        For an invalid name or a name already registered (unless ``replace``).
+    """
+    import re
+
+    if not re.match(r"^[a-z][a-z0-9-]*$", name):
+        raise ConfigError(f"backend name must be lower-case letters, digits and dashes, got "
+                          f"{name!r}")
+    if name in _REGISTRY and not replace:
+        raise ConfigError(f"backend {name!r} is already registered")
+    _REGISTRY[name] = _Entry(factory, description, observer)
+
+
+def _load_plugins() -> None:
+    global _PLUGINS_LOADED
+    if _PLUGINS_LOADED:
+        return
+    _PLUGINS_LOADED = True
+    try:
+        importlib.import_module("experiments.presentation")
+    except ModuleNotFoundError as exc:
+        if exc.name not in ("experiments.presentation",):
+            raise
+    from importlib.metadata import entry_points
+
+    for point in entry_points(group="impep.backends"):
+        if point.name not in _REGISTRY:
+            register_backend(point.name, point.load(), description=f"plugin {point.value}")
+
+
+def available_backends() -> dict[str, str]:
+    """Registered backend names and their descriptions."""
+    _load_plugins()
+    return {name: entry.description for name, entry in sorted(_REGISTRY.items())}
+
+
+def backend_observer(name: str) -> str | None:
+    """Who answers through backend ``name`` (``"human"``), or None when the runner decides."""
+    _load_plugins()
+    return _REGISTRY[name].observer if name in _REGISTRY else "human"
+
+
+def create_backend(name: str, context: SessionContext,
+                   options: Mapping[str, Any] | None = None) -> Backend:
+    """Build backend ``name`` for a session.
+
+    Raises
+    ------
+    ConfigError
+        For an unknown backend (the message lists the available ones) or bad options.
+    """
+    _load_plugins()
+    if name not in _REGISTRY:
+        raise ConfigError(f"unknown backend {name!r} (available: "
+                          f"{', '.join(sorted(_REGISTRY))})")
+    return _REGISTRY[name].factory(context, dict(options or {}))
+
+
+def _simulated_factory(context: SessionContext, options: Mapping[str, Any]) -> Backend:
+    unknown = set(options) - {"time_scale"}
+    if unknown:
+        raise ConfigError(f"the simulated backend takes no option(s) {sorted(unknown)}")
+    spec = context.observer or {"kind": context.protocol.simulation.observer, "parameters": {}}
+    observer = make_observer(spec["kind"], spec.get("parameters"))
+    return SimulatedBackend(observer, time_scale=float(options.get("time_scale", 0.0)))
+
+
+def _replay_factory(context: SessionContext, options: Mapping[str, Any]) -> Backend:
+    unknown = set(options) - {"replay_from", "replay_participant", "replay_session"}
+    if unknown:
+        raise ConfigError(f"the replay backend takes no option(s) {sorted(unknown)}")
+    source = options.get("replay_from")
+    if not source:
+        raise ConfigError("the replay backend needs replay_from (impep run --replay-from "
+                          "DATASET): the dataset whose recorded time lines it plays back")
+    return ReplayBackend(source, options.get("replay_participant") or context.participant,
+                         options.get("replay_session") or context.session,
+                         context.protocol.task)
+
+
+register_backend("simulated", _simulated_factory, observer=None,
+                 description="a models.observers observer answers (time-compressed)")
+register_backend("replay", _replay_factory, observer=None,
+                 description="re-plays recorded response time lines (--replay-from DATASET)")
