@@ -69,7 +69,6 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, ClassVar, Literal, NamedTuple
 
 import numpy as np
-from scipy import special
 
 from models.errors import ConfigError, check_range
 
@@ -328,6 +327,19 @@ class _Parameters:
         return asdict(self)  # type: ignore[call-overload]
 
 
+def _expit(x):
+    """The logistic function ``1 / (1 + exp(-x))``, overflow-free (NumPy only)."""
+    x = np.asarray(x, dtype=float)
+    e = np.exp(-np.abs(x))
+    out = np.where(x >= 0, 1.0 / (1.0 + e), e / (1.0 + e))
+    return out if out.ndim else float(out)
+
+
+def _log_expit(x):
+    """``log(expit(x))``, accurate for large ``|x|``."""
+    return -np.logaddexp(0.0, -np.asarray(x, dtype=float))
+
+
 def _forward(transform: str, value: float) -> float:
     if transform == "log":
         return math.log(value)
@@ -340,7 +352,7 @@ def _inverse(transform: str, x: float) -> float:
     if transform == "log":
         return float(math.exp(min(x, 700.0)))
     if transform == "logit":
-        return float(special.expit(x))
+        return float(_expit(x))
     return float(x)
 
 
@@ -662,7 +674,7 @@ def _as_intervals(response: Any) -> list[tuple[float, float, str]]:
 
 def _simulate_bistable(p: BistableCoherenceParams, eta: float, duration: float,
                        rng: np.random.Generator) -> list[Interval]:
-    prob = float(special.expit(eta))
+    prob = float(_expit(eta))
     gap = p.uncertain_max * 4.0 * prob * (1.0 - prob)
     means = (p.mean_dwell_s * math.exp(eta / 2.0), p.mean_dwell_s * math.exp(-eta / 2.0))
     if rng.random() < INITIAL_PERCEPT_PROBABILITY:
@@ -743,6 +755,8 @@ def _prepare_bistable(trials: Sequence[ObserverTrial], responses: Sequence[Any])
 
 def _gamma_logpdf_or_logsf(x, shape, mean, censored):
     scale = mean / shape
+    from scipy import special  # imported here: simulating observers needs no SciPy
+
     logpdf = ((shape - 1.0) * np.log(x) - x / scale - special.gammaln(shape)
               - shape * np.log(scale))
     with np.errstate(divide="ignore"):
@@ -756,7 +770,7 @@ def _bistable_loglik(p: BistableCoherenceParams, data: _BistableData) -> np.ndar
         return np.zeros(data.n_trials)
     eta = _eta(p, data.separation, data.asymmetry, data.horizontal, data.rightward,
                data.congruence)[data.trial]
-    log_p, log_q = special.log_expit(eta), special.log_expit(-eta)
+    log_p, log_q = _log_expit(eta), _log_expit(-eta)
     log_gap = math.log(p.uncertain_max * 4.0) + log_p + log_q
     log_no_gap = np.log1p(-np.exp(log_gap))
     state, prev = data.state, data.previous
@@ -899,7 +913,7 @@ class BistableCoherenceObserver:
 def _alternating_renewal(p: BistableCoherenceParams, eta: float, duration: float,
                          rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """Hidden coherent (True) / incoherent percept: switch times and the state after each."""
-    prob = float(special.expit(eta))
+    prob = float(_expit(eta))
     means = (p.mean_dwell_s * math.exp(eta / 2.0), p.mean_dwell_s * math.exp(-eta / 2.0))
     coherent = rng.random() < prob
     times, states, t = [0.0], [coherent], 0.0
@@ -916,7 +930,7 @@ def _alternating_renewal(p: BistableCoherenceParams, eta: float, duration: float
 
 def _decision_probabilities(lam: np.ndarray, uncertain_max: float) -> np.ndarray:
     """(..., 3) probabilities of A (leftward), B (rightward), none at log-odds ``lam``."""
-    q = special.expit(lam)
+    q = _expit(lam)
     none = uncertain_max * 4.0 * q * (1.0 - q)
     return np.stack([(1.0 - none) * q, (1.0 - none) * (1.0 - q), none], axis=-1)
 
@@ -1073,7 +1087,7 @@ def _direction_loglik(p: AudioVisualDirectionParams, data: _DirectionData) -> np
     pad, hold, is_a, is_b = arrays["pad"], arrays["hold"], arrays["is_a"], arrays["is_b"]
     # hidden visual percept: 0 = coherent, 1 = incoherent (always 1 without a visual stimulus)
     eta = _eta(p.visual, *data.features.T)
-    prob = special.expit(eta)
+    prob = _expit(eta)
     leave_c = -np.expm1(-dt / (p.visual.mean_dwell_s * np.exp(eta / 2.0)))
     leave_i = -np.expm1(-dt / (p.visual.mean_dwell_s * np.exp(-eta / 2.0)))
     leave_c = np.where(data.has_visual, leave_c, 0.0)[:, None]
@@ -1081,7 +1095,7 @@ def _direction_loglik(p: AudioVisualDirectionParams, data: _DirectionData) -> np
     base = p.ild_rate_sensitivity_s_per_db * rate + p.leftward_bias
 
     def observed_probability(lam):  # P(observed report | a decision at log-odds lam)
-        q = special.expit(lam)
+        q = _expit(lam)
         none = p.uncertain_max * 4.0 * q * (1.0 - q)
         return np.where(is_a, (1.0 - none) * q, np.where(is_b, (1.0 - none) * (1.0 - q), none))
 
@@ -1276,7 +1290,14 @@ class PopulationDistribution:
         generator = _rng(rng)
         centre, spread = self.mean.to_unconstrained(), self.sd_vector
         draws = centre + spread * generator.standard_normal((int(n), centre.size))
-        return [type(self.mean).from_unconstrained(row) for row in draws]
+        names, exact = self.mean.names(), self.mean.flat()
+        out = []
+        for row in draws:
+            values = type(self.mean).from_unconstrained(row).flat()
+            # parameters fixed in the population keep their value exactly (no exp(log x))
+            values.update({k: exact[k] for k, s in zip(names, spread, strict=True) if s == 0})
+            out.append(type(self.mean).from_flat(values))
+        return out
 
     def logpdf(self, params: Any) -> float:
         """Log density of one subject's parameters on the unconstrained scale (fixed ones

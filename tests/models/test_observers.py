@@ -1,0 +1,407 @@
+"""Simulated observers of ch. 3: response processes, thesis effects, likelihoods, populations."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from scipy import stats
+from scipy.optimize import minimize_scalar
+from scipy.special import expit
+
+from models.errors import ConfigError
+from models.observers import (
+    DIRECTIONS,
+    INITIAL_PERCEPT_PROBABILITY,
+    AudioVisualDirectionObserver,
+    AudioVisualDirectionParams,
+    BistableCoherenceObserver,
+    BistableCoherenceParams,
+    Interval,
+    ObserverTrial,
+    PopulationDistribution,
+    _chain_loglik,
+    audio_visual_congruence,
+    coherence_log_odds,
+    ild_rate,
+    orientation_features,
+)
+
+THETA0 = math.atan2(28.0, 36.0)  # the thesis rig: loudspeakers 56 cm apart at 36 cm
+
+
+def tangent_law_ild(phi):
+    """ILD of eq. 3.1 with g_l + g_r = 1 (written out here, independently of stimuli.audio)."""
+    x = np.tan(phi) / np.tan(THETA0)
+    return 20 * np.log10((1 + x) / (1 - x))
+
+
+def alternating_ild(first: str, duration=30.0, step=0.05):
+    t = np.arange(0.0, duration + step / 2, step)
+    phase = np.mod(t, 10.0)
+    tri = np.where(phase < 5.0, phase, 10.0 - phase) * 2.0  # 0..10 deg
+    azimuth = 5.0 - tri if first == "lr" else tri - 5.0      # lr: starts left, moves right
+    return t, tangent_law_ild(np.radians(azimuth))
+
+
+def one_direction_ild(direction: str, duration=30.0, step=0.05):
+    t = np.arange(0.0, duration + step / 2, step)
+    azimuth = 10.0 - 2.0 * np.mod(t, 10.0)
+    if direction == "rl":
+        azimuth = -azimuth
+    return t, tangent_law_ild(np.radians(azimuth))
+
+
+def percent(timeline, state):
+    return 100 * sum(i.end_s - i.start_s for i in timeline if i.state == state) / 30.0
+
+
+def check_timeline(timeline, duration=30.0):
+    assert timeline[0].start_s == 0.0
+    assert timeline[-1].end_s == pytest.approx(duration)
+    for a, b in zip(timeline, timeline[1:], strict=False):
+        assert a.end_s == b.start_s and a.state != b.state
+    assert all(i.end_s > i.start_s and i.state in ("A", "B", "none") for i in timeline)
+
+
+# ------------------------------------------------------------------------------------------
+# stimulus features and the coherence log-odds
+
+
+def test_orientation_features_by_hand():
+    assert orientation_features((0, 0)) == (0.0, 0.0)
+    assert orientation_features((-23, 23)) == (46.0, 0.0)
+    assert orientation_features((-90, 90)) == (180.0, 0.0)
+    assert orientation_features((-23, 45)) == (68.0, 11.0)
+    assert orientation_features((-45, -23)) == (22.0, 34.0)
+
+
+def test_coherence_log_odds_by_hand():
+    p = BistableCoherenceParams()
+    trial = lambda o, d, k="aperture": ObserverTrial(orientation_deg=o, visual_direction=d,  # noqa: E731
+                                                     stimulus_kind=k)
+    # eta = 2.0 - 2.5 sep/90 - 5 asym/90 + 0.5 [horizontal] + 0.4 [right, aperture]
+    assert coherence_log_odds(p, trial((0, 0), "left")) == pytest.approx(2.5)
+    assert coherence_log_odds(p, trial((-45, 45), "left")) == pytest.approx(0.0)
+    assert coherence_log_odds(p, trial((-45, 45), "right")) == pytest.approx(0.4)
+    assert coherence_log_odds(p, trial((-45, 45), "up")) == pytest.approx(-0.5)
+    assert coherence_log_odds(p, trial((-45, 45), "down")) == pytest.approx(-0.5)
+    assert coherence_log_odds(p, trial((-68, -45), "left")) == pytest.approx(
+        2.5 - 2.5 * 23 / 90 - 5 * 56.5 / 90)
+    # right > left only for discontinuous cues (sec. 3.3): plaids have no right-left asymmetry
+    assert coherence_log_odds(p, trial((-45, 45), "right", "plaid")) == pytest.approx(
+        coherence_log_odds(p, trial((-45, 45), "left", "plaid")))
+    with pytest.raises(ConfigError):
+        coherence_log_odds(p, ObserverTrial(report="audio_direction"))
+
+
+def test_thesis_ordering_of_conditions():
+    """Fig. 3.1b: coherence falls with angular separation; -68/-45 lower than its separation
+    predicts; sec. 3.3: right > left > up = down."""
+    p = BistableCoherenceParams()
+    eta = {o: coherence_log_odds(p, ObserverTrial(orientation_deg=o, visual_direction="left"))
+           for o in [(0, 0), (-23, 23), (-45, 45), (-68, 68), (-90, 90)]}
+    values = list(eta.values())
+    assert all(a > b for a, b in zip(values, values[1:], strict=False))
+    asym = coherence_log_odds(p, ObserverTrial(orientation_deg=(-68, -45), visual_direction="left"))
+    assert asym < eta[(-23, 23)]  # separation 23 deg, yet less coherent than +-23 (46 deg)
+    by_dir = {d: coherence_log_odds(p, ObserverTrial(orientation_deg=(-45, 45),
+                                                     visual_direction=d)) for d in DIRECTIONS}
+    assert by_dir["right"] > by_dir["left"] > by_dir["up"] == by_dir["down"]
+
+
+def test_observer_trial_validation():
+    with pytest.raises(ConfigError, match="orientation_deg"):
+        ObserverTrial(orientation_deg=(-100, 45), visual_direction="left")
+    with pytest.raises(ConfigError, match="visual_direction"):
+        ObserverTrial(orientation_deg=(-45, 45), visual_direction="diagonal")
+    with pytest.raises(ConfigError, match="both be given"):
+        ObserverTrial(orientation_deg=(-45, 45))
+    with pytest.raises(ConfigError, match="needs a visual stimulus"):
+        ObserverTrial(report="visual_coherence")
+    with pytest.raises(ConfigError, match="strictly increasing"):
+        ObserverTrial(report="audio_direction", audio_times_s=np.array([0.0, 1.0, 1.0]),
+                      audio_ild_db=np.zeros(3))
+    with pytest.raises(ConfigError, match="duration_s"):
+        ObserverTrial(duration_s=0.0, orientation_deg=(0, 0), visual_direction="up")
+
+
+def test_ild_rate_and_jumps():
+    t, ild = one_direction_ild("lr")
+    trial = ObserverTrial(report="audio_direction", audio_times_s=t, audio_ild_db=ild)
+    rates = ild_rate(trial, np.arange(0.0, 30.0, 0.01))
+    # left-to-right motion: the ILD (positive = louder left) decreases all the time, the
+    # restarts at 10 s and 20 s are jumps, not motion
+    assert np.all(rates < 0)
+    slope = np.gradient(tangent_law_ild(np.radians(np.array([-0.01, 0.01]))))[0] / 0.02
+    assert ild_rate(trial, 5.0) == pytest.approx(-2.0 * slope, rel=1e-3)  # 2 deg/s at 0 deg
+    assert ild_rate(trial, 40.0) == 0.0
+    assert audio_visual_congruence(ObserverTrial(
+        report="audio_direction", orientation_deg=(-45, 45), visual_direction="right",
+        audio_times_s=t, audio_ild_db=ild)) == pytest.approx(1.0, abs=0.01)
+    t2, ild2 = alternating_ild("lr")
+    assert audio_visual_congruence(ObserverTrial(
+        report="audio_direction", orientation_deg=(-45, 45), visual_direction="right",
+        audio_times_s=t2, audio_ild_db=ild2)) == pytest.approx(0.0, abs=0.01)
+
+
+# ------------------------------------------------------------------------------------------
+# bistable coherence observer
+
+
+def test_bistable_simulation_is_a_valid_seeded_timeline():
+    observer = BistableCoherenceObserver()
+    trial = ObserverTrial(orientation_deg=(-45, 45), visual_direction="right")
+    a = observer.simulate(trial, 11)
+    check_timeline(a)
+    assert a == observer.simulate(trial, np.random.default_rng(11))
+    assert a != observer.simulate(trial, 12)
+    with pytest.raises(ConfigError, match="visual coherence only"):
+        observer.simulate(ObserverTrial(report="audio_direction"), 1)
+
+
+def test_bistable_coherent_share_and_dwells_match_the_parameters():
+    """Share of coherent among answered time -> sigmoid(eta); dwell means and gamma shape."""
+    params = BistableCoherenceParams(mean_dwell_s=2.0)
+    observer = BistableCoherenceObserver(params, seed=2)
+    trial = ObserverTrial(duration_s=300.0, orientation_deg=(-45, 45), visual_direction="right")
+    eta = coherence_log_odds(params, trial)
+    runs = [observer.simulate(trial) for _ in range(20)]
+    a = sum(i.end_s - i.start_s for r in runs for i in r if i.state == "A")
+    b = sum(i.end_s - i.start_s for r in runs for i in r if i.state == "B")
+    assert a / (a + b) == pytest.approx(expit(eta), abs=0.02)
+    inner = [i for r in runs for i in r[1:-1]]  # neither the latency nor the censored last
+    dwell_a = np.array([i.end_s - i.start_s for i in inner if i.state == "A"])
+    assert dwell_a.mean() == pytest.approx(2.0 * math.exp(eta / 2), rel=0.05)
+    cv = dwell_a.std() / dwell_a.mean()
+    assert cv == pytest.approx(1 / math.sqrt(params.dwell_shape), rel=0.1)
+    gaps = np.array([i.end_s - i.start_s for i in inner if i.state == "none"])
+    assert gaps.mean() == pytest.approx(params.none_dwell_s, rel=0.1)
+    # the gap probability after a percept is uncertain_max * 4 p (1 - p)
+    percepts = sum(1 for r in runs for i in r[1:-1] if i.state in "AB")
+    assert len(gaps) / percepts == pytest.approx(0.3 * 4 * expit(eta) * expit(-eta), abs=0.03)
+
+
+def test_bistable_simulated_groups_show_the_thesis_effects():
+    observer = BistableCoherenceObserver(seed=5)
+
+    def coherent(orientation, direction, n=30):
+        trial = ObserverTrial(orientation_deg=orientation, visual_direction=direction)
+        return np.mean([percent(observer.simulate(trial), "A") for _ in range(n)])
+
+    by_angle = [coherent(o, "left") for o in [(0, 0), (-23, 23), (-45, 45), (-68, 68)]]
+    assert all(a > b + 5 for a, b in zip(by_angle, by_angle[1:], strict=False))  # Fig. 3.1b
+    horizontal = (coherent((-45, 45), "left") + coherent((-45, 45), "right")) / 2
+    vertical = (coherent((-45, 45), "up") + coherent((-45, 45), "down")) / 2
+    assert horizontal > vertical + 5  # Fig. 3.1c
+    assert coherent((-45, 45), "right", 60) > coherent((-45, 45), "left", 60)
+    # more "no answer" at ambiguity than for the unambiguous single orientation
+    none = {o: np.mean([percent(observer.simulate(ObserverTrial(orientation_deg=o,
+                                                                visual_direction="left")),
+                                "none") for _ in range(30)]) for o in [(0, 0), (-45, 45)]}
+    assert none[(-45, 45)] > none[(0, 0)]
+
+
+def _gamma_terms(dwell, mean, shape, censored=False):
+    dist = stats.gamma(shape, scale=mean / shape)
+    return dist.logsf(dwell) if censored else dist.logpdf(dwell)
+
+
+def test_bistable_loglik_equals_the_hand_computed_value():
+    p = BistableCoherenceParams(mean_dwell_s=3.0, dwell_shape=3.0, uncertain_max=0.4,
+                                none_dwell_s=0.8, none_shape=2.0)
+    trial = ObserverTrial(orientation_deg=(-45, 45), visual_direction="up")
+    eta = coherence_log_odds(p, trial)
+    prob = expit(eta)
+    gap = 0.4 * 4 * prob * (1 - prob)
+    mean_a, mean_b = 3.0 * math.exp(eta / 2), 3.0 * math.exp(-eta / 2)
+    timeline = [(0, 0.7, "none"), (0.7, 5.0, "A"), (5.0, 6.0, "both"), (6.0, 9.0, "B"),
+                (9.0, 20.0, "A"), (20.0, 30.0, "B")]
+    expected = (math.log(1 - INITIAL_PERCEPT_PROBABILITY) + _gamma_terms(0.7, 0.8, 2.0)
+                + math.log(prob) + _gamma_terms(4.3, mean_a, 3.0)
+                + math.log(gap) + _gamma_terms(1.0, 0.8, 2.0)  # "both" counts as no answer
+                + math.log(1 - prob) + _gamma_terms(3.0, mean_b, 3.0)
+                + math.log(1 - gap) + _gamma_terms(11.0, mean_a, 3.0)
+                + math.log(1 - gap) + _gamma_terms(10.0, mean_b, 3.0, censored=True))
+    assert BistableCoherenceObserver.loglik(p, [trial], [timeline]) == pytest.approx(expected)
+    # a timeline already answering at onset uses the initial-percept probability
+    early = [(0, 10.0, "B"), (10.0, 30.0, "A")]
+    expected_early = (math.log(INITIAL_PERCEPT_PROBABILITY) + math.log(1 - prob)
+                      + _gamma_terms(10.0, mean_b, 3.0) + math.log(1 - gap)
+                      + _gamma_terms(20.0, mean_a, 3.0, censored=True))
+    values = BistableCoherenceObserver.loglik(p, [trial, trial], [timeline, early],
+                                              pointwise=True)
+    assert values[1] == pytest.approx(expected_early)
+    assert values.sum() == pytest.approx(BistableCoherenceObserver.loglik(
+        p, [trial, trial], [timeline, early]))
+
+
+def test_bistable_loglik_recovers_parameters_from_simulated_data():
+    truth = BistableCoherenceParams()
+    observer = BistableCoherenceObserver(truth, seed=21)
+    trials = [ObserverTrial(orientation_deg=o, visual_direction=d)
+              for o in [(-23, 23), (-45, 45), (-68, 68), (-23, 45), (0, 0), (-90, 90)]
+              for d in DIRECTIONS for _ in range(3)]
+    data = observer.prepare(trials, [observer.simulate(t) for t in trials])
+    for name, low, high in [("coherence_bias", 0.5, 3.5), ("mean_dwell_s", 2.0, 8.0),
+                            ("horizontal_bias", -0.5, 1.5), ("separation_slope", 1.0, 4.0)]:
+        def nll(x, name=name):
+            return -observer.loglik_prepared(truth.replace(**{name: x}), data)
+
+        best = minimize_scalar(nll, bounds=(low, high), method="bounded").x
+        assert best == pytest.approx(getattr(truth, name), rel=0.15, abs=0.2), name
+
+
+# ------------------------------------------------------------------------------------------
+# audio-visual direction observer
+
+
+def _av_trials(visual, first, repetitions):
+    t, ild = alternating_ild(first)
+    return [ObserverTrial(report="audio_direction",
+                          orientation_deg=(-45, 45) if visual else None,
+                          visual_direction=visual, audio_times_s=t, audio_ild_db=ild)
+            for _ in range(repetitions)]
+
+
+def test_audio_direction_follows_the_sound_without_visual_context():
+    observer = AudioVisualDirectionObserver(seed=4)
+    trial = _av_trials(None, "lr", 1)[0]
+    timeline = observer.simulate(trial)
+    check_timeline(timeline)
+    assert timeline[0] == Interval(0.0, 0.5, "none")  # reaction time
+    # over many trials, the report matches the sound's direction (lagged by the reaction time)
+    correct = answered = 0.0
+    for _ in range(30):
+        for start, end, state in observer.simulate(trial):
+            if state not in ("A", "B"):
+                continue
+            mids = np.linspace(start, end, 20, endpoint=False) + (end - start) / 40
+            leftward = ild_rate(trial, mids - 0.5) > 0
+            correct += np.mean(leftward == (state == "A")) * (end - start)
+            answered += end - start
+    assert correct / answered > 0.9
+
+
+def test_visual_context_biases_auditory_direction_and_not_the_reverse():
+    """Fig. 3.4: (%L - %R)/(%L + %R) moves toward the visual direction; Fig. 3.6: no auditory
+    effect on visual coherence by default."""
+    observer = AudioVisualDirectionObserver(seed=8)
+
+    def index(visual):
+        values = []
+        for first in ("lr", "rl"):
+            for trial in _av_trials(visual, first, 25):
+                r = observer.simulate(trial)
+                left, right = percent(r, "A"), percent(r, "B")
+                values.append((left - right) / (left + right))
+        return np.mean(values)
+
+    left, none, right = index("left"), index(None), index("right")
+    assert left > none + 0.05 and right < none - 0.05
+    assert abs(none) < 0.05
+    t, ild = one_direction_ild("rl")
+    with_sound = ObserverTrial(orientation_deg=(-45, 45), visual_direction="left",
+                               audio_times_s=t, audio_ild_db=ild)
+    silent = ObserverTrial(orientation_deg=(-45, 45), visual_direction="left")
+    p = AudioVisualDirectionParams()
+    assert coherence_log_odds(p.visual, with_sound) == coherence_log_odds(p.visual, silent)
+    moved = p.visual.replace(audio_weight=1.0)
+    assert coherence_log_odds(moved, with_sound) == pytest.approx(
+        coherence_log_odds(moved, silent) + 1.0, abs=0.01)
+    assert observer.simulate(with_sound, 3) == observer.simulate(silent, 3)
+
+
+def test_chain_product_equals_the_sequential_forward_recursion():
+    rng = np.random.default_rng(0)
+    n, length = 3, 37
+    m = rng.random((4, n, length))
+    initial = rng.random((n, 2))
+    got = _chain_loglik(m[0], m[1], m[2], m[3], initial[:, 0], initial[:, 1])
+    for k in range(n):
+        alpha = initial[k].copy()
+        for j in range(length):
+            alpha = alpha @ np.array([[m[0, k, j], m[1, k, j]], [m[2, k, j], m[3, k, j]]])
+        assert got[k] == pytest.approx(math.log(alpha.sum()))
+
+
+def test_audio_direction_loglik_recovers_the_visual_weight():
+    truth = AudioVisualDirectionParams()
+    observer = AudioVisualDirectionObserver(truth, seed=13)
+    trials = [t for v in ("left", "right", None) for f in ("lr", "rl") for t in _av_trials(v, f, 8)]
+    data = observer.prepare(trials, [observer.simulate(t) for t in trials])
+    total = observer.loglik_prepared(truth, data)
+    assert np.isfinite(total)
+    pointwise = observer.loglik_prepared(truth, data, pointwise=True)
+    assert pointwise.shape == (len(trials),) and pointwise.sum() == pytest.approx(total)
+    for name, low, high in [("visual_weight", 0.0, 4.0),
+                            ("ild_rate_sensitivity_s_per_db", 1.5, 8.0),
+                            ("leftward_bias", -1.0, 1.0)]:
+        def nll(x, name=name):
+            return -observer.loglik_prepared(truth.replace(**{name: x}), data)
+
+        best = minimize_scalar(nll, bounds=(low, high), method="bounded").x
+        assert best == pytest.approx(getattr(truth, name), rel=0.2, abs=0.25), name
+
+
+def test_audio_visual_loglik_mixes_both_reports():
+    observer = AudioVisualDirectionObserver(seed=1)
+    visual = ObserverTrial(orientation_deg=(-45, 45), visual_direction="left")
+    audio = _av_trials("left", "lr", 1)[0]
+    trials = [visual, audio]
+    responses = [observer.simulate(t) for t in trials]
+    both = observer.loglik(observer.params, trials, responses, pointwise=True)
+    assert both[0] == pytest.approx(BistableCoherenceObserver.loglik(
+        observer.params.visual, [visual], [responses[0]]))
+    assert both[1] == pytest.approx(observer.loglik(observer.params, [audio], [responses[1]]))
+
+
+# ------------------------------------------------------------------------------------------
+# parameters and populations
+
+
+@given(st.floats(-3, 3), st.floats(0.2, 10), st.floats(0.05, 0.95), st.floats(0.1, 5))
+def test_unconstrained_round_trip(bias, dwell, uncertain, sensitivity):
+    p = AudioVisualDirectionParams(
+        visual=BistableCoherenceParams(coherence_bias=bias, mean_dwell_s=dwell,
+                                       uncertain_max=uncertain),
+        ild_rate_sensitivity_s_per_db=sensitivity)
+    vector = p.to_unconstrained()
+    assert vector.shape == (len(AudioVisualDirectionParams.names()),)
+    back = AudioVisualDirectionParams.from_unconstrained(vector)
+    for name, value in p.flat().items():
+        assert back.flat()[name] == pytest.approx(value, rel=1e-9, abs=1e-12)
+
+
+def test_parameter_validation_names_the_field():
+    with pytest.raises(ConfigError, match="mean_dwell_s"):
+        BistableCoherenceParams(mean_dwell_s=0.0)
+    with pytest.raises(ConfigError, match="uncertain_max"):
+        BistableCoherenceParams(uncertain_max=1.0)
+    with pytest.raises(ConfigError, match="unknown"):
+        BistableCoherenceParams.from_flat({"mean_dwell": 2.0})
+    with pytest.raises(ConfigError, match="entries"):
+        BistableCoherenceParams.from_unconstrained(np.zeros(3))
+    assert AudioVisualDirectionParams.from_flat({"visual.mean_dwell_s": 2.5}).visual.mean_dwell_s \
+        == 2.5
+
+
+def test_population_draws_are_seeded_and_spread_as_specified():
+    population = AudioVisualDirectionObserver.population()
+    a, b = population.draw(400, rng=3), population.draw(400, rng=3)
+    assert a == b and a != population.draw(400, rng=4)
+    x = np.array([p.to_unconstrained() for p in a])
+    names = AudioVisualDirectionParams.names()
+    centre = population.mean.to_unconstrained()
+    np.testing.assert_allclose(x.mean(axis=0), centre, atol=4 * population.sd_vector.max()
+                               / math.sqrt(400) + 1e-12)
+    np.testing.assert_allclose(x.std(axis=0), population.sd_vector, rtol=0.15, atol=1e-12)
+    assert len(names) == x.shape[1]
+    fixed = PopulationDistribution(BistableCoherenceParams(), {})
+    assert all(p == BistableCoherenceParams() for p in fixed.draw(3, rng=1))
+    assert np.isfinite(population.logpdf(a[0]))
+    with pytest.raises(ConfigError):
+        PopulationDistribution(BistableCoherenceParams(), {"nonsense": 1.0})
