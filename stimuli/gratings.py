@@ -411,6 +411,13 @@ class GratingFrames:
             return self._render(t, self.display)
         raise ConfigError(f"kind must be 'luminance' or 'grey', got {kind!r}")
 
+    def fixation_frame(self, kind: str = "luminance") -> np.ndarray:
+        """The fixation/cue screen shown before the stimulus (Fig. 3.3): the background and
+        the fixation point only, as luminance or grey levels (see :meth:`frame`)."""
+        if kind not in ("luminance", "grey"):
+            raise ConfigError(f"kind must be 'luminance' or 'grey', got {kind!r}")
+        return self._render(0.0, None if kind == "luminance" else self.display, patches=())
+
     def at(self, t: float, kind: str = "luminance") -> np.ndarray:
         """The frame on screen at time ``t`` (seconds from stimulus onset)."""
         return self.frame(self.index_at(t), kind)
@@ -431,14 +438,15 @@ class GratingFrames:
                               f"got {k!r}")
         return int(k)
 
-    def _render(self, t: float, display: Display | None) -> np.ndarray:
+    def _render(self, t: float, display: Display | None,
+                patches: tuple[_Patch, ...] | None = None) -> np.ndarray:
         height, width = self.display.height_px, self.display.width_px
         if display is None:
             frame = np.full((height, width), self._background_cd_m2, dtype=np.float32)
         else:
             level = display.luminance_to_grey(self._background_cd_m2)
             frame = np.full((height, width), level, dtype=np.uint8)
-        for patch in self._patches:
+        for patch in self._patches if patches is None else patches:
             lum = np.full(patch.p_deg.shape, self._mean_cd_m2)
             for index in patch.components:
                 comp = self.components[index]

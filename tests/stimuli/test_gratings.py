@@ -290,6 +290,14 @@ def test_frames_are_deterministic_and_lazy(movie):
     assert len(list(gen)) == 2
 
 
+def test_fixation_frame_is_the_cue_screen(movie):
+    cue = movie.fixation_frame()
+    assert set(np.unique(cue[:300]).tolist()) == {np.float32(movie.background_cd_m2)}
+    assert cue[383, 511] < 1.0 and cue.shape == (768, 1024)
+    grey = movie.fixation_frame("grey")
+    assert grey.dtype == np.uint8 and grey[5, 5] == movie.frame(0, "grey")[5, 5]
+
+
 def test_grey_frames_use_the_display_calibration(movie):
     grey = movie.frame(0, kind="grey")
     assert grey.dtype == np.uint8 and grey.shape == (768, 1024)
