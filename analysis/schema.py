@@ -448,7 +448,7 @@ def check_label(kind: str, label: str) -> str:
     models.errors.ConfigError: participant label must be letters and digits only (a pseudonym \
 such as 01 or P07, no spaces, dashes, underscores or names), got 'Jane Doe'
     """
-    if not isinstance(label, str) or not _LABEL.match(label):
+    if not isinstance(label, str) or not _LABEL.fullmatch(label):
         raise ConfigError(f"{kind} label must be letters and digits only (a pseudonym such as "
                           f"01 or P07, no spaces, dashes, underscores or names), got {label!r}")
     return label

@@ -333,7 +333,7 @@ def register_backend(name: str, factory: BackendFactory, *, description: str = "
     """
     import re
 
-    if not re.match(r"^[a-z][a-z0-9-]*$", name):
+    if not re.fullmatch(r"[a-z][a-z0-9-]*", name):
         raise ConfigError(f"backend name must be lower-case letters, digits and dashes, got "
                           f"{name!r}")
     if name in _REGISTRY and not replace:

@@ -550,7 +550,7 @@ def _check_semantics(p: Protocol, label: str) -> None:
     # response keys
     for field in ("key_a", "key_b"):
         key = getattr(p.response, field)
-        if not _KEY.match(key):
+        if not _KEY.fullmatch(key):
             _fail(label, f"response.{field}", f"unknown key {key!r} (a lower-case letter or "
                   "digit, or space/left/right/up/down/lshift/rshift/lctrl/rctrl)")
     if p.response.key_a == p.response.key_b:

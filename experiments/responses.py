@@ -146,9 +146,10 @@ class ResponseTimeline:
             if start < cursor - 1e-6:
                 raise ConfigError(f"intervals overlap: {state!r} from {start:g} s starts before "
                                   f"the previous interval ends at {cursor:g} s")
-            start = max(start, cursor)
             if start > cursor + _EPS:
                 _append(out, cursor, start, "none")
+            else:
+                start = cursor  # snap sub-nanosecond gaps and overlaps
             _append(out, start, end, state)
             cursor = end
         if cursor < duration_s - _EPS or not out:

@@ -1,0 +1,286 @@
+"""``impep run``: run a protocol with a person or a simulated observer, into a BIDS dataset.
+
+    impep run PROTOCOL --participant 01 [--session 1] [--backend NAME] [--data DIR] [--seed N]
+              [--resume]
+    impep run PROTOCOL --backend simulated --participants 12     (a whole simulated study)
+
+PROTOCOL is a protocol file or the name of a shipped protocol (``--list-protocols``). Every
+trial is written and fsync'ed when it ends; after Ctrl-C, a crash or ``kill -9``, the same
+command with ``--resume`` continues at the first unfinished trial with the saved trial list (a
+finished session is reported and left alone; a different protocol or seed is refused). The
+context experiments take each subject's most ambiguous orientation from their pre-run; with the
+simulated backend a missing pre-run is run first. A progress bar advances per trial, and a
+one-screen summary ends the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+__all__ = ["register"]
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def _seed(text: str) -> int:
+    value = int(text)
+    if not 0 <= value < 2**63:
+        raise argparse.ArgumentTypeError(f"must be in [0, 2**63), got {value}")
+    return value
+
+
+def _default_backend() -> str:
+    from experiments.backends import available_backends
+    from models.errors import ConfigError
+
+    available = available_backends()
+    if "window" in available:
+        return "window"
+    raise ConfigError("no presentation backend for people is installed (window/browser); "
+                      f"name one with --backend (available: {', '.join(available)}); "
+                      "--backend simulated lets a model observer answer")
+
+
+def _options(args: argparse.Namespace) -> dict:
+    options = {}
+    if args.time_scale is not None:
+        options["time_scale"] = args.time_scale
+    for name in ("replay_from", "replay_participant", "replay_session"):
+        value = getattr(args, name)
+        if value is not None:
+            options[name] = str(value)
+    return options
+
+
+class _Progress:
+    """Per-trial progress bars (rich), fed by the runner's events."""
+
+    def __init__(self, console, enabled: bool):
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+        )
+
+        self.console = console
+        self.progress = Progress(TextColumn("{task.description}"), BarColumn(),
+                                 MofNCompleteColumn(), TextColumn("{task.fields[last]}"),
+                                 TimeElapsedColumn(), console=console, disable=not enabled,
+                                 transient=False)
+        self.tasks: dict[str, int] = {}
+        self.current = None
+
+    def __enter__(self):
+        self.progress.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        return self.progress.__exit__(*exc)
+
+    def __call__(self, kind: str, info) -> None:
+        if kind == "session":
+            protocol = info["protocol"]
+            label = f"sub-{info['participant']} ses-{info['session']} {protocol.name}"
+            done = info["n_trials"] - info["remaining"]
+            self.current = self.progress.add_task(label, total=info["n_trials"],
+                                                  completed=done, last="")
+            if info["resumed"]:
+                self.console.print(f"resuming {label} at trial {done + 1} of "
+                                   f"{info['n_trials']}"
+                                   + (f" ({len(info['interrupted'])} interrupted attempt(s) "
+                                      "marked in the journal)" if info["interrupted"] else ""))
+        elif kind == "trial" and self.current is not None:
+            timeline = info["timeline"]
+            self.progress.update(self.current, completed=info["done"],
+                                 last=f"A {timeline.percent_a:4.1f}%  B "
+                                      f"{timeline.percent_b:4.1f}%")
+        elif kind == "dependency":
+            choice = info["choice"]
+            self.console.print(f"{choice.factor} from {choice.protocol} ({choice.source}): "
+                               f"{choice.level} (most balanced coherent/incoherent time)")
+
+
+def _condition_table(title: str, rows, factors):
+    from rich.table import Table
+
+    table = Table(title=title, title_justify="left")
+    for name in factors:
+        table.add_column(name)
+    for name in ("n", "% A", "% B", "% both", "% none", "switches", "(A-B)/(A+B)"):
+        table.add_column(name, justify="right")
+
+    def fmt(value, digits=1):
+        return "n/a" if value is None or value != value else f"{value:.{digits}f}"
+
+    for row in rows:
+        table.add_row(*[str(row[f]) for f in factors], str(row["n_trials"]),
+                      fmt(row["percent_a"]), fmt(row["percent_b"]), fmt(row["percent_both"]),
+                      fmt(row["percent_none"]), fmt(row["switches"]),
+                      fmt(row["a_minus_b_normalised"], 3))
+    return table
+
+
+def _print_session(console, result, protocol, dataset_root: Path) -> None:
+    response = protocol.response
+    status = ("already finished: nothing to do" if result.already_finished else
+              f"{result.recorded_now} trial(s) recorded now, {result.summary.n_trials} of "
+              f"{result.n_trials} in the session")
+    console.print(f"[bold]{protocol.name}[/bold] sub-{result.participant} ses-{result.session}: "
+                  f"{status}")
+    console.print(f"A = {response.meaning_a} ({response.key_a.upper()}), B = "
+                  f"{response.meaning_b} ({response.key_b.upper()}); seed {result.seed}")
+    if result.dependency is not None:
+        d = result.dependency
+        console.print(f"{d.factor} {d.level} chosen from {d.protocol} ({d.source})")
+    if result.interrupted:
+        console.print(f"{len(result.interrupted)} interrupted attempt(s) kept in the journal: "
+                      + ", ".join(f"trial {i['trial']} attempt {i['attempt']}"
+                                  for i in result.interrupted[:6]))
+    factors = list(result.summary.factors)
+    console.print(_condition_table("per condition", result.summary.by_condition, factors))
+    overall = result.summary.overall
+    console.print(f"overall: A {overall['percent_a']:.1f}%, B {overall['percent_b']:.1f}%, "
+                  f"none {overall['percent_none']:.1f}%, {overall['switches']:.1f} switches "
+                  "per trial")
+    console.print(f"data: {result.folder}  (dataset {dataset_root})")
+
+
+def _print_study(console, results, protocol, dataset_root: Path) -> None:
+    from rich.table import Table
+
+    from experiments.responses import summarise
+
+    table = Table(title=f"{protocol.name}: {len(results)} simulated participants",
+                  title_justify="left")
+    for name in ("participant", "observer seed", "trials", "chosen", "% A", "% B", "% none"):
+        table.add_column(name, justify="left" if name in ("participant", "chosen") else "right")
+    rows = []
+    for r in results:
+        overall = r.summary.overall
+        table.add_row(f"sub-{r.participant}", str((r.observer or {}).get("seed", "n/a")),
+                      f"{r.summary.n_trials}/{r.n_trials}",
+                      r.dependency.level if r.dependency else "-",
+                      f"{overall['percent_a']:.1f}", f"{overall['percent_b']:.1f}",
+                      f"{overall['percent_none']:.1f}")
+        for row in r.summary.by_condition:
+            rows.append(row)
+    console.print(table)
+    factors = list(protocol.factors)
+    # mean over participants of their per-condition means (the repeated-measures layout)
+    group = summarise([{**row, "percent_both": row["percent_both"],
+                        "percent_none": row["percent_none"]} for row in rows], factors,
+                      levels={n: f.levels for n, f in protocol.factors.items()})
+    for row in group.by_condition:
+        row["n_trials"] = f"{row['n_trials']} subj"
+    console.print(_condition_table("group means per condition (mean of participant means)",
+                                   group.by_condition, factors))
+    console.print(f"data: {dataset_root}")
+
+
+def _run(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from experiments.backends import available_backends
+    from experiments.protocol import load_protocol, shipped_protocols
+    from experiments.runner import run_session, run_study
+    from models.errors import ConfigError
+
+    console = Console()
+    if args.list_protocols:
+        for name in shipped_protocols():
+            try:
+                console.print(f"{name}: {load_protocol(name).title}")
+            except Exception as exc:  # noqa: BLE001 - listing must go on; the reason is shown
+                console.print(f"{name}: [red]invalid[/red] ({exc})")
+        return 0
+    if args.list_backends:
+        for name, description in available_backends().items():
+            console.print(f"{name}: {description}")
+        return 0
+    if args.protocol is None:
+        raise ConfigError("PROTOCOL is required (a file or a shipped name; see "
+                          "--list-protocols)")
+    if (args.participant is None) == (args.participants is None):
+        raise ConfigError("give either --participant LABEL (one session) or --participants N "
+                          "(a simulated study)")
+    protocol = load_protocol(args.protocol)
+    backend = args.backend or ("simulated" if args.participants else _default_backend())
+    options = _options(args)
+    info = {"age": args.age, "sex": args.sex}
+    dataset_root = Path(args.data)
+    with _Progress(console, enabled=not args.no_progress) as progress:
+        if args.participants is not None:
+            if backend != "simulated":
+                raise ConfigError(f"--participants runs a simulated study; it needs --backend "
+                                  f"simulated, got {backend!r}")
+            if args.age is not None or args.sex is not None:
+                raise ConfigError("--age/--sex describe a person; not for simulated studies")
+            results = run_study(protocol, dataset_root=dataset_root,
+                                n_participants=args.participants, seed=args.seed,
+                                session=args.session, resume=args.resume,
+                                backend_options=options, first=args.first_participant,
+                                on_event=progress)
+        else:
+            result = run_session(protocol, dataset_root=dataset_root,
+                                 participant=args.participant, session=args.session,
+                                 backend=backend, backend_options=options, seed=args.seed,
+                                 resume=args.resume, run_dependencies=backend == "simulated",
+                                 participant_info=info, on_event=progress)
+    if args.participants is not None:
+        _print_study(console, results, protocol, dataset_root)
+    else:
+        _print_session(console, result, protocol, dataset_root)
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``impep run``."""
+    parser = subparsers.add_parser(
+        "run", help="run a protocol (a person or a simulated observer) into a BIDS dataset",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("protocol", nargs="?", metavar="PROTOCOL",
+                        help="protocol file or shipped protocol name")
+    who = parser.add_mutually_exclusive_group()
+    who.add_argument("--participant", metavar="LABEL",
+                     help="pseudonymous participant label (letters and digits, e.g. 01)")
+    who.add_argument("--participants", type=_positive_int, metavar="N",
+                     help="run a whole simulated study of N participants (labels 01..N)")
+    parser.add_argument("--session", default="1", metavar="LABEL",
+                        help="session label (default: 1)")
+    parser.add_argument("--backend", metavar="NAME",
+                        help="presentation backend: simulated, replay, or a registered one "
+                             "(see --list-backends; default: window when installed)")
+    parser.add_argument("--data", default="data", metavar="DIR",
+                        help="BIDS dataset root (default: ./data)")
+    parser.add_argument("--seed", type=_seed, metavar="N",
+                        help="session seed (a study's base seed with --participants); default:"
+                             " derived from the protocol's seed and the labels")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue an interrupted session at its first unfinished trial")
+    parser.add_argument("--time-scale", type=float, metavar="X",
+                        help="simulated backend: wall-clock seconds per stimulus second "
+                             "(default 0: as fast as possible; 1: real time)")
+    parser.add_argument("--replay-from", type=Path, metavar="DATASET",
+                        help="replay backend: dataset whose recorded time lines are replayed")
+    parser.add_argument("--replay-participant", metavar="LABEL",
+                        help="replay backend: recorded participant (default: --participant)")
+    parser.add_argument("--replay-session", metavar="LABEL",
+                        help="replay backend: recorded session (default: --session)")
+    parser.add_argument("--first-participant", type=_positive_int, default=1, metavar="K",
+                        help="with --participants: number of the first label (default 1)")
+    parser.add_argument("--age", type=int, metavar="YEARS", help="participant's age")
+    parser.add_argument("--sex", choices=("M", "F", "O"), help="participant's sex")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--list-protocols", action="store_true",
+                        help="list the shipped protocols and exit")
+    parser.add_argument("--list-backends", action="store_true",
+                        help="list the presentation backends and exit")
+    parser.set_defaults(func=_run)
