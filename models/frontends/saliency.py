@@ -357,7 +357,7 @@ def project_to_grid(cfg: BVMConfig, conspicuity, depth, camera: StereoCameraMode
     >>> cam = StereoCameraModel(width=64, height=48, focal_px=60.0)
     >>> q = np.zeros((48, 64)); q[24, 32] = 0.9; q[24, 33] = 0.4   # two pixels, one cell
     >>> grid = project_to_grid(cfg, q, np.full((48, 64), 2.0), cam)
-    >>> float(grid.max()), grid.shape == cfg.shape
+    >>> round(float(grid.max()), 6), grid.shape == cfg.shape
     (0.9, True)
     """
     q = np.asarray(conspicuity, dtype=np.float32)
