@@ -370,7 +370,7 @@ def resolve_protocol_path(name_or_path: str | Path, *, relative_to: Path | None 
     if relative_to is not None and (Path(relative_to) / f"{name}.toml").is_file():
         return Path(relative_to) / f"{name}.toml"
     shipped = resources.files("experiments.protocols") / f"{name}.toml"
-    if str(candidate) == name and shipped.is_file():
+    if candidate.parent == Path(".") and shipped.is_file():
         return Path(str(shipped))
     raise ProtocolError(f"{name_or_path}: no such protocol file, and not a shipped protocol "
                         f"(shipped: {', '.join(shipped_protocols())})")
@@ -427,7 +427,9 @@ def _location(loc: tuple) -> str:
 
 
 def _format_validation_error(label: str, exc: ValidationError) -> str:
-    error = exc.errors()[0]
+    # an unknown field explains a missing one (a misspelt table), so report it first
+    errors = sorted(exc.errors(), key=lambda e: e["type"] != "extra_forbidden")
+    error = errors[0]
     loc = tuple(p for p in error["loc"] if p not in ("function-after",))
     where = _location(loc)
     kind = error["type"]
@@ -611,8 +613,9 @@ def _check_stimulus_api(p: Protocol, label: str) -> None:
     try:
         frame_schedule(display, params.fps, exact=visual.exact_timing)
     except ConfigError as exc:
-        field = "stimulus.visual.params.fps" if "fps" in visual.params else "stimulus.display"
-        _fail(label, field, f"impossible timing: {exc}")
+        _fail(label, "stimulus.display", f"impossible timing: display {p.stimulus.display!r} "
+              f"cannot show {params.fps:g} frames/s exactly (stimulus.visual.exact_timing is "
+              f"true): {exc}")
 
 
 def _check_audio_api(p: Protocol, label: str) -> None:
