@@ -387,3 +387,15 @@ def test_display_limits_are_enforced():
     with pytest.raises(ConfigError, match="display"):
         aperture_array(42)
     assert aperture_array("thesis-crt").display == CRT
+
+
+def test_benchmark_references_compute_the_same_frame():
+    from reports.benchmarks.stimuli import _per_pixel_frame, _psychopy_style_frame
+
+    coarse = CRT.replace(width_px=256, height_px=192)
+    params = ApertureArrayParams(fixation_diameter_deg=0.0, angles_deg=(-68.0, 23.0))
+    movie = aperture_array(coarse, params)
+    t = movie.stimulus_time(5)
+    ours = movie.frame(5)
+    np.testing.assert_allclose(_psychopy_style_frame(coarse, params, t), ours, atol=2e-5)
+    np.testing.assert_allclose(_per_pixel_frame(coarse, params, t), ours, atol=2e-5)
