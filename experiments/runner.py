@@ -571,6 +571,30 @@ def _typical_observer(kind: str) -> dict[str, Any]:
     return {"kind": kind, "parameters": make_observer(kind).params.flat(), "seed": None}
 
 
+def _existing_observer(dataset: Dataset, participant: str) -> dict[str, Any] | None:
+    """The simulated observer ``participants.tsv`` already records for ``participant``."""
+    from experiments.backends import OBSERVERS
+
+    row = dataset.participant(participant)
+    if row is None or row.get("observer") not in OBSERVERS:
+        return None
+    parameters = row.get("observer_parameters")
+    return {"kind": row["observer"], "seed": row.get("observer_seed"),
+            "parameters": json.loads(parameters) if parameters else None}
+
+
+def _check_reports(observer: Mapping[str, Any], protocol: Protocol, participant: str) -> None:
+    from experiments.backends import OBSERVERS
+
+    kind = observer["kind"]
+    if kind not in OBSERVERS:
+        raise ConfigError(f"unknown simulated observer {kind!r} (known: {', '.join(OBSERVERS)})")
+    if protocol.response.report not in OBSERVERS[kind][0].reports:
+        raise DataError(f"sub-{participant} is a simulated {kind} observer, which cannot report "
+                        f"{protocol.response.report} ({protocol.name}); use another participant "
+                        "label")
+
+
 def _key(state: str, key_a: str, key_b: str) -> str | None:
     return {"A": key_a, "B": key_b, "both": f"{key_a}+{key_b}"}.get(state)
 
@@ -682,8 +706,9 @@ def run_session(protocol: Protocol | str | Path, *, dataset_root: str | Path, pa
         Continue an existing session at its first unfinished trial (start it if it never
         began; report a finished one and return).
     observer : mapping, optional
-        ``{"kind", "parameters", "seed"}`` of the simulated observer (default: the protocol's
-        observer kind with the typical parameters). Simulated backend only.
+        ``{"kind", "parameters", "seed"}`` of the simulated observer. Simulated backend only.
+        Default: the observer ``participants.tsv`` records for this participant, else the
+        protocol's observer kind with the typical parameters.
     run_dependencies : bool
         Run a missing or unfinished earlier protocol (the pre-run) first, with the same
         participant, session, backend and observer.
@@ -715,7 +740,9 @@ def run_session(protocol: Protocol | str | Path, *, dataset_root: str | Path, pa
     recorder = SessionRecorder(dataset, participant, session, protocol.task)
     if backend == "simulated":
         if observer is None:
-            observer = _typical_observer(protocol.simulation.observer)
+            observer = (_existing_observer(dataset, participant)
+                        or _typical_observer(protocol.simulation.observer))
+        _check_reports(observer, protocol, participant)
     elif observer is not None:
         raise ConfigError("a simulated observer was given but the backend is "
                           f"{backend!r}; use --backend simulated")
@@ -952,9 +979,11 @@ def run_study(protocol: Protocol | str | Path, *, dataset_root: str | Path,
     Each subject's observer parameters are drawn from the observer's population distribution
     (``population``, default :meth:`~models.observers.BistableCoherenceObserver.population` or
     its audio-visual counterpart) with the seed ``SeedSequence([seed, i])`` of participant
-    ``i`` (independent of how many are run), and recorded in ``participants.tsv``; the session
-    seeds derive from ``seed`` (default: the protocol's) and the labels. Earlier protocols the
-    protocol depends on (the pre-run) are run first for each subject.
+    ``i`` (independent of how many are run), and recorded in ``participants.tsv``; a
+    participant already recorded there as a simulated observer keeps that observer (the same
+    simulated subject goes through several experiments, as the thesis's subjects did). The
+    session seeds derive from ``seed`` (default: the protocol's) and the labels. Earlier
+    protocols the protocol depends on (the pre-run) are run first for each subject.
 
     Returns
     -------
@@ -969,11 +998,14 @@ def run_study(protocol: Protocol | str | Path, *, dataset_root: str | Path,
     population = population or observer_cls.population()
     study_seed = protocol.seed if seed is None else int(seed)
     results = []
+    dataset = Dataset(dataset_root)
     for index, label in zip(range(first, first + n_participants),
                             study_labels(n_participants, first), strict=True):
-        observer_seed = _seed_from([study_seed & 0xFFFFFFFF, study_seed >> 32, index])
-        params = population.draw(1, rng=observer_seed)[0]
-        observer = {"kind": kind, "parameters": params.flat(), "seed": observer_seed}
+        observer = _existing_observer(dataset, label)
+        if observer is None:  # a new subject: draw from the population
+            observer_seed = _seed_from([study_seed & 0xFFFFFFFF, study_seed >> 32, index])
+            params = population.draw(1, rng=observer_seed)[0]
+            observer = {"kind": kind, "parameters": params.flat(), "seed": observer_seed}
         if on_event:
             on_event("participant", {"label": label, "index": index - first,
                                      "n_participants": n_participants})

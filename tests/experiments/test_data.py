@@ -1,0 +1,277 @@
+"""Crash-safe BIDS session data: atomic files, journal commits, recovery, locking, and a dataset
+of every shipped protocol that passes the official BIDS validator."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from analysis.schema import BEH_COLUMNS, EVENTS_COLUMNS, read_table
+from experiments.data import (
+    Dataset,
+    SessionRecorder,
+    append_durable,
+    atomic_write_text,
+    read_journal,
+)
+from experiments.runner import run_session
+from models.errors import DataError
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_atomic_write_replaces_without_leftovers(tmp_path):
+    path = tmp_path / "a" / "x.json"
+    atomic_write_text(path, "one")
+    atomic_write_text(path, "two")
+    assert path.read_text() == "two"
+    assert sorted(p.name for p in path.parent.iterdir()) == ["x.json"]
+    assert append_durable(tmp_path / "log", "abc\n") == 4
+    assert append_durable(tmp_path / "log", "de\n") == 7
+
+
+def test_journal_ignores_a_line_cut_short(tmp_path):
+    path = tmp_path / "j.jsonl"
+    path.write_bytes(b'{"event":"start","trial":1}\n{"event":"done","tri')
+    records, good = read_journal(path)
+    assert records == [{"event": "start", "trial": 1}] and good == 28
+    path.write_bytes(b'{"event":"start"}\nnot json\n{"event":"done"}\n')
+    assert read_journal(path)[0] == [{"event": "start"}]
+    assert read_journal(tmp_path / "none.jsonl") == ([], 0)
+
+
+def _recorder(tmp_path) -> SessionRecorder:
+    dataset = Dataset(tmp_path)
+    dataset.ensure()
+    recorder = SessionRecorder(dataset, "01", "1", "demo")
+    plan = {"seed": 5, "protocol": {"hash": "h", "name": "demo"},
+            "trials": [{"number": n} for n in (1, 2, 3)]}
+    recorder.begin(plan, "# protocol\n", events_sidecar={"onset": {}},
+                   beh_sidecar={"trial": {}})
+    return recorder
+
+
+def _rows(n, run=1):
+    events = [{"onset": 31.0 * (n - 1), "duration": 1.0, "trial_type": "fixation", "trial": n},
+              {"onset": 31.0 * (n - 1) + 1, "duration": 30.0, "trial_type": "response",
+               "trial": n, "response": "A", "key": "q"}]
+    beh = {"trial": n, "run": run, "block": 1, "trial_in_run": n, "attempt": 1,
+           "trial_onset": 31.0 * (n - 1), "trial_duration": 31.0,
+           "stimulus_onset": 31.0 * (n - 1) + 1, "stimulus_duration": 30.0, "condition": "c",
+           "visual_direction": "left", "audio_motion": "none", "visual_stimulus": "none",
+           "report": "visual_coherence", "percent_a": 100.0, "percent_b": 0.0,
+           "percent_both": 0.0, "percent_none": 0.0, "switches": 0, "backend": "test",
+           "trial_seed": n}
+    return events, beh
+
+
+def test_begin_writes_plan_protocol_and_sidecars_first(tmp_path):
+    recorder = _recorder(tmp_path)
+    assert recorder.exists() and recorder.load_plan()["seed"] == 5
+    assert recorder.protocol_path.read_text() == "# protocol\n"
+    assert (recorder.beh_folder / "sub-01_ses-1_task-demo_events.json").is_file()
+    records, _ = read_journal(recorder.journal_path)
+    assert records[0]["event"] == "begin" and records[0]["n_trials"] == 3
+
+
+def test_recovery_after_a_crash_between_rows_and_commit(tmp_path):
+    recorder = _recorder(tmp_path)
+    recorder.start_trial(1, 1)
+    recorder.write_trial(1, 1, 1, *_rows(1))
+    committed = {p.name: p.read_bytes() for p in recorder.beh_folder.glob("*.tsv")}
+    # trial 2: its rows reach the files (one fully, one cut short), then the process dies
+    recorder.start_trial(2, 1)
+    events, beh = _rows(2)
+    from analysis.schema import format_row
+
+    append_durable(recorder.run_path(1, "events"), format_row(EVENTS_COLUMNS, events[0]))
+    append_durable(recorder.run_path(1, "beh"), format_row(BEH_COLUMNS, beh)[:40])
+    with open(recorder.journal_path, "a") as handle:
+        handle.write('{"event":"done","trial":2,"att')  # the commit itself cut short
+    state = recorder.recover()
+    assert state.done == {1: 1} and state.attempts == {1: 1, 2: 1}
+    assert state.interrupted == [{"trial": 2, "attempt": 1, "reason": state.interrupted[0][
+        "reason"]}] and "crash" in state.interrupted[0]["reason"]
+    assert state.next_attempt(2) == 2 and state.discarded_bytes > 0
+    assert {p.name: p.read_bytes() for p in recorder.beh_folder.glob("*.tsv")} == committed
+    records, good = read_journal(recorder.journal_path)
+    assert good == recorder.journal_path.stat().st_size  # the torn line is gone
+    recovered = next(r for r in records if r["event"] == "recovered")
+    assert any("fixation" in text for text in recovered["discarded"].values())
+    # a second recovery changes nothing and marks nothing twice
+    again = recorder.recover()
+    assert again.interrupted == state.interrupted and again.discarded_bytes == 0
+    # attempt 2 of trial 2 commits normally
+    recorder.start_trial(2, 2)
+    recorder.write_trial(2, 2, 1, *_rows(2))
+    assert recorder.recover().done == {1: 1, 2: 2}
+    assert [r["trial"] for r in recorder.beh_rows()] == [1, 2]
+    read_table(recorder.run_path(1, "events"), EVENTS_COLUMNS)
+
+
+def test_recovery_removes_files_of_uncommitted_runs_and_detects_lost_data(tmp_path):
+    recorder = _recorder(tmp_path)
+    recorder.start_trial(1, 1)
+    recorder.write_trial(1, 1, 1, *_rows(1))
+    stray = recorder.run_path(2, "events")
+    append_durable(stray, "onset\tdur")  # run 2's header, cut short
+    recorder.recover()
+    assert not stray.exists() and recorder.run_path(1, "events").exists()
+    path = recorder.run_path(1, "beh")
+    path.write_bytes(path.read_bytes()[:-10])
+    with pytest.raises(DataError, match="data were lost outside impep"):
+        recorder.recover()
+
+
+def test_one_process_at_a_time(tmp_path):
+    recorder = _recorder(tmp_path)
+    with recorder.lock():
+        with pytest.raises(DataError, match="another impep process"):
+            with SessionRecorder(recorder.dataset, "01", "1", "demo").lock():
+                pass
+    with recorder.lock():  # released
+        pass
+
+
+def test_participants_are_pseudonymous_and_never_reassigned(tmp_path):
+    dataset = Dataset(tmp_path)
+    dataset.add_participant("01", observer="human")
+    dataset.add_participant("02", observer="bistable-coherence", observer_seed=3,
+                            observer_parameters={"mean_dwell_s": 4.0})
+    dataset.add_participant("01", observer="human", age=31, sex="F")  # fills in
+    rows = dataset.participants()
+    assert [r["participant_id"] for r in rows] == ["sub-01", "sub-02"]
+    assert rows[0]["age"] == 31 and rows[0]["sex"] == "F"
+    assert json.loads(rows[1]["observer_parameters"]) == {"mean_dwell_s": 4.0}
+    with pytest.raises(DataError, match="already recorded with observer=human"):
+        dataset.add_participant("01", observer="bistable-coherence")
+    with pytest.raises(DataError, match="observer_parameters"):
+        dataset.add_participant("02", observer="bistable-coherence", observer_seed=3,
+                                observer_parameters={"mean_dwell_s": 5.0})
+    from models.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="participant label"):
+        dataset.add_participant("Jane Doe")
+
+
+def test_ensure_keeps_user_files_and_merges_bidsignore(tmp_path):
+    (tmp_path / "README").write_text("our lab\n")
+    (tmp_path / ".bidsignore").write_text("notes/\n")
+    dataset = Dataset(tmp_path)
+    dataset.ensure()
+    dataset.ensure()
+    assert (tmp_path / "README").read_text() == "our lab\n"
+    ignore = (tmp_path / ".bidsignore").read_text().splitlines()
+    assert ignore[0] == "notes/" and "*_trials.json" in ignore and len(ignore) == len(set(ignore))
+    description = json.loads((tmp_path / "dataset_description.json").read_text())
+    assert description["BIDSVersion"] and description["GeneratedBy"][0]["Name"] == "impep"
+
+
+def _validator() -> str | None:
+    for candidate in (ROOT / ".venv" / "bin" / "bids-validator-deno",
+                      shutil.which("bids-validator-deno")):
+        if candidate and Path(candidate).is_file():
+            return str(candidate)
+    return None
+
+
+THESIS_PROTOCOLS = ["exp1-aperture-coherence", "exp2-aperture-coherence", "exp3-plaid-coherence",
+                    "prerun-ambiguity", "context-visual-on-auditory",
+                    "context-auditory-on-visual"]
+
+
+@pytest.fixture(scope="module")
+def thesis_dataset(tmp_path_factory):
+    """Every shipped protocol, simulated, into one dataset (plus a resumed session)."""
+    root = tmp_path_factory.mktemp("bids")
+    timings = {}
+    # the context experiments first: sub-01 becomes an audio-visual observer, which also
+    # answers the visual-coherence experiments
+    for name in THESIS_PROTOCOLS[::-1]:
+        start = time.perf_counter()
+        result = run_session(name, dataset_root=root, participant="01", run_dependencies=True,
+                             resume=True)  # the pre-run already ran as a dependency
+        timings[name] = time.perf_counter() - start
+        assert result.summary.n_trials == result.n_trials
+    return root, timings
+
+
+def test_every_shipped_protocol_runs_in_seconds(thesis_dataset):
+    root, timings = thesis_dataset
+    # time-compressed: 30 s trials are simulated, never waited for (fsync per trial included)
+    for name, seconds in timings.items():
+        assert seconds < 20, (name, seconds)
+    counts = {name: len(list((root / "sub-01" / "ses-1" / "beh").glob(f"*{name.replace('-', '')}"
+                                                                      "*_beh.tsv")))
+              for name in THESIS_PROTOCOLS}
+    assert counts == {"exp1-aperture-coherence": 2, "exp2-aperture-coherence": 2,
+                      "exp3-plaid-coherence": 2, "prerun-ambiguity": 1,
+                      "context-visual-on-auditory": 2, "context-auditory-on-visual": 2}
+
+
+def test_the_dataset_passes_the_official_bids_validator(thesis_dataset):
+    validator = _validator()
+    if validator is None:
+        pytest.skip("bids-validator-deno is not installed (pip install bids-validator-deno)")
+    root, _ = thesis_dataset
+    # include an interrupted and resumed session: its journal and attempts must not upset BIDS
+    from experiments.backends import SimulatedBackend, register_backend
+
+    class Crashing(SimulatedBackend):
+        name = "crash-once"
+        crashed = False
+
+        def present(self, trial, stimulus):
+            if trial.number == 3 and not Crashing.crashed:
+                Crashing.crashed = True
+                raise RuntimeError("simulated crash")
+            return super().present(trial, stimulus)
+
+    from experiments.backends import make_observer
+
+    register_backend("crash-once", lambda context, options: Crashing(
+        make_observer("bistable-coherence")), observer="human", replace=True)
+    with pytest.raises(RuntimeError):
+        run_session("prerun-ambiguity", dataset_root=root, participant="02",
+                    backend="crash-once")
+    run_session("prerun-ambiguity", dataset_root=root, participant="02", backend="crash-once",
+                resume=True)
+    result = subprocess.run([validator, "--format", "json", str(root)], capture_output=True,
+                            text=True, timeout=300)
+    report = json.loads(result.stdout)
+    issues = report["issues"]["issues"]
+    errors = [(i["code"], i.get("location")) for i in issues if i["severity"] == "error"]
+    assert errors == [], errors
+    codes = {i["code"] for i in issues}
+    for unwanted in ("TSV_ADDITIONAL_COLUMNS_UNDEFINED", "SIDECAR_WITHOUT_DATAFILE",
+                     "BEH_ONSET_DURATION", "NOT_INCLUDED", "TSV_COLUMN_MISSING"):
+        assert unwanted not in codes, [i for i in issues if i["code"] == unwanted][:2]
+    assert sorted(report["summary"]["subjects"]) == ["01", "02"]
+    assert sorted(report["summary"]["tasks"]) == sorted(
+        name.replace("-", "") for name in THESIS_PROTOCOLS)
+    assert result.returncode == 0
+
+
+def test_written_files_read_back_through_the_schema(thesis_dataset):
+    root, _ = thesis_dataset
+    beh = sorted((root / "sub-01" / "ses-1" / "beh").glob("*_beh.tsv"))
+    for path in beh:
+        table = read_table(path, BEH_COLUMNS)
+        events = read_table(Path(str(path).replace("_beh.tsv", "_events.tsv")), EVENTS_COLUMNS)
+        assert table["attempt"].eq(1).all()
+        total = table[["percent_a", "percent_b", "percent_both", "percent_none"]].sum(axis=1)
+        assert (abs(total - 100) < 1e-3).all()
+        responses = events[events["trial_type"] == "response"]
+        per_trial = responses.groupby("trial")["duration"].sum()
+        assert (abs(per_trial - 30.0) < 1e-4).all()
+        assert set(per_trial.index) == set(table["trial"])
+        assert (events["onset"].diff().dropna() >= -1e-9).all()  # onsets increase in a run
+    participants = Dataset(root).participants()
+    assert participants[0]["observer"] == "audio-visual-direction"
+    assert os.path.getsize(root / "participants.json") > 0
