@@ -763,7 +763,9 @@ def render_binaural(signal, fs: float, theta: Direction, phi: Direction = 0.0,
       as ``sum_m w_m(t) (h_m * x)(t)`` with the interpolation weights of
       :meth:`HRIRSet.interpolation_weights` evaluated every ``control_interval_s`` and
       interpolated linearly between (weights are continuous, so the output is too). The set
-      must have the signal's sampling rate.
+      must have the signal's sampling rate. Mixing responses whose onsets differ blurs the
+      ITD between measurements and adds a little comb filtering: use sets measured every
+      5-10 deg or closer.
     * ``distance`` (metres): when given, the source also gets the gain ``r_ref / r`` (``r_ref``
       = 1 m for the spherical head, the set's ``distance_m`` for an HRIR set) and the
       propagation delay ``r / c`` (a moving source therefore has its Doppler shift). When

@@ -311,9 +311,13 @@ def test_interpolation_weights_are_exact_at_measurements(sphere_set):
     np.testing.assert_allclose(dense, np.eye(sphere_set.n_directions), atol=1e-9)
 
 
+_COARSE = HRIRSet(_sphere_grid(30.0), np.eye(len(_sphere_grid(30.0)), 8),
+                  np.eye(len(_sphere_grid(30.0)), 8), 8000)
+
+
 @given(angles, st.floats(-np.pi / 4, np.pi / 2 - 1e-3, allow_nan=False))
 def test_interpolation_weights_are_a_convex_combination(theta, phi):
-    hrirs = HRIRSet.spherical_head(8000, _sphere_grid(30.0), n_taps=64)
+    hrirs = _COARSE
     index, weight = hrirs.interpolation_weights(theta, phi)
     assert np.all(weight >= 0) and weight.sum() == pytest.approx(1.0)
     # the interpolating measurements lie around the query (within one grid cell diagonal)
