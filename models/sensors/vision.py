@@ -97,8 +97,8 @@ __all__ = [
 MIN_CONFIDENCE = 1e-3
 
 #: Number of tabulated ``sigma_rho`` levels, log-spaced from ``sigma_min`` to
-#: ``sigma_min / MIN_CONFIDENCE``, between which :func:`depth_to_loglik` interpolates linearly in
-#: ``log sigma`` (spacing 2.7 % in sigma; see :func:`make_depth_to_loglik`).
+#: ``sigma_min / MIN_CONFIDENCE`` (2.7 % apart), between which :func:`depth_to_loglik`
+#: interpolates (see :func:`make_depth_to_loglik`).
 SIGMA_LEVELS = 256
 
 
@@ -487,9 +487,12 @@ def make_depth_to_loglik(
     float32): ``N + 1`` readings x ``L`` levels of ``sigma_rho`` log-spaced from ``sigma_min`` to
     ``sigma_min / MIN_CONFIDENCE`` (``L = SIGMA_LEVELS``; one level when ``with_confidence`` is
     False). Per pixel the kernel then computes the reading and direction, interpolates the two
-    neighbouring table rows linearly in ``log sigma_rho`` and scatter-adds the ``2 N`` values
-    into the grid with :func:`jax.ops.segment_sum`. The largest error of the interpolation in a
-    pixel's log-likelihood ratio is below 1e-3 nats (measured in the tests).
+    neighbouring table rows linearly in ``1 / sigma_rho^2`` (exact for the Gaussian tails that
+    dominate the values far from the reading) and scatter-adds the ``2 N`` values into the grid
+    with :func:`jax.ops.segment_sum`; without confidence it counts the pixels per direction and
+    reading and multiplies the counts by the table. The interpolation error in a pixel's
+    log-likelihood ratio per cell is below 3e-4 relative (or absolute below 1 nat), measured in
+    the tests against :func:`depth_to_loglik_reference`.
 
     Parameters
     ----------
@@ -573,8 +576,11 @@ def _cached_kernel(cfg, camera, sigma_min, p_empty, view, with_confidence):
             lam = jnp.clip(jnp.where(valid, conf, 1.0), MIN_CONFIDENCE, 1.0)
             position = jnp.clip(-jnp.log(lam) * (1.0 / step), 0.0, n_levels - 1.0)
             low = jnp.minimum(position.astype(jnp.int32), n_levels - 2)
+            # Linear in 1 / sigma^2 between the two levels: exact for the Gaussian tails
+            # (-r^2 / 2 sigma^2), which dominate the values far from the reading.
+            frac = (lam * lam * jnp.exp(2.0 * step * low) - 1.0) * (1.0 / math.expm1(-2 * step))
             row, frac, direction = jax.lax.optimization_barrier(
-                (reading * n_levels + low, position - low, direction))
+                (reading * n_levels + low, jnp.clip(frac, 0.0, 1.0), direction))
             row, frac, direction = row.ravel(), frac.ravel()[:, None], direction.ravel()
             values = table[row] * (1.0 - frac) + table[row + 1] * frac
             summed = jax.ops.segment_sum(values, direction, num_segments=n_dirs)  # (dirs, 2N)
