@@ -31,7 +31,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
+from types import MappingProxyType
 
 import numpy as np
 
@@ -370,14 +372,14 @@ _NOMINAL_LINEAR = LuminanceCalibration((0.0, 255.0), (0.0, 100.0), 255)
 # thesis gives no refresh rate; 31.25 frames/s shows exactly on 62.5 or 125 Hz, and a CRT at
 # 1024x768 runs at 125 Hz, so that is the preset. Nominal CRT gamma 2.2 from 0.1 to 100 cd/m^2
 # (measure yours and pass the table).
-DISPLAY_PRESETS: dict[str, Display] = {
+DISPLAY_PRESETS: Mapping[str, Display] = MappingProxyType({
     "thesis-crt": Display(1024, 768, 40.64, 30.48, 36.0, 125.0,
                           LuminanceCalibration.power_law(2.2, 0.1, 100.0), "thesis-crt"),
     "crt-62.5hz": Display(1024, 768, 40.64, 30.48, 36.0, 62.5,
                           LuminanceCalibration.power_law(2.2, 0.1, 100.0), "crt-62.5hz"),
     "lcd-60hz": Display(1920, 1080, 53.1, 29.9, 57.0, 60.0,
                         LuminanceCalibration.power_law(2.2, 0.2, 250.0), "lcd-60hz"),
-}
+})
 """Named displays. ``thesis-crt``: the 22-inch CRT of sec. 3.2.2 (1024x768, viewable
 40.64 x 30.48 cm, 36 cm away, 125 Hz, nominal gamma 2.2); ``crt-62.5hz``: the same at 62.5 Hz;
 ``lcd-60hz``: a common 24-inch LCD at 57 cm, on which 31.25 frames/s cannot be exact."""
