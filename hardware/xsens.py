@@ -684,7 +684,8 @@ class _ClockSync:
     offset: float | None = None
     last_device_t: float | None = None
 
-    def host_time(self, device_t: float, arrival: float) -> float:
+    def update(self, device_t: float, arrival: float) -> float:
+        """Account for a message of device time ``device_t`` arriving at host ``arrival``."""
         candidate = arrival - device_t
         if self.offset is None:
             self.offset = candidate
@@ -692,7 +693,7 @@ class _ClockSync:
             elapsed = max(0.0, device_t - (self.last_device_t or device_t))
             self.offset = min(self.offset + self.drift * elapsed, candidate)
         self.last_device_t = device_t
-        return device_t + self.offset
+        return self.offset
 
 
 def _default_outputs(rate_hz: int, magnetometer: bool, orientation: bool) -> list[tuple[int,
@@ -879,8 +880,9 @@ class XsensMTi:
                 raise
             if chunk:
                 samples += self._handle(self._parser.feed(chunk), self.clock.now())
-            elif samples or deadline.expired():
-                break
+            if (samples and (not chunk or deadline.expired())) or (
+                    not chunk and deadline.expired()):
+                break  # a stream faster than we read cannot keep us here past the deadline
         if not samples:
             samples += self._handle(self._parser.flush(), self.clock.now())
             if not samples:
@@ -890,11 +892,10 @@ class XsensMTi:
         return samples
 
     def _handle(self, messages: list[Message], arrival: float) -> list[ImuSample]:
-        out = []
-        checksum_before = self.stats.checksum_errors
-        new_checksum_errors = self._parser.checksum_errors - checksum_before
+        new_checksum_errors = self._parser.checksum_errors - self.stats.checksum_errors
         self.stats.skipped_packets += max(0, new_checksum_errors)
         self.stats.checksum_errors = self._parser.checksum_errors
+        decoded: list[MTData2] = []
         for message in messages:
             if message.mid == MID.MT_DATA2:
                 try:
@@ -903,16 +904,23 @@ class XsensMTi:
                     self.stats.skipped_packets += 1
                     log.warning("skipped a corrupt MTData2 message: %s", exc)
                     continue
-                sample = self._sample(data, arrival)
-                if sample is None:
+                if data.acceleration is None or data.rate_of_turn is None:
                     self.stats.skipped_packets += 1
                 else:
-                    out.append(sample)
+                    decoded.append(data)
             elif message.mid == MID.ERROR:
                 code = message.data[0] if message.data else 0
                 log.warning("MTi error message 0x%02X: %s", code,
                             ERROR_CODES.get(code, "unknown error"))
-        return out
+        device_times = [None if d.sample_time_fine is None else
+                        self._device_time(d.sample_time_fine) for d in decoded]
+        known = [t for t in device_times if t is not None]
+        if known:
+            # The newest message of a batch has the least latency: it updates the offset,
+            # which then dates every message of the batch.
+            self._sync.update(max(known), arrival)
+        return [self._sample(d, arrival if t is None else t + self._sync.offset)
+                for d, t in zip(decoded, device_times, strict=True)]
 
     def _device_time(self, fine: int) -> float:
         if self._last_fine is not None and fine < self._last_fine:
@@ -920,13 +928,7 @@ class XsensMTi:
         self._last_fine = fine
         return (fine + self._fine_wraps * (1 << 32)) * _FINE_TICK_S
 
-    def _sample(self, data: MTData2, arrival: float) -> ImuSample | None:
-        if data.acceleration is None or data.rate_of_turn is None:
-            return None
-        if data.sample_time_fine is not None:
-            t = self._sync.host_time(self._device_time(data.sample_time_fine), arrival)
-        else:
-            t = arrival
+    def _sample(self, data: MTData2, t: float) -> ImuSample:
         if data.packet_counter is not None:
             if self._last is not None:
                 lost = (data.packet_counter - self._last[0] - 1) % 65536
