@@ -554,7 +554,7 @@ def _check_z(calibration: BinauralCalibration, z, use_ild: bool) -> np.ndarray:
 
 @jax.jit
 def _cue_logliks(mean_s, sd_s, mean_b, sd_b, z):
-    """``log P(Z | S_C = 1 | 0, C)`` per auditory cell, summed over the present components."""
+    """``log P(Z_n | S_C = 1 | 0, C)``, shape (n_sources, cells), over the present components."""
     present = jnp.isfinite(z)  # (n_sources, 1 + m)
     zz = jnp.where(present, z, 0.0)[:, None, :]
 
@@ -563,9 +563,19 @@ def _cue_logliks(mean_s, sd_s, mean_b, sd_b, z):
         safe_sd = jnp.where(ok, sd, 1.0)
         value = -0.5 * ((zz - jnp.where(ok, mean, 0.0)) / safe_sd) ** 2 - jnp.log(
             safe_sd * math.sqrt(2 * math.pi))
-        return jnp.sum(jnp.where(present[:, None, :] & ok, value, 0.0), axis=(0, 2))
+        return jnp.sum(jnp.where(present[:, None, :] & ok, value, 0.0), axis=2)
 
     return log_normal(mean_s, sd_s), log_normal(mean_b, sd_b)
+
+
+@jax.jit
+def _direct_logliks(log_source, log_background, calibrated):
+    """Fig. 2.12 mixture per source, summed over sources: (loglik_occupied, loglik_empty)."""
+    p = P_SOURCE_GIVEN_OCCUPIED
+    occupied = jnp.logaddexp(math.log1p(-p) + log_background, math.log(p) + log_source)
+    occupied = jnp.where(calibrated, occupied.sum(axis=0), 0.0)
+    empty = jnp.where(calibrated, log_background.sum(axis=0), 0.0)
+    return occupied, empty
 
 
 def _device_arrays(calibration: BinauralCalibration):
@@ -614,11 +624,8 @@ def binaural_loglik(cfg: BVMConfig, calibration: BinauralCalibration, z, *,
     z = _check_z(calibration, z, use_ild)
     log_source, log_background = _cue_logliks(*_device_arrays(calibration),
                                               jnp.asarray(z, jnp.float32))
-    calibrated = jnp.asarray(calibration.calibrated.ravel())
-    p = P_SOURCE_GIVEN_OCCUPIED
-    occupied = jnp.logaddexp(math.log1p(-p) + log_background, math.log(p) + log_source)
-    occupied = jnp.where(calibrated, occupied, 0.0)
-    empty = jnp.where(calibrated, log_background, 0.0)
+    occupied, empty = _direct_logliks(log_source, log_background,
+                                      jnp.asarray(calibration.calibrated.ravel()))
     index = jnp.asarray(_auditory_index(cfg, calibration.grid))
     return (_to_bvm(occupied, index).reshape(cfg.shape),
             _to_bvm(empty, index).reshape(cfg.shape))
@@ -653,7 +660,10 @@ def sound_source_map(cfg: BVMConfig, calibration: BinauralCalibration, z, *,
     ``P(S_C = 1 | Z C) = a P(Z | S = 1) / (a P(Z | S = 1) + (1 - a) P(Z | S = 0))`` with
     ``a = P(S_C = 1) = 0.5 p_occupied`` from the S_C table. The map is not normalised over
     cells (each cell's question is separate); a symmetric head gives the same value at
-    ``theta`` and ``pi - theta`` (front-back confusion, Fig. 2.17).
+    ``theta`` and ``pi - theta`` (front-back confusion, Fig. 2.17). With several sources'
+    vectors, each is answered separately and every cell keeps the largest of their posteriors
+    (as sec. 5.3.1 keeps the highest saliency along a direction); the MAP cell is the best
+    over all sources.
 
     Parameters
     ----------
@@ -672,7 +682,7 @@ def sound_source_map(cfg: BVMConfig, calibration: BinauralCalibration, z, *,
     log_source, log_background = (np.asarray(a, np.float64) for a in _cue_logliks(
         *_device_arrays(calibration), jnp.asarray(z, jnp.float32)))
     prior = P_SOURCE_GIVEN_OCCUPIED * p_occupied
-    log_odds = math.log(prior) - math.log1p(-prior) + log_source - log_background
+    log_odds = np.max(math.log(prior) - math.log1p(-prior) + log_source - log_background, axis=0)
     with np.errstate(over="ignore"):
         probability = 1.0 / (1.0 + np.exp(-log_odds))
     calibrated = calibration.calibrated.ravel()
