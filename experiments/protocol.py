@@ -619,13 +619,13 @@ def _check_stimulus_api(p: Protocol, label: str) -> None:
 
 
 def _check_audio_api(p: Protocol, label: str) -> None:
+    audio = p.stimulus.audio
+    if audio is None:
+        return
     import dataclasses
 
     from stimuli.audio import PannedNoiseParams
 
-    audio = p.stimulus.audio
-    if audio is None:
-        return
     allowed = [f.name for f in dataclasses.fields(PannedNoiseParams)
                if f.name not in RESERVED_AUDIO_PARAMS]
     for key in audio.params:
