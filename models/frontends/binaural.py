@@ -208,6 +208,11 @@ class BinauralConfig:
         Peaks of the summary correlogram with a lower saliency are not reported, in [0, 1].
     min_source_separation_s : float
         Smallest ITD difference between two reported sources (s).
+    itd_max_frequency_hz : float
+        Channels up to this centre frequency form the summary cross-correlogram that finds the
+        sources and their ITD (all channels when none is that low): ITDs are the dominant
+        cue below about 1.5 kHz (sec. 2.2.2), where they come from the fine structure; higher
+        channels contribute their ILDs.
     """
 
     fs: float
@@ -232,6 +237,7 @@ class BinauralConfig:
     max_sources: int = 2
     min_saliency: float = 0.05
     min_source_separation_s: float = 0.1e-3
+    itd_max_frequency_hz: float = 1000.0
 
     def __post_init__(self) -> None:
         check_range("fs", self.fs, low=4000.0)
@@ -269,11 +275,12 @@ class BinauralConfig:
         check_range("min_saliency", self.min_saliency, low=0.0, high=1.0)
         check_range("min_source_separation_s", self.min_source_separation_s, low=0.0,
                     high=2 * self.max_itd_s)
+        check_range("itd_max_frequency_hz", self.itd_max_frequency_hz, low=0.0)
         for name in ("f_lo", "f_hi", "c0", "compression", "lowpass_hz", "time_constant_s",
                      "max_itd_s", "nap_rate_hz", "look_interval_s", "e0_db",
                      "adaptive_margin_db", "adaptive_rise_db_per_s", "looks_s",
                      "histogram_bin_s", "itd_match_s", "min_saliency",
-                     "min_source_separation_s"):
+                     "min_source_separation_s", "itd_max_frequency_hz"):
             object.__setattr__(self, name, float(getattr(self, name)))
 
     # -- derived quantities -------------------------------------------------------------------
@@ -307,6 +314,12 @@ class BinauralConfig:
     def look_hop(self) -> int:
         """NAP samples between successive looks."""
         return max(1, round(self.look_interval_s * self.nap_fs))
+
+    @cached_property
+    def itd_channels(self) -> np.ndarray:
+        """Indices of the channels that form the summary cross-correlogram."""
+        low = np.flatnonzero(self.frequencies <= self.itd_max_frequency_hz)
+        return low if low.size else np.arange(self.n_channels)
 
     @cached_property
     def itd_edges(self) -> np.ndarray:
@@ -882,8 +895,14 @@ def _sources(config: BinauralConfig, looks: BinauralLooks,
     """Summary cross-correlogram, its most salient peaks and Z per source (Fig. 2.7, eq. 2.6).
 
     Everything is computed from per-channel, per-ITD-bin sums of the looks (counts and sums of
-    tau, ILD and IC), so the cost is one pass over the multiple-looks buffer; a source's cues
-    are the looks in the bins whose centres lie within ``itd_match_s`` of its ITD.
+    tau, ILD and IC), one pass over the multiple-looks buffer. The summary is taken over the
+    ITD channels (see :attr:`BinauralConfig.itd_channels`); a source's cues in them are the
+    looks in the bins whose centres lie within ``itd_match_s`` of its ITD. For the ILD of each
+    channel, the channel's own histogram mode nearest to the source's ITD is found ("a search
+    is made across each frequency band to find the closest ITD and its ILD pair", sec. 2.2.2)
+    and the looks within ``itd_match_s`` of that mode are averaged: a real head's ITD changes
+    with frequency (by up to 1.5x between low and high frequencies), so a channel's cues of one
+    source need not sit at the reference ITD.
     """
     edges = config.itd_edges
     width = config.histogram_bin_s
@@ -899,46 +918,57 @@ def _sources(config: BinauralConfig, looks: BinauralLooks,
     count = per_bin().astype(float)
     tau_sum, ild_sum, ic_sum = per_bin(looks.tau), per_bin(looks.ild), per_bin(looks.ic)
     per_channel = np.maximum(count.sum(axis=1), 1.0)
-    summary = (count / per_channel[:, None]).sum(axis=0)
+    itd = config.itd_channels
+    summary = (count[itd] / per_channel[itd, None]).sum(axis=0)
     sigma = max(0.5, 0.5 * config.itd_match_s / width)
     smooth = scipy.ndimage.gaussian_filter1d(summary, sigma, mode="constant")
     distance = max(1, round(config.min_source_separation_s / width))
-    peaks, _ = scipy.signal.find_peaks(np.concatenate([[0.0], smooth, [0.0]]),
-                                       distance=distance)
-    peaks = peaks - 1
-    order = peaks[np.argsort(-smooth[peaks], kind="stable")]
+    order = _peaks(smooth, distance)
     centres = 0.5 * (edges[:-1] + edges[1:])
+    modes = [_peaks(row, distance) for row in scipy.ndimage.gaussian_filter1d(
+        count, sigma, axis=1, mode="constant")]
     cues: list[BinauralCue] = []
     for peak in order:
         window = np.abs(centres - centres[peak]) <= config.itd_match_s
-        total = count[:, window].sum()
+        total = count[itd][:, window].sum()
         if total == 0:
             continue
-        tau = float(tau_sum[:, window].sum() / total)
+        tau = float(tau_sum[itd][:, window].sum() / total)
         window = np.abs(centres - tau) <= config.itd_match_s  # re-centred on the cues' mean
-        support = count[:, window].sum(axis=1)
+        support = count[itd][:, window].sum(axis=1)
         if support.sum() == 0:
             continue
-        saliency = float(np.mean(support / per_channel))
+        saliency = float(np.mean(support / per_channel[itd]))
         if saliency < config.min_saliency:
             continue
         if any(abs(tau - c.tau) < config.min_source_separation_s for c in cues):
             continue
         ild = np.full(m, np.nan)
-        has = support > 0
-        ild[has] = ild_sum[has][:, window].sum(axis=1) / support[has]
-        for k in np.flatnonzero(~has & (count.sum(axis=1) > 0)):
-            # "a search ... to find the closest ITD and its ILD pair" (sec. 2.2.2)
-            occupied = np.flatnonzero(count[k] > 0)
-            nearest = occupied[np.argmin(np.abs(centres[occupied] - tau))]
-            ild[k] = ild_sum[k, nearest] / count[k, nearest]
+        for k in range(m):
+            if modes[k].size == 0:
+                continue
+            mode = modes[k][np.argmin(np.abs(centres[modes[k]] - tau))]
+            near = np.abs(centres - centres[mode]) <= config.itd_match_s
+            n_near = count[k, near].sum()
+            if n_near > 0:
+                ild[k] = ild_sum[k, near].sum() / n_near
         cues.append(BinauralCue(
-            t=t, tau=tau, ic=float(ic_sum[:, window].sum() / support.sum()), ild=ild,
+            t=t, tau=tau, ic=float(ic_sum[itd][:, window].sum() / support.sum()), ild=ild,
             saliency=saliency, frequencies=config.frequencies, n_looks=int(support.sum()),
         ))
         if len(cues) == config.max_sources:
             break
     return tuple(cues), summary
+
+
+def _peaks(values: np.ndarray, distance: int) -> np.ndarray:
+    """Indices of the local maxima of ``values`` (edges included), highest first."""
+    if not np.any(values > 0):
+        return np.zeros(0, dtype=np.int64)
+    peaks, _ = scipy.signal.find_peaks(np.concatenate([[0.0], values, [0.0]]),
+                                       distance=distance)
+    peaks = peaks - 1
+    return peaks[np.argsort(-values[peaks], kind="stable")]
 
 
 # -- conveniences -----------------------------------------------------------------------------
