@@ -24,8 +24,8 @@ backend-specific options (from the CLI), and returns a :class:`Backend`.
 Examples
 --------
 >>> from experiments.backends import available_backends
->>> sorted(available_backends())[:2]
-['replay', 'simulated']
+>>> {"replay", "simulated"} <= set(available_backends())
+True
 """
 
 from __future__ import annotations
