@@ -48,7 +48,14 @@ Implementation choices (the thesis and Faller & Merimaa leave these open)
   precision through parabolic interpolation of the correlation peak.
 - Looks are taken every ``look_interval_s`` (0.5 ms; the 10 ms window makes closer looks
   redundant). A look whose correlation peak lies on the edge of the lag range is not a peak
-  inside the physical ITD range and is discarded.
+  inside the physical ITD range and is discarded, as are the looks of the first ``2 T`` of a
+  stream, while the exponential windows still hold a few samples only.
+- The half-wave rectified NAP has a DC offset, so the IC of independent ear signals is not 0
+  but ``a`` (sec. 2.2.2: the range is "compressed to [a; 1]"), about 0.97 in the upper
+  channels -- above any usable ``c0``. impep estimates ``a`` in the same windows (the
+  normalised correlation that independent signals with the measured means and powers would
+  have) and reports ``(c12 - a) / (1 - a)``; ``coherence_floor_removed=False`` keeps Faller &
+  Merimaa's raw value.
 - The energy gate (eq. 2.5) uses the mean of the two ear signals' squared samples over the
   buffer, in dB re 1 (dB re full scale for audio normalised to [-1, 1]), so that ``E0`` does not
   depend on the buffer length. The thesis writes eq. 2.5 with the channel signals; the ear
@@ -213,6 +220,13 @@ class BinauralConfig:
         sources and their ITD (all channels when none is that low): ITDs are the dominant
         cue below about 1.5 kHz (sec. 2.2.2), where they come from the fine structure; higher
         channels contribute their ILDs.
+    coherence_floor_removed : bool
+        Map the interaural coherence from the range ``[a, 1]`` that the rectified NAP
+        compresses it into (sec. 2.2.2) back to [0, 1]: ``(c12 - a) / (1 - a)``, ``a`` the
+        normalised correlation that independent signals with the same windowed means and
+        powers would give. Without it, independent noises reach ``c12 ~ 0.97`` in the upper
+        channels and pass ``c0 = 0.98`` in a tenth of the looks. False gives Faller &
+        Merimaa's raw ``c12``.
     """
 
     fs: float
@@ -238,6 +252,7 @@ class BinauralConfig:
     min_saliency: float = 0.05
     min_source_separation_s: float = 0.1e-3
     itd_max_frequency_hz: float = 1000.0
+    coherence_floor_removed: bool = True
 
     def __post_init__(self) -> None:
         check_range("fs", self.fs, low=4000.0)
@@ -263,6 +278,7 @@ class BinauralConfig:
         check_range("nap_rate_hz", self.nap_rate_hz, low=4.0 * self.lowpass_hz, high=self.fs)
         check_range("look_interval_s", self.look_interval_s, low=0.0, high=0.1,
                     low_inclusive=False)
+        object.__setattr__(self, "coherence_floor_removed", bool(self.coherence_floor_removed))
         if self.gate not in ("fixed", "adaptive"):
             raise ConfigError(f"gate must be 'fixed' or 'adaptive', got {self.gate!r}")
         check_range("e0_db", self.e0_db, low=-300.0, high=100.0)
@@ -692,8 +708,12 @@ def _run_binaural(config: BinauralConfig, state: BinauralState, nap: np.ndarray,
     ic = np.empty((m, n_looks))
     ok = np.zeros((m, n_looks), dtype=np.bool_)
     kernel = _kernels(parallel)[1]
+    # looks while the exponential windows still fill (the first 2 T of the stream) compare a
+    # few samples only and are trivially coherent: they are not selected
+    warmup = math.ceil(2.0 * config.time_constant_s * config.nap_fs) - state.n_nap
     kernel(history, lag_max, config.alpha, first, hop, config.nap_fs, config.compression,
-           config.c0, xcorr, levels, level_history, tau, ild, ic, ok)
+           config.c0, config.coherence_floor_removed, warmup, xcorr, levels, level_history,
+           tau, ild, ic, ok)
     channel = np.broadcast_to(np.arange(m)[:, None], ok.shape)
     t = np.broadcast_to((state.n_nap + first + hop * np.arange(n_looks))[None, :]
                         / config.nap_fs, ok.shape)
@@ -773,8 +793,9 @@ def _cochlea_stream(k, e, x, a_re, a_im, gain, sos, compression, decimation, sta
 
 
 @numba.njit(cache=True)
-def _binaural_channel(k, history, lag_max, alpha, first, hop, nap_fs, compression, c0, xcorr,
-                      levels, level_history, tau, ild, ic, ok):  # pragma: no cover - numba
+def _binaural_channel(k, history, lag_max, alpha, first, hop, nap_fs, compression, c0, expand,
+                      warmup, xcorr, levels, level_history, tau, ild,
+                      ic, ok):  # pragma: no cover - numba
     """Running normalised cross-correlation of one channel and its looks (Faller & Merimaa).
 
     ``a12(n, m) <- (1 - alpha) a12 + alpha x1(n - d1) x2(n - d2)`` with ``d1 = max(m, 0)``,
@@ -830,10 +851,18 @@ def _binaural_channel(k, history, lag_max, alpha, first, hop, nap_fs, compressio
         l1 = level_history[k, 0, pos - d1]
         l2 = level_history[k, 1, pos - d2]
         tau[k, j] = (best - lag_max + offset) / nap_fs
-        ic[k, j] = min(1.0, max(0.0, peak))
         valid = l1 > 1e-300 and l2 > 1e-300
+        coherence = min(1.0, max(0.0, peak))
+        if expand and valid:
+            # the normalised correlation of independent signals with these windowed means and
+            # powers: the floor a of the range [a, 1] the rectified NAP compresses IC into
+            floor = l1 * l2 / math.sqrt(level_history[k, 2, pos - d1]
+                                        * level_history[k, 3, pos - d2])
+            coherence = (max(0.0, min(1.0, (peak - floor) / (1.0 - floor)))
+                         if floor < 1.0 - 1e-9 else 0.0)
+        ic[k, j] = coherence
         ild[k, j] = 10.0 * math.log10(l1 / l2) / compression if valid else 0.0
-        ok[k, j] = interior and valid and ic[k, j] > c0
+        ok[k, j] = interior and valid and coherence > c0 and t >= warmup
 
 
 @numba.njit(cache=True)
@@ -853,19 +882,21 @@ def _cochlea_parallel(x, a_re, a_im, gain, sos, compression, decimation, start, 
 
 
 @numba.njit(cache=True)
-def _binaural_serial(history, lag_max, alpha, first, hop, nap_fs, compression, c0, xcorr,
-                     levels, level_history, tau, ild, ic, ok):  # pragma: no cover - numba
+def _binaural_serial(history, lag_max, alpha, first, hop, nap_fs, compression, c0, expand,
+                     warmup, xcorr, levels, level_history, tau, ild, ic,
+                     ok):  # pragma: no cover - numba
     for k in range(history.shape[0]):
         _binaural_channel(k, history, lag_max, alpha, first, hop, nap_fs, compression, c0,
-                          xcorr, levels, level_history, tau, ild, ic, ok)
+                          expand, warmup, xcorr, levels, level_history, tau, ild, ic, ok)
 
 
 @numba.njit(cache=True, parallel=True)
-def _binaural_parallel(history, lag_max, alpha, first, hop, nap_fs, compression, c0, xcorr,
-                       levels, level_history, tau, ild, ic, ok):  # pragma: no cover - numba
+def _binaural_parallel(history, lag_max, alpha, first, hop, nap_fs, compression, c0, expand,
+                       warmup, xcorr, levels, level_history, tau, ild, ic,
+                       ok):  # pragma: no cover - numba
     for k in numba.prange(history.shape[0]):
         _binaural_channel(k, history, lag_max, alpha, first, hop, nap_fs, compression, c0,
-                          xcorr, levels, level_history, tau, ild, ic, ok)
+                          expand, warmup, xcorr, levels, level_history, tau, ild, ic, ok)
 
 
 def _kernels(parallel: bool):
@@ -958,6 +989,7 @@ def _sources(config: BinauralConfig, looks: BinauralLooks,
         ))
         if len(cues) == config.max_sources:
             break
+    cues.sort(key=lambda c: -c.saliency)
     return tuple(cues), summary
 
 

@@ -1,0 +1,316 @@
+"""Tests of the binaural processor (thesis sec. 2.2.2, Figs 2.6-2.8, eqs 2.4-2.6)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from models.errors import ConfigError
+from models.frontends.binaural import (
+    BinauralConfig,
+    BinauralProcessor,
+    analyse,
+    basilar_membrane,
+    erb_bandwidth,
+    erb_rate,
+    erb_space,
+    gammatone_coefficients,
+    gammatone_impulse_response,
+    init_state,
+    neural_activity_pattern,
+    process_buffer,
+)
+
+FS = 44100
+
+
+def _noise(n, seed=0, level=0.1):
+    return np.random.default_rng(seed).standard_normal(n) * level
+
+
+def _delayed_pair(x, itd_samples, ild_db=0.0):
+    """Left leads by ``itd_samples`` (> 0) and is louder by ``ild_db``; fractional via FFT."""
+    n = x.size
+    spectrum = np.fft.rfft(x, 2 * n)
+    freqs = np.fft.rfftfreq(2 * n)
+    late = np.fft.irfft(spectrum * np.exp(-2j * np.pi * freqs * abs(itd_samples)), 2 * n)[:n]
+    early = x
+    gain = 10 ** (ild_db / 20.0)
+    if itd_samples >= 0:
+        return early * gain, late
+    return late * gain, early
+
+
+# -- ERB scale and gammatone filters ----------------------------------------------------------
+
+
+def test_erb_formula_matches_glasberg_moore():
+    assert erb_bandwidth(1000.0) == pytest.approx(24.7 * (4.37 + 1.0), rel=1e-3)
+    assert erb_bandwidth(0.0) == pytest.approx(24.7)
+    # ERB-rate is the integral of 1/ERB: its derivative is 1/ERB(f)
+    f = np.array([100.0, 500.0, 2000.0, 8000.0])
+    derivative = (erb_rate(f + 0.01) - erb_rate(f - 0.01)) / 0.02
+    np.testing.assert_allclose(derivative, 1.0 / erb_bandwidth(f), rtol=2e-3)
+
+
+@given(st.floats(50.0, 1000.0), st.floats(1500.0, 15000.0), st.integers(2, 40))
+def test_erb_space_is_equally_spaced_in_erb_rate(f_lo, f_hi, n):
+    f = erb_space(f_lo, f_hi, n)
+    assert f[0] == pytest.approx(f_lo) and f[-1] == pytest.approx(f_hi)
+    steps = np.diff(erb_rate(f))
+    np.testing.assert_allclose(steps, steps[0], rtol=1e-9)
+
+
+def test_processor_impulse_response_equals_closed_form_gammatone():
+    config = BinauralConfig(fs=FS, n_channels=8)
+    impulse = np.zeros(4096)
+    impulse[0] = 1.0
+    bm = basilar_membrane(config, impulse, impulse)
+    expected = gammatone_impulse_response(config.frequencies, FS, 4096)
+    np.testing.assert_allclose(bm[:, 0], expected, atol=1e-12 * np.abs(expected).max())
+    np.testing.assert_allclose(bm[:, 1], bm[:, 0])
+
+
+def test_gammatone_matches_pyfar_hohmann_filterbank():
+    pyfar = pytest.importorskip("pyfar", reason="pyfar is a dev dependency (test reference)")
+    bank = pyfar.dsp.filter.GammatoneBands([100.0, 8000.0], sampling_rate=FS)
+    real, imag = bank.process(pyfar.signals.impulse(2048, sampling_rate=FS))
+    theirs = real.time[:, 0, :] + 1j * imag.time[:, 0, :]
+    ours = gammatone_impulse_response(bank.frequencies, FS, 2048)
+    np.testing.assert_allclose(ours, theirs, atol=1e-10 * np.abs(theirs).max())
+
+
+@pytest.mark.parametrize("fc", [100.0, 500.0, 1000.0, 4000.0, 8000.0])
+def test_gammatone_bandwidths_follow_the_erb(fc):
+    # the complex (analytic) filter: its magnitude response is the gammatone's, free of the
+    # negative-frequency image that the real part has near 0 Hz
+    n = 1 << 16
+    h = gammatone_impulse_response([fc], FS, n)[0]
+    spectrum = np.abs(np.fft.fft(h))[: n // 2]
+    freqs = np.fft.fftfreq(n, 1 / FS)[: n // 2]
+    peak = np.argmax(spectrum)
+    assert freqs[peak] == pytest.approx(fc, rel=0.01)
+    assert spectrum[peak] == pytest.approx(2.0, rel=1e-3)  # the real part has unit gain
+    assert np.abs(np.fft.rfft(h.real))[peak] == pytest.approx(1.0, abs=0.02)
+    power = spectrum**2
+    equivalent = power.sum() * (freqs[1] - freqs[0]) / power[peak]
+    assert equivalent == pytest.approx(float(erb_bandwidth(fc)), rel=0.02)
+    level = spectrum[peak] / math.sqrt(2.0)
+    above = np.flatnonzero(spectrum >= level)
+    lo, hi = above[0], above[-1]  # interpolate the -3 dB crossings between FFT bins
+    edges = [np.interp(level, spectrum[[lo - 1, lo]], freqs[[lo - 1, lo]]),
+             np.interp(level, spectrum[[hi + 1, hi]], freqs[[hi + 1, hi]])]
+    # a 4th-order gammatone's -3 dB bandwidth is 2 b sqrt(2^(1/4) - 1) = 0.887 ERB
+    a_gamma = math.pi * math.factorial(6) * 2.0**-6 / math.factorial(3) ** 2
+    expected = 2.0 * float(erb_bandwidth(fc)) / a_gamma * math.sqrt(2 ** 0.25 - 1)
+    assert edges[1] - edges[0] == pytest.approx(expected, rel=0.01)
+    assert expected == pytest.approx(0.887 * float(erb_bandwidth(fc)), rel=1e-3)
+
+
+def test_gammatone_coefficients_reject_bad_frequencies():
+    with pytest.raises(ConfigError, match="centre frequencies"):
+        gammatone_coefficients([0.0], FS)
+    with pytest.raises(ConfigError, match="centre frequencies"):
+        gammatone_coefficients([30000.0], FS)
+
+
+# -- inner hair cell ---------------------------------------------------------------------------
+
+
+def test_nap_is_nonnegative_lowpassed_and_compressed():
+    config = BinauralConfig(fs=FS, n_channels=4)
+    x = _noise(FS // 2)
+    nap = neural_activity_pattern(config, x, 4 * x)  # the right ear 12 dB louder
+    assert nap.shape == (4, 2, -(-x.size // config.decimation))
+    # the Butterworth low-pass rings a little below zero; the activity is positive on average
+    assert nap.min() > -0.06 * nap.max() and np.all(nap[..., 2000:].mean(axis=-1) > 0)
+    # level ratio 4 -> NAP ratio 4^(2 * 0.23) (compressed envelope, squared)
+    ratio = nap[:, 1, 2000:].mean(axis=1) / nap[:, 0, 2000:].mean(axis=1)
+    np.testing.assert_allclose(ratio, 4 ** (2 * 0.23), rtol=1e-6)
+
+
+def test_streaming_equals_one_buffer():
+    config = BinauralConfig(fs=16000, n_channels=6)
+    left, right = _delayed_pair(_noise(8000, seed=3), 4, 3.0)
+    whole_state, whole = process_buffer(config, init_state(config), left, right)
+    state = init_state(config)
+    for start, stop in ((0, 777), (777, 778), (778, 5001), (5001, 8000)):
+        state, frame = process_buffer(config, state, left[start:stop], right[start:stop])
+    for name in ("gammatone", "lowpass", "nap_tail", "xcorr", "levels", "level_tail"):
+        np.testing.assert_allclose(getattr(state, name), getattr(whole_state, name),
+                                   rtol=1e-9, atol=1e-14)
+    assert state.n_nap == whole_state.n_nap and state.n_samples == whole_state.n_samples
+    np.testing.assert_allclose(np.sort(state.looks.tau), np.sort(whole_state.looks.tau))
+    assert frame.cues[0].tau == pytest.approx(whole.cues[0].tau)
+
+
+def test_state_is_not_modified():
+    config = BinauralConfig(fs=16000, n_channels=4)
+    state = init_state(config)
+    before = state.gammatone.copy()
+    process_buffer(config, state, _noise(800), _noise(800, seed=1))
+    np.testing.assert_array_equal(state.gammatone, before)
+
+
+# -- binaural cues ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("itd_ms", [0.3, -0.3, 0.1, -0.65])
+def test_itd_and_ild_of_a_lateral_noise_are_recovered(itd_ms):
+    itd = itd_ms * 1e-3 * FS  # fractional samples
+    ild = 6.0 if itd > 0 else -6.0
+    left, right = _delayed_pair(_noise(FS // 2, seed=1), itd, ild)
+    cue = analyse(left, right, FS)[-1].cues[0]
+    assert abs(cue.tau - itd_ms * 1e-3) < 1.0 / FS  # within one sample at 44.1 kHz
+    assert abs(cue.tau - itd_ms * 1e-3) < 0.2 / FS  # in fact within a fifth of one
+    np.testing.assert_allclose(cue.ild, ild, atol=0.3)
+    assert cue.ic > 0.99 and cue.saliency > 0.9
+    assert cue.z.shape == (17,) and cue.z[0] == cue.tau
+    np.testing.assert_array_equal(cue.z[1:], cue.ild)
+
+
+@pytest.mark.parametrize("compression", [0.23, 0.5])
+def test_ild_reads_in_physical_db_for_any_compression(compression):
+    left, right = _delayed_pair(_noise(FS // 4, seed=2), 5, -9.0)
+    cue = analyse(left, right, FS, compression=compression)[-1].cues[0]
+    np.testing.assert_allclose(cue.ild, -9.0, atol=0.3)
+
+
+def test_swapping_the_ears_negates_the_cues():
+    left, right = _delayed_pair(_noise(FS // 4, seed=4), 7, 4.0)
+    a = analyse(left, right, FS)[-1].cues[0]
+    b = analyse(right, left, FS)[-1].cues[0]
+    assert b.tau == pytest.approx(-a.tau, abs=1e-7)
+    np.testing.assert_allclose(b.ild, -a.ild, atol=1e-6)
+
+
+def test_two_uncorrelated_sources_give_two_peaks():
+    n = FS
+    t = np.arange(n) / FS
+    # two independent noises, active in alternation (4 Hz raised-cosine envelopes in antiphase)
+    envelope = 0.5 * (1 + np.cos(2 * np.pi * 4 * t))
+    a_left, a_right = _delayed_pair(_noise(n, seed=10), 0.4e-3 * FS)
+    b_left, b_right = _delayed_pair(_noise(n, seed=11), -0.25e-3 * FS)
+    left = envelope**2 * a_left + (1 - envelope) ** 2 * b_left
+    right = envelope**2 * a_right + (1 - envelope) ** 2 * b_right
+    cues = analyse(left, right, FS)[-1].cues
+    assert len(cues) == 2
+    found = sorted(c.tau for c in cues)
+    assert found[0] == pytest.approx(-0.25e-3, abs=1.0 / FS)
+    assert found[1] == pytest.approx(0.4e-3, abs=1.0 / FS)
+    assert cues[0].saliency >= cues[1].saliency
+
+
+def test_diffuse_noise_has_low_coherence_and_no_cues():
+    left, right = _noise(FS // 2, seed=20), _noise(FS // 2, seed=21)
+    frames = analyse(left, right, FS)
+    assert all(f.active for f in frames)  # loud enough: the gate is open
+    assert all(f.n_looks == 0 and not f.cues for f in frames)
+    everything = analyse(left, right, FS, c0=0.0)[-1]
+    assert everything.n_looks > 0
+    state = init_state(BinauralConfig(fs=FS, c0=0.0))
+    state, _ = process_buffer(BinauralConfig(fs=FS, c0=0.0), state, left, right)
+    assert np.median(state.looks.ic) < 0.6  # the offset a of the rectified NAP removed
+    raw = BinauralConfig(fs=FS, c0=0.0, coherence_floor_removed=False)
+    state, _ = process_buffer(raw, init_state(raw), left, right)
+    upper = state.looks.channel >= 12
+    assert np.median(state.looks.ic[upper]) > 0.9  # Faller & Merimaa's range [a, 1]
+
+
+def test_a_reflection_lowers_the_coherence():
+    x = _noise(FS // 2, seed=5)
+    direct_l, direct_r = _delayed_pair(x, 0.3e-3 * FS)
+    delay = int(0.004 * FS)  # a reflection 4 ms later from the other side
+    refl_l, refl_r = _delayed_pair(np.concatenate([np.zeros(delay), x[:-delay]]),
+                                   -0.5e-3 * FS)
+    config = BinauralConfig(fs=FS, c0=0.0)
+
+    def median_ic(left, right):
+        state, _ = process_buffer(config, init_state(config), left, right)
+        return float(np.median(state.looks.ic))
+
+    anechoic = median_ic(direct_l, direct_r)
+    reverberant = median_ic(direct_l + 0.7 * refl_l, direct_r + 0.7 * refl_r)
+    assert anechoic > 0.99
+    assert reverberant < anechoic - 0.02
+
+
+def test_silence_and_quiet_noise_are_gated():
+    silent = analyse(np.zeros(FS // 4), np.zeros(FS // 4), FS)
+    assert all(not f.active and not f.cues and f.energy_db < -200 for f in silent)
+    quiet = _noise(FS // 4, level=1e-4)  # -80 dB, below the default E0 of -60 dB
+    frames = analyse(quiet[3:], quiet[:-3], FS)
+    assert all(not f.active and f.n_looks == 0 for f in frames)
+    assert frames[0].threshold_db == -60.0
+    loud = analyse(quiet[3:] * 1e3, quiet[:-3] * 1e3, FS)  # -20 dB
+    assert loud[-1].active and loud[-1].cues
+
+
+def test_adaptive_gate_follows_a_steady_background():
+    background = _noise(8 * FS, seed=6, level=0.01)  # -40 dB
+    processor = BinauralProcessor(FS, n_channels=4, gate="adaptive", e0_db=-70.0,
+                                  adaptive_margin_db=6.0, adaptive_rise_db_per_s=10.0)
+    step = FS // 20
+    actives = []
+    for start in range(0, background.size, step):
+        processor.process(background[start:start + step], background[start:start + step])
+        actives.append(processor.last_frame.active)
+    assert actives[0] and not actives[-1]  # open at first, closed once adapted
+    burst = _noise(step, seed=7, level=0.1)  # a 20 dB louder sound passes the adapted gate
+    processor.process(burst, burst)
+    assert processor.last_frame.active
+    assert processor.last_frame.threshold_db > -70.0
+
+
+def test_multiple_looks_buffer_forgets_after_looks_s():
+    config = BinauralConfig(fs=16000, n_channels=4, looks_s=0.2)
+    left, right = _delayed_pair(_noise(8000, seed=8), 3)
+    state, _ = process_buffer(config, init_state(config), left, right)
+    assert len(state.looks) > 0
+    assert state.looks.t.min() > 0.5 - 0.2 - 1e-9
+    state, frame = process_buffer(config, state, np.zeros(4000), np.zeros(4000))
+    assert len(state.looks) == 0 and not frame.cues
+
+
+def test_processor_class_streams_and_resets():
+    processor = BinauralProcessor(FS, n_channels=8)
+    left, right = _delayed_pair(_noise(FS // 4, seed=9), 10)
+    cues = []
+    for start in range(0, left.size, 2205):
+        cues = processor.process(left[start:start + 2205], right[start:start + 2205])
+    assert cues and cues[0].tau == pytest.approx(10 / FS, abs=0.2 / FS)
+    assert processor.frequencies.shape == (8,)
+    processor.reset()
+    assert processor.state.n_samples == 0 and processor.last_frame is None
+
+
+def test_parallel_kernels_give_the_same_result():
+    left, right = _delayed_pair(_noise(FS // 8, seed=12), 6, 2.0)
+    serial = analyse(left, right, FS)[-1].cues[0]
+    parallel = analyse(left, right, FS, parallel=True)[-1].cues[0]
+    assert parallel.tau == serial.tau
+    np.testing.assert_array_equal(parallel.ild, serial.ild)
+
+
+def test_bad_input_is_rejected():
+    config = BinauralConfig(fs=16000)
+    state = init_state(config)
+    with pytest.raises(ConfigError, match="same length"):
+        process_buffer(config, state, np.zeros(10), np.zeros(11))
+    with pytest.raises(ConfigError, match="non-finite"):
+        process_buffer(config, state, np.full(10, np.nan), np.zeros(10))
+    with pytest.raises(ConfigError, match="1-D"):
+        process_buffer(config, state, np.zeros((2, 10)), np.zeros((2, 10)))
+    with pytest.raises(ConfigError, match="f_hi"):
+        BinauralConfig(fs=16000, f_hi=9000.0)
+    with pytest.raises(ConfigError, match="n_channels"):
+        BinauralConfig(fs=16000, n_channels=0)
+    with pytest.raises(ConfigError, match="c0"):
+        BinauralConfig(fs=16000, c0=1.0)
+    with pytest.raises(ConfigError, match="gate"):
+        BinauralConfig(fs=16000, gate="sometimes")
+    assert BinauralConfig(fs=16000).f_hi == pytest.approx(7200.0)
