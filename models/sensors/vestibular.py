@@ -87,6 +87,7 @@ __all__ = [
     "vestibular_init",
     "vestibular_step",
     "vestibular_run",
+    "RUN_CHUNK",
     "rotation_ypr",
     "ypr_from_rotation",
     "egomotion_shift",
@@ -167,7 +168,10 @@ def _orthonormalise(m, iterations: int):
 # ------------------------------------------------------------------------ configuration
 @dataclass(frozen=True)
 class VestibularParams:
-    """Static parameters of the vestibular particle filter (hashable: a jit static argument).
+    """Parameters of the vestibular particle filter (a JAX pytree).
+
+    ``n_particles`` and ``proposal`` fix the shapes and the code (static); the noise levels and
+    the resampling threshold are data, so changing them does not recompile.
 
     Parameters
     ----------
@@ -209,15 +213,23 @@ class VestibularParams:
                 or self.n_particles < 1):
             raise ConfigError(f"n_particles must be an integer >= 1, got {self.n_particles!r}")
         object.__setattr__(self, "n_particles", int(self.n_particles))
-        for name in ("sigma_a", "sigma_omega", "sigma_gyro", "sigma_accel", "sigma_init",
-                     "gravity"):
-            check_range(name, getattr(self, name), low=0.0, low_inclusive=False)
-            object.__setattr__(self, name, float(getattr(self, name)))
-        check_range("resample_threshold", self.resample_threshold, low=0.0, high=1.0)
-        object.__setattr__(self, "resample_threshold", float(self.resample_threshold))
         if self.proposal not in ("conditional", "prior"):
             raise ConfigError(f"proposal must be 'conditional' or 'prior', got "
                               f"{self.proposal!r}")
+        # JAX rebuilds the pytree with traced values inside jit: check concrete numbers only.
+        checks = {"resample_threshold": {"low": 0.0, "high": 1.0}}
+        for name in _PARAM_DATA:
+            value = getattr(self, name)
+            if isinstance(value, jax.Array):
+                continue
+            check_range(name, value, **checks.get(name, {"low": 0.0, "low_inclusive": False}))
+            object.__setattr__(self, name, float(value))
+
+
+_PARAM_DATA = ("sigma_a", "sigma_omega", "sigma_gyro", "sigma_accel", "resample_threshold",
+               "sigma_init", "gravity")
+jax.tree_util.register_dataclass(VestibularParams, data_fields=list(_PARAM_DATA),
+                                 meta_fields=["n_particles", "proposal"])
 
 
 def _pytree(cls):
@@ -339,11 +351,11 @@ def vestibular_init(params: VestibularParams, accel, key, yaw: float = 0.0):
     state : VestibularState
     estimate : VestibularEstimate
     """
-    accel = jnp.asarray(accel, jnp.float32)
-    return _init_jit(params, accel, key, jnp.float32(yaw))
+    _, result = _keyed_init(params, key, jnp.asarray(accel, jnp.float32), jnp.float32(yaw))
+    return result
 
 
-def _init(params: VestibularParams, accel, key, yaw):
+def _init(params: VestibularParams, accel, yaw, key):
     n = params.n_particles
     pitch, roll = _level_from_accel(accel)
     noise = params.sigma_init * jax.random.normal(key, (2, n), jnp.float32)
@@ -358,34 +370,38 @@ def _init(params: VestibularParams, accel, key, yaw):
     return state, estimate
 
 
-_init_jit = jax.jit(_init, static_argnums=0)
-
-
 def _log_normal3(residual, variance):
     return (-0.5 * jnp.sum(residual * residual, axis=-1) / variance
             - 1.5 * jnp.log(2 * jnp.pi * variance))
 
 
-def _systematic_indices(key, log_weights):
+def _systematic_indices(offset, log_weights):
     n = log_weights.shape[0]
     cumulative = jnp.cumsum(jnp.exp(log_weights))
-    positions = (jax.random.uniform(key, (), jnp.float32) + jnp.arange(n)) / n
+    positions = (offset + jnp.arange(n)) / n
     index = jnp.searchsorted(cumulative / cumulative[-1], positions, method="compare_all")
     return jnp.clip(index, 0, n - 1)
 
 
-def _step(params: VestibularParams, state: VestibularState, gyro, accel, dt, key):
+def _noise(params: VestibularParams, key, leading=()):
+    # All the randomness of a step in one draw (6 N normals for Omega and A, one more whose
+    # normal CDF is the uniform offset of systematic resampling): one threefry call per step, or
+    # per chunk of steps, instead of three, which dominates compile time on CPU.
+    return jax.random.normal(key, tuple(leading) + (6 * params.n_particles + 1,), jnp.float32)
+
+
+def _step(params: VestibularParams, state: VestibularState, gyro, accel, dt, noise):
     n = params.n_particles
-    k_omega, k_accel, k_resample = jax.random.split(key, 3)
-    g = jnp.array([0.0, 0.0, -params.gravity], jnp.float32)
+    g = jnp.stack([0.0, 0.0, -params.gravity]).astype(jnp.float32)
     upsilon = -accel  # eq. 2.8 measures G - A: downward at rest
-    eps_omega = jax.random.normal(k_omega, (n, 3), jnp.float32)
-    eps_accel = jax.random.normal(k_accel, (n, 3), jnp.float32)
+    eps_omega = noise[: 3 * n].reshape(n, 3)
+    eps_accel = noise[3 * n: 6 * n].reshape(n, 3)
+    offset = jnp.clip(jax.scipy.special.ndtr(noise[6 * n]), 0.0, 1.0 - 1e-7)
     var_o, var_g = params.sigma_omega ** 2, params.sigma_gyro ** 2
     var_a, var_u = params.sigma_a ** 2, params.sigma_accel ** 2
     if params.proposal == "conditional":
         gain = var_o / (var_o + var_g)
-        omega = gain * gyro + math.sqrt(gain * var_g) * eps_omega
+        omega = gain * gyro + jnp.sqrt(gain * var_g) * eps_omega
     else:
         omega = params.sigma_omega * eps_omega
     # eq. 2.7: (dy, dp, dr) = (omega_z, omega_y, omega_x) dt
@@ -394,7 +410,7 @@ def _step(params: VestibularParams, state: VestibularState, gyro, accel, dt, key
     seen = jnp.sum(rotation * upsilon, axis=-1)  # Theta Upsilon = G - A + noise
     if params.proposal == "conditional":
         gain = var_a / (var_a + var_u)
-        linear = gain * (g - seen) + math.sqrt(gain * var_u) * eps_accel
+        linear = gain * (g - seen) + jnp.sqrt(gain * var_u) * eps_accel
         log_increment = _log_normal3(g - seen, var_a + var_u)
     else:
         linear = params.sigma_a * eps_accel
@@ -404,22 +420,54 @@ def _step(params: VestibularParams, state: VestibularState, gyro, accel, dt, key
     log_weights = state.log_weights + log_increment
     log_weights = log_weights - jax.scipy.special.logsumexp(log_weights)
     ess = 1.0 / jnp.sum(jnp.exp(2.0 * log_weights))
-    estimate = _summary(log_weights, rotation, omega, ess, ess < params.resample_threshold * n)
     resample = ess < params.resample_threshold * n
-    index = jnp.where(resample, _systematic_indices(k_resample, log_weights), jnp.arange(n))
+    estimate = _summary(log_weights, rotation, omega, ess, resample)
+    index = jnp.where(resample, _systematic_indices(offset, log_weights), jnp.arange(n))
     log_weights = jnp.where(resample, jnp.full((n,), -math.log(n), jnp.float32), log_weights)
     new_state = VestibularState(rotation=rotation[index], omega=omega[index],
                                 accel=linear[index], log_weights=log_weights)
     return new_state, estimate
 
 
-_step_jit = jax.jit(_step, static_argnums=0)
+def _keyed(function):
+    # Jitted with the key advanced inside: an eager jax.random.split costs about a millisecond,
+    # more than the filter step itself.
+    def wrapped(params, key, *args):
+        key, sub = jax.random.split(key)
+        return key, function(params, *args, sub)
+
+    return jax.jit(wrapped)
+
+
+def _keyed_single_step(params, state, gyro, accel, dt, key):
+    return _step(params, state, gyro, accel, dt, _noise(params, key))
+
+
+def _scan_chunk(params, state, gyro, accel, valid, dt, key):
+    noise = _noise(params, key, (gyro.shape[0],))
+
+    def body(carry, inputs):
+        g, a, ok, eps = inputs
+        new, estimate = _step(params, carry, g, a, dt, eps)
+        new = jax.tree_util.tree_map(lambda x, y: jnp.where(ok, x, y), new, carry)
+        return new, estimate
+
+    return jax.lax.scan(body, state, (gyro, accel, valid, noise))
+
+
+_keyed_init = _keyed(_init)
+_keyed_step = _keyed(_keyed_single_step)
+_keyed_chunk = _keyed(_scan_chunk)
+
+#: Samples per compiled scan of :func:`vestibular_run`: recordings of any length reuse one
+#: compilation (the last chunk is padded with samples that leave the state unchanged).
+RUN_CHUNK = 256
 
 
 def vestibular_step(params: VestibularParams, state: VestibularState, gyro, accel, dt, key):
     """One sample of the filter of Fig. 2.13: propose, weight, estimate, maybe resample.
 
-    Pure and jitted (``params`` is static): the perception pipeline carries ``state``.
+    Pure and jitted: the perception pipeline carries ``state`` (and splits its key).
 
     Parameters
     ----------
@@ -441,41 +489,31 @@ def vestibular_step(params: VestibularParams, state: VestibularState, gyro, acce
     estimate : VestibularEstimate
         Orientation, angular velocity and spreads after this sample (before resampling).
     """
-    return _step_jit(params, state, jnp.asarray(gyro, jnp.float32),
-                     jnp.asarray(accel, jnp.float32), jnp.float32(dt), key)
+    _, result = _keyed_step(params, key, state, jnp.asarray(gyro, jnp.float32),
+                            jnp.asarray(accel, jnp.float32), jnp.float32(dt))
+    return result
 
 
-def _run(params: VestibularParams, state, gyro, accel, dt, key):
-    keys = jax.random.split(key, gyro.shape[0])
-
-    def body(carry, inputs):
-        g, a, k = inputs
-        carry, estimate = _step(params, carry, g, a, dt, k)
-        return carry, estimate
-
-    return jax.lax.scan(body, state, (gyro, accel, keys))
-
-
-_run_jit = jax.jit(_run, static_argnums=0)
-
-
-def _keyed(function):
-    # The filter object's key advances inside the jitted call: an eager jax.random.split per
-    # sample costs more than the filter step itself.
-    def wrapped(params, key, *args):
-        key, sub = jax.random.split(key)
-        return key, function(params, *args, sub)
-
-    return jax.jit(wrapped, static_argnums=0)
-
-
-_keyed_init = _keyed(lambda params, accel, yaw, key: _init(params, accel, key, yaw))
-_keyed_step = _keyed(_step)
-_keyed_run = _keyed(_run)
+def _run_chunks(params, state, key, gyro, accel, dt):
+    gyro = np.asarray(gyro, np.float32)
+    accel = np.asarray(accel, np.float32)
+    total = len(gyro)
+    pieces = []
+    for start in range(0, total, RUN_CHUNK):
+        count = min(RUN_CHUNK, total - start)
+        pad = RUN_CHUNK - count
+        g = np.pad(gyro[start:start + count], ((0, pad), (0, 0)))
+        a = np.pad(accel[start:start + count], ((0, pad), (0, 0)), constant_values=1.0)
+        valid = np.arange(RUN_CHUNK) < count
+        key, (state, estimates) = _keyed_chunk(params, key, state, g, a, valid,
+                                               np.float32(dt))
+        pieces.append(jax.tree_util.tree_map(lambda x, n=count: x[:n], estimates))
+    estimates = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *pieces)
+    return state, key, estimates
 
 
 def vestibular_run(params: VestibularParams, state: VestibularState, gyro, accel, dt, key):
-    """:func:`vestibular_step` over a whole recording with :func:`jax.lax.scan`.
+    """:func:`vestibular_step` over a whole recording (``jax.lax.scan`` in fixed-size chunks).
 
     Parameters
     ----------
@@ -489,8 +527,8 @@ def vestibular_run(params: VestibularParams, state: VestibularState, gyro, accel
     estimates : VestibularEstimate
         Per-sample estimates, every field with a leading axis of length T.
     """
-    return _run_jit(params, state, jnp.asarray(gyro, jnp.float32),
-                    jnp.asarray(accel, jnp.float32), jnp.float32(dt), key)
+    state, _, estimates = _run_chunks(params, state, key, gyro, accel, dt)
+    return state, estimates
 
 
 # ------------------------------------------------------------------------- streaming API
@@ -630,8 +668,8 @@ class VestibularFilter:
             parts.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[None], first))
             gyro, accel = gyro[1:], accel[1:]
         if len(gyro):
-            self._key, (self.state, estimates) = _keyed_run(
-                self.params, self._key, self.state, gyro, accel, np.float32(1.0 / rate_hz))
+            self.state, self._key, estimates = _run_chunks(self.params, self.state, self._key,
+                                                           gyro, accel, 1.0 / rate_hz)
             parts.append(jax.tree_util.tree_map(np.asarray, estimates))
         joined = {name: np.concatenate([getattr(p, name) for p in parts]) for name in (
             "rotation", "ypr", "omega", "ypr_std", "omega_std", "angle_spread", "ess",
