@@ -96,16 +96,21 @@ def atomic_write_text(path: str | Path, text: str) -> None:
     _fsync_dir(path.parent)
 
 
-def append_durable(path: str | Path, text: str) -> int:
-    """Append ``text`` to ``path`` (created if needed), flush and fsync; return the new size, B."""
+def append_durable(path: str | Path, text: str, *, sync: bool = True) -> int:
+    """Append ``text`` to ``path`` (created if needed), flush and fsync; return the new size, B.
+
+    With ``sync=False`` the data reach the kernel (they survive the process being killed) but
+    are not forced to the disk (a power cut may lose them).
+    """
     path = Path(path)
     created = not path.exists()
     with open(path, "a", encoding="utf-8", newline="\n") as handle:
         handle.write(text)
         handle.flush()
-        os.fsync(handle.fileno())
+        if sync:
+            os.fsync(handle.fileno())
         size = handle.tell()
-    if created:
+    if created and sync:
         _fsync_dir(path.parent)
     return size
 
@@ -319,6 +324,11 @@ class SessionRecorder:
         Where.
     participant, session, task : str
         BIDS labels (letters and digits).
+    durable : bool
+        fsync every trial's rows and journal lines (the default, for people). False keeps the
+        same write order and journal -- a killed process still loses nothing -- without
+        forcing each trial to the disk; for simulated sessions, which are reproducible from
+        their seeds and would otherwise spend most of their time waiting for the disk.
 
     Raises
     ------
@@ -326,7 +336,9 @@ class SessionRecorder:
         For an invalid label.
     """
 
-    def __init__(self, dataset: Dataset, participant: str, session: str, task: str):
+    def __init__(self, dataset: Dataset, participant: str, session: str, task: str, *,
+                 durable: bool = True):
+        self.durable = bool(durable)
         self.dataset = dataset
         self.participant = check_label("participant", participant)
         self.session = check_label("session", session)
@@ -413,7 +425,8 @@ class SessionRecorder:
             self.journal_path.unlink()
         atomic_write_text(self.plan_path, json.dumps(plan, indent=1) + "\n")
         self._journal({"event": "begin", "time": _now(), "n_trials": len(plan["trials"]),
-                       "seed": plan["seed"], "protocol_hash": plan["protocol"]["hash"]})
+                       "seed": plan["seed"], "protocol_hash": plan["protocol"]["hash"],
+                       "fsync_per_trial": self.durable})
 
     def recover(self) -> RecoveryState:
         """Read the journal, repair what a crash left, and return the session's state.
@@ -515,7 +528,7 @@ class SessionRecorder:
             path = self.run_path(run, suffix)
             if not path.exists():
                 text = header(columns) + text
-            sizes[self.relative(path)] = append_durable(path, text)
+            sizes[self.relative(path)] = append_durable(path, text, sync=self.durable)
         self._journal({"event": "done", "time": _now(), "trial": trial, "attempt": attempt,
                        "run": run, "sizes": sizes})
 
@@ -546,7 +559,8 @@ class SessionRecorder:
 
     def _journal(self, record: Mapping[str, Any]) -> None:
         self.folder.mkdir(parents=True, exist_ok=True)
-        append_durable(self.journal_path, json.dumps(record, separators=(",", ":")) + "\n")
+        append_durable(self.journal_path, json.dumps(record, separators=(",", ":")) + "\n",
+                       sync=self.durable)
 
 
 def _read_rows(path: Path, columns) -> list[dict[str, Any]]:

@@ -681,7 +681,7 @@ def run_session(protocol: Protocol | str | Path, *, dataset_root: str | Path, pa
                 backend_options: Mapping[str, Any] | None = None, seed: int | None = None,
                 seed_base: int | None = None, resume: bool = False,
                 observer: Mapping[str, Any] | None = None, run_dependencies: bool = False,
-                participant_info: Mapping[str, Any] | None = None,
+                participant_info: Mapping[str, Any] | None = None, durable: bool | None = None,
                 on_event: EventCallback | None = None) -> SessionResult:
     """Run (or resume) one session of a protocol and write it as BIDS data.
 
@@ -714,6 +714,10 @@ def run_session(protocol: Protocol | str | Path, *, dataset_root: str | Path, pa
         participant, session, backend and observer.
     participant_info : mapping, optional
         ``age`` and ``sex`` for ``participants.tsv``.
+    durable : bool, optional
+        fsync each trial (:class:`~experiments.data.SessionRecorder`). Default: yes, except
+        for the simulated backend, whose sessions are reproducible from their seeds (a killed
+        process loses no finished trial either way; only a power cut could).
     on_event : callable, optional
         ``on_event(kind, info)`` with kinds ``"session"`` (start), ``"trial"`` (each
         recorded trial), ``"rest"``, ``"dependency"`` and ``"finished"``; for progress display.
@@ -737,7 +741,8 @@ def run_session(protocol: Protocol | str | Path, *, dataset_root: str | Path, pa
     emit = on_event or (lambda kind, info: None)
     dataset = Dataset(dataset_root)
     dataset.ensure()
-    recorder = SessionRecorder(dataset, participant, session, protocol.task)
+    durable = backend != "simulated" if durable is None else bool(durable)
+    recorder = SessionRecorder(dataset, participant, session, protocol.task, durable=durable)
     if backend == "simulated":
         if observer is None:
             observer = (_existing_observer(dataset, participant)
@@ -758,7 +763,7 @@ def run_session(protocol: Protocol | str | Path, *, dataset_root: str | Path, pa
                         session=session, backend=backend, backend_options=backend_options,
                         seed_base=seed_base, resume=True, observer=observer,
                         run_dependencies=True, participant_info=participant_info,
-                        on_event=on_event)
+                        durable=durable, on_event=on_event)
             dependency = resolve_dependency(protocol, dataset.root, participant, session)
         emit("dependency", {"choice": dependency})
     with recorder.lock():
@@ -972,7 +977,7 @@ def study_labels(n_participants: int, first: int = 1) -> list[str]:
 def run_study(protocol: Protocol | str | Path, *, dataset_root: str | Path,
               n_participants: int, seed: int | None = None, session: str = "1",
               resume: bool = False, backend_options: Mapping[str, Any] | None = None,
-              population=None, first: int = 1,
+              population=None, first: int = 1, durable: bool = False,
               on_event: EventCallback | None = None) -> list[SessionResult]:
     """A whole simulated study: ``n_participants`` simulated subjects through the protocol.
 
@@ -984,6 +989,9 @@ def run_study(protocol: Protocol | str | Path, *, dataset_root: str | Path,
     simulated subject goes through several experiments, as the thesis's subjects did). The
     session seeds derive from ``seed`` (default: the protocol's) and the labels. Earlier
     protocols the protocol depends on (the pre-run) are run first for each subject.
+
+    ``durable`` fsyncs every trial as for people (off by default: a simulated study is
+    reproducible from its seed).
 
     Returns
     -------
@@ -1013,5 +1021,5 @@ def run_study(protocol: Protocol | str | Path, *, dataset_root: str | Path,
                                    session=session, backend="simulated",
                                    backend_options=backend_options, seed_base=study_seed,
                                    resume=resume, observer=observer, run_dependencies=True,
-                                   on_event=on_event))
+                                   durable=durable, on_event=on_event))
     return results

@@ -108,14 +108,18 @@ class _Progress:
                                f"{choice.level} (most balanced coherent/incoherent time)")
 
 
-def _condition_table(title: str, rows, factors):
+def _condition_table(title: str, rows, factors, count: str = "n"):
+    from rich import box
     from rich.table import Table
 
-    table = Table(title=title, title_justify="left")
+    table = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, padding=(0, 1),
+                  caption="norm = (%A - %B) / (%A + %B), as Fig. 3.4; sw = A/B switches per "
+                          "trial", caption_justify="left")
+    short = {"orientation": "orientation", "visual_direction": "visual", "audio_motion": "audio"}
     for name in factors:
-        table.add_column(name)
-    for name in ("n", "% A", "% B", "% both", "% none", "switches", "(A-B)/(A+B)"):
-        table.add_column(name, justify="right")
+        table.add_column(short.get(name, name), no_wrap=True)
+    for name in (count, "%A", "%B", "%both", "%none", "sw", "norm"):
+        table.add_column(name, justify="right", no_wrap=True)
 
     def fmt(value, digits=1):
         return "n/a" if value is None or value != value else f"{value:.{digits}f}"
@@ -154,12 +158,13 @@ def _print_session(console, result, protocol, dataset_root: Path) -> None:
 
 
 def _print_study(console, results, protocol, dataset_root: Path) -> None:
+    from rich import box
     from rich.table import Table
 
     from experiments.responses import summarise
 
     table = Table(title=f"{protocol.name}: {len(results)} simulated participants",
-                  title_justify="left")
+                  title_justify="left", box=box.SIMPLE_HEAD)
     for name in ("participant", "observer seed", "trials", "chosen", "% A", "% B", "% none"):
         table.add_column(name, justify="left" if name in ("participant", "chosen") else "right")
     rows = []
@@ -175,13 +180,9 @@ def _print_study(console, results, protocol, dataset_root: Path) -> None:
     console.print(table)
     factors = list(protocol.factors)
     # mean over participants of their per-condition means (the repeated-measures layout)
-    group = summarise([{**row, "percent_both": row["percent_both"],
-                        "percent_none": row["percent_none"]} for row in rows], factors,
-                      levels={n: f.levels for n, f in protocol.factors.items()})
-    for row in group.by_condition:
-        row["n_trials"] = f"{row['n_trials']} subj"
+    group = summarise(rows, factors, levels={n: f.levels for n, f in protocol.factors.items()})
     console.print(_condition_table("group means per condition (mean of participant means)",
-                                   group.by_condition, factors))
+                                   group.by_condition, factors, count="subj"))
     console.print(f"data: {dataset_root}")
 
 
@@ -227,13 +228,14 @@ def _run(args: argparse.Namespace) -> int:
                                 n_participants=args.participants, seed=args.seed,
                                 session=args.session, resume=args.resume,
                                 backend_options=options, first=args.first_participant,
-                                on_event=progress)
+                                durable=args.fsync, on_event=progress)
         else:
             result = run_session(protocol, dataset_root=dataset_root,
                                  participant=args.participant, session=args.session,
                                  backend=backend, backend_options=options, seed=args.seed,
                                  resume=args.resume, run_dependencies=backend == "simulated",
-                                 participant_info=info, on_event=progress)
+                                 participant_info=info, durable=True if args.fsync else None,
+                                 on_event=progress)
     if args.participants is not None:
         _print_study(console, results, protocol, dataset_root)
     else:
@@ -265,6 +267,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              " derived from the protocol's seed and the labels")
     parser.add_argument("--resume", action="store_true",
                         help="continue an interrupted session at its first unfinished trial")
+    parser.add_argument("--fsync", action="store_true",
+                        help="fsync every trial also with the simulated backend (always done "
+                             "for people)")
     parser.add_argument("--time-scale", type=float, metavar="X",
                         help="simulated backend: wall-clock seconds per stimulus second "
                              "(default 0: as fast as possible; 1: real time)")

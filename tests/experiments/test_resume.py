@@ -34,7 +34,7 @@ TIME_SCALE = "0.002"  # 62 ms of wall clock per 31 s trial
 def _command(data: Path) -> list[str]:
     return [sys.executable, "-m", "experiments.cli", "run", PROTOCOL, "--participant", "01",
             "--backend", "simulated", "--data", str(data), "--seed", "123", "--resume",
-            "--no-progress", "--time-scale", TIME_SCALE]
+            "--no-progress", "--time-scale", TIME_SCALE, "--fsync"]
 
 
 def _run_to_completion(data: Path) -> subprocess.CompletedProcess:
