@@ -1,0 +1,549 @@
+"""Textured stereo images with ground-truth depth from a head pose (thesis Fig. 2.4, sec. 6.2.1).
+
+A ray caster: one ray per pixel centre of a :class:`models.camera.StereoCameraModel` view,
+placed by :func:`stimuli.vr.pose.camera_frames` (frontoparallel, verged, or turned by
+eye-in-head gaze). Every ray gets the distance at which it leaves the room box (walls, floor,
+ceiling); every solid (:mod:`stimuli.vr.primitives`) is intersected analytically, but only by
+the rays of the pixel rectangle its bounds cover, and a z-buffer keeps the nearest hit. The
+rectangle is the intersection of two conservative bounds: the projection of the solid's
+oriented bounding box (the hull of its 8 projected corners, when all are in front of the
+camera) and the exact projection bound of its bounding sphere (the planes through the
+camera's vertical axis that touch a sphere of radius ``r`` whose centre is at horizontal angle
+``beta`` and horizontal distance ``d`` make angles ``beta +- asin(r / d)`` and project to the
+columns ``u = cx - f tan(angle)``; likewise rows).
+
+Shading is Lambertian under one directional light plus ambient light, on procedural textures
+(:mod:`stimuli.vr.textures`); heads show a photographic face. The *depth map* follows
+:mod:`models.camera`: the Z coordinate, in the view's own camera frame, of the surface point
+each pixel sees (metres, NaN where nothing is seen), so that for a frontoparallel pair
+``disparity = f b / depth`` holds exactly.
+
+Implementation (NumPy, float32, structure of arrays): the (pixel, solid) pairs of all
+rectangles of a view are intersected in one vectorised pass, a scatter-min
+(``numpy.minimum.at``) reduces them into the z-buffer, the winners' surface attributes are
+computed and scattered, and every pixel of both views is shaded in one pass. The number of
+NumPy calls per frame therefore does not grow with the number of solids.
+
+Examples
+--------
+>>> import numpy as np
+>>> from models.camera import StereoCameraModel
+>>> from stimuli.vr.scene import scene_from_dict
+>>> scene = scene_from_dict({"room": {"min_corner": [-2, 0, -1], "max_corner": [2, 3, 3]}})
+>>> cam = StereoCameraModel(width=64, height=48, focal_px=60.0, baseline_m=0.1)
+>>> pair = render_stereo(scene, HeadPose(position=(0.0, 1.5, 0.0)), 0.0, cam)
+>>> pair.left.shape, pair.left.dtype.name
+((48, 64, 3), 'uint8')
+>>> round(float(pair.depth_left[24, 32]), 5)   # the far wall at Z = 3 m
+3.0
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from models.camera import StereoCameraModel
+from models.errors import ConfigError, check_range
+
+from .pose import CameraFrame, HeadPose, camera_frames
+from .primitives import Primitive, local_intervals, local_surface
+from .scene import Material, Scene
+from .textures import MaterialTable, face_albedo, shade
+from .world import World
+
+__all__ = [
+    "Lighting",
+    "ViewRender",
+    "StereoRender",
+    "render_views",
+    "render_view",
+    "render_stereo",
+    "motion_blur",
+    "add_sensor_noise",
+    "to_grey",
+]
+
+
+@dataclass(frozen=True)
+class Lighting:
+    """Scene lighting: ambient fraction and one directional light.
+
+    Parameters
+    ----------
+    ambient : float
+        Fraction of the light that is ambient (reaches every surface), in [0, 1].
+    direction : tuple of float
+        World direction *toward* the light (normalised internally); default from above, a
+        little to the left and behind the observer, like ceiling lamps of a lab.
+    exposure : float
+        Brightness gain applied before 8-bit quantisation, > 0.
+    """
+
+    ambient: float = 0.45
+    direction: tuple[float, float, float] = (0.3, 1.0, -0.5)
+    exposure: float = 1.0
+
+    def __post_init__(self) -> None:
+        check_range("ambient", self.ambient, low=0.0, high=1.0)
+        check_range("exposure", self.exposure, low=0.0, low_inclusive=False)
+        norm = float(np.linalg.norm(self.direction))
+        if not norm > 0:
+            raise ConfigError(f"direction must be a non-zero vector, got {self.direction!r}")
+
+    @property
+    def unit_direction(self) -> np.ndarray:
+        """Unit vector toward the light."""
+        d = np.asarray(self.direction, dtype=float)
+        return d / np.linalg.norm(d)
+
+
+@dataclass(frozen=True)
+class ViewRender:
+    """One rendered view.
+
+    Attributes
+    ----------
+    image : ndarray, (height, width, 3) uint8
+        RGB image.
+    depth : ndarray, (height, width) float32
+        Z of the seen point in this view's camera frame, metres; NaN where nothing is seen.
+    distance : ndarray, (height, width) float32
+        Distance along the ray from the optical centre, metres; NaN where nothing is seen.
+    labels : ndarray, (height, width) int16
+        Which scene object each pixel sees: 0 the room, ``k`` the k-th entry of
+        :attr:`stimuli.vr.world.World.labels`, -1 nothing.
+    """
+
+    image: np.ndarray
+    depth: np.ndarray
+    distance: np.ndarray
+    labels: np.ndarray
+
+
+@dataclass(frozen=True)
+class StereoRender:
+    """A rendered stereo pair at time ``t`` from ``pose`` (left camera at ``X = +b/2``)."""
+
+    t: float
+    pose: HeadPose
+    left_view: ViewRender
+    right_view: ViewRender
+
+    @property
+    def left(self) -> np.ndarray:
+        """Left RGB image."""
+        return self.left_view.image
+
+    @property
+    def right(self) -> np.ndarray:
+        """Right RGB image."""
+        return self.right_view.image
+
+    @property
+    def depth_left(self) -> np.ndarray:
+        """Ground-truth depth of the left view, metres."""
+        return self.left_view.depth
+
+    @property
+    def depth_right(self) -> np.ndarray:
+        """Ground-truth depth of the right view, metres."""
+        return self.right_view.depth
+
+
+DEFAULT_CAMERA = StereoCameraModel()
+"""The default 640 x 480 pair of :mod:`models.camera`."""
+
+
+@lru_cache(maxsize=8)
+def _camera_rays(camera: StereoCameraModel) -> np.ndarray:
+    # Camera-frame unit rays of every pixel centre as float32 components (3, height * width);
+    # the same for all views of a rectified pair.
+    rays = camera.ray_directions("left").reshape(-1, 3).T.astype(np.float32)
+    rays.setflags(write=False)
+    return rays
+
+
+def _angle_range(a: float, z: float, r: float) -> tuple[float, float] | None:
+    # Angles (in the plane spanned by one image axis and the optical axis) of the two planes
+    # through the camera that touch a sphere of radius r centred at (a, z); None: all angles.
+    d = float(np.hypot(a, z))
+    if d <= r:
+        return None
+    centre = float(np.arctan2(a, z))
+    half = float(np.arcsin(r / d))
+    return centre - half, centre + half
+
+
+def _pixel_rect(camera: StereoCameraModel, centre_cam: np.ndarray, radius: float
+                ) -> tuple[int, int, int, int] | None:
+    """Rows and columns ``(r0, r1, c0, c1)`` (half-open) a sphere may cover, None if none."""
+    bounds = []
+    for axis, principal, size in ((0, camera.cx, camera.width), (1, camera.cy, camera.height)):
+        span = _angle_range(centre_cam[axis], centre_cam[2], radius)
+        if span is None:
+            bounds.append((0, size))
+            continue
+        low, high = span
+        limit = 0.5 * np.pi - 1e-9
+        if low >= limit or high <= -limit:
+            return None  # entirely behind the camera in this direction
+        if low <= -limit or high >= limit:
+            # the sphere crosses the plane of the camera: clip the side that wraps
+            first = 0 if high >= limit else None
+            last = size if low <= -limit else None
+        else:
+            first = last = None
+        edge_a = principal - camera.focal_px * np.tan(np.clip(high, -limit, limit))
+        edge_b = principal - camera.focal_px * np.tan(np.clip(low, -limit, limit))
+        lo = 0 if first is not None else int(np.floor(edge_a)) - 1
+        hi = size if last is not None else int(np.ceil(edge_b)) + 2
+        lo, hi = max(lo, 0), min(hi, size)
+        if lo >= hi:
+            return None
+        bounds.append((lo, hi))
+    (c0, c1), (r0, r1) = bounds
+    return r0, r1, c0, c1
+
+
+def _box_rect(camera: StereoCameraModel, frame: CameraFrame, prim: Primitive
+              ) -> tuple[int, int, int, int] | None:
+    # Rows/columns covered by the projection of the solid's oriented bounding box; it is the
+    # hull of the 8 projected corners when all lie in front of the camera (else None: unknown).
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+    corners = frame.to_camera(prim.centre + (signs * prim.size) @ prim.rotation.T)
+    if np.any(corners[:, 2] <= 1e-3):
+        return None
+    u = camera.cx - camera.focal_px * corners[:, 0] / corners[:, 2]
+    v = camera.cy - camera.focal_px * corners[:, 1] / corners[:, 2]
+    c0, c1 = max(int(np.floor(u.min())) - 1, 0), min(int(np.ceil(u.max())) + 2, camera.width)
+    r0, r1 = max(int(np.floor(v.min())) - 1, 0), min(int(np.ceil(v.max())) + 2, camera.height)
+    return (r0, r1, c0, c1) if (c0 < c1 and r0 < r1) else (0, 0, 0, 0)
+
+
+def _solid_rect(camera: StereoCameraModel, frame: CameraFrame, prim: Primitive
+                ) -> tuple[int, int, int, int] | None:
+    sphere = _pixel_rect(camera, frame.to_camera(prim.centre), prim.bounding_radius)
+    if sphere is None:
+        return None
+    box = _box_rect(camera, frame, prim)
+    if box is not None:
+        sphere = (max(sphere[0], box[0]), min(sphere[1], box[1]),
+                  max(sphere[2], box[2]), min(sphere[3], box[3]))
+    if sphere[0] >= sphere[1] or sphere[2] >= sphere[3]:
+        return None
+    return sphere
+
+
+def _rotate(rotation: np.ndarray, x, y, z):
+    # rotation @ (x, y, z) on component arrays (Python-float coefficients keep float32)
+    r = rotation.tolist()
+    return (r[0][0] * x + r[0][1] * y + r[0][2] * z,
+            r[1][0] * x + r[1][1] * y + r[1][2] * z,
+            r[2][0] * x + r[2][1] * y + r[2][2] * z)
+
+
+# Room faces (code = 2 * axis + positive side): a shift of the pattern per face, so the four
+# walls do not repeat one another.
+_FACE_SHIFT = np.array([[0.0, 0.0], [1.7, 0.9], [3.4, 1.8], [5.1, 2.7], [6.8, 3.6], [8.5, 4.5]],
+                       dtype=np.float32)
+
+
+@dataclass(frozen=True)
+class _Solids:
+    """The solids of one frame as float32 columns (structure of arrays), for gathers."""
+
+    centre: np.ndarray  # (3, P)
+    rotation: np.ndarray  # (3, 3, P)
+    quadric: np.ndarray  # (3, P)
+    slab: np.ndarray  # (3, P)
+    uv_radius: np.ndarray  # (P,)
+    offset: np.ndarray  # (2, P)
+    row: np.ndarray  # (P,) material row (the back material's for face-textured heads)
+    label: np.ndarray  # (P,)
+    is_face: np.ndarray  # (P,)
+
+    @staticmethod
+    def build(primitives: Sequence[Primitive], rows: dict[Material, int]) -> _Solids:
+        count = len(primitives)
+
+        def column(values, width: int) -> np.ndarray:
+            return np.array(values, dtype=np.float32).reshape(count, width).T.copy()
+
+        face = [p.material.pattern == "face" for p in primitives]
+        return _Solids(
+            centre=column([p.centre for p in primitives], 3),
+            rotation=column([p.rotation for p in primitives], 9).reshape(3, 3, count),
+            quadric=column([p.quadric for p in primitives], 3),
+            slab=column([p.slab for p in primitives], 3),
+            uv_radius=column([p.uv_radius for p in primitives], 1)[0],
+            offset=column([p.texture_offset for p in primitives], 2),
+            row=np.array([rows[p.back_material] if f else rows[p.material]
+                          for p, f in zip(primitives, face, strict=True)], dtype=np.int32),
+            label=np.array([p.label for p in primitives], dtype=np.int16),
+            is_face=np.array(face, dtype=bool),
+        )
+
+
+def _pairs(camera: StereoCameraModel, frame: CameraFrame, primitives: Sequence[Primitive]
+           ) -> tuple[np.ndarray, np.ndarray]:
+    # (pixel, solid) pairs: every pixel of every solid's bounding rectangle
+    width = camera.width
+    pixels, owners = [], []
+    for index, prim in enumerate(primitives):
+        rect = _solid_rect(camera, frame, prim)
+        if rect is None:
+            continue
+        r0, r1, c0, c1 = rect
+        block = (np.arange(r0, r1, dtype=np.int32)[:, None] * width
+                 + np.arange(c0, c1, dtype=np.int32)[None, :]).ravel()
+        pixels.append(block)
+        owners.append(np.full(block.size, index, dtype=np.int32))
+    if not pixels:
+        return np.zeros(0, dtype=np.int32), np.zeros(0, dtype=np.int32)
+    return np.concatenate(pixels), np.concatenate(owners)
+
+
+def _trace_view(room, frame: CameraFrame, camera: StereoCameraModel, solids: _Solids,
+                primitives: Sequence[Primitive], face_rows: np.ndarray, near_m: float):
+    """Nearest surface and its attributes for every pixel of one view (component arrays)."""
+    d = _rotate(frame.rotation, *_camera_rays(camera))
+    o = [float(c) for c in frame.origin]
+
+    # where each ray leaves the room, and through which face
+    t_axis = []
+    for a in range(3):
+        low, high = float(room.min_corner[a]) - o[a], float(room.max_corner[a]) - o[a]
+        t_axis.append(np.where(d[a] > 0, np.float32(high), np.float32(low))
+                      / np.where(d[a] == 0, np.float32(1e-30), d[a]))
+    on_x = (t_axis[0] <= t_axis[1]) & (t_axis[0] <= t_axis[2])
+    on_y = ~on_x & (t_axis[1] <= t_axis[2])
+    on_z = ~on_x & ~on_y
+    t = np.minimum(np.minimum(t_axis[0], t_axis[1]), t_axis[2])
+    positive = np.where(on_x, d[0] > 0, np.where(on_y, d[1] > 0, d[2] > 0))
+    code = np.where(on_x, 0, np.where(on_y, 2, 4)) + positive
+    points = [o[a] + t * d[a] for a in range(3)]
+    sign = np.where(positive, np.float32(-1.0), np.float32(1.0))
+    zero = np.zeros_like(t)
+    normals = [np.where(on, sign, zero) for on in (on_x, on_y, on_z)]
+    u = np.where(on_x, points[2], points[0]) + _FACE_SHIFT[:, 0].take(code)
+    v = np.where(on_y, points[2], points[1]) + _FACE_SHIFT[:, 1].take(code)
+    row = face_rows.take(code)
+    label = np.zeros(t.shape, dtype=np.int16)
+    face = None
+
+    pixel, owner = _pairs(camera, frame, primitives)
+    if pixel.size:
+        # every pair in its solid's local frame: the origin per solid, the direction per pair
+        rot = solids.rotation
+        oc = [o[j] - solids.centre[j] for j in range(3)]
+        origin_solid = [rot[0, k] * oc[0] + rot[1, k] * oc[1] + rot[2, k] * oc[2]
+                        for k in range(3)]
+        dp = [d[j].take(pixel) for j in range(3)]
+        local_d = [rot[0, k].take(owner) * dp[0] + rot[1, k].take(owner) * dp[1]
+                   + rot[2, k].take(owner) * dp[2] for k in range(3)]
+        local_o = [c.take(owner) for c in origin_solid]
+        quadric = [c.take(owner) for c in solids.quadric]
+        slab = [c.take(owner) for c in solids.slab]
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            t_in, _ = local_intervals(local_o, local_d, quadric, slab)
+            t_pair = np.where(t_in > near_m, t_in, np.float32(np.inf)).astype(np.float32)
+        # z-buffer: the room's exit distance, lowered by every nearer solid
+        np.minimum.at(t, pixel, t_pair)
+        won = np.flatnonzero(t_pair == t.take(pixel))
+        if won.size:
+            hit_pixel = pixel.take(won)
+            hit_solid = owner.take(won)
+            reach = t_pair.take(won)
+            local = [local_o[k].take(won) + reach * local_d[k].take(won) for k in range(3)]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                normal_local, su, sv = local_surface(
+                    local, [q.take(won) for q in quadric], [s.take(won) for s in slab],
+                    solids.uv_radius.take(hit_solid))
+            for k in range(3):
+                normals[k][hit_pixel] = (rot[k, 0].take(hit_solid) * normal_local[0]
+                                         + rot[k, 1].take(hit_solid) * normal_local[1]
+                                         + rot[k, 2].take(hit_solid) * normal_local[2])
+            u[hit_pixel] = su + solids.offset[0].take(hit_solid)
+            v[hit_pixel] = sv + solids.offset[1].take(hit_solid)
+            row[hit_pixel] = solids.row.take(hit_solid)
+            label[hit_pixel] = solids.label.take(hit_solid)
+            is_face = solids.is_face.take(hit_solid)
+            if is_face.any():
+                keep = np.flatnonzero(is_face)
+                semi = 1.0 / solids.quadric[:, hit_solid[keep]].T
+                face = (hit_pixel[keep], np.stack([c[keep] for c in local], axis=-1), semi)
+    return d, t, normals, u, v, row, label, face
+
+
+def render_views(world: World | Scene, frames: Sequence[CameraFrame],
+                 camera: StereoCameraModel, t: float, *, lighting: Lighting = Lighting(),
+                 near_m: float = 0.02) -> list[ViewRender]:
+    """Render what cameras (or eyes) at ``frames`` see at time ``t``.
+
+    Parameters
+    ----------
+    world : World or Scene
+        The scene (a Scene is compiled on the fly).
+    frames : sequence of CameraFrame
+        Optical centres and world-from-camera rotations
+        (:func:`stimuli.vr.pose.camera_frames`).
+    camera : StereoCameraModel
+        Intrinsics (the baseline is already in the frames).
+    t : float
+        Scene time, seconds.
+    lighting : Lighting
+        Lighting model.
+    near_m : float
+        Surfaces nearer than this along a ray are not drawn, metres, >= 0.
+
+    Returns
+    -------
+    list of ViewRender
+        One per frame.
+    """
+    check_range("near_m", near_m, low=0.0)
+    world = world if isinstance(world, World) else World(world)
+    primitives = world.primitives(t)
+    room = world.scene.room
+    height, width = camera.height, camera.width
+    materials = [room.walls, room.floor, room.ceiling]
+    for prim in primitives:
+        materials.append(prim.material)
+        if prim.back_material is not None:
+            materials.append(prim.back_material)
+    table = MaterialTable.from_materials(materials)
+    rows = table.index_of
+    face_rows = np.full(6, rows[room.walls], dtype=np.int32)
+    face_rows[2], face_rows[3] = rows[room.floor], rows[room.ceiling]
+    solids = _Solids.build(primitives, rows)
+
+    # trace every view, then shade all pixels of all views in one pass
+    traced = [_trace_view(room, frame, camera, solids, primitives, face_rows, near_m)
+              for frame in frames]
+    d, normals = ([np.concatenate([view[i][k] for view in traced]) for k in range(3)]
+                  for i in (0, 2))
+    t_hit, u, v, row = (np.concatenate([view[i] for view in traced]) for i in (1, 3, 4, 5))
+    incidence = np.abs(d[0] * normals[0] + d[1] * normals[1] + d[2] * normals[2])
+    footprint = t_hit * np.float32(1.0 / camera.focal_px) / np.maximum(incidence,
+                                                                      np.float32(0.2))
+    colour = shade(table, row, u, v, footprint)
+    n_pixels = height * width
+    for view, traced_view in enumerate(traced):
+        if traced_view[7] is not None:
+            pixel, local, semi = traced_view[7]
+            index = pixel + view * n_pixels
+            colour[index] = face_albedo(local, semi, footprint[index], colour[index])
+    light = [float(c) for c in lighting.unit_direction]
+    lambert = np.maximum(light[0] * normals[0] + light[1] * normals[1] + light[2] * normals[2],
+                         np.float32(0.0))
+    brightness = (lighting.ambient + (1.0 - lighting.ambient) * lambert) * (
+        lighting.exposure * 255.0)
+    image = colour * brightness[:, None]
+    image += 0.5
+    image = np.clip(image, 0, 255, out=image).astype(np.uint8)
+    depth_factor = _camera_rays(camera)[2]
+    out = []
+    for view, traced_view in enumerate(traced):
+        span = slice(view * n_pixels, (view + 1) * n_pixels)
+        t_view = t_hit[span]
+        seen = np.isfinite(t_view)
+        out.append(ViewRender(
+            image=image[span].reshape(height, width, 3),
+            depth=np.where(seen, t_view * depth_factor,
+                           np.float32(np.nan)).reshape(height, width),
+            distance=np.where(seen, t_view, np.float32(np.nan)).reshape(height, width),
+            labels=np.where(seen, traced_view[6], np.int16(-1)).reshape(height, width),
+        ))
+    return out
+
+
+def render_view(world: World | Scene, frame: CameraFrame, camera: StereoCameraModel, t: float,
+                *, lighting: Lighting = Lighting(), near_m: float = 0.02) -> ViewRender:
+    """Render what one camera (or eye) at ``frame`` sees at time ``t`` (see
+    :func:`render_views`); e.g. the cyclopean view ``camera_frames(pose, camera)["cyclopean"]``.
+    """
+    return render_views(world, [frame], camera, t, lighting=lighting, near_m=near_m)[0]
+
+
+def render_stereo(world: World | Scene, pose: HeadPose, t: float,
+                  camera: StereoCameraModel = DEFAULT_CAMERA, *,
+                  lighting: Lighting = Lighting(), near_m: float = 0.02) -> StereoRender:
+    """Render the stereo pair (and ground-truth depth) seen from ``pose`` at time ``t``.
+
+    Parameters
+    ----------
+    world : World or Scene
+        The scene.
+    pose : HeadPose
+        Head pose in the room (with vergence and gaze when wanted).
+    t : float
+        Scene time, seconds.
+    camera : StereoCameraModel
+        Intrinsics and baseline of the pair.
+    lighting : Lighting
+        Lighting model.
+    near_m : float
+        Near clipping distance, metres.
+
+    Returns
+    -------
+    StereoRender
+        Left and right RGB images, depth maps (Z in each camera's frame), labels.
+    """
+    frames = camera_frames(pose, camera)
+    left, right = render_views(world, [frames["left"], frames["right"]], camera, t,
+                               lighting=lighting, near_m=near_m)
+    return StereoRender(t=float(t), pose=pose, left_view=left, right_view=right)
+
+
+def motion_blur(image: np.ndarray, shift_px: tuple[float, float]) -> np.ndarray:
+    """Blur an image along the motion of its content during one exposure.
+
+    Parameters
+    ----------
+    image : ndarray, (height, width[, channels]) uint8 or float
+        The sharp image.
+    shift_px : (float, float)
+        How far the image content moves during the exposure, ``(du, dv)`` pixels.
+
+    Returns
+    -------
+    ndarray
+        The image averaged along the segment (a line kernel, OpenCV ``filter2D``), same dtype.
+    """
+    import cv2
+
+    du, dv = (float(s) for s in shift_px)
+    length = float(np.hypot(du, dv))
+    if length < 1.0:
+        return image
+    size = int(np.ceil(length)) | 1
+    kernel = np.zeros((size, size), dtype=np.float32)
+    centre = size // 2
+    steps = max(2, 4 * size)
+    for s in np.linspace(-0.5, 0.5, steps):
+        kernel[int(round(centre + s * dv)), int(round(centre + s * du))] += 1.0
+    kernel /= kernel.sum()
+    return cv2.filter2D(image, -1, kernel, borderType=cv2.BORDER_REPLICATE)
+
+
+def add_sensor_noise(image: np.ndarray, std: float, rng: int | np.random.Generator
+                     ) -> np.ndarray:
+    """Add Gaussian sensor noise of ``std`` grey levels to a uint8 image (seeded)."""
+    check_range("std", std, low=0.0)
+    if std == 0:
+        return image
+    rng = np.random.default_rng(rng)
+    noisy = image.astype(np.float32) + rng.normal(0.0, std, size=image.shape).astype(np.float32)
+    return np.clip(noisy + 0.5, 0, 255).astype(np.uint8)
+
+
+def to_grey(image: np.ndarray) -> np.ndarray:
+    """ITU-R BT.601 luma of an RGB uint8 image (OpenCV's ``COLOR_RGB2GRAY``)."""
+    import cv2
+
+    return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
