@@ -19,6 +19,12 @@ protocol copy ``..._protocol.toml``, the trial list ``..._trials.json``, the cra
 Missing values are written ``n/a`` (BIDS). Times are seconds; percentages are of the full
 trial length (sec. 3.2.2).
 
+The same module turns rows back into what the models need, exactly as the runner built them:
+:func:`observer_trial_from_row` (a ``_beh.tsv`` row and the protocol's audio parameters ->
+:class:`models.observers.ObserverTrial`) and :func:`response_intervals` (``_events.tsv``
+response rows -> the trial's time line), so that fitting an observer to recorded data
+(:mod:`analysis`) sees the trials the simulated observer saw.
+
 Examples
 --------
 >>> from analysis.schema import BEH_COLUMNS, format_row, names, run_file
@@ -43,6 +49,7 @@ from types import MappingProxyType
 from typing import Any, Literal
 
 from models.errors import ConfigError, DataError
+from models.observers import ObserverTrial
 
 __all__ = [
     "BIDS_VERSION",
@@ -71,6 +78,11 @@ __all__ = [
     "task_sidecar",
     "session_file",
     "stem",
+    "AUDIO_SAMPLE_STEP_S",
+    "panned_ild_db",
+    "observer_trial",
+    "observer_trial_from_row",
+    "response_intervals",
 ]
 
 BIDS_VERSION = "1.10.0"
@@ -493,3 +505,114 @@ def session_file(root: str | Path, subject: str, session: str, task: str,
     """impep's own files in the session folder (listed in ``.bidsignore``)."""
     return session_dir(root, subject, session) / f"{stem(subject, session, task)}_{suffix}"
 
+
+
+#: Sampling step of the panned ILD handed to observers, s (the runner uses the same).
+AUDIO_SAMPLE_STEP_S = 0.05
+
+
+def panned_ild_db(audio_params: Mapping[str, Any], motion: str, duration_s: float,
+                  times_s) -> Any:
+    """ILD ``20 log10(g_l / g_r)`` (dB) of the tangent-law panning (eq. 3.1) at ``times_s``.
+
+    Parameters
+    ----------
+    audio_params : mapping
+        The protocol's ``[stimulus.audio.params]`` (fields of
+        :class:`stimuli.audio.PannedNoiseParams` other than ``motion`` and ``duration_s``).
+    motion : str
+        The trial's ``audio_motion`` (not ``"none"``).
+    duration_s : float
+        Stimulus duration, s.
+    times_s : array_like
+        Times from stimulus onset, s.
+    """
+    import numpy as np
+
+    from stimuli.audio import PannedNoiseParams
+
+    params = PannedNoiseParams(**{**dict(audio_params), "motion": motion,
+                                  "duration_s": duration_s})
+    g_l, g_r = params.trajectory().gains(np.asarray(times_s, dtype=float), params.theta0,
+                                         normalisation=params.normalisation)
+    return 20.0 * np.log10(np.asarray(g_l) / np.asarray(g_r))
+
+
+def observer_trial(*, duration_s: float, report: str, orientation_deg: tuple | None,
+                   visual_direction: str | None, visual_stimulus: str | None,
+                   audio_motion: str | None, audio_params: Mapping[str, Any] | None
+                   ) -> ObserverTrial:
+    """The :class:`~models.observers.ObserverTrial` of a trial's stimulus parameters.
+
+    ``visual_direction`` ``"none"`` (or None) means no visual stimulus; ``audio_motion``
+    ``"none"`` (or None) no sound. The ILD is sampled every :data:`AUDIO_SAMPLE_STEP_S`.
+
+    Raises
+    ------
+    ConfigError
+        When a sound is named but ``audio_params`` is missing, or a value is invalid.
+    """
+    import numpy as np
+
+    visual = visual_direction not in (None, "none")
+    times = ild = None
+    if audio_motion not in (None, "none"):
+        if audio_params is None:
+            raise ConfigError(f"audio_motion {audio_motion!r} needs the protocol's audio "
+                              "parameters ([stimulus.audio.params] of the session's protocol "
+                              "copy)")
+        times = np.arange(0.0, duration_s + AUDIO_SAMPLE_STEP_S / 2, AUDIO_SAMPLE_STEP_S)
+        ild = panned_ild_db(audio_params, audio_motion, duration_s, times)
+    return ObserverTrial(
+        duration_s=float(duration_s), report=report,  # type: ignore[arg-type]
+        orientation_deg=tuple(orientation_deg) if visual else None,
+        visual_direction=visual_direction if visual else None,  # type: ignore[arg-type]
+        stimulus_kind="plaid" if visual_stimulus == "plaid" else "aperture",
+        audio_times_s=times, audio_ild_db=ild)
+
+
+def observer_trial_from_row(row: Mapping[str, Any],
+                            audio_params: Mapping[str, Any] | None = None) -> ObserverTrial:
+    """The observer's view of a ``_beh.tsv`` row (see :func:`observer_trial`).
+
+    Parameters
+    ----------
+    row : mapping
+        A typed row of :data:`BEH_COLUMNS`.
+    audio_params : mapping, optional
+        ``[stimulus.audio.params]`` of the session's protocol copy (needed for trials with
+        sound).
+    """
+    orientation = None
+    if row.get("orientation_a_deg") is not None and row.get("orientation_b_deg") is not None:
+        orientation = (float(row["orientation_a_deg"]), float(row["orientation_b_deg"]))
+    return observer_trial(duration_s=float(row["stimulus_duration"]), report=row["report"],
+                          orientation_deg=orientation,
+                          visual_direction=row.get("visual_direction"),
+                          visual_stimulus=row.get("visual_stimulus"),
+                          audio_motion=row.get("audio_motion"), audio_params=audio_params)
+
+
+def response_intervals(events_rows: Iterable[Mapping[str, Any]], trial: int,
+                       stimulus_onset: float, stimulus_duration: float,
+                       tolerance: float = 5e-6) -> list[tuple[float, float, str]]:
+    """A trial's response time line from its ``_events.tsv`` rows.
+
+    Response rows of ``trial`` become ``(start_s, end_s, state)`` from stimulus onset, sorted;
+    the microsecond rounding of the TSV is undone by joining neighbours closer than
+    ``tolerance`` and snapping to 0 and to the stimulus end.
+    """
+    items = sorted((float(r["onset"]) - stimulus_onset,
+                    float(r["onset"]) - stimulus_onset + float(r["duration"]), r["response"])
+                   for r in events_rows
+                   if r["trial_type"] == "response" and int(r["trial"]) == int(trial))
+    out: list[tuple[float, float, str]] = []
+    for start, end, state in items:
+        if out and abs(start - out[-1][1]) < tolerance:
+            start = out[-1][1]
+        elif not out and abs(start) < tolerance:
+            start = 0.0
+        out.append((start, end, state))
+    if out and abs(out[-1][1] - stimulus_duration) < tolerance:
+        out[-1] = (out[-1][0], float(stimulus_duration), out[-1][2])
+    return out

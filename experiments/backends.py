@@ -271,27 +271,13 @@ class ReplayBackend(BackendBase):
         if row["condition"] != trial.condition:
             raise DataError(f"trial {trial.number}: recorded condition {row['condition']!r} is "
                             f"not the presented {trial.condition!r}", path=str(self.source_root))
+        from analysis.schema import response_intervals
+
         onset, duration = float(row["stimulus_onset"]), float(row["stimulus_duration"])
-        intervals = sorted((r["onset"] - onset, r["onset"] - onset + r["duration"],
-                            r["response"]) for r in self._events.get(trial.number, [])
-                           if r["trial_type"] == "response")
-        return ResponseTimeline.from_intervals(_snapped(intervals, duration), duration,
+        intervals = response_intervals(self._events.get(trial.number, []), trial.number, onset,
+                                       duration)
+        return ResponseTimeline.from_intervals(intervals, duration,
                                                meta={"replayed_from": str(self.source_root)})
-
-
-def _snapped(intervals: list[tuple[float, float, str]], duration: float,
-             tolerance: float = 5e-6) -> list[tuple[float, float, str]]:
-    """Undo the microsecond rounding of the TSV: join neighbours, snap to 0 and the end."""
-    out: list[tuple[float, float, str]] = []
-    for start, end, state in intervals:
-        if out and abs(start - out[-1][1]) < tolerance:
-            start = out[-1][1]
-        elif not out and abs(start) < tolerance:
-            start = 0.0
-        out.append((start, end, state))
-    if out and abs(out[-1][1] - duration) < tolerance:
-        out[-1] = (out[-1][0], duration, out[-1][2])
-    return out
 
 
 BackendFactory = Callable[[SessionContext, Mapping[str, Any]], Backend]

@@ -42,7 +42,14 @@ from typing import Any
 
 import numpy as np
 
-from analysis.schema import BEH_COLUMNS, EVENTS_COLUMNS, check_label, sidecar
+from analysis.schema import (
+    AUDIO_SAMPLE_STEP_S,
+    BEH_COLUMNS,
+    EVENTS_COLUMNS,
+    check_label,
+    observer_trial,
+    sidecar,
+)
 from experiments.backends import SessionContext, backend_observer, create_backend
 from experiments.data import Dataset, SessionRecorder, read_journal
 from experiments.protocol import (
@@ -74,8 +81,6 @@ __all__ = [
     "AUDIO_SAMPLE_STEP_S",
 ]
 
-#: Sampling step of the panned trajectory handed to simulated observers (ILD samples), s.
-AUDIO_SAMPLE_STEP_S = 0.05
 
 
 # --------------------------------------------------------------------------------------------
@@ -325,18 +330,21 @@ class TrialStimulus:
         return panned_noise(self.noise_params(), self.trial.seed, binaural=binaural)
 
     def observer_trial(self) -> ObserverTrial:
-        """What a simulated observer is given (no frames, no samples of sound)."""
-        times = ild = None
-        if self.has_audio:
-            times = np.arange(0.0, self.duration_s + AUDIO_SAMPLE_STEP_S / 2, AUDIO_SAMPLE_STEP_S)
-            ild = self.audio_ild_db(times)
-        return ObserverTrial(
-            duration_s=self.duration_s, report=self.report,  # type: ignore[arg-type]
+        """What a simulated observer is given (no frames, no samples of sound).
+
+        Built by :func:`analysis.schema.observer_trial`, the function that rebuilds it from the
+        written rows for fitting, so that fits see exactly what the observer saw.
+        """
+        audio = None
+        if self.audio_params is not None:
+            audio = {k: v for k, v in self.audio_params.items()
+                     if k not in ("motion", "duration_s")}
+        return observer_trial(
+            duration_s=self.duration_s, report=self.report,
             orientation_deg=self.orientation_deg,
-            visual_direction=None if not self.has_visual
-            else self.trial.visual_direction,  # type: ignore[arg-type]
-            stimulus_kind="plaid" if self.visual_generator == "plaid" else "aperture",
-            audio_times_s=times, audio_ild_db=ild)
+            visual_direction=self.trial.visual_direction if self.has_visual else None,
+            visual_stimulus=self.visual_generator, audio_motion=self.audio_motion,
+            audio_params=audio)
 
     def visual_frames(self):
         """The lazy movie of the visual stimulus (:mod:`stimuli.gratings`)."""

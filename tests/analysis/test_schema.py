@@ -136,3 +136,46 @@ def test_layout():
     path = session_file("/d", "01", "2", "prerun", "trials.json")
     assert path.parent.name == "ses-2"
     assert any(path.match(pattern) for pattern in BIDSIGNORE)
+
+
+def test_rows_rebuild_exactly_what_the_simulated_observer_saw(tmp_path):
+    """The fit path: BIDS rows -> ObserverTrial + time line -> loglik, as in the session."""
+    import tomllib
+
+    import numpy as np
+
+    from analysis.schema import observer_trial_from_row, response_intervals
+    from experiments.data import Dataset, SessionRecorder
+    from experiments.protocol import load_protocol
+    from experiments.runner import Trial, build_stimulus, run_session
+    from models.observers import AudioVisualDirectionObserver, AudioVisualDirectionParams
+
+    protocol = load_protocol("context-visual-on-auditory")
+    result = run_session(protocol, dataset_root=tmp_path, participant="01",
+                         run_dependencies=True)
+    recorder = SessionRecorder(Dataset(tmp_path), "01", "1", protocol.task)
+    audio = tomllib.loads(recorder.protocol_path.read_text())["stimulus"]["audio"]["params"]
+    rows = recorder.beh_rows()
+    events = recorder.events_rows(1) + recorder.events_rows(2)
+    trials = [observer_trial_from_row(r, audio) for r in rows]
+    responses = [response_intervals(events, r["trial"], r["stimulus_onset"],
+                                    r["stimulus_duration"]) for r in rows]
+    plan = [Trial.from_dict(t) for t in recorder.load_plan()["trials"]]
+    params = AudioVisualDirectionParams.from_flat(result.observer["parameters"])
+    observer = AudioVisualDirectionObserver(params)
+    for trial, row, got, timeline in zip(plan, rows, trials, responses, strict=True):
+        assert row["trial"] == trial.number and row["condition"] == trial.condition
+        seen = build_stimulus(protocol, trial).observer_trial()
+        assert got.visual_direction == seen.visual_direction
+        assert got.orientation_deg == seen.orientation_deg and got.report == seen.report
+        np.testing.assert_array_equal(got.audio_ild_db, seen.audio_ild_db)
+        again = observer.simulate(seen, np.random.default_rng(trial.seed))
+        assert [s for _, _, s in timeline] == [i.state for i in again]
+        np.testing.assert_allclose([e for _, e, _ in timeline], [i.end_s for i in again],
+                                   atol=2e-6)
+    from_rows = observer.loglik(params, trials, responses)
+    in_memory = observer.loglik(params, [build_stimulus(protocol, t).observer_trial()
+                                         for t in plan],
+                                [observer.simulate(build_stimulus(protocol, t).observer_trial(),
+                                                   np.random.default_rng(t.seed)) for t in plan])
+    assert from_rows == pytest.approx(in_memory, abs=1e-3)
