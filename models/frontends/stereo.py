@@ -344,9 +344,12 @@ class StereoMatcher:
     def _population(self, grey_l: np.ndarray, grey_r: np.ndarray):
         d0, n = self.min_disparity, self.num_disparities
         half = self.population_range_px // 2
-        # working ranges [start, start + width) clipped to the search range, overlapping by half
+        # working ranges overlapping by half; a unit codes the inside of its range (a best
+        # match on an edge is rejected), so each range extends one disparity beyond the band
+        # [start, start + width) it codes, and every disparity is coded by two units per scale
         starts = np.arange(d0 - half, d0 + n, half)
-        ranges = [(max(s, d0), min(s + self.population_range_px, d0 + n)) for s in starts]
+        ranges = [(max(s - 1, d0), min(s + self.population_range_px + 1, d0 + n))
+                  for s in starts]
         ranges = np.array([(a, b) for a, b in ranges if b - a >= 3], dtype=np.int64)
         left = _prefilter(grey_l)
         right = _prefilter(grey_r)
