@@ -1078,7 +1078,7 @@ def _chain_loglik(m00, m01, m10, m11, initial0, initial1) -> np.ndarray:
 
 def _direction_loglik(p: AudioVisualDirectionParams, data: _DirectionData) -> np.ndarray:
     """Per-trial log-likelihood of auditory-direction time lines (forward algorithm)."""
-    n, n_bins = data.observed.shape
+    n = data.observed.shape[0]
     if n == 0:
         return np.zeros(0)
     dt = data.bin_s
