@@ -62,7 +62,9 @@ __all__ = [
     "make_observer",
     "register_backend",
     "available_backends",
+    "backend_observer",
     "create_backend",
+    "PLUGIN_ERRORS",
 ]
 
 #: Simulated observer kinds: name -> (observer class, parameter class).
@@ -292,6 +294,10 @@ class _Entry:
 
 _REGISTRY: dict[str, _Entry] = {}
 _PLUGINS_LOADED = False
+#: Plugins that failed to load: module or entry point -> the error (shown when a backend is
+#: missing and by ``impep run --list-backends``; a broken optional plugin must not stop the
+#: simulated and replay backends).
+PLUGIN_ERRORS: dict[str, str] = {}
 
 
 def register_backend(name: str, factory: BackendFactory, *, description: str = "",
@@ -335,13 +341,19 @@ def _load_plugins() -> None:
     try:
         importlib.import_module("experiments.presentation")
     except ModuleNotFoundError as exc:
-        if exc.name not in ("experiments.presentation",):
-            raise
+        if exc.name != "experiments.presentation":
+            PLUGIN_ERRORS["experiments.presentation"] = f"{type(exc).__name__}: {exc}"
+    except Exception as exc:  # noqa: BLE001 - reported, see PLUGIN_ERRORS
+        PLUGIN_ERRORS["experiments.presentation"] = f"{type(exc).__name__}: {exc}"
     from importlib.metadata import entry_points
 
     for point in entry_points(group="impep.backends"):
-        if point.name not in _REGISTRY:
+        if point.name in _REGISTRY:
+            continue
+        try:
             register_backend(point.name, point.load(), description=f"plugin {point.value}")
+        except Exception as exc:  # noqa: BLE001 - reported, see PLUGIN_ERRORS
+            PLUGIN_ERRORS[f"entry point {point.name}"] = f"{type(exc).__name__}: {exc}"
 
 
 def available_backends() -> dict[str, str]:
@@ -367,8 +379,10 @@ def create_backend(name: str, context: SessionContext,
     """
     _load_plugins()
     if name not in _REGISTRY:
+        failed = "".join(f"; {where} failed to load: {error}"
+                         for where, error in PLUGIN_ERRORS.items())
         raise ConfigError(f"unknown backend {name!r} (available: "
-                          f"{', '.join(sorted(_REGISTRY))})")
+                          f"{', '.join(sorted(_REGISTRY))}){failed}")
     return _REGISTRY[name].factory(context, dict(options or {}))
 
 

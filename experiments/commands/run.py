@@ -203,8 +203,12 @@ def _run(args: argparse.Namespace) -> int:
                 console.print(f"{name}: [red]invalid[/red] ({exc})")
         return 0
     if args.list_backends:
+        from experiments.backends import PLUGIN_ERRORS
+
         for name, description in available_backends().items():
             console.print(f"{name}: {description}")
+        for where, error in PLUGIN_ERRORS.items():
+            console.print(f"-- {where} failed to load: {error}")
         return 0
     if args.protocol is None:
         raise ConfigError("PROTOCOL is required (a file or a shipped name; see "
