@@ -5,6 +5,9 @@ SET.sofa --out cal.npz`` is the virtual binaural calibration: broadband noise co
 published HRIR set at the centre of every cell of the auditory grid stands in for the
 loudspeaker of Fig. 4.11, and the binaural processor's Z vectors per cell give the normal
 distributions of eqs 4.9a-d, written as an ``.npz`` file that ``impep localise`` reads.
+``impep calibrate stereo`` (chessboard pairs -> intrinsics, R, T, rectification, sigma_min) and
+``impep calibrate camera-imu`` (vertical chessboards + gravity -> eqs 4.7-4.8) are in
+:mod:`experiments.commands._calibrate_vision`.
 """
 
 from __future__ import annotations
@@ -109,3 +112,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                    description=__doc__)
     procedures = parser.add_subparsers(dest="procedure", metavar="PROCEDURE")
     _add_binaural(procedures)
+    from experiments.commands._calibrate_vision import add_camera_imu, add_stereo
+
+    add_stereo(procedures)  # stereo chessboards (eq. 4.4, sigma_min)
+    add_camera_imu(procedures)  # camera-IMU rotation (eqs 4.7-4.8)
