@@ -392,7 +392,6 @@ def test_cli_session_study_and_errors(tmp_path, capsys):
     for argv, message in [
         (["--participant", "Jane Doe", "--backend", "simulated"], "participant label"),
         (["--participants", "2", "--backend", "replay"], "needs --backend simulated"),
-        (["--participant", "01"], "no presentation backend for people"),
         (["--backend", "simulated"], "either --participant"),
         (["--participant", "09", "--backend", "nope"], "unknown backend 'nope'"),
     ]:
@@ -403,3 +402,36 @@ def test_cli_session_study_and_errors(tmp_path, capsys):
     assert "context-visual-on-auditory" in capsys.readouterr().out
     assert cli.main(["run", "--list-backends"]) == 0
     assert "simulated" in capsys.readouterr().out
+
+
+def test_without_a_backend_for_people_the_cli_says_how_to_simulate(monkeypatch, tmp_path, capsys):
+    import experiments.backends as backends
+
+    registry = {k: v for k, v in backends._REGISTRY.items() if k not in ("window", "browser")}
+    monkeypatch.setattr(backends, "_REGISTRY", registry)
+    monkeypatch.setattr(backends, "_PLUGINS_LOADED", True)
+    assert cli.main(["run", "prerun-ambiguity", "--participant", "01", "--data",
+                     str(tmp_path), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "no presentation backend for people" in err and "--backend simulated" in err
+
+
+def test_a_broken_plugin_does_not_stop_the_simulated_backend(monkeypatch):
+    import experiments.backends as backends
+
+    original = backends.importlib.import_module
+
+    def broken(name, *args, **kwargs):
+        if name == "experiments.presentation":
+            raise RuntimeError("no display")
+        return original(name, *args, **kwargs)
+
+    registry = {k: v for k, v in backends._REGISTRY.items() if k not in ("window", "browser")}
+    monkeypatch.setattr(backends, "_REGISTRY", registry)
+    monkeypatch.setattr(backends, "_PLUGINS_LOADED", False)
+    monkeypatch.setattr(backends, "PLUGIN_ERRORS", {})
+    monkeypatch.setattr(backends.importlib, "import_module", broken)
+    assert "simulated" in available_backends()
+    assert "RuntimeError: no display" in backends.PLUGIN_ERRORS["experiments.presentation"]
+    with pytest.raises(ConfigError, match="experiments.presentation failed to load"):
+        create_backend("window", None)
