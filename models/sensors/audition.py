@@ -97,9 +97,9 @@ def _grid_to_dict(grid: BVMConfig) -> dict[str, Any]:
 class BinauralCalibration:
     """Per-cell normal distributions of the binaural cues (eqs 4.9a-d) on an auditory grid.
 
-    Build one with :meth:`fit` (from measurement vectors per cell), with
-    :func:`spherical_head_calibration` (a physical model, for tests and simulation) or with
-    :meth:`load`.
+    The arrays are read-only copies. Build one with :meth:`fit` (from measurement vectors per
+    cell), with :func:`spherical_head_calibration` (a physical model, for tests and
+    simulation) or with :meth:`load`.
 
     Attributes
     ----------
@@ -134,15 +134,17 @@ class BinauralCalibration:
     def __post_init__(self) -> None:
         shape = self.grid.shape + (1 + len(self.frequencies_hz),)
         for name in ("mean_source", "sd_source", "mean_background", "sd_background"):
-            value = np.asarray(getattr(self, name), dtype=np.float64)
+            value = np.array(getattr(self, name), dtype=np.float64)  # own, read-only copy
             if value.shape != shape:
                 raise ConfigError(f"{name} must have shape {shape}, got {value.shape}")
+            value.setflags(write=False)
             object.__setattr__(self, name, value)
-        counts = np.asarray(self.n_measurements)
+        counts = np.array(self.n_measurements, dtype=np.int64)
         if counts.shape != self.grid.shape:
             raise ConfigError(f"n_measurements must have shape {self.grid.shape}, "
                               f"got {counts.shape}")
-        object.__setattr__(self, "n_measurements", counts.astype(np.int64))
+        counts.setflags(write=False)
+        object.__setattr__(self, "n_measurements", counts)
         object.__setattr__(self, "frequencies_hz", tuple(float(f) for f in self.frequencies_hz))
         for name in ("sd_source", "sd_background"):
             sd = getattr(self, name)
@@ -578,11 +580,20 @@ def _direct_logliks(log_source, log_background, calibrated):
     return occupied, empty
 
 
+@lru_cache(maxsize=8)
 def _device_arrays(calibration: BinauralCalibration):
+    # Cached per calibration object (identity: it is immutable) so that a measurement per BVM
+    # step does not copy the tables to the device again.
     m = 1 + calibration.n_channels
     return tuple(jnp.asarray(a.reshape(-1, m), jnp.float32) for a in (
         calibration.mean_source, calibration.sd_source, calibration.mean_background,
         calibration.sd_background))
+
+
+@lru_cache(maxsize=8)
+def _device_lookup(cfg: BVMConfig, calibration: BinauralCalibration):
+    return (jnp.asarray(_auditory_index(cfg, calibration.grid)),
+            jnp.asarray(calibration.calibrated.ravel()))
 
 
 @jax.jit
@@ -624,9 +635,8 @@ def binaural_loglik(cfg: BVMConfig, calibration: BinauralCalibration, z, *,
     z = _check_z(calibration, z, use_ild)
     log_source, log_background = _cue_logliks(*_device_arrays(calibration),
                                               jnp.asarray(z, jnp.float32))
-    occupied, empty = _direct_logliks(log_source, log_background,
-                                      jnp.asarray(calibration.calibrated.ravel()))
-    index = jnp.asarray(_auditory_index(cfg, calibration.grid))
+    index, calibrated = _device_lookup(cfg, calibration)
+    occupied, empty = _direct_logliks(log_source, log_background, calibrated)
     return (_to_bvm(occupied, index).reshape(cfg.shape),
             _to_bvm(empty, index).reshape(cfg.shape))
 

@@ -379,7 +379,9 @@ def _systematic_indices(offset, log_weights):
     n = log_weights.shape[0]
     cumulative = jnp.cumsum(jnp.exp(log_weights))
     positions = (offset + jnp.arange(n)) / n
-    index = jnp.searchsorted(cumulative / cumulative[-1], positions, method="compare_all")
+    # compare_all is one fused pass for the thesis's 200 particles; sorting scales to many more
+    method = "compare_all" if n <= 512 else "sort"
+    index = jnp.searchsorted(cumulative / cumulative[-1], positions, method=method)
     return jnp.clip(index, 0, n - 1)
 
 
@@ -422,11 +424,16 @@ def _step(params: VestibularParams, state: VestibularState, gyro, accel, dt, noi
     ess = 1.0 / jnp.sum(jnp.exp(2.0 * log_weights))
     resample = ess < params.resample_threshold * n
     estimate = _summary(log_weights, rotation, omega, ess, resample)
-    index = jnp.where(resample, _systematic_indices(offset, log_weights), jnp.arange(n))
-    log_weights = jnp.where(resample, jnp.full((n,), -math.log(n), jnp.float32), log_weights)
-    new_state = VestibularState(rotation=rotation[index], omega=omega[index],
-                                accel=linear[index], log_weights=log_weights)
-    return new_state, estimate
+    new_state = VestibularState(rotation=rotation, omega=omega, accel=linear,
+                                log_weights=log_weights)
+
+    def resampled(state):
+        index = _systematic_indices(offset, state.log_weights)
+        return VestibularState(rotation=state.rotation[index], omega=state.omega[index],
+                               accel=state.accel[index],
+                               log_weights=jnp.full((n,), -math.log(n), jnp.float32))
+
+    return jax.lax.cond(resample, resampled, lambda state: state, new_state), estimate
 
 
 def _keyed(function):
