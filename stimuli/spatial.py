@@ -48,7 +48,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import scipy.signal
 import scipy.special
 
 from models.errors import ConfigError, DataError, check_range
@@ -386,7 +385,9 @@ def _shadow_filter(signal: np.ndarray, alpha, fs: float, head_radius_m: float,
     k = 2.0 * fs
     previous = np.concatenate([[0.0], signal[:-1]])
     drive = 2 * w0 * (signal + previous) + np.asarray(alpha) * k * (signal - previous)
-    return scipy.signal.lfilter([1.0], [2 * w0 + k, 2 * w0 - k], drive)
+    from scipy.signal import lfilter  # scipy.signal costs ~1 s at import: load on use
+
+    return lfilter([1.0], [2 * w0 + k, 2 * w0 - k], drive)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -858,12 +859,13 @@ def render_binaural(signal, fs: float, theta: Direction, phi: Direction = 0.0,
 
 def _render_hrir(x: np.ndarray, fs: float, theta: np.ndarray, phi: np.ndarray, hrirs: HRIRSet,
                  control_interval_s: float) -> np.ndarray:
+    from scipy.signal import oaconvolve  # loaded on use: scipy.signal is slow to import
+
     n = x.size
     static = np.ptp(theta) == 0 and np.ptp(phi) == 0
     if static:
         left, right = hrirs.hrir(theta[0], phi[0])
-        return np.column_stack([scipy.signal.oaconvolve(x, left)[:n],
-                                scipy.signal.oaconvolve(x, right)[:n]])
+        return np.column_stack([oaconvolve(x, left)[:n], oaconvolve(x, right)[:n]])
     hop = max(1, int(round(control_interval_s * fs)))
     control = np.unique(np.concatenate([np.arange(0, n, hop), [n - 1]]))
     index, weight = hrirs.interpolation_weights(theta[control], phi[control])
@@ -882,7 +884,7 @@ def _render_hrir(x: np.ndarray, fs: float, theta: np.ndarray, phi: np.ndarray, h
         start = max(0, lo - taps + 1)
         segment = x[start:hi]
         for ear, ir in enumerate((hrirs.left[m], hrirs.right[m])):
-            wet = scipy.signal.oaconvolve(segment, ir)[lo - start:hi - start]
+            wet = oaconvolve(segment, ir)[lo - start:hi - start]
             out[lo:hi, ear] += w * wet
     return out
 
