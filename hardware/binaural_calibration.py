@@ -252,20 +252,26 @@ def collect_measurements(
 
 
 def fit_calibration(measurements: CalibrationMeasurements, grid: BVMConfig, *,
-                    symmetric: bool = False, meta: dict | None = None) -> BinauralCalibration:
+                    symmetric: bool = False, meta: dict | None = None,
+                    min_sd_tau_s: float = 1e-5,
+                    min_sd_ild_db: float = 0.1) -> BinauralCalibration:
     """Eqs 4.9a-d from the measurements, with the processor's parameters kept in ``meta``.
 
     ``meta["processor"]`` holds every :class:`BinauralConfig` field but the rate and
     ``meta["processor_fs_hz"]`` the rate of the calibration recordings; see
-    :func:`processor_config`.
+    :func:`processor_config`. ``min_sd_tau_s`` and ``min_sd_ild_db`` floor the learned
+    standard deviations (:meth:`BinauralCalibration.fit`); they are recorded in ``meta``.
     """
     config = measurements.processor
     info = dict(meta or {})
     info["processor"] = {name: getattr(config, name) for name in _PROCESSOR_FIELDS}
     info["processor_fs_hz"] = config.fs
+    info["min_sd_tau_s"] = float(min_sd_tau_s)
+    info["min_sd_ild_db"] = float(min_sd_ild_db)
     return BinauralCalibration.fit(grid, measurements.z, cells=measurements.cells,
                                    frequencies_hz=tuple(float(f) for f in config.frequencies),
-                                   symmetric=symmetric, meta=info)
+                                   symmetric=symmetric, meta=info, min_sd_tau_s=min_sd_tau_s,
+                                   min_sd_ild_db=min_sd_ild_db)
 
 
 def processor_config(calibration: BinauralCalibration, fs: float) -> BinauralConfig:
@@ -308,6 +314,8 @@ def virtual_calibration(
     fs: float | None = None,
     positions: str = "uniform",
     per_cell: int = 3,
+    min_sd_tau_s: float = 2e-5,
+    min_sd_ild_db: float = 1.0,
     progress: Callable[[int, int], None] | None = None,
     **options,
 ) -> BinauralCalibration:
@@ -334,6 +342,12 @@ def virtual_calibration(
     positions, per_cell
         Where the noise is placed in each cell (see :func:`collect_measurements`); by default
         three uniform positions per cell, so that the learned spreads cover the cell.
+    min_sd_tau_s, min_sd_ild_db : float
+        Floors of the learned spreads. A virtual recording has no noise, no head movement and
+        no room, so its cues repeat almost exactly; the defaults (20 us, about one sample at
+        44.1 kHz, and 1 dB) stand for the variability of real recordings and for the rendering
+        differences between sampling rates, so that a recording's cues are not judged
+        impossible for being 0.3 dB off the calibration.
     progress : callable ``(done, total)`` or None
         Called after each cell.
     **options
@@ -389,7 +403,8 @@ def virtual_calibration(
         "distance_note": (f"HRIR set measured at {hrirs.distance_m:g} m only: every distance "
                           "cell has the same cues, so distance is not informative"),
     }
-    return fit_calibration(measurements, grid, symmetric=symmetric, meta=meta)
+    return fit_calibration(measurements, grid, symmetric=symmetric, meta=meta,
+                           min_sd_tau_s=min_sd_tau_s, min_sd_ild_db=min_sd_ild_db)
 
 
 def _resampled(hrirs, fs: float):

@@ -12,8 +12,9 @@ most salient first, and ``P(S = 1)`` there. With ``--json`` each line is one JSO
 
 ``t`` is the end of the window in seconds; a window with no source (below the noise gate, or
 no coherent cue) has an empty list. Azimuth is positive to the left, elevation upward (impep's
-egocentric frame). A head without pinnae cannot tell front from back (Fig. 2.17): where the
-mirrored cell ``theta -> 180 deg - theta`` is exactly as probable, the frontal one is reported.
+egocentric frame). A head without pinnae cannot tell front from back (Fig. 2.17): when the
+MAP cell is behind and the most probable frontal cell is about as probable (at least 90 % of
+its ``P(S = 1)``), the frontal one is reported.
 When the calibration's distance is not informative (an HRIR set measured at one distance), the
 distance reported is that of the cell containing the measurement distance.
 """
@@ -29,6 +30,9 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["LocalisedSource", "LocalisationWindow", "localise", "read_wav", "register"]
+
+#: A mirrored (front) cell at least this fraction as probable as a back MAP cell is preferred.
+_FRONT_BACK_TIE = 0.9
 
 
 @dataclass(frozen=True)
@@ -144,15 +148,18 @@ def localise(left, right, fs: float, calibration, *, window_s: float = 0.25,
 
 
 def _resolve_ties(grid, calibration, result) -> tuple[int, int, int]:
-    """The MAP cell, moved to the front of an exact front-back tie and, when the calibration's
+    """The MAP cell, moved to the front in a front-back near-tie and, when the calibration's
     distance is not informative, to the distance cell of the measurements."""
     k, i, j = result.cell
     p = result.probability
-    rho, theta, phi = grid.cell_center(k, i, j)
+    _, theta, _ = grid.cell_center(k, i, j)
     if abs(float(theta)) > math.pi / 2:
-        mirrored = tuple(int(c) for c in grid.cell_index(rho, math.pi - float(theta), phi))
-        if mirrored[0] >= 0 and p[mirrored] >= p[k, i, j]:
-            k, i, j = mirrored
+        front = np.abs(grid.cell_centers()[1]) <= math.pi / 2
+        if front.any():
+            best = np.where(front, p, -np.inf)
+            candidate = tuple(int(c) for c in np.unravel_index(int(np.argmax(best)), p.shape))
+            if p[candidate] >= _FRONT_BACK_TIE * p[k, i, j]:
+                k, i, j = candidate
     meta = calibration.meta
     if not meta.get("distance_informative", True) and "hrir_distance_m" in meta:
         measured = int(grid.distance_index(float(meta["hrir_distance_m"])))

@@ -49,7 +49,7 @@ Implementation choices (the thesis and Faller & Merimaa leave these open)
 - Looks are taken every ``look_interval_s`` (0.5 ms; the 10 ms window makes closer looks
   redundant). A look whose correlation peak lies on the edge of the lag range is not a peak
   inside the physical ITD range and is discarded, as are the looks of the first ``2 T`` of a
-  stream, while the exponential windows still hold a few samples only.
+  stream or after a gated buffer, while the exponential windows still hold few samples.
 - The half-wave rectified NAP has a DC offset, so the IC of independent ear signals is not 0
   but ``a`` (sec. 2.2.2: the range is "compressed to [a; 1]"), about 0.97 in the upper
   channels -- above any usable ``c0``. impep estimates ``a`` in the same windows (the
@@ -472,6 +472,9 @@ class BinauralState:
         The last ``M`` values of ``levels`` (the levels at the lagged offsets).
     floor_db : float
         Noise floor tracked by the adaptive gate (dB).
+    warm_from_nap : int
+        First NAP sample whose looks may be selected (2 T after the stream start or after the
+        last gated buffer: until then the windows hold a few samples only).
     looks : BinauralLooks
         The multiple-looks buffer.
     """
@@ -485,6 +488,7 @@ class BinauralState:
     levels: np.ndarray
     level_tail: np.ndarray
     floor_db: float
+    warm_from_nap: int = 0
     looks: BinauralLooks = field(default_factory=BinauralLooks.empty)
 
 
@@ -501,6 +505,7 @@ def init_state(config: BinauralConfig) -> BinauralState:
         levels=np.zeros((m, 4)),
         level_tail=np.zeros((m, 4, lags)),
         floor_db=config.e0_db - config.adaptive_margin_db,
+        warm_from_nap=_warmup_samples(config),
     )
 
 
@@ -617,18 +622,22 @@ def process_buffer(
     n = x.shape[1]
     t_end = (state.n_samples + n) / config.fs
 
-    nap, gammatone, lowpass, _ = _run_cochlea(config, state, x, parallel, keep_bm=False)
-    corr = _run_binaural(config, state, nap, parallel)
     energy_db = 10.0 * math.log10(max(float(np.mean(x * x)), _TINY))
     threshold_db, floor_db = _gate(config, state.floor_db, energy_db, n / config.fs)
     active = energy_db > threshold_db
 
+    nap, gammatone, lowpass, _ = _run_cochlea(config, state, x, parallel, keep_bm=False)
+    corr = _run_binaural(config, state, nap, parallel)
     fresh = corr.pop("looks")
+    warm_from_nap = state.warm_from_nap
     if not active:  # a gated buffer is labelled noise: its cues are not collected (eq. 2.5)
         fresh = BinauralLooks.empty()
+        # after a gated stretch (silence, background) the windows must fill again
+        warm_from_nap = corr["n_nap"] + _warmup_samples(config)
     looks = state.looks.appended(fresh, t_end - config.looks_s)
     new_state = replace(state, n_samples=state.n_samples + n, gammatone=gammatone,
-                        lowpass=lowpass, floor_db=floor_db, looks=looks, **corr)
+                        lowpass=lowpass, floor_db=floor_db, looks=looks,
+                        warm_from_nap=warm_from_nap, **corr)
     if active:
         cues, summary = _sources(config, looks, t_end)
     else:
@@ -708,9 +717,9 @@ def _run_binaural(config: BinauralConfig, state: BinauralState, nap: np.ndarray,
     ic = np.empty((m, n_looks))
     ok = np.zeros((m, n_looks), dtype=np.bool_)
     kernel = _kernels(parallel)[1]
-    # looks while the exponential windows still fill (the first 2 T of the stream) compare a
-    # few samples only and are trivially coherent: they are not selected
-    warmup = math.ceil(2.0 * config.time_constant_s * config.nap_fs) - state.n_nap
+    # looks while the exponential windows still fill (the first 2 T of the stream or after a
+    # gated buffer) compare a few samples only and are trivially coherent: not selected
+    warmup = state.warm_from_nap - state.n_nap
     kernel(history, lag_max, config.alpha, first, hop, config.nap_fs, config.compression,
            config.c0, config.coherence_floor_removed, warmup, xcorr, levels, level_history,
            tau, ild, ic, ok)
@@ -905,6 +914,11 @@ def _kernels(parallel: bool):
     if parallel:
         return _cochlea_parallel, _binaural_parallel
     return _cochlea_serial, _binaural_serial
+
+
+def _warmup_samples(config: BinauralConfig) -> int:
+    """NAP samples the exponential windows need to fill (2 time constants)."""
+    return math.ceil(2.0 * config.time_constant_s * config.nap_fs)
 
 
 def _gate(config: BinauralConfig, floor_db: float, energy_db: float,
