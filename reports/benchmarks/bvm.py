@@ -38,6 +38,7 @@ from models.bvm import (
     VELOCITY_FLOOR,
     VELOCITY_OFFSETS,
     BVMConfig,
+    from_joint,
     init_state,
     joint,
     step,
@@ -217,12 +218,14 @@ def _map_config(n: int) -> BVMConfig:
 
 
 def _inputs(cfg: BVMConfig, seed: int = 0):
-    """A non-trivial state (a few steps of random evidence) and one step's log-likelihoods."""
+    """A non-trivial state (random joint distributions) and one step's log-likelihoods.
+
+    Built without calling :func:`models.bvm.step`, so that the first timed call of each case
+    is the one that compiles (reported as ``compile_s``).
+    """
     rng = np.random.default_rng(seed)
-    state = init_state(cfg)
-    for _ in range(3):
-        l1 = rng.normal(0.0, 1.0, cfg.shape).astype(np.float32)
-        state = step(cfg, state, l1, np.zeros_like(l1))
+    probabilities = rng.gamma(0.5, size=cfg.shape + (2, 7)).astype(np.float32)
+    state = from_joint(cfg, probabilities)
     l1 = rng.normal(0.0, 1.0, cfg.shape).astype(np.float32)
     l0 = rng.normal(0.0, 1.0, cfg.shape).astype(np.float32)
     return state, l1, l0
@@ -277,7 +280,9 @@ def _step_cases(n: int, with_variants: bool) -> list[BenchCase]:
     if not with_variants:
         return out
 
-    buffers = {"state": state, "scratch": init_state(cfg)}
+    # own copies: step_into donates (deletes) the buffers it is given as scratch
+    buffers = {"state": jax.tree_util.tree_map(jax.numpy.copy, state),
+               "scratch": init_state(cfg)}
 
     def run_into():
         new = step_into(cfg, buffers["state"], buffers["scratch"], l1_device, l0_device)
