@@ -601,7 +601,7 @@ def _is_measurement(obj: Any) -> bool:
     return all(hasattr(obj, name) for name in ("depth", "disparity", "confidence", "camera"))
 
 
-def _unpack_inputs(depth, confidence, camera):
+def _unpack_inputs(depth, confidence, camera, disparity=None, view="left"):
     if _is_measurement(depth):
         measurement = depth
         if camera is None:
@@ -610,10 +610,22 @@ def _unpack_inputs(depth, confidence, camera):
             confidence = measurement.confidence
         depth = measurement.depth
         if depth is None:
-            if camera is None:
-                raise ConfigError("a measurement without depth needs a camera to turn its "
-                                  "disparity into depth")
-            depth = camera.depth_from_disparity(np.asarray(measurement.disparity, np.float64))
+            disparity = measurement.disparity
+    if depth is None:
+        if disparity is None:
+            raise ConfigError("give a depth map, a disparity map (disparity=) or a stereo "
+                              "measurement")
+        if view != "left":
+            raise ConfigError(f"a disparity map belongs to the left image: view must be "
+                              f"'left', got {view!r}")
+        disparity = np.asarray(disparity, dtype=np.float64)
+        if camera is None:
+            if disparity.ndim != 2:
+                raise ConfigError(f"disparity must be a 2-D map, got shape {disparity.shape}")
+            camera = StereoCameraModel(width=disparity.shape[1], height=disparity.shape[0])
+        depth = camera.depth_from_disparity(disparity)
+    elif disparity is not None:
+        raise ConfigError("give either a depth map or disparity=, not both")
     depth = np.asarray(depth, dtype=np.float32)
     if depth.ndim != 2:
         raise ConfigError(f"depth must be a 2-D depth map (height, width), got shape "
@@ -645,6 +657,7 @@ def depth_to_loglik(
     p_empty: float = 0.9,
     view: str = "left",
     return_info: bool = False,
+    disparity=None,
 ):
     """Vision evidence of one depth map on the BVM grid (Figs 2.11, 4.7; eqs 2.18-2.23, 4.4-4.6).
 
@@ -660,13 +673,13 @@ def depth_to_loglik(
     ----------
     cfg : BVMConfig
         The map.
-    depth : array_like, shape (H, W), or a stereo measurement
+    depth : array_like, shape (H, W), a stereo measurement, or None
         Depth map: the Z coordinate in metres of what each pixel of ``view`` sees, NaN where
         nothing (:mod:`models.camera`). Any object with attributes ``depth`` (or None),
         ``disparity`` (pixels), ``confidence`` and ``camera`` (such as
         ``models.frontends.stereo.StereoMeasurement``) is accepted too: its depth is used, or
         its disparity through the camera when depth is None, and its confidence and camera fill
-        the arguments left as None.
+        the arguments left as None. None with ``disparity=`` uses a disparity map.
     confidence : array_like, shape (H, W), or None
         Per-pixel confidence ``lambda`` in [0, 1] (eq. 2.18); 0 or NaN ignores the pixel, values
         below ``MIN_CONFIDENCE`` count as ``MIN_CONFIDENCE``. None means 1 everywhere.
@@ -683,6 +696,9 @@ def depth_to_loglik(
         View whose pixels the depth map holds.
     return_info : bool
         Also return a :class:`VisionInfo` with the pixel counts.
+    disparity : array_like, shape (H, W), or None
+        A disparity map of the left image (pixels, Middlebury convention, NaN or <= 0 invalid)
+        instead of ``depth``: depth is ``Z = f b / d`` (eq. 4.4) and ``view`` must be "left".
 
     Returns
     -------
@@ -713,7 +729,7 @@ def depth_to_loglik(
     >>> bool(lo[k, i, j] > le[k, i, j]), bool(lo[k - 3, i, j] < le[k - 3, i, j])
     (True, True)
     """
-    depth, confidence, camera = _unpack_inputs(depth, confidence, camera)
+    depth, confidence, camera = _unpack_inputs(depth, confidence, camera, disparity, view)
     check_range("sigma_min", sigma_min, low=0.0, low_inclusive=False)
     kernel = make_depth_to_loglik(cfg, camera, sigma_min=sigma_min, p_empty=p_empty, view=view,
                                   with_confidence=confidence is not None)
@@ -735,6 +751,7 @@ def depth_to_loglik_reference(
     sigma_min: float = 0.02,
     p_empty: float = 0.9,
     view: str = "left",
+    disparity=None,
 ):
     """The same evidence as :func:`depth_to_loglik`, computed exactly in float64 NumPy.
 
@@ -746,7 +763,7 @@ def depth_to_loglik_reference(
     loglik_occupied, loglik_empty : ndarray, float64, shape cfg.shape
     info : VisionInfo
     """
-    depth, confidence, camera = _unpack_inputs(depth, confidence, camera)
+    depth, confidence, camera = _unpack_inputs(depth, confidence, camera, disparity, view)
     check_range("sigma_min", sigma_min, low=0.0, low_inclusive=False)
     p = _check_p_empty(p_empty)
     depth = depth.astype(np.float64)

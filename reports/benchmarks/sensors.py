@@ -184,9 +184,8 @@ def _vestibular_cases(quick: bool) -> list[BenchCase]:
 
     cases = []
     for n in (200, 2000):
-        stream = VestibularFilter(n_particles=n, seed=SEED)
-        stream.step(gyro[0], accel[0], 1.0 / rate)
-        position = {"t": 1}
+        stream = VestibularFilter(n_particles=n, seed=SEED)  # initialised by its first step
+        position = {"t": 0}
 
         def one_step(stream=stream, position=position):
             t = position["t"] % len(gyro)

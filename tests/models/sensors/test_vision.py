@@ -364,6 +364,22 @@ def test_stereo_measurement_objects_are_accepted_by_duck_typing():
     assert np.array_equal(np.asarray(le), np.asarray(le2))
 
 
+def test_disparity_maps_are_accepted_for_the_left_view():
+    rng = np.random.default_rng(4)
+    disparity = rng.uniform(0.5, 8.0, (SMALL_CAM.height, SMALL_CAM.width))
+    ours = depth_to_loglik(SMALL_CFG, None, None, SMALL_CAM, disparity=disparity)
+    via_depth = depth_to_loglik(SMALL_CFG, SMALL_CAM.depth_from_disparity(disparity), None,
+                                SMALL_CAM)
+    for a, b in zip(ours, via_depth, strict=True):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ConfigError, match="left"):
+        depth_to_loglik(SMALL_CFG, None, None, SMALL_CAM, disparity=disparity, view="right")
+    with pytest.raises(ConfigError, match="not both"):
+        depth_to_loglik(SMALL_CFG, disparity, None, SMALL_CAM, disparity=disparity)
+    with pytest.raises(ConfigError, match="disparity"):
+        depth_to_loglik(SMALL_CFG, None, None, SMALL_CAM)
+
+
 def test_kernel_composes_inside_jit():
     kernel = make_depth_to_loglik(SMALL_CFG, SMALL_CAM, view="cyclopean")
     depth = jnp.full((SMALL_CAM.height, SMALL_CAM.width), 4.0)
