@@ -212,6 +212,15 @@ def _shift_joint(cfg: BVMConfig, probabilities: np.ndarray, shift) -> np.ndarray
     return out
 
 
+def _cpu_seconds(fn, calls: int) -> float:
+    """Process CPU time (all threads, user + system) per call of ``fn``: on a shared machine
+    a steadier measure of the work than wall time."""
+    start = time.process_time()
+    for _ in range(calls):
+        fn()
+    return (time.process_time() - start) / calls
+
+
 def _map_config(n: int) -> BVMConfig:
     # the Fig. 2.19 map has N = 40 over 1-11 m; N = 10 is the thesis's real-time map
     return BVMConfig(n_distance=n, rho_min=1.0, rho_max=11.0, d_theta_deg=1, d_phi_deg=2)
@@ -260,6 +269,7 @@ def _step_cases(n: int, with_variants: bool) -> list[BenchCase]:
         minimum = MIN_BYTES_PER_CELL * cfg.n_cells
         ours = np.asarray(joint(step(cfg, state, l1_device, l0_device)))
         return {
+            "cpu_ms_per_step": 1e3 * _cpu_seconds(run, 5),
             "copy_gb_s": bandwidth / 1e9,
             "bytes_per_step_min": float(minimum),
             "bandwidth_bound_ms": 1e3 * minimum / bandwidth,
@@ -292,6 +302,7 @@ def _step_cases(n: int, with_variants: bool) -> list[BenchCase]:
     out.append(BenchCase(
         name=f"step_into {cfg.shape}", group="bvm", run=run_into, reference=reference,
         reference_label=label, unit_label="step", target_ms=target,
+        metrics=lambda: {"cpu_ms_per_step": 1e3 * _cpu_seconds(run_into, 5)},
         notes="double-buffered: the spent state's memory is donated to the result",
         params=params,
     ))
