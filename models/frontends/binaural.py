@@ -970,8 +970,11 @@ def _sources(config: BinauralConfig, looks: BinauralLooks,
     distance = max(1, round(config.min_source_separation_s / width))
     order = _peaks(smooth, distance)
     centres = 0.5 * (edges[:-1] + edges[1:])
-    modes = [_peaks(row, distance) for row in scipy.ndimage.gaussian_filter1d(
-        count, sigma, axis=1, mode="constant")]
+    # each channel's histogram modes: local maxima of its smoothed ITD histogram
+    channel_smooth = scipy.ndimage.gaussian_filter1d(count, sigma, axis=1, mode="constant")
+    padded = np.pad(channel_smooth, ((0, 0), (1, 1)))
+    is_mode = ((padded[:, 1:-1] > padded[:, :-2]) & (padded[:, 1:-1] >= padded[:, 2:])
+               & (channel_smooth > 0))
     cues: list[BinauralCue] = []
     for peak in order:
         window = np.abs(centres - centres[peak]) <= config.itd_match_s
@@ -988,15 +991,13 @@ def _sources(config: BinauralConfig, looks: BinauralLooks,
             continue
         if any(abs(tau - c.tau) < config.min_source_separation_s for c in cues):
             continue
-        ild = np.full(m, np.nan)
-        for k in range(m):
-            if modes[k].size == 0:
-                continue
-            mode = modes[k][np.argmin(np.abs(centres[modes[k]] - tau))]
-            near = np.abs(centres - centres[mode]) <= config.itd_match_s
-            n_near = count[k, near].sum()
-            if n_near > 0:
-                ild[k] = ild_sum[k, near].sum() / n_near
+        # per channel, the mode nearest the source's ITD and the looks around it
+        mode = np.argmin(np.where(is_mode, np.abs(centres - tau)[None, :], np.inf), axis=1)
+        near = np.abs(centres[None, :] - centres[mode][:, None]) <= config.itd_match_s
+        near &= is_mode.any(axis=1)[:, None]
+        n_near = (count * near).sum(axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ild = np.where(n_near > 0, (ild_sum * near).sum(axis=1) / n_near, np.nan)
         cues.append(BinauralCue(
             t=t, tau=tau, ic=float(ic_sum[itd][:, window].sum() / support.sum()), ild=ild,
             saliency=saliency, frequencies=config.frequencies, n_looks=int(support.sum()),
