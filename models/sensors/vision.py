@@ -6,7 +6,7 @@ cell index ``0..N-1`` or "No Detection" (stored last, at index ``N``):
 
 * the *elementary sensor model* ``P_k(Z)`` is the distribution of the reading when cell ``k`` is
   the only occupied cell (eqs 2.18-2.19): :func:`elementary_dirac` (the ideal sensor) and
-  :func:`elementary_gaussian` (a Gaussian in log-distance space, integrated over each cell);
+  :func:`elementary_gaussian` (a normal law integrated over each log-distance cell);
 * the *direct model* ``P(Z | [O_C = 0 | 1] C)`` marginalises the unknown state of the other cells
   of the line of sight, knowing only that the first occupied cell produces the reading
   (Yguel, Aycard and Laugier 2007; Definition 1, Properties 1.1-1.4, eqs 2.20-2.23):
@@ -48,7 +48,10 @@ exact spherical coordinates give its line of sight ``(theta, phi)`` and its read
 (the ``]N, +inf]`` bin of eq. 2.19: the whole mapped line of sight is seen through); a reading in
 the egocentric gap (``rho <= rho_min + u``) is ignored, because an object there occludes the whole
 map and says nothing about any cell. Its confidence ``lambda`` sets ``sigma_rho = sigma_min /
-lambda`` (eq. 2.18).
+lambda`` (eq. 2.18). As in the thesis, the line of sight is the egocentric direction of the
+measured point, fixed along the whole line (only ``log_b rho`` varies); for the left or right
+view the true camera ray is offset by half the baseline, so cells in front of a near reading
+lie up to ``atan(b / 2 rho)`` off that ray (about 3 degrees at 1 m for a 12 cm baseline).
 
 Examples
 --------
