@@ -7,7 +7,9 @@ loudspeaker of Fig. 4.11, and the binaural processor's Z vectors per cell give t
 distributions of eqs 4.9a-d, written as an ``.npz`` file that ``impep localise`` reads.
 ``impep calibrate stereo`` (chessboard pairs -> intrinsics, R, T, rectification, sigma_min) and
 ``impep calibrate camera-imu`` (vertical chessboards + gravity -> eqs 4.7-4.8) are in
-:mod:`experiments.commands._calibrate_vision`.
+:mod:`experiments.commands._calibrate_vision`; ``impep calibrate binaural-head`` (Fig. 4.11: a
+fixed loudspeaker and the head turning, on the simulated or the real head) in
+:mod:`experiments.commands._calibrate_binaural_head`.
 """
 
 from __future__ import annotations
@@ -116,3 +118,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     add_stereo(procedures)  # stereo chessboards (eq. 4.4, sigma_min)
     add_camera_imu(procedures)  # camera-IMU rotation (eqs 4.7-4.8)
+    from experiments.commands._calibrate_binaural_head import add_binaural_head
+
+    add_binaural_head(procedures)  # Fig. 4.11: fixed loudspeaker, turning head

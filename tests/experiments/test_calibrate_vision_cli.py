@@ -157,3 +157,35 @@ def test_camera_imu_bad_imu_file(stereo_file, tmp_path, capsys):
                        str(tmp_path / "o.json")])
     assert status == 2
     assert "imu.csv:1: the IMU file needs the columns image,ax,ay,az" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------- binaural-head (Fig. 4.11)
+@pytest.mark.slow
+def test_binaural_head_on_the_simulated_head(tmp_path, capsys):
+    from models.sensors.audition import BinauralCalibration
+
+    out = tmp_path / "head.npz"
+    status = cli.main(["calibrate", "binaural-head", "--head", "sim", "--out", str(out),
+                       "--n-distance", "1", "--rho-min", "0.8", "--rho-max", "1.6",
+                       "--log-unit", "0.1", "--d-theta-deg", "90", "--d-phi-deg", "30",
+                       "--phi-min-deg", "-15", "--phi-max-deg", "15", "--channels", "4",
+                       "--fs", "16000", "--record-s", "0.3"])
+    assert status == 0
+    text = capsys.readouterr().out
+    assert "Fig. 4.11 on the simulated head" in text and "1 cells measured" in text
+    cal = BinauralCalibration.load(out)
+    assert (cal.n_measurements > 0).all() and cal.meta["head"] == "sim"
+    tau = cal.mean_source[0, :, 0, 0]  # azimuths -135, -45, 45, 135 deg
+    assert tau[2] > 0 and tau[1] == pytest.approx(-tau[2]) and tau[3] == pytest.approx(tau[2])
+
+
+def test_binaural_head_on_a_bus_without_servos(tmp_path, capsys):
+    # the real path, on pyserial's loopback: the ping comes back as an echo, no servo answers
+    status = cli.main(["calibrate", "binaural-head", "--head", "dynamixel", "--port", "loop://",
+                       "--out", str(tmp_path / "x.npz")])
+    assert status == 2
+    err = capsys.readouterr().err
+    assert "no status packet from Dynamixel id(s) [1]" in err and err.count("\n") == 1
+    assert cli.main(["calibrate", "binaural-head", "--head", "dynamixel", "--out",
+                     str(tmp_path / "x.npz")]) == 2
+    assert "--head dynamixel needs --port" in capsys.readouterr().err
