@@ -242,3 +242,21 @@ def test_bad_inputs_raise_config_errors():
         frontier(PARTIAL, state)
     with pytest.raises(ConfigError, match="BVMState"):
         entropy(np.zeros(3))
+
+
+@pytest.mark.parametrize("use_jit", [True, False], ids=["jit", "no-jit"])
+def test_jit_and_eager_agree(use_jit):
+    rng = np.random.default_rng(7)
+    probabilities = rng.gamma(0.3, size=PARTIAL.shape + (2, 7))
+    state = from_joint(PARTIAL, probabilities / probabilities.sum(axis=(-2, -1), keepdims=True))
+    expected = np.asarray(uncertainty_interest(PARTIAL, state))
+    expected_gaze = [float(v) for v in gaze_target(PARTIAL, state, (0.3, 0.2))]
+    if use_jit:
+        ours = np.asarray(jax.jit(lambda s: uncertainty_interest(PARTIAL, s))(state))
+        gaze = jax.jit(lambda s: gaze_target(PARTIAL, s, (0.3, 0.2)))(state)
+    else:
+        with jax.disable_jit():
+            ours = np.asarray(uncertainty_interest(PARTIAL, state))
+            gaze = gaze_target(PARTIAL, state, (0.3, 0.2))
+    np.testing.assert_allclose(ours, expected, atol=1e-6)
+    assert [float(v) for v in gaze] == pytest.approx(expected_gaze, abs=1e-6)
