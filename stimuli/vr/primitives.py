@@ -74,8 +74,8 @@ def fast_atan2(y, x):
     angle = ratio * (0.99997726 + r2 * (-0.33262347 + r2 * (0.19354346 + r2 * (
         -0.11643287 + r2 * (0.05265332 + r2 * -0.01172120)))))
     angle = xp.where(ay > ax, 0.5 * np.pi - angle, angle)
-    angle = xp.where(x < 0, np.pi - angle, angle)
-    return xp.where(y < 0, -angle, angle)
+    angle = xp.where(xp.signbit(x), np.pi - angle, angle)  # signed zeros as in atan2
+    return xp.where(xp.signbit(y), -angle, angle)
 
 
 def local_intervals(o, d, quadric, slab):

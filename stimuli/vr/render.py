@@ -317,8 +317,9 @@ def _trace_view(room, frame: CameraFrame, camera: StereoCameraModel, solids: _So
     t_axis = []
     for a in range(3):
         low, high = float(room.min_corner[a]) - o[a], float(room.max_corner[a]) - o[a]
-        t_axis.append(np.where(d[a] > 0, np.float32(high), np.float32(low))
-                      / np.where(d[a] == 0, np.float32(1e-30), d[a]))
+        bound = np.where(d[a] > 0, np.float32(high), np.float32(low))
+        # a ray parallel to a pair of walls never meets them: infinite distance
+        t_axis.append(np.divide(bound, d[a], out=np.full_like(d[a], np.inf), where=d[a] != 0))
     on_x = (t_axis[0] <= t_axis[1]) & (t_axis[0] <= t_axis[2])
     on_y = ~on_x & (t_axis[1] <= t_axis[2])
     on_z = ~on_x & ~on_y

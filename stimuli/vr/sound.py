@@ -14,7 +14,9 @@ the user gives one. A diffuse background (independent pink noise at each ear,
 
 Choices where the thesis is silent: the microphones' midpoint is the egocentric (cyclopean)
 origin of the head pose; objects do not occlude sound; the output is in pascals divided by
-``full_scale_pa`` (1 Pa = 94 dB SPL by default), clipped to [-1, 1] like an ADC.
+``full_scale_pa`` (1 Pa = 94 dB SPL by default), clipped to [-1, 1] like an ADC. Both ears
+lag the physical arrival by the constant ``a / c`` (0.26 ms) that ``render_binaural`` adds to
+keep the nearer ear causal; interaural differences are unaffected.
 
 Signals are pure functions of time (random-access, seeded per source and per one-second chunk),
 so any buffer can be rendered on its own and consecutive buffers join seamlessly: each buffer
