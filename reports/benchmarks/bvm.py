@@ -324,8 +324,7 @@ def _step_cases(n: int, with_variants: bool) -> list[BenchCase]:
 
 def _exploration_cases(n: int) -> list[BenchCase]:
     cfg = _map_config(n)
-    state, l1, l0 = _inputs(cfg, seed=1)
-    state = step(cfg, state, l1, l0)
+    state, _, _ = _inputs(cfg, seed=1)
     probabilities = np.asarray(joint(state))
     params = {"shape": list(cfg.shape), "seed": 1}
 
