@@ -61,7 +61,7 @@ import numpy as np
 from models.camera import StereoCameraModel
 from models.errors import ConfigError, DeviceError, check_range
 from stimuli.vr.imu import ImuNoise, ImuNoiseState, add_imu_noise, ideal_imu, magnetometer
-from stimuli.vr.pose import HeadPose, head_rotation, rotation_y
+from stimuli.vr.pose import HeadPose
 from stimuli.vr.render import (
     DEFAULT_CAMERA,
     StereoRender,
@@ -640,6 +640,20 @@ class SimulatedImu(_Device):
 
 
 # ------------------------------------------------------------------------------- the rig
+def _head_rotations(pan: np.ndarray, tilt: np.ndarray) -> np.ndarray:
+    """``head_rotation(pan[n], tilt[n])`` for every sample at once, shape (n, 3, 3).
+
+    ``R_y(pan) R_x(-tilt)`` written out: the microphones ask for one rotation per audio
+    sample (tens of thousands per second), too many for one small matrix product each.
+    """
+    cp, sp = np.cos(pan), np.sin(pan)
+    ct, st = np.cos(tilt), np.sin(tilt)
+    zero, one = np.zeros_like(pan), np.ones_like(pan)
+    return np.stack([np.stack([cp, -sp * st, sp * ct], -1),
+                     np.stack([zero, ct * one, st], -1),
+                     np.stack([-sp, -cp * st, cp * ct], -1)], axis=-2)
+
+
 class SimulatedHead:
     """IMPEP in a virtual room: cameras, microphones, IMU and motors on one clock.
 
@@ -772,9 +786,9 @@ class SimulatedHead:
         pan_a, tilt_a, _ = self.head.accelerations(t)
         pan = pan + self._base_pan
         tilt = tilt + self._base_tilt
-        rotation = np.stack([head_rotation(p, q) for p, q in zip(pan, tilt, strict=True)])
+        rotation = _head_rotations(pan, tilt)
         e_y = np.array([0.0, 1.0, 0.0])
-        tilt_axis = np.stack([rotation_y(p) @ np.array([-1.0, 0.0, 0.0]) for p in pan])
+        tilt_axis = np.stack([-np.cos(pan), np.zeros_like(pan), np.sin(pan)], axis=-1)
         omega = pan_v[:, None] * e_y + tilt_v[:, None] * tilt_axis
         alpha = (pan_a[:, None] * e_y + tilt_a[:, None] * tilt_axis
                  + np.cross(pan_v[:, None] * e_y, tilt_v[:, None] * tilt_axis))
