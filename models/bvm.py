@@ -534,6 +534,18 @@ def step_into(cfg: BVMConfig, state: BVMState, scratch: BVMState, loglik_occupie
         for l1, l0 in measurements:
             state, scratch = step_into(cfg, state, scratch, l1, l0), state
 
+    Parameters
+    ----------
+    cfg, state, loglik_occupied, loglik_empty, shift
+        As :func:`step`.
+    scratch : BVMState
+        A state of the same grid that is no longer needed (its arrays are deleted).
+
+    Returns
+    -------
+    BVMState
+        The new estimate, stored in ``scratch``'s former memory.
+
     Raises
     ------
     ConfigError
