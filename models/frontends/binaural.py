@@ -46,7 +46,7 @@ Implementation choices (the thesis and Faller & Merimaa leave these open)
   of at least ``nap_rate_hz`` (8 kHz; 8.82 kHz at 44.1 kHz input, where the low-pass attenuates
   the new Nyquist frequency by 80 dB) before the cross-correlation; the ITD keeps sub-sample
   precision through parabolic interpolation of the correlation peak.
-- Looks are taken every ``look_interval_s`` (0.5 ms; the 10 ms window makes closer looks
+- Looks are taken every ``look_interval_s`` (1 ms; the 10 ms window makes closer looks
   redundant). A look whose correlation peak lies on the edge of the lag range is not a peak
   inside the physical ITD range and is discarded, as are the looks of the first ``2 T`` of a
   stream or after a gated buffer, while the exponential windows still hold few samples.
@@ -240,7 +240,7 @@ class BinauralConfig:
     time_constant_s: float = 0.010
     max_itd_s: float = 1.0e-3
     nap_rate_hz: float = 8000.0
-    look_interval_s: float = 0.5e-3
+    look_interval_s: float = 1.0e-3
     gate: Literal["fixed", "adaptive"] = "fixed"
     e0_db: float = -60.0
     adaptive_margin_db: float = 10.0
@@ -757,7 +757,11 @@ def _cochlea_stream(k, e, x, a_re, a_im, gain, sos, compression, decimation, sta
     r2, i2 = gt[k, e, 2, 0], gt[k, e, 2, 1]
     r3, i3 = gt[k, e, 3, 0], gt[k, e, 3, 1]
     n_sections = sos.shape[0]
-    exponent = compression - 1.0
+    sections = sos.copy()
+    z = lp[k, e].copy()
+    # the compression gain is computed in single precision (about 1e-7 relative error, far
+    # below the model's own precision; double-precision log/exp cost a third of the kernel)
+    exponent32 = np.float32(compression)
     keep_bm = bm.shape[2] > 0
     j = 0
     countdown = start  # samples until the next one on the NAP grid
@@ -783,18 +787,20 @@ def _cochlea_stream(k, e, x, a_re, a_im, gain, sos, compression, decimation, sta
         # fine structure; half-wave rectified and squared this is r3^2 (|y|^2)^(c - 1)
         power = r3 * r3 + i3 * i3
         s = 0.0
-        if r3 > 0.0 and power > 1e-300:
-            s = r3 * r3 * math.exp(exponent * math.log(power))
+        if r3 > 0.0 and power > 1e-30:  # 1e-30: amplitude 1e-15, numerical noise
+            # r3^2 |y|^(2(c - 1)) = (r3^2 / |y|^2) (|y|^2)^c, the ratio in [0, 1]
+            s = (r3 * r3 / power) * math.exp(exponent32 * math.log(np.float32(power)))
         for q in range(n_sections):  # low-pass, transposed direct form II as scipy's sosfilt
-            y = sos[q, 0] * s + lp[k, e, q, 0]
-            lp[k, e, q, 0] = sos[q, 1] * s - sos[q, 4] * y + lp[k, e, q, 1]
-            lp[k, e, q, 1] = sos[q, 2] * s - sos[q, 5] * y
+            y = sections[q, 0] * s + z[q, 0]
+            z[q, 0] = sections[q, 1] * s - sections[q, 4] * y + z[q, 1]
+            z[q, 1] = sections[q, 2] * s - sections[q, 5] * y
             s = y
         if countdown == 0:
             nap[k, e, j] = s
             j += 1
             countdown = decimation
         countdown -= 1
+    lp[k, e] = z
     gt[k, e, 0, 0], gt[k, e, 0, 1] = r0, i0
     gt[k, e, 1, 0], gt[k, e, 1, 1] = r1, i1
     gt[k, e, 2, 0], gt[k, e, 2, 1] = r2, i2
@@ -816,23 +822,32 @@ def _binaural_channel(k, history, lag_max, alpha, first, hop, nap_fs, compressio
     n = history.shape[2] - lag_max
     keep = 1.0 - alpha
     gamma = np.empty(n_lags)
+    ear1 = history[k, 0]
+    ear2 = history[k, 1]
+    # local copies of the running sums (kept in registers / L1 by the compiler); lag index
+    # li = lag_max + m, m > 0 delays ear 1 by m, m < 0 delays ear 2 by -m
+    acc = xcorr[k].copy()
+    s1, s2, s11, s22 = levels[k, 0], levels[k, 1], levels[k, 2], levels[k, 3]
     countdown = first  # NAP samples until the next look
     j = -1
     for t in range(n):
         pos = lag_max + t
-        for li in range(n_lags):
-            d1 = li - lag_max if li > lag_max else 0
-            d2 = lag_max - li if li < lag_max else 0
-            xcorr[k, li] = keep * xcorr[k, li] + alpha * history[k, 0, pos - d1] * history[
-                k, 1, pos - d2]
-        x1 = history[k, 0, pos]
-        x2 = history[k, 1, pos]
-        levels[k, 0] = keep * levels[k, 0] + alpha * x1
-        levels[k, 1] = keep * levels[k, 1] + alpha * x2
-        levels[k, 2] = keep * levels[k, 2] + alpha * x1 * x1
-        levels[k, 3] = keep * levels[k, 3] + alpha * x2 * x2
-        for c in range(4):
-            level_history[k, c, pos] = levels[k, c]
+        x1 = ear1[pos]
+        x2 = ear2[pos]
+        a2 = alpha * x2
+        a1 = alpha * x1
+        for m in range(lag_max + 1):  # ear 1 delayed by m (and m = 0)
+            acc[lag_max + m] = keep * acc[lag_max + m] + a2 * ear1[pos - m]
+        for m in range(1, lag_max + 1):  # ear 2 delayed by m
+            acc[lag_max - m] = keep * acc[lag_max - m] + a1 * ear2[pos - m]
+        s1 = keep * s1 + a1
+        s2 = keep * s2 + a2
+        s11 = keep * s11 + a1 * x1
+        s22 = keep * s22 + a2 * x2
+        level_history[k, 0, pos] = s1
+        level_history[k, 1, pos] = s2
+        level_history[k, 2, pos] = s11
+        level_history[k, 3, pos] = s22
         if countdown != 0:
             countdown -= 1
             continue
@@ -843,7 +858,7 @@ def _binaural_channel(k, history, lag_max, alpha, first, hop, nap_fs, compressio
             d1 = li - lag_max if li > lag_max else 0
             d2 = lag_max - li if li < lag_max else 0
             power = level_history[k, 2, pos - d1] * level_history[k, 3, pos - d2]
-            gamma[li] = xcorr[k, li] / math.sqrt(power) if power > 1e-300 else 0.0
+            gamma[li] = acc[li] / math.sqrt(power) if power > 1e-300 else 0.0
             if gamma[li] > gamma[best]:
                 best = li
         interior = 0 < best < n_lags - 1
@@ -872,6 +887,8 @@ def _binaural_channel(k, history, lag_max, alpha, first, hop, nap_fs, compressio
         ic[k, j] = coherence
         ild[k, j] = 10.0 * math.log10(l1 / l2) / compression if valid else 0.0
         ok[k, j] = interior and valid and coherence > c0 and t >= warmup
+    xcorr[k] = acc
+    levels[k, 0], levels[k, 1], levels[k, 2], levels[k, 3] = s1, s2, s11, s22
 
 
 @numba.njit(cache=True)
