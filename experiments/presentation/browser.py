@@ -1,0 +1,658 @@
+"""The ``browser`` backend: the trials in a local web page, for any machine with a browser.
+
+``impep run PROTOCOL --participant 01 --backend browser`` starts an HTTP server bound to
+``127.0.0.1`` on a free port with a random per-session token and opens
+``http://127.0.0.1:<port>/s/<token>/`` in the default browser (or prints it; the backend
+option ``open_browser=false``). The server never listens on another interface, answers 403
+to any request without the token (or with a ``Host`` header that is not the loopback address,
+against DNS rebinding), and serves only the session's own assets: the page
+(``static/index.html``, ``impep.js``, ``style.css``), the current step's frames and sound, and
+its small JSON API.
+
+The page (``static/impep.js``) runs the steps the runner hands the backend -- calibration,
+instruction and rest screens, trials, the end screen -- one at a time:
+
+* **frames** are the :mod:`stimuli.gratings` frames rendered by Python, sent as lossless grey
+  PNGs and drawn 1:1 into a canvas with smoothing off, so what is shown is the Python
+  generator's grey level exactly (0 difference; the test reads the canvas back). A cycling
+  stimulus (31 frames) is decoded before the trial starts; a longer one is streamed ahead;
+* **timing** follows ``requestAnimationFrame``: the stimulus starts at the first rAF after the
+  fixation period, each rAF shows the frame the frame schedule assigns to its refresh
+  (:func:`stimuli.display.frame_schedule` on the refresh rate measured at calibration; a late
+  rAF skips the refreshes it missed), every rAF timestamp is logged, and intervals longer than
+  1.5 refresh periods are dropped frames. Note that a rAF timestamp is the start of the frame
+  whose drawing appears at the next vsync: the onset the page reports leads the photons by
+  about one refresh (as in every browser-based toolkit);
+* **sound** is decoded into an ``AudioBuffer`` and started with ``AudioBufferSourceNode.start``
+  at the AudioContext time that ``getOutputTimestamp()`` maps to the predicted stimulus onset;
+  the audio start offset reported is that time (re-mapped after the start) minus the visual
+  onset. A context that cannot run (no audio device, autoplay refused) is reported and the
+  trial goes on without sound;
+* **keys** are ``keydown``/``keyup`` with ``event.timeStamp`` (the ``performance.now()``
+  timeline), ``event.repeat`` marked; ``blur``/``visibilitychange`` release held keys
+  (:class:`~experiments.presentation.keys.KeyRecorder` builds the time line server-side, the
+  same code as the window backend).
+
+Each finished trial is posted at once (kept in the page's ``localStorage`` until the server
+acknowledges it, and re-posted after a reload); :meth:`BrowserBackend.present` returns it to
+the runner, which writes it (fsync'ed, journal-committed) before it asks for the next trial.
+A closed tab or a lost connection therefore loses no finished trial: reopening the same URL
+re-runs the trial that was interrupted (logged in the journal as restarted), and if the whole
+``impep`` process dies, ``impep run ... --resume`` continues the session.
+
+Options (``--backend-option NAME=VALUE``): ``open_browser`` (true), ``port`` (0: a free
+port), ``disconnect_timeout_s`` (600: how long a step waits for a page before the session is
+interrupted, resumable), ``allow_inexact_timing`` (false: a protocol with
+``exact_timing = true`` is refused on a screen whose refresh is not a whole multiple of the
+frame rate), ``calibration_frames`` (120), ``on_ready`` (Python API only: called with the URL).
+"""
+
+from __future__ import annotations
+
+import hmac
+import io
+import json
+import logging
+import re
+import secrets
+import threading
+import time
+import wave
+import webbrowser
+from collections.abc import Mapping
+from dataclasses import dataclass
+from http import HTTPStatus
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from importlib import resources
+from typing import TYPE_CHECKING, Any
+from urllib.parse import parse_qs, urlsplit
+
+import numpy as np
+
+from experiments.backends import BackendBase, SessionContext
+from experiments.presentation.keys import KeyRecorder, normalise_key_name
+from experiments.presentation.timing import frame_statistics, n_refreshes
+from experiments.presentation.window import fixation_image, max_dropped_frames, parse_options
+from models.errors import ConfigError, DataError, DeviceError, check_range
+
+if TYPE_CHECKING:
+    from experiments.responses import ResponseTimeline
+    from experiments.runner import Trial, TrialStimulus
+
+__all__ = [
+    "BrowserOptions",
+    "BrowserBackend",
+    "SessionServer",
+    "browser_factory",
+    "encode_png",
+    "encode_wav",
+    "timeline_from_page",
+]
+
+log = logging.getLogger(__name__)
+
+_STATIC = ("index.html", "impep.js", "style.css")
+_CONTENT_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
+                  ".css": "text/css; charset=utf-8", ".png": "image/png",
+                  ".wav": "audio/wav", ".json": "application/json"}
+_MAX_POST_BYTES = 16 * 1024 * 1024
+_ASSET = re.compile(r"^step/(\d+)/(?:frame/(\d+|fixation)\.png|(audio)\.wav)$")
+
+
+@dataclass(frozen=True)
+class BrowserOptions:
+    """Options of the ``browser`` backend (module docstring)."""
+
+    open_browser: bool = True
+    port: int = 0
+    disconnect_timeout_s: float = 600.0
+    allow_inexact_timing: bool = False
+    calibration_frames: int = 120
+    on_ready: Any = None
+
+    def __post_init__(self) -> None:
+        check_range("port", self.port, low=0, high=65535)
+        check_range("disconnect_timeout_s", self.disconnect_timeout_s, low=1.0)
+        check_range("calibration_frames", self.calibration_frames, low=10, high=10000)
+        if self.on_ready is not None and not callable(self.on_ready):
+            raise ConfigError("on_ready must be a callable taking the page URL")
+
+
+# --------------------------------------------------------------------------------------------
+# Encoding
+
+
+def encode_png(grey: np.ndarray) -> bytes:
+    """A lossless 8-bit grey PNG of ``grey`` (no gamma or colour chunk, so browsers draw the
+    levels unchanged)."""
+    import cv2
+
+    image = np.ascontiguousarray(grey, dtype=np.uint8)
+    ok, data = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if not ok:
+        raise DataError("PNG encoding failed")
+    return data.tobytes()
+
+
+def encode_wav(signal: np.ndarray, fs: int) -> bytes:
+    """A 16-bit PCM WAV of ``signal`` ``(n, channels)`` in [-1, 1] (refusing to clip).
+
+    Raises
+    ------
+    ConfigError
+        When a sample is outside [-1, 1].
+    """
+    signal = np.asarray(signal, dtype=float)
+    if signal.ndim == 1:
+        signal = signal[:, None]
+    peak = float(np.max(np.abs(signal))) if signal.size else 0.0
+    if peak > 1.0:
+        raise ConfigError(f"the sound clips (peak {peak:.3f} > 1 full scale)")
+    pcm = np.round(signal * 32767.0).astype("<i2")
+    buffer = io.BytesIO()
+    with wave.open(buffer, "wb") as handle:
+        handle.setnchannels(signal.shape[1])
+        handle.setsampwidth(2)
+        handle.setframerate(int(fs))
+        handle.writeframes(pcm.tobytes())
+    return buffer.getvalue()
+
+
+# --------------------------------------------------------------------------------------------
+# The page's results
+
+
+def timeline_from_page(result: Mapping[str, Any], *, duration_s: float, key_a: str,
+                       key_b: str, meta: Mapping[str, Any] | None = None):
+    """The response time line and key measures of a trial posted by the page.
+
+    Parameters
+    ----------
+    result : mapping
+        ``keys`` (``[t_ms, code, down, repeat]`` each), ``focus`` (``[t_ms, focused]``) and
+        ``onset_ms``, all on the page's ``performance.now()`` clock.
+    duration_s : float
+        The stimulus length, s.
+    key_a, key_b : str
+        The response keys.
+    meta : mapping, optional
+        Further trial-row measures to keep in the time line's meta.
+
+    Returns
+    -------
+    timeline : ResponseTimeline
+    meta : dict
+        ``key_repeats``, ``unmatched_releases``, ``focus_losses``.
+
+    Raises
+    ------
+    DataError
+        For a malformed result.
+    """
+    try:
+        events = [(float(t) / 1000.0, 0, normalise_key_name(code), bool(down))
+                  for t, code, down, *_ in result.get("keys", [])]
+        events += [(float(t) / 1000.0, 1, "", bool(focused))
+                   for t, focused in result.get("focus", [])]
+        onset = float(result["onset_ms"]) / 1000.0
+    except (KeyError, TypeError, ValueError) as exc:
+        raise DataError(f"malformed trial result from the page: {exc}") from None
+    recorder = KeyRecorder((key_a, key_b))
+    for t, kind, name, flag in sorted(events, key=lambda e: (e[0], e[1])):
+        if kind == 0:
+            recorder.key(t, name, flag)
+        else:
+            recorder.focus(t, flag)
+    return recorder.timeline(onset=onset, duration_s=duration_s, key_a=key_a, key_b=key_b,
+                             meta=dict(meta or {}))
+
+
+# --------------------------------------------------------------------------------------------
+# The server
+
+
+class SessionServer:
+    """The session's HTTP server on 127.0.0.1 and the step hand-over to the page.
+
+    The runner's thread :meth:`publish`-es one step at a time and waits for the page's result
+    (:meth:`wait_result`); the page long-polls ``api/next`` for the current step and posts
+    ``api/done``. Thread-safe.
+
+    Parameters
+    ----------
+    port : int
+        0 for a free port.
+    static : mapping of str to bytes, optional
+        The page's files (default: the package's ``static`` folder).
+    """
+
+    def __init__(self, port: int = 0, *, static: Mapping[str, bytes] | None = None):
+        self.token = secrets.token_urlsafe(24)
+        self._static = dict(static) if static is not None else _load_static()
+        self._lock = threading.Condition()
+        self._seq = 0
+        self._step: dict[str, Any] | None = None
+        self._assets: dict[str, tuple[bytes, str]] = {}
+        self._results: dict[int, Any] = {}
+        self._clients: dict[int, set[str]] = {}
+        self.last_contact: float | None = None
+        self.events: list[dict[str, Any]] = []
+        handler = _handler_class(self)
+        try:
+            self.httpd = ThreadingHTTPServer(("127.0.0.1", int(port)), handler)
+        except OSError as exc:
+            raise DeviceError(f"cannot start the session server on 127.0.0.1:{port}: {exc}",
+                              device="browser") from exc
+        self.httpd.daemon_threads = True
+        self.port = self.httpd.server_address[1]
+        self._thread = threading.Thread(target=self.httpd.serve_forever, name="impep-server",
+                                        daemon=True)
+        self._thread.start()
+
+    @property
+    def url(self) -> str:
+        """The page's address (with the token)."""
+        return f"http://127.0.0.1:{self.port}/s/{self.token}/"
+
+    def close(self) -> None:
+        """Stop serving."""
+        self.httpd.shutdown()
+        self.httpd.server_close()
+
+    # -- the runner's side -------------------------------------------------------------------
+
+    def publish(self, step: Mapping[str, Any],
+                assets: Mapping[str, tuple[bytes, str]] | None = None) -> int:
+        """Make ``step`` the current step (with its assets); return its sequence number."""
+        with self._lock:
+            self._seq += 1
+            self._step = {**step, "seq": self._seq}
+            self._assets = dict(assets or {})
+            self._lock.notify_all()
+            return self._seq
+
+    def wait_result(self, seq: int, timeout_s: float) -> Any:
+        """Block until the page posts the result of step ``seq``.
+
+        The wait is measured from the last contact with a page: a page that keeps polling
+        (a subject reading the instructions) never times out.
+
+        Raises
+        ------
+        DeviceError
+            When no page has been in contact for ``timeout_s`` s (the session is interrupted;
+            finished trials are saved).
+        """
+        with self._lock:
+            start = time.monotonic()
+            while seq not in self._results:
+                last = self.last_contact if self.last_contact is not None else start
+                left = timeout_s - (time.monotonic() - max(last, start))
+                if left <= 0:
+                    raise DeviceError(f"no browser page has contacted the session for "
+                                      f"{timeout_s:g} s (open {self.url}); the session is "
+                                      "interrupted, finished trials are saved (continue with "
+                                      "impep run ... --resume)", device="browser")
+                self._lock.wait(min(left, 1.0))
+            return self._results[seq]
+
+    # -- the page's side ---------------------------------------------------------------------
+
+    def _next(self, after: int, client: str, wait_s: float) -> dict[str, Any] | None:
+        with self._lock:
+            end = time.monotonic() + wait_s
+            while True:
+                self.last_contact = time.monotonic()
+                step = self._step
+                if step is not None and step["seq"] > after and step["seq"] not in self._results:
+                    clients = self._clients.setdefault(step["seq"], set())
+                    if clients and client not in clients and step.get("kind") == "trial":
+                        self.events.append({"event": "trial-restarted", "seq": step["seq"],
+                                            "trial": step.get("trial"),
+                                            "reason": "a new page (reloaded or reopened tab) "
+                                                      "took over the trial; it runs again "
+                                                      "from its fixation"})
+                    clients.add(client)
+                    return step
+                left = end - time.monotonic()
+                if left <= 0:
+                    return None
+                self._lock.wait(left)
+
+    def _done(self, seq: int, payload: Any) -> str:
+        with self._lock:
+            self.last_contact = time.monotonic()
+            if seq in self._results:
+                return "duplicate"
+            if self._step is None or seq != self._step["seq"]:
+                return "stale"
+            self._results[seq] = payload
+            self._lock.notify_all()
+            return "accepted"
+
+    def _asset(self, seq: int, name: str) -> tuple[bytes, str] | None:
+        with self._lock:
+            if self._step is None or seq != self._step["seq"]:
+                return None
+            return self._assets.get(name)
+
+
+def _load_static() -> dict[str, bytes]:
+    folder = resources.files("experiments.presentation") / "static"
+    return {name: (folder / name).read_bytes() for name in _STATIC}
+
+
+def _handler_class(server: SessionServer):
+    class Handler(BaseHTTPRequestHandler):
+        protocol_version = "HTTP/1.1"
+        server_version = "impep"
+
+        def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - the base's name
+            log.debug("page %s: " + format, self.address_string(), *args)
+
+        def _send(self, status: int, body: bytes = b"", content_type: str = "text/plain",
+                  cache: bool = False) -> None:
+            self.send_response(status)
+            self.send_header("Content-Type", content_type)
+            self.send_header("Content-Length", str(len(body)))
+            self.send_header("Cache-Control", "max-age=3600, immutable" if cache else "no-store")
+            self.send_header("X-Content-Type-Options", "nosniff")
+            self.send_header("Referrer-Policy", "no-referrer")
+            self.end_headers()
+            if self.command != "HEAD":
+                self.wfile.write(body)
+
+        def _route(self) -> str | None:
+            """The path after ``/s/<token>/``, or None after answering 403."""
+            host = self.headers.get("Host", "")
+            if host not in (f"127.0.0.1:{server.port}", f"localhost:{server.port}"):
+                self._send(HTTPStatus.FORBIDDEN, b"forbidden: wrong host\n")
+                return None
+            path = urlsplit(self.path).path
+            parts = path.split("/", 3)
+            if len(parts) < 3 or parts[1] != "s" or not hmac.compare_digest(
+                    parts[2].encode(), server.token.encode()):
+                self._send(HTTPStatus.FORBIDDEN, b"forbidden: this session needs its token\n")
+                return None
+            if len(parts) == 3:  # /s/<token> without the slash
+                self.send_response(HTTPStatus.MOVED_PERMANENTLY)
+                self.send_header("Location", path + "/")
+                self.send_header("Content-Length", "0")
+                self.end_headers()
+                return None
+            return parts[3]
+
+        def do_GET(self) -> None:  # noqa: N802 - http.server's name
+            rest = self._route()
+            if rest is None:
+                return
+            if rest in ("", "index.html"):
+                self._send(HTTPStatus.OK, server._static["index.html"], _CONTENT_TYPES[".html"])
+            elif rest in _STATIC:
+                self._send(HTTPStatus.OK, server._static[rest],
+                           _CONTENT_TYPES["." + rest.rsplit(".", 1)[1]])
+            elif rest == "api/next":
+                query = parse_qs(urlsplit(self.path).query)
+                try:
+                    after = int(query.get("after", ["0"])[0])
+                    wait_s = min(25.0, max(0.0, float(query.get("wait", ["20"])[0])))
+                except ValueError:
+                    self._send(HTTPStatus.BAD_REQUEST, b"bad query\n")
+                    return
+                client = query.get("client", [""])[0][:64]
+                step = server._next(after, client, wait_s)
+                if step is None:
+                    self._send(HTTPStatus.NO_CONTENT)
+                else:
+                    self._send(HTTPStatus.OK, json.dumps(step).encode(), _CONTENT_TYPES[".json"])
+            else:
+                match = _ASSET.fullmatch(rest)
+                asset = None
+                if match:
+                    name = f"frame/{match.group(2)}" if match.group(2) is not None else "audio"
+                    asset = server._asset(int(match.group(1)), name)
+                if asset is None:
+                    self._send(HTTPStatus.NOT_FOUND, b"not found\n")
+                else:
+                    self._send(HTTPStatus.OK, asset[0], asset[1], cache=True)
+
+        do_HEAD = do_GET  # noqa: N815
+
+        def do_POST(self) -> None:  # noqa: N802
+            rest = self._route()
+            if rest is None:
+                return
+            if rest != "api/done":
+                self._send(HTTPStatus.NOT_FOUND, b"not found\n")
+                return
+            origin = self.headers.get("Origin")
+            if origin is not None and origin not in (f"http://127.0.0.1:{server.port}",
+                                                     f"http://localhost:{server.port}"):
+                self._send(HTTPStatus.FORBIDDEN, b"forbidden: cross-origin post\n")
+                return
+            try:
+                length = int(self.headers.get("Content-Length", "0"))
+            except ValueError:
+                length = -1
+            if not 0 < length <= _MAX_POST_BYTES:
+                self._send(HTTPStatus.BAD_REQUEST, b"bad length\n")
+                return
+            try:
+                message = json.loads(self.rfile.read(length))
+                seq, payload = int(message["seq"]), message["result"]
+            except (ValueError, KeyError, TypeError):
+                self._send(HTTPStatus.BAD_REQUEST, b"bad result\n")
+                return
+            status = server._done(seq, payload)
+            self._send(HTTPStatus.OK, json.dumps({"status": status}).encode(),
+                       _CONTENT_TYPES[".json"])
+
+    return Handler
+
+
+# --------------------------------------------------------------------------------------------
+# The backend
+
+
+class BrowserBackend(BackendBase):
+    """Presents the trials in a browser page served on 127.0.0.1 (module docstring).
+
+    Parameters
+    ----------
+    options : BrowserOptions
+    """
+
+    name = "browser"
+
+    def __init__(self, options: BrowserOptions = BrowserOptions()):
+        super().__init__()
+        self.options = options
+        self.server: SessionServer | None = None
+        self.refresh_hz: float | None = None
+        self.calibration: dict[str, Any] = {}
+        self._journal = None
+        self._frames_cache: dict[Any, dict[str, tuple[bytes, str]]] = {}
+
+    def start(self, context: SessionContext) -> None:
+        from experiments.data import Dataset, SessionRecorder
+        from stimuli.display import Display
+
+        super().start(context)
+        self.display = Display.preset(context.protocol.stimulus.display)
+        self._journal = SessionRecorder(Dataset(context.dataset_root), context.participant,
+                                        context.session, context.protocol.task)
+        self.server = SessionServer(self.options.port)
+        url = self.server.url
+        log.warning("browser: the session page is %s", url)
+        print(f"impep: open {url} in a browser (this session's private address)", flush=True)
+        if self.options.on_ready is not None:
+            self.options.on_ready(url)
+        if self.options.open_browser:
+            webbrowser.open(url)
+
+    def _run_step(self, step: Mapping[str, Any],
+                  assets: Mapping[str, tuple[bytes, str]] | None = None) -> Any:
+        server = self._need_server()
+        seq = server.publish(step, assets)
+        result = server.wait_result(seq, self.options.disconnect_timeout_s)
+        for event in server.events:
+            self._note(event)
+        server.events.clear()
+        return result
+
+    def _need_server(self) -> SessionServer:
+        if self.server is None:
+            raise ConfigError("the browser backend was not started")
+        return self.server
+
+    def calibrate(self) -> Mapping[str, Any]:
+        from stimuli.display import frame_schedule
+
+        result = self._run_step({"kind": "calibrate", "n_frames": self.options.calibration_frames,
+                                 "width": self.display.width_px,
+                                 "height": self.display.height_px})
+        try:
+            times = np.asarray(result["raf_ms"], dtype=float) / 1000.0
+        except (KeyError, TypeError, ValueError):
+            raise DataError("malformed calibration from the page") from None
+        intervals = np.diff(times)
+        if intervals.size < 5:
+            raise DataError("the page measured too few animation frames")
+        period = float(np.median(intervals))
+        self.refresh_hz = 1.0 / period
+        visual = self.context.protocol.stimulus.visual
+        schedule = None
+        if visual is not None:
+            fps = float(visual.params.get("fps", 31.25))
+            schedule = frame_schedule(self.display.replace(refresh_hz=self.refresh_hz), fps)
+            if visual.exact_timing and not _nearly_exact(schedule, fps) and \
+                    not self.options.allow_inexact_timing:
+                raise ConfigError(
+                    f"this screen refreshes at {self.refresh_hz:.2f} Hz: {fps:g} frames/s "
+                    f"cannot be shown exactly ({schedule.describe()}); the protocol asks for "
+                    "exact timing. Use a screen at a whole multiple of the frame rate, the "
+                    "window backend, or --backend-option allow_inexact_timing=true")
+        geometry = [result.get("canvas_device_px", [None, None]),
+                    [self.display.width_px, self.display.height_px]]
+        self.calibration = {
+            "backend": self.name, "url_port": self._need_server().port,
+            "measured_period_s": period, "refresh_hz": self.refresh_hz,
+            "interval_sd_s": float(np.std(intervals, ddof=1)),
+            "schedule": schedule.describe() if schedule is not None else None,
+            "user_agent": result.get("user_agent"),
+            "device_pixel_ratio": result.get("device_pixel_ratio"),
+            "viewport_px": result.get("viewport_px"), "screen_px": result.get("screen_px"),
+            "canvas_device_px": geometry[0],
+            "audio": result.get("audio"), "key_clock": "event.timeStamp (performance.now)",
+        }
+        return {"backend": self.name, "measured": self.calibration}
+
+    def instruct(self, text: str) -> None:
+        super().instruct(text)
+        self._run_step({"kind": "text", "text": text, "key": "space"})
+
+    def rest(self, seconds: float, text: str) -> None:
+        super().rest(seconds, text)
+        self._run_step({"kind": "rest", "text": text, "seconds": float(seconds),
+                        "key": "space"})
+
+    def stop(self) -> None:
+        if self.server is not None:
+            self.server.publish({"kind": "end", "text": "The session has ended. You may "
+                                                        "close this page."})
+            time.sleep(0.2)  # let a polling page see it
+            self.server.close()
+            self.server = None
+        super().stop()
+
+    def _assets(self, stimulus: TrialStimulus, movie) -> tuple[dict, int]:
+        """The PNG frames of the stimulus (cached per stimulus) and how many there are."""
+        if movie is None:
+            return {}, 0
+        n_images = movie.cycle_frames or movie.n_frames
+        key = (stimulus.visual_generator, json.dumps(dict(stimulus.visual_params),
+                                                     sort_keys=True, default=str))
+        if key not in self._frames_cache:
+            if len(self._frames_cache) >= 4:
+                self._frames_cache.pop(next(iter(self._frames_cache)))
+            self._frames_cache[key] = {f"frame/{k}": (encode_png(movie.frame(k, "grey")),
+                                                      "image/png") for k in range(n_images)}
+        return dict(self._frames_cache[key]), n_images
+
+    def present(self, trial: Trial, stimulus: TrialStimulus) -> ResponseTimeline:
+        from stimuli.display import frame_schedule
+
+        protocol = self.context.protocol
+        movie = stimulus.visual_frames() if stimulus.has_visual else None
+        assets, n_images = self._assets(stimulus, movie)
+        fixation = fixation_image(movie, self.display)
+        assets["frame/fixation"] = (encode_png(fixation), "image/png")
+        rpf = 1
+        if movie is not None:
+            rpf = frame_schedule(self.display.replace(refresh_hz=self.refresh_hz),
+                                 movie.fps).refreshes_per_frame
+        if stimulus.has_audio:
+            sound = stimulus.audio_signal()
+            assets["audio"] = (encode_wav(sound.signal, sound.fs), "audio/wav")
+        step = {
+            "kind": "trial", "trial": trial.number, "fixation_s": stimulus.fixation_s,
+            "duration_s": stimulus.duration_s, "refresh_hz": self.refresh_hz,
+            "n_refreshes": n_refreshes(stimulus.duration_s, self.refresh_hz),
+            "refreshes_per_frame": rpf, "n_frames": movie.n_frames if movie else 0,
+            "n_images": n_images, "cycle": bool(movie is not None and movie.cycle_frames),
+            "width": self.display.width_px, "height": self.display.height_px,
+            "background": int(fixation[0, 0]), "audio": stimulus.has_audio,
+            "keys": [protocol.response.key_a, protocol.response.key_b],
+        }
+        result = self._run_step(step, assets)
+        key_a, key_b = protocol.response.key_a, protocol.response.key_b
+        try:
+            raf = np.asarray(result.get("raf_ms", []), dtype=float) / 1000.0
+        except (TypeError, ValueError):
+            raise DataError(f"trial {trial.number}: malformed frame log from the page") from None
+        stats = frame_statistics(raf, 1.0 / self.refresh_hz)
+        meta: dict[str, Any] = stats.meta(max_dropped_frames(protocol))
+        audio = result.get("audio") or {}
+        if stimulus.has_audio:
+            meta["audio_onset_offset"] = _audio_offset(audio)
+            if meta["audio_onset_offset"] is None:
+                log.warning("trial %d: its sound was not played (%s)", trial.number,
+                            audio.get("reason", "the page reported no audio"))
+        timeline, meta = timeline_from_page(result, duration_s=stimulus.duration_s,
+                                            key_a=key_a, key_b=key_b, meta=meta)
+        onset = float(result["onset_ms"])
+        self._note({
+            "event": "presentation", "trial": trial.number, "backend": self.name,
+            "clock": "page performance.now(), ms", "stimulus_onset_ms": onset,
+            "fixation_onset_ms": result.get("fixation_onset_ms"),
+            "end_ms": result.get("end_ms"), "refresh_hz": self.refresh_hz,
+            "refreshes_per_frame": rpf, "n_refreshes": step["n_refreshes"],
+            "raf_us": [round((t * 1000.0 - onset) * 1000.0) for t in raf],
+            "frames_shown": result.get("frames_shown"), "late_frames": result.get("late_frames"),
+            "keys": [[round(float(t) - onset, 3), *rest] for t, *rest in result.get("keys", [])],
+            "focus": [[round(float(t) - onset, 3), f] for t, f in result.get("focus", [])],
+            "audio": audio, "client": result.get("client"),
+            "frame_stats": {"mean_s": stats.mean_s, "sd_s": stats.sd_s, "max_s": stats.max_s,
+                            "dropped": stats.dropped},
+        })
+        return timeline
+
+    def _note(self, record: Mapping[str, Any]) -> None:
+        if self._journal is not None:
+            self._journal.note(dict(record))
+
+
+def _audio_offset(audio: Mapping[str, Any]) -> float | None:
+    offset = audio.get("onset_offset_ms")
+    return None if offset is None else float(offset) / 1000.0
+
+
+def _nearly_exact(schedule, fps: float) -> bool:
+    """A measured refresh within 0.5 % of a whole multiple of the frame rate counts as exact
+    (the rAF period is measured, never exactly 125.000 Hz)."""
+    return abs(schedule.refresh_hz / schedule.refreshes_per_frame - fps) <= 0.005 * fps
+
+
+def browser_factory(context: SessionContext, options: Mapping[str, Any]) -> BrowserBackend:
+    """``browser`` backend factory for :func:`experiments.backends.register_backend`."""
+    return BrowserBackend(parse_options(BrowserOptions, options, "browser"))
