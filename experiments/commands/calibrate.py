@@ -2,7 +2,7 @@
 
 Each procedure is a sub-command with its own options; ``impep calibrate binaural --hrir
 SET.sofa --out cal.npz`` is the virtual binaural calibration: broadband noise convolved with a
-published HRIR set at the centre of every cell of the auditory grid stands in for the
+published HRIR set at positions inside every cell of the auditory grid stands in for the
 loudspeaker of Fig. 4.11, and the binaural processor's Z vectors per cell give the normal
 distributions of eqs 4.9a-d, written as an ``.npz`` file that ``impep localise`` reads.
 ``impep calibrate stereo`` (chessboard pairs -> intrinsics, R, T, rectification, sigma_min) and
@@ -70,8 +70,8 @@ def _add_binaural(procedures: argparse._SubParsersAction) -> None:
     parser = procedures.add_parser(
         "binaural", help="binaural calibration (eqs 4.9a-d) from an HRIR set",
         description="Virtual binaural calibration (sec. 4.2.3): noise convolved with an HRIR "
-                    "set at every cell centre of the auditory grid -> binaural processor -> "
-                    "Z vectors per cell -> normal distributions of eqs 4.9a-d.")
+                    "set at positions inside every cell of the auditory grid -> binaural "
+                    "processor -> Z vectors per cell -> normal distributions of eqs 4.9a-d.")
     parser.add_argument("--hrir", type=Path, metavar="SET.sofa",
                         help="HRIR set (SOFA, SimpleFreeFieldHRIR)")
     parser.add_argument("--out", type=Path, required=True, metavar="CAL.npz",
@@ -114,6 +114,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                    description=__doc__)
     procedures = parser.add_subparsers(dest="procedure", metavar="PROCEDURE")
     _add_binaural(procedures)
+
+    def usage(args: argparse.Namespace) -> int:
+        parser.print_help()
+        return 2
+
+    parser.set_defaults(func=usage)  # no procedure named: show the procedures
     from experiments.commands._calibrate_vision import add_camera_imu, add_stereo
 
     add_stereo(procedures)  # stereo chessboards (eq. 4.4, sigma_min)
