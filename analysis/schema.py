@@ -283,6 +283,22 @@ BEH_COLUMNS: tuple[Column, ...] = (
            "onset; n/a when there was none.", unit="s"),
     Column("dropped_frames", "int", "Frames shown late (interval > 1.5 nominal periods), as "
            "the presentation backend measured; n/a when the backend shows no frames."),
+    # measured by the presentation backends (window, browser); n/a for simulated/replayed trials
+    Column("frame_interval_mean", "float", "Mean interval between consecutive display "
+           "refreshes (flips or animation frames) during the stimulus, as measured.", unit="s"),
+    Column("frame_interval_sd", "float", "Standard deviation of those intervals.", unit="s"),
+    Column("frame_interval_max", "float", "Longest of those intervals.", unit="s"),
+    Column("frame_timing", "str", "Whether the trial's dropped frames stayed within the "
+           "protocol's presentation.max_dropped_frames.", levels={
+               "ok": "dropped frames within the protocol's threshold",
+               "flagged": "more dropped frames than the protocol allows: check this trial"}),
+    Column("audio_onset_offset", "float", "Start of the sound minus the first stimulus frame, "
+           "as the backend measured it (the audio driver's DAC time or the AudioContext "
+           "clock); n/a without sound or without an audio device.", unit="s"),
+    Column("key_repeats", "int", "Auto-repeated key-downs of held keys (ignored for the time "
+           "line)."),
+    Column("focus_losses", "int", "Times the window or page lost the keyboard focus during the "
+           "trial (held keys were released then)."),
     Column("backend", "str", "Presentation backend that ran the trial (simulated, replay, "
            "window, browser, ...).", nullable=False),
     Column("trial_seed", "int", "Seed of the trial's own randomness (stimulus noise, "

@@ -36,7 +36,9 @@ all of a run's trials; ``"none"``: the factorial order);
 ``loudspeaker_separation_cm``, ``listening_distance_cm``, ``sample_rate_hz``, ``noise``, ...);
 ``[depends_on]`` ``protocol`` (name or path), ``select = "most-balanced"``,
 ``factor = "orientation"``;
-``[simulation]`` ``observer`` (``bistable-coherence`` | ``audio-visual-direction``).
+``[simulation]`` ``observer`` (``bistable-coherence`` | ``audio-visual-direction``);
+``[presentation]`` ``max_dropped_frames`` (default 0: a trial with more frames shown late is
+flagged in its ``frame_timing`` column by the window and browser backends).
 
 A wrong field, an unknown level or an impossible timing raises
 :class:`models.errors.ProtocolError` whose message names the file, the field and the reason.
@@ -80,6 +82,7 @@ __all__ = [
     "AudioStimulus",
     "Dependency",
     "Simulation",
+    "Presentation",
     "FACTOR_NAMES",
     "load_protocol",
     "parse_protocol",
@@ -192,6 +195,12 @@ class Dependency(_Model):
     factor: Literal["orientation"] = "orientation"
 
 
+class Presentation(_Model):
+    """How the presentation backends (window, browser) judge a trial's timing."""
+
+    max_dropped_frames: int = Field(0, ge=0, le=1_000_000)
+
+
 class Simulation(_Model):
     """Which simulated observer answers with ``--backend simulated``."""
 
@@ -217,6 +226,7 @@ class Protocol(_Model):
     stimulus: Stimulus
     depends_on: Dependency | None = None
     simulation: Simulation = Field(default_factory=Simulation)
+    presentation: Presentation = Field(default_factory=Presentation)
 
     _source_path: Path | None = PrivateAttr(default=None)
     _source_text: str | None = PrivateAttr(default=None)

@@ -642,7 +642,12 @@ def _trial_rows(protocol: Protocol, trial: Trial, attempt: int, timeline: Respon
         "dropped_frames": timeline.meta.get("dropped_frames"), "backend": backend,
         "trial_seed": trial.seed,
     }
+    # what the backend measured, where the schema has a column (frame intervals, audio offset)
+    beh.update({k: v for k, v in timeline.meta.items() if k in _BEH_NAMES and k not in beh})
     return events, beh
+
+
+_BEH_NAMES = frozenset(c.name for c in BEH_COLUMNS)
 
 
 def _sidecars(protocol: Protocol, backend: str) -> tuple[dict, dict]:

@@ -55,6 +55,13 @@ def _options(args: argparse.Namespace) -> dict:
         value = getattr(args, name)
         if value is not None:
             options[name] = str(value)
+    for item in getattr(args, "backend_option", None) or []:
+        from models.errors import ConfigError
+
+        name, sep, value = item.partition("=")
+        if not sep or not name.strip():
+            raise ConfigError(f"--backend-option must be NAME=VALUE, got {item!r}")
+        options[name.strip().replace("-", "_")] = value.strip()
     return options
 
 
@@ -283,6 +290,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="replay backend: recorded participant (default: --participant)")
     parser.add_argument("--replay-session", metavar="LABEL",
                         help="replay backend: recorded session (default: --session)")
+    parser.add_argument("--backend-option", action="append", metavar="NAME=VALUE",
+                        help="an option of the presentation backend, repeatable (window: "
+                             "fullscreen, pacing, allow_refresh_mismatch, require_audio, ...; "
+                             "browser: open_browser, port, allow_inexact_timing, ...)")
     parser.add_argument("--first-participant", type=_positive_int, default=1, metavar="K",
                         help="with --participants: number of the first label (default 1)")
     parser.add_argument("--age", type=int, metavar="YEARS", help="participant's age")
