@@ -34,14 +34,15 @@ the processor outputs, so this rescaling changes no localisation result.
 Implementation choices (the thesis and Faller & Merimaa leave these open)
 ------------------------------------------------------------------------
 - The gammatone filters are Hohmann's complex filters ``H(z) = 2 (1 - |a|)^4 / (1 - a z^-1)^4``,
-  ``a = exp(-2 pi b / fs + 2 pi i fc / fs)``, ``b = ERB(fc) / a_gamma``; they are run as a real,
-  well-conditioned all-pole cascade ``1 / D(z)^4`` (``D`` the real biquad with the poles ``a`` and
-  ``conj(a)``, in float64) followed by the complex FIR numerator ``2 (1 - |a|)^4 (1 - conj(a)
-  z^-1)^4``, which gives the same complex output (its real part the filter output, its magnitude
-  the envelope) about twice as fast as a complex cascade. pyfar's ``GammatoneBands`` implements
-  the same equations but fixes its centre frequencies to a 1-ERB grid anchored at 1 kHz and keeps
-  its filter state inside the object; here the channel count and range are free and the state is
-  explicit (the tests check the impulse response against pyfar's).
+  ``a = exp(-2 pi b / fs + 2 pi i fc / fs)``, ``b = ERB(fc) / a_gamma``, run as four complex
+  one-pole stages (the real part of the output is the filter output, its magnitude the
+  envelope the compression needs). pyfar's ``GammatoneBands`` implements the same equations but
+  fixes its centre frequencies to a 1-ERB grid anchored at 1 kHz and keeps its filter state
+  inside the object; here the channel count and range are free and the state is explicit (the
+  tests check the impulse response against pyfar's and against the closed form).
+- The per-sample recursions (filterbank, hair cell, low-pass, running correlation) are
+  compiled with Numba: SciPy filters one channel per call, and its per-call overhead alone at
+  16 channels x 2 ears x 20 buffers per second would exceed the real-time budget.
 - The NAP is band-limited by the 425 Hz low-pass, so after it the signal is decimated to a rate
   of at least ``nap_rate_hz`` (8 kHz; 8.82 kHz at 44.1 kHz input, where the low-pass attenuates
   the new Nyquist frequency by 80 dB) before the cross-correlation; the ITD keeps sub-sample
