@@ -99,8 +99,9 @@ def fit_models(data: Any, models: Sequence[str] = MODELS, *,
                base: HierarchyParams | None = None, **fit_options) -> dict[str, HierarchyFit]:
     """Fit each named model with :func:`analysis.gaze.fit_hierarchy` (pointwise kept).
 
-    ``fit_options`` go to :func:`fit_hierarchy` (``n_walkers``, ``n_steps``, ``seed``,
-    ``by_subject``, ``scheduler``, ...); every model gets the same seed.
+    ``fit_options`` go to :func:`fit_hierarchy` (``n_steps``, ``seed``, ``by_subject``,
+    ``scheduler``, ...); every model gets the same seed. ``n_walkers`` is a minimum: a model
+    with ``p`` parameters gets at least ``2 p + 2`` walkers.
     """
     sequences = [data] if isinstance(data, GazeSequence) else list(data)
     if not sequences:
@@ -111,10 +112,13 @@ def fit_models(data: Any, models: Sequence[str] = MODELS, *,
         if name not in base.saliency:
             base = base.with_saliency(name, 1.0, 1.0)
     fits = {}
+    minimum = fit_options.pop("n_walkers", None)
     for model in models:
         params, levels, likelihood = model_levels(model, base, saliency)
+        n_params = 2 * len(levels) + (len(levels) if likelihood == "switching" else 0)
+        walkers = None if minimum is None else max(int(minimum), 2 * n_params + 2)
         fits[model] = fit_hierarchy(sequences, levels, base=params, model=likelihood,
-                                    pointwise=True, **fit_options)
+                                    pointwise=True, n_walkers=walkers, **fit_options)
     return fits
 
 

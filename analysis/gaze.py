@@ -76,9 +76,11 @@ __all__ = [
     "fit_hierarchy",
     "fixation_cells",
     "gaze_directions",
+    "load_sequences",
     "posterior_maps",
     "random_maps",
     "replay_maps",
+    "save_sequences",
     "simulate_gaze_sequence",
     "switching_loglik",
 ]
@@ -448,6 +450,49 @@ class GazeSequence:
         return tuple(self.U.shape[1:])
 
 
+def save_sequences(path, sequences: Sequence[GazeSequence], **metadata) -> None:
+    """Write gaze sequences to one ``.npz`` file (``seq<n>_U``, ``seq<n>_R``,
+    ``seq<n>_cells``, ``seq<n>_Q_<name>``, labels and any JSON-serialisable metadata)."""
+    import json
+
+    arrays: dict[str, np.ndarray] = {}
+    labels = []
+    for n, s in enumerate(sequences):
+        arrays[f"seq{n}_U"], arrays[f"seq{n}_R"] = s.U, s.R
+        arrays[f"seq{n}_cells"] = s.cells
+        for name, q in s.Q.items():
+            arrays[f"seq{n}_Q_{name}"] = q
+        labels.append({"subject": s.subject, "trial": s.trial, "saliency": sorted(s.Q)})
+    arrays["index"] = np.array(json.dumps({"sequences": labels, "metadata": metadata}))
+    np.savez_compressed(path, **arrays)
+
+
+def load_sequences(path) -> tuple[list[GazeSequence], dict[str, Any]]:
+    """Read what :func:`save_sequences` wrote: the sequences and the metadata.
+
+    Raises
+    ------
+    DataError
+        When the file is missing or not such a file.
+    """
+    import json
+
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            index = json.loads(str(data["index"]))
+            sequences = [GazeSequence(data[f"seq{n}_U"],
+                                      {q: data[f"seq{n}_Q_{q}"] for q in item["saliency"]},
+                                      data[f"seq{n}_R"], data[f"seq{n}_cells"],
+                                      subject=item["subject"], trial=item["trial"])
+                         for n, item in enumerate(index["sequences"])]
+    except FileNotFoundError:
+        raise DataError("file not found", path=str(path)) from None
+    except (KeyError, ValueError, OSError) as exc:
+        raise DataError(f"not a gaze-sequence file written by save_sequences: {exc}",
+                        path=str(path)) from None
+    return sequences, dict(index.get("metadata", {}))
+
+
 def concatenate(sequences: Sequence[GazeSequence]) -> GazeSequence:
     """All fixations of ``sequences`` as one sequence (fixations are independent given their
     maps, so the log-likelihood of the whole is the sum over sequences)."""
@@ -532,7 +577,8 @@ def random_maps(cfg: BVMConfig, n_fixations: int, rng: int | np.random.Generator
 
 # ----------------------------------------------------------------------------- replay
 def replay_maps(perception_config: Any, initial_state: Any, measurements: Sequence[Any],
-                fixation_steps: Sequence[int], *, perceive: Callable | None = None,
+                fixation_steps: Sequence[int], *, fixated_cells=None,
+                perceive: Callable | None = None,
                 saliency_names: Sequence[str] | None = None) -> dict[str, np.ndarray]:
     """U, Q and R maps at each fixation from measurements re-rendered along the subject's path.
 
@@ -551,6 +597,11 @@ def replay_maps(perception_config: Any, initial_state: Any, measurements: Sequen
         One ``measurements`` argument of ``perceive`` per pipeline step, in time order.
     fixation_steps : sequence of int
         For each fixation, the index of the last step whose output it sees.
+    fixated_cells : int array ``(n_fixations, 3)`` or None
+        The subject's observed fixation cells. When given, ``R`` before fixation ``t`` is the
+        inhibition of return of the subject's own previous fixation (eq. 5.4; none before the
+        first) -- the pipeline's ``R`` follows the robot's own gaze decisions, which a person
+        need not share. None: the pipeline's ``R``.
     perceive : callable or None
         The pipeline step ``(config, state, measurements) -> (state, maps)``; default
         :func:`models.perception.perceive`.
@@ -591,6 +642,14 @@ def replay_maps(perception_config: Any, initial_state: Any, measurements: Sequen
                     Q[n] = {k: v for k, v in Q_maps.items()
                             if saliency_names is None or k in saliency_names}
     names = sorted(Q[0]) if Q and Q[0] is not None else []
+    if fixated_cells is not None:
+        cells = np.asarray(fixated_cells, dtype=int).reshape(-1, 3)
+        if cells.shape[0] != steps.size:
+            raise ConfigError(f"{cells.shape[0]} fixated cells for {steps.size} fixations")
+        bvm = getattr(perception_config, "bvm", None)
+        if bvm is None:
+            raise ConfigError("perception_config must carry its BVM grid as .bvm")
+        R = [ior_map(bvm, None if n == 0 else tuple(cells[n - 1])) for n in range(steps.size)]
     return {"U": np.stack(U).astype(np.float32), "R": np.stack(R).astype(np.float32),
             "Q": {k: np.stack([q[k] for q in Q]).astype(np.float32) for k in names}}
 
@@ -698,13 +757,13 @@ class _HierarchyJob:
     seed: int
     pointwise: bool
     chunk: int
+    pointwise_draws: int
 
 
 def _loglik_functions(job: _HierarchyJob):
     data, base, levels = job.data, job.base, job.levels
-    U, R = jnp.asarray(data.U), jnp.asarray(data.R)
-    Q = {k: jnp.asarray(v) for k, v in data.Q.items()}
-    cells = jnp.asarray(data.cells)
+    arrays = (jnp.asarray(data.U), {k: jnp.asarray(v) for k, v in data.Q.items()},
+              jnp.asarray(data.R), jnp.asarray(data.cells))
     n_beta = 2 * len(levels)
     behaviours = _level_names(base, data) if job.model == "switching" else None
     if behaviours is not None and set(levels) != set(behaviours):
@@ -714,26 +773,30 @@ def _loglik_functions(job: _HierarchyJob):
     def params_of(row):
         return base.from_vector(row[:n_beta], levels)
 
+    # The maps are arguments, not closure constants: XLA would otherwise constant-fold
+    # through them at compile time, which costs seconds per compile.
     if job.model == "weighting":
-        def total(row):
+        def total(row, U, Q, R, cells):
             return gaze_sequence_loglik(params_of(row), U, Q, R, data.cells)
 
-        def pointwise(row):
+        def pointwise(row, U, Q, R, cells):
             return _weighting_pointwise(params_of(row), U, Q, R, cells)
     else:
-        order = [levels.index(n) for n in behaviours]
+        order = jnp.asarray([levels.index(n) for n in behaviours])
 
-        def pointwise(row):
-            w = row[n_beta:][jnp.asarray(order)]
+        def pointwise(row, U, Q, R, cells):
+            w = row[n_beta:][order]
             terms = _switch_terms(params_of(row), U, Q, R, cells, behaviours)
             return jax.scipy.special.logsumexp(terms + jnp.log(w / jnp.sum(w))[:, None],
                                                axis=0)
 
-        def total(row):
-            return jnp.sum(pointwise(row))
+        def total(row, U, Q, R, cells):
+            return jnp.sum(pointwise(row, U, Q, R, cells))
 
-    batched_total = jax.jit(jax.vmap(total))
-    batched_pointwise = jax.jit(jax.vmap(pointwise))
+    rows_only = (0, None, None, None, None)
+    batched_total = jax.jit(jax.vmap(total, in_axes=rows_only))
+    batched_pointwise = jax.jit(jax.vmap(pointwise, in_axes=rows_only))
+    single = jax.jit(total)
     width = max(1, job.n_walkers // 2)  # emcee's half-ensemble: one compiled batch shape
 
     def padded(fn, theta: np.ndarray, size: int) -> np.ndarray:
@@ -741,7 +804,7 @@ def _loglik_functions(job: _HierarchyJob):
         n = theta.shape[0]
         rows = -(-n // size) * size
         full = np.concatenate([theta, np.repeat(theta[-1:], rows - n, axis=0)])
-        parts = [np.asarray(fn(jnp.asarray(full[i:i + size])), dtype=float)
+        parts = [np.asarray(fn(jnp.asarray(full[i:i + size]), *arrays), dtype=float)
                  for i in range(0, rows, size)]
         return np.concatenate(parts)[:n]
 
@@ -752,11 +815,15 @@ def _loglik_functions(job: _HierarchyJob):
     def loglik_pointwise(theta: np.ndarray) -> np.ndarray:
         return padded(batched_pointwise, theta, job.chunk)
 
-    return loglik, loglik_pointwise
+    def loglik_one(row: np.ndarray) -> float:
+        value = float(single(jnp.asarray(row, dtype=jnp.float32), *arrays))
+        return value if math.isfinite(value) else -math.inf
+
+    return loglik, loglik_pointwise, loglik_one
 
 
 def _fit_hierarchy_job(job: _HierarchyJob) -> Posterior:
-    loglik, pointwise = _loglik_functions(job)
+    loglik, pointwise, loglik_one = _loglik_functions(job)
     start = [float(getattr(job.base.level(n), p)) for n in job.levels for p in ("alpha", "beta")]
     if job.model == "switching":
         start += [1.0] * len(job.levels)
@@ -765,7 +832,7 @@ def _fit_hierarchy_job(job: _HierarchyJob) -> Posterior:
         return sample(loglik, job.space, n_walkers=job.n_walkers, n_steps=job.n_steps,
                       burn=job.burn, seed=job.seed, vectorize=True, start=start,
                       pointwise=pointwise if job.pointwise else None,
-                      max_pointwise_draws=2000)
+                      max_pointwise_draws=job.pointwise_draws, log_likelihood_one=loglik_one)
 
 
 @dataclass(eq=False)
@@ -847,9 +914,11 @@ def _as_sequences(data: Any) -> list[GazeSequence]:
 def fit_hierarchy(data: Any, levels: Sequence[str] | None = None,
                   priors: Mapping[str, Any] | None = None, *,
                   base: HierarchyParams | None = None, model: str = "weighting",
-                  n_walkers: int = 32, n_steps: int = 1500, burn: int | None = None,
-                  seed: int = 0, by_subject: bool = False, scheduler: str | None = "serial",
+                  n_walkers: int | None = None, n_steps: int = 1500,
+                  burn: int | None = None, seed: int = 0, by_subject: bool = False,
+                  scheduler: str | None = "serial",
                   n_workers: int | None = None, pointwise: bool = True, chunk: int = 64,
+                  pointwise_draws: int = 1000,
                   progress: Callable[[int, int], None] | None = None) -> HierarchyFit:
     """emcee over the Beta parameters of the hierarchy from observed fixation sequences.
 
@@ -871,7 +940,9 @@ def fit_hierarchy(data: Any, levels: Sequence[str] | None = None,
     model : {"weighting", "switching"}
         The product of eq. 5.5 (:func:`models.hierarchy.gaze_sequence_loglik`) or the
         switching mixture (:func:`switching_loglik`).
-    n_walkers, n_steps, burn, seed
+    n_walkers : int or None
+        Ensemble size (default ``max(16, 2 p + 2)`` for ``p`` parameters).
+    n_steps, burn, seed
         emcee settings; the seed is written into the result (group ``n`` uses child ``n`` of
         ``SeedSequence(seed)``).
     by_subject : bool
@@ -882,6 +953,8 @@ def fit_hierarchy(data: Any, levels: Sequence[str] | None = None,
         Store per-fixation log-likelihoods (for PSIS-LOO / WAIC in :mod:`analysis.compare`).
     chunk : int
         Posterior draws per vectorised pointwise evaluation (memory bound).
+    pointwise_draws : int
+        Posterior draws (evenly thinned) on which the per-fixation log-likelihoods are kept.
 
     Returns
     -------
@@ -904,6 +977,8 @@ def fit_hierarchy(data: Any, levels: Sequence[str] | None = None,
     if set(priors) != set(names):
         raise ConfigError(f"priors must be given for exactly {list(names)}, got {sorted(priors)}")
     space = ParameterSpace.from_priors({n: priors[n] for n in names})
+    if n_walkers is None:
+        n_walkers = max(16, 2 * space.n_params + 2)
     for name, (_, low, high) in zip(space.names, space.transforms, strict=True):
         if low < 0 or not math.isinf(high):
             raise ConfigError(f"prior of {name} must live on (0, inf), got support "
@@ -916,7 +991,8 @@ def fit_hierarchy(data: Any, levels: Sequence[str] | None = None,
         groups = {"all": sequences}
     children = np.random.SeedSequence(seed).spawn(len(groups))
     jobs = [_HierarchyJob(concatenate(items), base, levels, model, space, n_walkers, n_steps,
-                          burn, int(child.generate_state(1)[0]), pointwise, chunk)
+                          burn, int(child.generate_state(1)[0]), pointwise, chunk,
+                          pointwise_draws)
             for items, child in zip(groups.values(), children, strict=True)]
     how = resolve_scheduler(scheduler, len(jobs))
     posteriors = map_jobs(_fit_hierarchy_job, jobs, scheduler=how, n_workers=n_workers,

@@ -364,7 +364,8 @@ def _laplace_start(log_post: Callable[[np.ndarray], np.ndarray], z_map: np.ndarr
 
 
 def _find_mode(log_post: Callable[[np.ndarray], np.ndarray], space: ParameterSpace,
-               rng: np.random.Generator, n_candidates: int, start=None) -> np.ndarray:
+               rng: np.random.Generator, n_candidates: int, start=None,
+               log_post_one: Callable[[np.ndarray], float] | None = None) -> np.ndarray:
     if start is not None:
         candidates = space.to_unconstrained(np.atleast_2d(np.asarray(start, dtype=float)))
     else:
@@ -377,7 +378,7 @@ def _find_mode(log_post: Callable[[np.ndarray], np.ndarray], space: ParameterSpa
     best = candidates[int(np.nanargmax(np.where(np.isfinite(values), values, -np.inf)))]
 
     def negative(z):
-        value = log_post(z[None, :])[0]
+        value = log_post(z[None, :])[0] if log_post_one is None else log_post_one(z)
         return -value if np.isfinite(value) else 1e300
 
     # only a start near the mode is needed: the Laplace ball and burn-in do the rest
@@ -392,7 +393,8 @@ def sample(log_likelihood: Callable, space: ParameterSpace, *, n_walkers: int = 
            vectorize: bool = True, start=None, n_candidates: int = 256,
            progress: Callable[[int, int], None] | None = None,
            pointwise: Callable[[np.ndarray], np.ndarray] | None = None,
-           max_pointwise_draws: int = 4000, moves: str = "de") -> Posterior:
+           max_pointwise_draws: int = 4000, moves: str = "de",
+           log_likelihood_one: Callable[[np.ndarray], float] | None = None) -> Posterior:
     """Sample the posterior ``prior(theta) * likelihood(theta)`` with emcee.
 
     Parameters
@@ -424,6 +426,9 @@ def sample(log_likelihood: Callable, space: ParameterSpace, *, n_walkers: int = 
         ``log_likelihood`` group (variable ``obs``) for PSIS-LOO / WAIC.
     moves : {"de", "stretch"}
         emcee proposals: the differential-evolution mixture (default) or the stretch move.
+    log_likelihood_one : callable or None
+        ``theta (p,) -> float``, used for the mode search when a single evaluation is much
+        cheaper than a vectorised call (a compiled batch of fixed width).
 
     Returns
     -------
@@ -460,7 +465,16 @@ def sample(log_likelihood: Callable, space: ParameterSpace, *, n_walkers: int = 
             out[ok] = lp[ok] + np.where(np.isnan(ll), -np.inf, ll)
         return out
 
-    z_map = _find_mode(log_post, space, rng, n_candidates, start)
+    log_post_one = None
+    if log_likelihood_one is not None:
+        def log_post_one(z: np.ndarray) -> float:
+            lp = float(space.log_prior(z[None, :])[0])
+            if not np.isfinite(lp):
+                return -np.inf
+            value = float(log_likelihood_one(space.to_natural(z[None, :])[0]))
+            return lp + value if np.isfinite(value) else -np.inf
+
+    z_map = _find_mode(log_post, space, rng, n_candidates, start, log_post_one)
     p0 = _laplace_start(log_post, z_map, n_walkers, rng)
     if moves not in ("de", "stretch"):
         raise ConfigError(f"moves must be 'de' or 'stretch', got {moves!r}")
