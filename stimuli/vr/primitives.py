@@ -94,6 +94,12 @@ def local_intervals(o, d, quadric, slab):
         NaN where the line misses.
     """
     xp = np
+    # Solve from the ray's point of closest approach to the centre (t = t_c): the quadratic's
+    # terms then stay of the solid's size, so float32 loses no precision to cancellation
+    # when the camera is metres away from a centimetre-thin solid.
+    dd = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+    t_c = -(o[0] * d[0] + o[1] * d[1] + o[2] * d[2]) / xp.where(dd > 0, dd, 1.0)
+    o = [o[k] + t_c * d[k] for k in range(3)]
     qo = [o[k] * quadric[k] for k in range(3)]
     qd = [d[k] * quadric[k] for k in range(3)]
     a = qd[0] * qd[0] + qd[1] * qd[1] + qd[2] * qd[2]
@@ -105,8 +111,10 @@ def local_intervals(o, d, quadric, slab):
     # a == 0: no quadric along this ray; inside everywhere when c <= 0 (e.g. a box's q = 0)
     through = (a > 0) & (disc >= 0)
     everywhere = (a <= 0) & (c <= 0)
-    t_in = xp.where(through, (-b - root) * inverse, xp.where(everywhere, -xp.inf, xp.nan))
-    t_out = xp.where(through, (-b + root) * inverse, xp.where(everywhere, xp.inf, xp.nan))
+    real = np.result_type(b)  # typed constants keep float32 inputs in float32
+    far, nan = real.type(np.inf), real.type(np.nan)
+    t_in = xp.where(through, (-b - root) * inverse, xp.where(everywhere, -far, nan))
+    t_out = xp.where(through, (-b + root) * inverse, xp.where(everywhere, far, nan))
     for k in range(3):
         h = slab[k]
         inverse_d = 1.0 / xp.where(d[k] == 0.0, _TINY, d[k])
@@ -115,7 +123,7 @@ def local_intervals(o, d, quadric, slab):
         t_in = xp.maximum(t_in, xp.minimum(t1, t2))
         t_out = xp.minimum(t_out, xp.maximum(t1, t2))
     miss = ~(t_in <= t_out)
-    return xp.where(miss, xp.nan, t_in), xp.where(miss, xp.nan, t_out)
+    return xp.where(miss, xp.nan, t_in + t_c), xp.where(miss, xp.nan, t_out + t_c)
 
 
 def ray_intervals(centre, rotation, quadric, slab, origin, direction):
@@ -162,9 +170,11 @@ def local_surface(p, quadric, slab, uv_radius):
     norm = xp.sqrt(gradient[0] * gradient[0] + gradient[1] * gradient[1]
                    + gradient[2] * gradient[2])
     inverse = 1.0 / xp.where(norm > _TINY, norm, 1.0)
+    real = np.result_type(norm)  # typed constants keep float32 inputs in float32
+    one, zero = real.type(1.0), real.type(0.0)
     normals = tuple(
-        xp.where(is_q, gradient[k] * inverse, xp.where(on_face, xp.where(p[k] < 0, -1.0, 1.0),
-                                                       0.0))
+        xp.where(is_q, gradient[k] * inverse,
+                 xp.where(on_face, xp.where(xp.signbit(p[k]), -one, one), zero))
         for k, on_face in enumerate((is_x, is_y, is_z)))
     u = xp.where(is_q, fast_atan2(p[0], p[2]) * uv_radius, xp.where(is_x, p[2], p[0]))
     v = xp.where(is_y, p[2], p[1])

@@ -158,92 +158,88 @@ DEFAULT_CAMERA = StereoCameraModel()
 """The default 640 x 480 pair of :mod:`models.camera`."""
 
 
+@dataclass(frozen=True)
+class _Rays:
+    """Camera-frame pixel rays ``(a, b, 1)`` (unnormalised, so the ray parameter of a point is
+    its depth Z), per column and per row and for every pixel, and their lengths."""
+
+    column: np.ndarray  # a of each column, -(u - cx) / f
+    row: np.ndarray  # b of each row, -(v - cy) / f
+    a: np.ndarray  # (height * width,)
+    b: np.ndarray
+    length: np.ndarray  # |(a, b, 1)|
+
+
 @lru_cache(maxsize=8)
-def _camera_rays(camera: StereoCameraModel) -> np.ndarray:
-    # Camera-frame unit rays of every pixel centre as float32 components (3, height * width);
-    # the same for all views of a rectified pair.
-    rays = camera.ray_directions("left").reshape(-1, 3).T.astype(np.float32)
-    rays.setflags(write=False)
+def _camera_rays(camera: StereoCameraModel) -> _Rays:
+    column = (-(np.arange(camera.width) - camera.cx) / camera.focal_px).astype(np.float32)
+    row = (-(np.arange(camera.height) - camera.cy) / camera.focal_px).astype(np.float32)
+    a = np.tile(column, camera.height)
+    b = np.repeat(row, camera.width)
+    rays = _Rays(column, row, a, b, np.sqrt(a * a + b * b + np.float32(1.0)))
+    for array in (rays.column, rays.row, rays.a, rays.b, rays.length):
+        array.setflags(write=False)
     return rays
 
 
-def _angle_range(a: float, z: float, r: float) -> tuple[float, float] | None:
-    # Angles (in the plane spanned by one image axis and the optical axis) of the two planes
-    # through the camera that touch a sphere of radius r centred at (a, z); None: all angles.
-    d = float(np.hypot(a, z))
-    if d <= r:
-        return None
-    centre = float(np.arctan2(a, z))
-    half = float(np.arcsin(r / d))
-    return centre - half, centre + half
+_CORNERS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)],
+                    dtype=float)
 
 
-def _pixel_rect(camera: StereoCameraModel, centre_cam: np.ndarray, radius: float
-                ) -> tuple[int, int, int, int] | None:
-    """Rows and columns ``(r0, r1, c0, c1)`` (half-open) a sphere may cover, None if none."""
-    bounds = []
-    for axis, principal, size in ((0, camera.cx, camera.width), (1, camera.cy, camera.height)):
-        span = _angle_range(centre_cam[axis], centre_cam[2], radius)
-        if span is None:
-            bounds.append((0, size))
-            continue
-        low, high = span
-        limit = 0.5 * np.pi - 1e-9
-        if low >= limit or high <= -limit:
-            return None  # entirely behind the camera in this direction
-        if low <= -limit or high >= limit:
-            # the sphere crosses the plane of the camera: clip the side that wraps
-            first = 0 if high >= limit else None
-            last = size if low <= -limit else None
-        else:
-            first = last = None
-        edge_a = principal - camera.focal_px * np.tan(np.clip(high, -limit, limit))
-        edge_b = principal - camera.focal_px * np.tan(np.clip(low, -limit, limit))
-        lo = 0 if first is not None else int(np.floor(edge_a)) - 1
-        hi = size if last is not None else int(np.ceil(edge_b)) + 2
-        lo, hi = max(lo, 0), min(hi, size)
-        if lo >= hi:
-            return None
-        bounds.append((lo, hi))
-    (c0, c1), (r0, r1) = bounds
-    return r0, r1, c0, c1
+def _sphere_bounds(centre: np.ndarray, radius: np.ndarray, principal: float, focal: float,
+                   size: int) -> tuple[np.ndarray, np.ndarray]:
+    # Pixel range [lo, hi) along one image axis that spheres may cover: the planes through the
+    # camera containing the other image axis that touch a sphere whose centre sits at angle
+    # beta and distance d (in the plane of this axis and the optical axis) make angles
+    # beta +- asin(r / d) and project to principal - f tan(angle). A range that wraps past
+    # +-90 deg is open on that side; one wholly behind the camera is empty.
+    a, z = centre
+    distance = np.hypot(a, z)
+    inside = distance <= radius
+    beta = np.arctan2(a, z)
+    half = np.arcsin(np.clip(radius / np.where(inside, 1.0, distance), 0.0, 1.0))
+    low, high = beta - half, beta + half
+    limit = 0.5 * np.pi - 1e-9
+    behind = (low >= limit) | (high <= -limit)
+    first = principal - focal * np.tan(np.clip(high, -limit, limit))
+    last = principal - focal * np.tan(np.clip(low, -limit, limit))
+    lo = np.where(inside | (high >= limit), 0, np.floor(first) - 1)
+    hi = np.where(inside | (low <= -limit), size, np.ceil(last) + 2)
+    lo = np.where(behind, size, lo)
+    hi = np.where(behind, 0, hi)
+    return np.clip(lo, 0, size).astype(np.int64), np.clip(hi, 0, size).astype(np.int64)
 
 
-def _box_rect(camera: StereoCameraModel, frame: CameraFrame, prim: Primitive
-              ) -> tuple[int, int, int, int] | None:
-    # Rows/columns covered by the projection of the solid's oriented bounding box; it is the
-    # hull of the 8 projected corners when all lie in front of the camera (else None: unknown).
-    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
-    corners = frame.to_camera(prim.centre + (signs * prim.size) @ prim.rotation.T)
-    if np.any(corners[:, 2] <= 1e-3):
-        return None
-    u = camera.cx - camera.focal_px * corners[:, 0] / corners[:, 2]
-    v = camera.cy - camera.focal_px * corners[:, 1] / corners[:, 2]
-    c0, c1 = max(int(np.floor(u.min())) - 1, 0), min(int(np.ceil(u.max())) + 2, camera.width)
-    r0, r1 = max(int(np.floor(v.min())) - 1, 0), min(int(np.ceil(v.max())) + 2, camera.height)
-    return (r0, r1, c0, c1) if (c0 < c1 and r0 < r1) else (0, 0, 0, 0)
+def _solid_rects(camera: StereoCameraModel, frame: CameraFrame, solids: _Solids) -> np.ndarray:
+    """Rows and columns ``(r0, r1, c0, c1)`` (half-open) each solid may cover, ``(P, 4)``.
 
-
-def _solid_rect(camera: StereoCameraModel, frame: CameraFrame, prim: Primitive
-                ) -> tuple[int, int, int, int] | None:
-    sphere = _pixel_rect(camera, frame.to_camera(prim.centre), prim.bounding_radius)
-    if sphere is None:
-        return None
-    box = _box_rect(camera, frame, prim)
-    if box is not None:
-        sphere = (max(sphere[0], box[0]), min(sphere[1], box[1]),
-                  max(sphere[2], box[2]), min(sphere[3], box[3]))
-    if sphere[0] >= sphere[1] or sphere[2] >= sphere[3]:
-        return None
-    return sphere
-
-
-def _rotate(rotation: np.ndarray, x, y, z):
-    # rotation @ (x, y, z) on component arrays (Python-float coefficients keep float32)
-    r = rotation.tolist()
-    return (r[0][0] * x + r[0][1] * y + r[0][2] * z,
-            r[1][0] * x + r[1][1] * y + r[1][2] * z,
-            r[2][0] * x + r[2][1] * y + r[2][2] * z)
+    The intersection of the exact bound of the solid's bounding sphere and, when all its
+    corners are in front of the camera, the hull of its oriented bounding box's projection.
+    Empty rectangles (``r0 >= r1`` or ``c0 >= c1``) mark solids out of view.
+    """
+    centre = (solids.centre64 - frame.origin) @ frame.rotation  # camera frame, (P, 3)
+    c0, c1 = _sphere_bounds((centre[:, 0], centre[:, 2]), solids.radius, camera.cx,
+                            camera.focal_px, camera.width)
+    r0, r1 = _sphere_bounds((centre[:, 1], centre[:, 2]), solids.radius, camera.cy,
+                            camera.focal_px, camera.height)
+    # the 8 box corners of every solid in the camera frame, (P, 8, 3)
+    local = _CORNERS[None, :, :] * solids.size64[:, None, :]
+    world = solids.centre64[:, None, :] + np.einsum("pij,pcj->pci", solids.rotation64, local)
+    corners = (world - frame.origin) @ frame.rotation
+    ahead = np.all(corners[..., 2] > 1e-3, axis=1)
+    depth = np.where(ahead[:, None], corners[..., 2], 1.0)
+    u = camera.cx - camera.focal_px * corners[..., 0] / depth
+    v = camera.cy - camera.focal_px * corners[..., 1] / depth
+    with np.errstate(invalid="ignore"):
+        box = [np.floor(v.min(axis=1)) - 1, np.ceil(v.max(axis=1)) + 2,
+               np.floor(u.min(axis=1)) - 1, np.ceil(u.max(axis=1)) + 2]
+    rects = np.stack([r0, r1, c0, c1], axis=1)
+    boxed = np.stack([np.clip(box[0], 0, camera.height), np.clip(box[1], 0, camera.height),
+                      np.clip(box[2], 0, camera.width), np.clip(box[3], 0, camera.width)],
+                     axis=1).astype(np.int64)
+    rects[ahead, 0::2] = np.maximum(rects[ahead, 0::2], boxed[ahead, 0::2])
+    rects[ahead, 1::2] = np.minimum(rects[ahead, 1::2], boxed[ahead, 1::2])
+    return rects
 
 
 # Room faces (code = 2 * axis + positive side): a shift of the pattern per face, so the four
@@ -265,6 +261,10 @@ class _Solids:
     row: np.ndarray  # (P,) material row (the back material's for face-textured heads)
     label: np.ndarray  # (P,)
     is_face: np.ndarray  # (P,)
+    centre64: np.ndarray  # (P, 3) float64, for the screen bounds
+    rotation64: np.ndarray  # (P, 3, 3)
+    size64: np.ndarray  # (P, 3) half-extents of the oriented bounding box
+    radius: np.ndarray  # (P,) bounding-sphere radius
 
     @staticmethod
     def build(primitives: Sequence[Primitive], rows: dict[Material, int]) -> _Solids:
@@ -285,89 +285,118 @@ class _Solids:
                           for p, f in zip(primitives, face, strict=True)], dtype=np.int32),
             label=np.array([p.label for p in primitives], dtype=np.int16),
             is_face=np.array(face, dtype=bool),
+            centre64=np.array([p.centre for p in primitives], dtype=float).reshape(count, 3),
+            rotation64=np.array([p.rotation for p in primitives],
+                                dtype=float).reshape(count, 3, 3),
+            size64=np.array([p.size for p in primitives], dtype=float).reshape(count, 3),
+            radius=np.array([p.bounding_radius for p in primitives], dtype=float),
         )
 
 
-def _pairs(camera: StereoCameraModel, frame: CameraFrame, primitives: Sequence[Primitive]
-           ) -> tuple[np.ndarray, np.ndarray]:
-    # (pixel, solid) pairs: every pixel of every solid's bounding rectangle
+def _pairs(camera: StereoCameraModel, frame: CameraFrame, solids: _Solids, rays: _Rays):
+    # (pixel, solid) pairs: every pixel of every solid's bounding rectangle, with the pixels'
+    # ray coordinates (a, b); pairs come in one contiguous block per solid
     width = camera.width
-    pixels, owners = [], []
-    for index, prim in enumerate(primitives):
-        rect = _solid_rect(camera, frame, prim)
-        if rect is None:
+    pixels, a, b, blocks, counts = [], [], [], [], []
+    for index, (r0, r1, c0, c1) in enumerate(_solid_rects(camera, frame, solids).tolist()):
+        if r0 >= r1 or c0 >= c1:
             continue
-        r0, r1, c0, c1 = rect
-        block = (np.arange(r0, r1, dtype=np.int32)[:, None] * width
-                 + np.arange(c0, c1, dtype=np.int32)[None, :]).ravel()
-        pixels.append(block)
-        owners.append(np.full(block.size, index, dtype=np.int32))
+        rows, cols = r1 - r0, c1 - c0
+        pixels.append((np.arange(r0, r1, dtype=np.int32)[:, None] * width
+                       + np.arange(c0, c1, dtype=np.int32)[None, :]).ravel())
+        a.append(np.tile(rays.column[c0:c1], rows))
+        b.append(np.repeat(rays.row[r0:r1], cols))
+        blocks.append(index)
+        counts.append(rows * cols)
     if not pixels:
-        return np.zeros(0, dtype=np.int32), np.zeros(0, dtype=np.int32)
-    return np.concatenate(pixels), np.concatenate(owners)
+        return None
+    return (np.concatenate(pixels), np.concatenate(a), np.concatenate(b),
+            np.array(blocks, dtype=np.int32), np.array(counts, dtype=np.int64))
 
 
 def _trace_view(room, frame: CameraFrame, camera: StereoCameraModel, solids: _Solids,
-                primitives: Sequence[Primitive], face_rows: np.ndarray, near_m: float):
-    """Nearest surface and its attributes for every pixel of one view (component arrays)."""
-    d = _rotate(frame.rotation, *_camera_rays(camera))
+                face_rows: np.ndarray, near_m: float):
+    """Nearest surface and its attributes for every pixel of one view (component arrays).
+
+    Rays are ``o + z R (a, b, 1)`` with ``z`` the depth in the camera frame, so the z-buffer
+    holds the depth map itself.
+    """
+    rays = _camera_rays(camera)
+    r = frame.rotation.tolist()
+    d = [np.float32(r[k][0]) * rays.a + np.float32(r[k][1]) * rays.b + np.float32(r[k][2])
+         for k in range(3)]
     o = [float(c) for c in frame.origin]
 
     # where each ray leaves the room, and through which face
-    t_axis = []
-    for a in range(3):
-        low, high = float(room.min_corner[a]) - o[a], float(room.max_corner[a]) - o[a]
-        bound = np.where(d[a] > 0, np.float32(high), np.float32(low))
+    z_axis = []
+    for axis in range(3):
+        low = float(room.min_corner[axis]) - o[axis]
+        high = float(room.max_corner[axis]) - o[axis]
+        bound = np.where(d[axis] > 0, np.float32(high), np.float32(low))
         # a ray parallel to a pair of walls never meets them: infinite distance
-        t_axis.append(np.divide(bound, d[a], out=np.full_like(d[a], np.inf), where=d[a] != 0))
-    on_x = (t_axis[0] <= t_axis[1]) & (t_axis[0] <= t_axis[2])
-    on_y = ~on_x & (t_axis[1] <= t_axis[2])
+        z_axis.append(np.divide(bound, d[axis], out=np.full_like(d[axis], np.inf),
+                                where=d[axis] != 0))
+    on_x = (z_axis[0] <= z_axis[1]) & (z_axis[0] <= z_axis[2])
+    on_y = ~on_x & (z_axis[1] <= z_axis[2])
     on_z = ~on_x & ~on_y
-    t = np.minimum(np.minimum(t_axis[0], t_axis[1]), t_axis[2])
+    z = np.minimum(np.minimum(z_axis[0], z_axis[1]), z_axis[2])
     positive = np.where(on_x, d[0] > 0, np.where(on_y, d[1] > 0, d[2] > 0))
     code = np.where(on_x, 0, np.where(on_y, 2, 4)) + positive
-    points = [o[a] + t * d[a] for a in range(3)]
+    points = [o[k] + z * d[k] for k in range(3)]
     sign = np.where(positive, np.float32(-1.0), np.float32(1.0))
-    zero = np.zeros_like(t)
+    zero = np.zeros_like(z)
     normals = [np.where(on, sign, zero) for on in (on_x, on_y, on_z)]
     u = np.where(on_x, points[2], points[0]) + _FACE_SHIFT[:, 0].take(code)
     v = np.where(on_y, points[2], points[1]) + _FACE_SHIFT[:, 1].take(code)
     row = face_rows.take(code)
-    label = np.zeros(t.shape, dtype=np.int16)
+    label = np.zeros(z.shape, dtype=np.int16)
     face = None
 
-    pixel, owner = _pairs(camera, frame, primitives)
-    if pixel.size:
-        # every pair in its solid's local frame: the origin per solid, the direction per pair
-        rot = solids.rotation
-        oc = [o[j] - solids.centre[j] for j in range(3)]
+    pairs = _pairs(camera, frame, solids, rays)
+    if pairs is not None:
+        pixel, pa, pb, blocks, counts = pairs
+        owner = np.repeat(blocks, counts)
+        # per solid: M = R_solid^T R_camera and the camera origin in the solid's frame;
+        # per pair (repeated over each solid's contiguous block): local ray o_l + z M (a, b, 1)
+        rot = solids.rotation[:, :, blocks]
+        cam = frame.rotation
+        m = [[sum(rot[j, k] * cam[j, i] for j in range(3)) for i in range(3)]
+             for k in range(3)]
+        oc = [o[j] - solids.centre[j][blocks] for j in range(3)]
         origin_solid = [rot[0, k] * oc[0] + rot[1, k] * oc[1] + rot[2, k] * oc[2]
                         for k in range(3)]
-        dp = [d[j].take(pixel) for j in range(3)]
-        local_d = [rot[0, k].take(owner) * dp[0] + rot[1, k].take(owner) * dp[1]
-                   + rot[2, k].take(owner) * dp[2] for k in range(3)]
-        local_o = [c.take(owner) for c in origin_solid]
-        quadric = [c.take(owner) for c in solids.quadric]
-        slab = [c.take(owner) for c in solids.slab]
+
+        def spread(values):
+            return np.repeat(values.astype(np.float32), counts)
+
+        local_d = [spread(m[k][0]) * pa + spread(m[k][1]) * pb + spread(m[k][2])
+                   for k in range(3)]
+        local_o = [spread(c) for c in origin_solid]
+        quadric = [spread(c[blocks]) for c in solids.quadric]
+        slab = [spread(c[blocks]) for c in solids.slab]
         with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-            t_in, _ = local_intervals(local_o, local_d, quadric, slab)
-            t_pair = np.where(t_in > near_m, t_in, np.float32(np.inf)).astype(np.float32)
-        # z-buffer: the room's exit distance, lowered by every nearer solid
-        np.minimum.at(t, pixel, t_pair)
-        won = np.flatnonzero(t_pair == t.take(pixel))
+            z_in, z_out = local_intervals(local_o, local_d, quadric, slab)
+            # a chord shorter than 10 um is a grazing ray that float32 cannot decide
+            hit = (z_in > near_m) & (z_out - z_in > 1e-5)
+            z_pair = np.where(hit, z_in, np.float32(np.inf)).astype(np.float32)
+        # z-buffer: the room's exit depth, lowered by every nearer solid
+        np.minimum.at(z, pixel, z_pair)
+        won = np.flatnonzero(z_pair == z.take(pixel))
         if won.size:
             hit_pixel = pixel.take(won)
             hit_solid = owner.take(won)
-            reach = t_pair.take(won)
+            reach = z_pair.take(won)
             local = [local_o[k].take(won) + reach * local_d[k].take(won) for k in range(3)]
             with np.errstate(invalid="ignore", divide="ignore"):
                 normal_local, su, sv = local_surface(
                     local, [q.take(won) for q in quadric], [s.take(won) for s in slab],
                     solids.uv_radius.take(hit_solid))
             for k in range(3):
-                normals[k][hit_pixel] = (rot[k, 0].take(hit_solid) * normal_local[0]
-                                         + rot[k, 1].take(hit_solid) * normal_local[1]
-                                         + rot[k, 2].take(hit_solid) * normal_local[2])
+                normals[k][hit_pixel] = (solids.rotation[k, 0].take(hit_solid) * normal_local[0]
+                                         + solids.rotation[k, 1].take(hit_solid)
+                                         * normal_local[1]
+                                         + solids.rotation[k, 2].take(hit_solid)
+                                         * normal_local[2])
             u[hit_pixel] = su + solids.offset[0].take(hit_solid)
             v[hit_pixel] = sv + solids.offset[1].take(hit_solid)
             row[hit_pixel] = solids.row.take(hit_solid)
@@ -377,7 +406,7 @@ def _trace_view(room, frame: CameraFrame, camera: StereoCameraModel, solids: _So
                 keep = np.flatnonzero(is_face)
                 semi = 1.0 / solids.quadric[:, hit_solid[keep]].T
                 face = (hit_pixel[keep], np.stack([c[keep] for c in local], axis=-1), semi)
-    return d, t, normals, u, v, row, label, face
+    return d, z, normals, u, v, row, label, face
 
 
 def render_views(world: World | Scene, frames: Sequence[CameraFrame],
@@ -423,14 +452,17 @@ def render_views(world: World | Scene, frames: Sequence[CameraFrame],
     solids = _Solids.build(primitives, rows)
 
     # trace every view, then shade all pixels of all views in one pass
-    traced = [_trace_view(room, frame, camera, solids, primitives, face_rows, near_m)
+    traced = [_trace_view(room, frame, camera, solids, face_rows, near_m)
               for frame in frames]
     d, normals = ([np.concatenate([view[i][k] for view in traced]) for k in range(3)]
                   for i in (0, 2))
-    t_hit, u, v, row = (np.concatenate([view[i] for view in traced]) for i in (1, 3, 4, 5))
-    incidence = np.abs(d[0] * normals[0] + d[1] * normals[1] + d[2] * normals[2])
-    footprint = t_hit * np.float32(1.0 / camera.focal_px) / np.maximum(incidence,
-                                                                      np.float32(0.2))
+    depth, u, v, row = (np.concatenate([view[i] for view in traced]) for i in (1, 3, 4, 5))
+    length = np.tile(_camera_rays(camera).length, len(frames))
+    distance = depth * length
+    # pixel footprint on the surface: distance / f over the cosine of incidence
+    incidence = np.abs(d[0] * normals[0] + d[1] * normals[1] + d[2] * normals[2]) / length
+    footprint = distance * np.float32(1.0 / camera.focal_px) / np.maximum(incidence,
+                                                                         np.float32(0.2))
     colour = shade(table, row, u, v, footprint)
     n_pixels = height * width
     for view, traced_view in enumerate(traced):
@@ -446,17 +478,15 @@ def render_views(world: World | Scene, frames: Sequence[CameraFrame],
     image = colour * brightness[:, None]
     image += 0.5
     image = np.clip(image, 0, 255, out=image).astype(np.uint8)
-    depth_factor = _camera_rays(camera)[2]
     out = []
     for view, traced_view in enumerate(traced):
         span = slice(view * n_pixels, (view + 1) * n_pixels)
-        t_view = t_hit[span]
-        seen = np.isfinite(t_view)
+        z_view = depth[span]
+        seen = np.isfinite(z_view)
         out.append(ViewRender(
             image=image[span].reshape(height, width, 3),
-            depth=np.where(seen, t_view * depth_factor,
-                           np.float32(np.nan)).reshape(height, width),
-            distance=np.where(seen, t_view, np.float32(np.nan)).reshape(height, width),
+            depth=np.where(seen, z_view, np.float32(np.nan)).reshape(height, width),
+            distance=np.where(seen, distance[span], np.float32(np.nan)).reshape(height, width),
             labels=np.where(seen, traced_view[6], np.int16(-1)).reshape(height, width),
         ))
     return out
