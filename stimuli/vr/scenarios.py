@@ -126,8 +126,19 @@ def _scene(name: str, description: str, duration_s: float, people, sources, *,
     return scene_from_dict(data, origin=f"scenario {name!r}")
 
 
+_SHIRTS = [
+    _material("stripes", (0.25, 0.35, 0.70), 0.03, colour2=[0.80, 0.80, 0.85], noise=0.35),
+    _material("noise", (0.70, 0.20, 0.15), 0.03, colour2=[0.35, 0.08, 0.06]),
+    _material("checker", (0.20, 0.45, 0.25), 0.04, colour2=[0.85, 0.85, 0.75], noise=0.35),
+    _material("noise", (0.75, 0.65, 0.30), 0.025, colour2=[0.30, 0.25, 0.10]),
+]
+
+
 def _speaker(name: str, azimuth_deg: float, distance_m: float, **extra) -> dict[str, Any]:
-    return {"name": name, "position": _floor_point(azimuth_deg, distance_m), **extra}
+    # each person gets a different shirt (by a stable hash of the name)
+    shirt = _SHIRTS[sum(map(ord, name)) % len(_SHIRTS)]
+    return {"name": name, "position": _floor_point(azimuth_deg, distance_m), "shirt": shirt,
+            **extra}
 
 
 def _voice(name: str, speaker: str, schedule, *, voice: str = "male",

@@ -47,6 +47,7 @@ models.errors.ConfigError: scene: objects[0].radius: Input should be greater tha
 
 from __future__ import annotations
 
+import json
 import math
 import tomllib
 from pathlib import Path
@@ -78,6 +79,7 @@ __all__ = [
     "Scene",
     "load_scene",
     "scene_from_dict",
+    "scene_to_toml",
 ]
 
 Vec3 = tuple[float, float, float]
@@ -563,3 +565,49 @@ def load_scene(path: str | Path) -> Scene:
             if not wav.is_absolute():
                 signal["path"] = str((path.parent / wav).resolve())
     return scene_from_dict(data, origin=str(path))
+
+
+def _toml_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ConfigError(f"cannot write the non-finite number {value!r} to TOML")
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value)  # a JSON string is a valid TOML basic string
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        items = [f"{key} = {_toml_value(v)}" for key, v in value.items() if v is not None]
+        return "{ " + ", ".join(items) + " }"
+    raise ConfigError(f"cannot write {type(value).__name__} to TOML")
+
+
+def scene_to_toml(scene: Scene) -> str:
+    """The scene as a TOML document that :func:`load_scene` reads back to an equal scene.
+
+    Use it to start a scene file from a built-in scenario:
+    ``Path("my.toml").write_text(scene_to_toml(load_scenario("two-speakers")))``.
+
+    Examples
+    --------
+    >>> scene = scene_from_dict({"people": [{"name": "p", "position": [0.5, 0.0, 2.0]}]})
+    >>> scene_from_dict(tomllib.loads(scene_to_toml(scene))) == scene
+    True
+    """
+    data = scene.model_dump(mode="json", exclude_none=True)
+    lines = []
+    for key, value in data.items():
+        if not isinstance(value, dict | list):
+            lines.append(f"{key} = {_toml_value(value)}")
+    for key, value in data.items():
+        if isinstance(value, dict):
+            lines += ["", f"[{key}]"]
+            lines += [f"{k} = {_toml_value(v)}" for k, v in value.items()]
+    for key, value in data.items():
+        if isinstance(value, list):
+            for item in value:
+                lines += ["", f"[[{key}]]"]
+                lines += [f"{k} = {_toml_value(v)}" for k, v in item.items()]
+    return "\n".join(lines) + "\n"

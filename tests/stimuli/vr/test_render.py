@@ -121,7 +121,7 @@ def test_every_surface_is_textured_enough_for_stereo_matching():
     assert np.mean(np.abs(disparity[valid] - truth[valid]) < 1.0) > 0.85
 
 
-@pytest.mark.parametrize("distance_m", [1.5])
+@pytest.mark.parametrize("distance_m", [1.0, 1.5, 2.5])
 def test_opencv_haar_cascade_detects_the_rendered_face(distance_m):
     scene = scene_from_dict({"people": [{"name": "p", "position": [0.0, 0.0, distance_m]}]})
     cam = StereoCameraModel()  # 640 x 480, f = 600 px

@@ -207,3 +207,13 @@ def test_a_speaker_facing_the_head_has_the_mouth_on_the_line_to_the_head(distanc
     cross = to_head[0] * to_mouth[1] - to_head[1] * to_mouth[0]
     assert cross == pytest.approx(0.0, abs=1e-9)
     assert np.dot(to_head, to_mouth) > 0
+
+
+@pytest.mark.parametrize("name", scenario_names())
+def test_every_scenario_round_trips_through_a_toml_file(name, tmp_path):
+    from stimuli.vr.scene import scene_to_toml
+
+    scene = load_scenario(name)
+    path = tmp_path / f"{name}.toml"
+    path.write_text(scene_to_toml(scene))
+    assert load_scene(path) == scene
