@@ -202,9 +202,18 @@ def _run(args: argparse.Namespace) -> int:
     from models.errors import ConfigError
 
     console = Console()
+    from experiments.presentation.vr_trials import (
+        is_free_viewing_protocol,
+        load_free_viewing_protocol,
+        run_from_cli,
+    )
+
     if args.list_protocols:
         for name in shipped_protocols():
             try:
+                if is_free_viewing_protocol(name):  # sec. 6.2.1: its own schema and runner
+                    console.print(f"{name}: {load_free_viewing_protocol(name).title}")
+                    continue
                 console.print(f"{name}: {load_protocol(name).title}")
             except Exception as exc:  # noqa: BLE001 - listing must go on; the reason is shown
                 console.print(f"{name}: [red]invalid[/red] ({exc})")
@@ -223,6 +232,8 @@ def _run(args: argparse.Namespace) -> int:
     if (args.participant is None) == (args.participants is None):
         raise ConfigError("give either --participant LABEL (one session) or --participants N "
                           "(a simulated study)")
+    if is_free_viewing_protocol(args.protocol):
+        return run_from_cli(args, console)
     protocol = load_protocol(args.protocol)
     backend = args.backend or ("simulated" if args.participants else _default_backend())
     options = _options(args)

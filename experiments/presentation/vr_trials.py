@@ -1,0 +1,871 @@
+"""Gaze-contingent free viewing of virtual rooms: the ``free-viewing-vr`` protocol (sec. 6.2.1).
+
+The protocol of thesis Fig. 6.2: "Different virtual room stimuli are presented in N trials,
+with each presentation ended by the subject (by key press) whenever he/she decides that a
+faithful description of the surroundings can be produced, after which the next stimulus
+presentation takes place. During the course of each presentation, outputs from the tracking
+systems are recorded in a log file." The subjects' "tracked head-eye gaze shifts control the
+virtual ... point of view, and hence the progression of each stimulus movie" (Fig. 6.1), under
+an exploratory task ("Look at the following scene; you must be able to describe it in detail
+when you're finished", or counting objects, people and animals).
+
+A trial here: a fixation point for ``timing.fixation_s`` (a gaze check), then the room of
+:mod:`stimuli.vr` rendered from the subject's virtual head, frame after frame at
+``display.render_rate_hz``, in the ``window`` backend's full-screen window, until the end key
+(not before ``timing.min_trial_s``) or ``timing.max_trial_s``. The virtual camera has the
+display's own geometry (its focal length is the viewing distance in pixels), so the rendered
+view covers exactly the visual angle the screen subtends and a gaze position on the screen is
+a direction in the head frame (:class:`analysis.gaze.ScreenGeometry`).
+
+How the viewpoint follows gaze (a choice: the thesis's HMD had a head tracker; a monitor and
+a mouse or desktop eye tracker do not). ``head.mode = "gaze-follow"``: the virtual head turns
+toward where the subject looks when the gaze is more than ``dead_zone_deg`` off the screen's
+centre, at ``gain_per_s`` times the excess angle per second (capped at ``max_speed_deg_s``),
+like the head movements that accompany large gaze shifts; looking back inside the dead zone
+stops it. So the subject explores the whole room with the eyes alone, and what is seen at
+each instant follows the gaze history. ``"fixed"``: the head stays at the scene's head pose.
+The eye-in-head gaze is recorded, never used to rotate the image (that would make the image
+chase the gaze).
+
+Output (:mod:`experiments.presentation.eyetracking`): BIDS eye-tracking physio files (the gaze
+samples, fixations and trial markers), the head trajectory of every frame (a physio recording),
+the scene files under ``/stimuli``, events and a per-trial summary -- everything
+:mod:`analysis.gaze` needs to re-render the same stimuli along the same head trajectory and fit
+the gaze hierarchy offline. Sessions are crash-safe and resumable like the ch. 3 ones; each
+room presentation is its own BIDS run (run ``n`` is trial ``n``, its clock starting at its
+fixation point), so a resumed session simply goes on with the first trial not yet recorded.
+
+Protocol file (``kind = "free-viewing-vr"``; every table refuses unknown fields):
+``name``, ``task``, ``title``, ``description``, ``reference``, ``seed``, ``task_text``;
+``[timing]`` ``fixation_s``, ``min_trial_s``, ``max_trial_s``, ``rest_between_trials_s``;
+``[design]`` ``repetitions``, ``randomisation`` (``shuffle`` | ``none``);
+``[display]`` ``preset``, ``render_width_px``, ``render_rate_hz``;
+``[eye_tracker]`` ``kind`` (``mouse`` | ``replay``), ``rate_hz``, ``file`` (replay),
+``recorded_eye``; ``[head]`` ``mode``, ``dead_zone_deg``, ``gain_per_s``, ``max_speed_deg_s``,
+``pan_limit_deg``, ``tilt_limit_deg``; ``[response]`` ``end_key``, ``min_dropped_check``;
+``[instructions]`` ``text``, ``rest``, ``end``; ``[[trials]]`` ``scene`` (a table of
+``[scenes]`` in the file, a :func:`stimuli.vr.load_scenario` name, or a scene TOML path
+relative to the protocol) and an optional ``task_text``; ``[scenes.<name>]`` inline scenes
+(the :mod:`stimuli.vr.scene` schema).
+
+Examples
+--------
+>>> p = load_free_viewing_protocol("free-viewing-vr")
+>>> p.kind, len(p.trials), p.response.end_key
+('free-viewing-vr', 4, 'space')
+>>> [t.scene for t in make_vr_trials(p, seed=1)] == [t.scene for t in make_vr_trials(p, 1)]
+True
+>>> follow_gaze(0.0, 0.0, gaze_azimuth=0.5, gaze_elevation=0.0, dt=0.1, dead_zone=0.2,
+...             gain_per_s=2.0, max_speed=2.0)
+(0.06, 0.0)
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import platform
+import time
+import tomllib
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError
+
+from experiments.presentation.eyetracking import FreeViewingRecorder, ScreenInfo, TrialRecord
+from models.errors import ConfigError, DataError, ImpepError, ProtocolError
+
+__all__ = [
+    "FreeViewingProtocol",
+    "VRTrial",
+    "FreeViewingResult",
+    "load_free_viewing_protocol",
+    "is_free_viewing_protocol",
+    "make_vr_trials",
+    "resolve_scene",
+    "follow_gaze",
+    "run_free_viewing",
+    "run_from_cli",
+]
+
+KIND = "free-viewing-vr"
+
+
+# --------------------------------------------------------------------------------------------
+# The protocol
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, str_strip_whitespace=True)
+
+
+class VRTiming(_Model):
+    """Trial timing: fixation, then the room until the end key (or the time limit)."""
+
+    fixation_s: float = Field(1.0, ge=0.0, le=60.0)
+    min_trial_s: float = Field(2.0, ge=0.0, le=3600.0)
+    max_trial_s: float = Field(180.0, gt=0.0, le=7200.0)
+    rest_between_trials_s: float = Field(0.0, ge=0.0, le=3600.0)
+
+
+class VRDesign(_Model):
+    """How often and in which order the rooms are shown."""
+
+    repetitions: int = Field(1, ge=1, le=100)
+    randomisation: Literal["shuffle", "none"] = "shuffle"
+
+
+class VRDisplay(_Model):
+    """The screen (a :mod:`stimuli.display` preset) and the rendering of the room."""
+
+    preset: str = "thesis-crt"
+    render_width_px: int = Field(320, ge=32, le=4096)
+    render_rate_hz: float = Field(30.0, gt=0.0, le=240.0)
+
+
+class VREyeTracker(_Model):
+    """Which :mod:`hardware.eyetrackers` tracker measures gaze."""
+
+    kind: Literal["mouse", "replay"] = "mouse"
+    rate_hz: float = Field(120.0, gt=0.0, le=10000.0)
+    file: str | None = None
+    recorded_eye: Literal["left", "right", "cyclopean"] = "cyclopean"
+
+
+class VRHead(_Model):
+    """How the virtual head (the viewpoint) follows gaze (module docstring)."""
+
+    mode: Literal["gaze-follow", "fixed"] = "gaze-follow"
+    dead_zone_deg: float = Field(10.0, ge=0.0, le=60.0)
+    gain_per_s: float = Field(2.0, ge=0.0, le=50.0)
+    max_speed_deg_s: float = Field(90.0, gt=0.0, le=1000.0)
+    pan_limit_deg: float = Field(150.0, gt=0.0, le=180.0)
+    tilt_limit_deg: float = Field(45.0, gt=0.0, le=89.0)
+
+
+class VRResponse(_Model):
+    """The key that ends a presentation."""
+
+    end_key: str = "space"
+
+
+class VRInstructions(_Model):
+    """Texts shown to the subject."""
+
+    text: str = Field(min_length=1)
+    rest: str = "Rest. Press a key when you are ready to continue."
+    end: str = "Thank you. The experiment is over."
+
+
+class VRTrialSpec(_Model):
+    """One room of the protocol."""
+
+    scene: str = Field(min_length=1)
+    task_text: str | None = None
+
+
+class FreeViewingProtocol(_Model):
+    """A validated ``free-viewing-vr`` protocol (module docstring)."""
+
+    schema_version: Literal[1]
+    kind: Literal["free-viewing-vr"]
+    name: str = Field(pattern=r"^[a-z0-9]+(-[a-z0-9]+)*$")
+    task: str = Field(pattern=r"^[A-Za-z0-9]+$")
+    title: str
+    description: str = ""
+    reference: str = ""
+    seed: int = Field(ge=0, le=2**63 - 1)
+    task_text: str = ("Look at the following scene; you must be able to describe it in detail "
+                      "when you're finished.")
+    timing: VRTiming = Field(default_factory=VRTiming)
+    design: VRDesign = Field(default_factory=VRDesign)
+    display: VRDisplay = Field(default_factory=VRDisplay)
+    eye_tracker: VREyeTracker = Field(default_factory=VREyeTracker)
+    head: VRHead = Field(default_factory=VRHead)
+    response: VRResponse = Field(default_factory=VRResponse)
+    instructions: VRInstructions
+    trials: list[VRTrialSpec] = Field(min_length=1)
+    scenes: dict[str, dict[str, Any]] = Field(default_factory=dict)
+
+    _source_path: Path | None = PrivateAttr(default=None)
+    _source_text: str = PrivateAttr(default="")
+
+    @property
+    def source_path(self) -> Path | None:
+        """The file the protocol came from."""
+        return self._source_path
+
+    @property
+    def source_text(self) -> str:
+        """The file's text (copied into the session folder)."""
+        return self._source_text
+
+    def canonical_hash(self) -> str:
+        """SHA-256 of the validated content."""
+        import hashlib
+
+        payload = json.dumps(self.model_dump(mode="json"), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(payload.encode()).hexdigest()
+
+
+def _error(label: str, exc: ValidationError) -> ProtocolError:
+    error = sorted(exc.errors(), key=lambda e: e["type"] != "extra_forbidden")[0]
+    where = ".".join(str(p) if not isinstance(p, int) else f"[{p}]" for p in error["loc"])
+    where = where.replace(".[", "[") or "(top level)"
+    if error["type"] == "extra_forbidden":
+        reason = "unknown field"
+    elif error["type"] == "missing":
+        reason = "required field is missing"
+    else:
+        reason = f"{error['msg']} (got {error.get('input')!r})"
+    return ProtocolError(f"{label}: {where}: {reason}")
+
+
+def _resolve_path(name_or_path: str | Path) -> Path:
+    from experiments.protocol import resolve_protocol_path
+
+    return resolve_protocol_path(name_or_path)
+
+
+def is_free_viewing_protocol(name_or_path: str | Path) -> bool:
+    """Whether the protocol file (path or shipped name) is a ``free-viewing-vr`` protocol."""
+    try:
+        path = _resolve_path(name_or_path)
+        return tomllib.loads(path.read_text(encoding="utf-8")).get("kind") == KIND
+    except (ImpepError, OSError, tomllib.TOMLDecodeError):
+        return False
+
+
+def load_free_viewing_protocol(name_or_path: str | Path) -> FreeViewingProtocol:
+    """Load and validate a ``free-viewing-vr`` protocol (a path or a shipped name).
+
+    Every trial's scene is resolved and validated now, so a bad scene stops the session
+    before it starts.
+
+    Raises
+    ------
+    ProtocolError
+        ``"<file>: <field>: <reason>"``.
+    """
+    path = _resolve_path(name_or_path)
+    label = str(path)
+    text = path.read_text(encoding="utf-8")
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ProtocolError(f"{label}: TOML syntax: {exc}") from None
+    try:
+        protocol = FreeViewingProtocol.model_validate(data)
+    except ValidationError as exc:
+        raise _error(label, exc) from None
+    protocol._source_path = path
+    protocol._source_text = text
+    _check(protocol, label)
+    return protocol
+
+
+def _check(p: FreeViewingProtocol, label: str) -> None:
+    from experiments.presentation.keys import normalise_key_name
+    from stimuli.display import DISPLAY_PRESETS
+
+    if p.display.preset not in DISPLAY_PRESETS:
+        raise ProtocolError(f"{label}: display.preset: unknown display preset "
+                            f"{p.display.preset!r} (known: {', '.join(sorted(DISPLAY_PRESETS))})")
+    display = DISPLAY_PRESETS[p.display.preset]
+    width_px, height_px = display.pixel_size_cm
+    if abs(width_px - height_px) > 0.01 * width_px:
+        raise ProtocolError(f"{label}: display.preset: {p.display.preset!r} has non-square "
+                            "pixels; the virtual camera needs square ones")
+    if p.timing.min_trial_s > p.timing.max_trial_s:
+        raise ProtocolError(f"{label}: timing.min_trial_s: {p.timing.min_trial_s:g} s is longer "
+                            f"than timing.max_trial_s ({p.timing.max_trial_s:g} s)")
+    key = normalise_key_name(p.response.end_key)
+    if key == "escape":
+        raise ProtocolError(f"{label}: response.end_key: escape pauses the session; choose "
+                            "another key")
+    if p.eye_tracker.kind == "replay":
+        if not p.eye_tracker.file:
+            raise ProtocolError(f"{label}: eye_tracker.file: the replay tracker needs the gaze "
+                                "log to replay")
+        if not _relative(p, p.eye_tracker.file).exists():
+            raise ProtocolError(f"{label}: eye_tracker.file: {p.eye_tracker.file} not found")
+    for index, trial in enumerate(p.trials):
+        try:
+            resolve_scene(p, trial.scene)
+        except ConfigError as exc:
+            raise ProtocolError(f"{label}: trials[{index}].scene: {exc}") from None
+
+
+def _relative(p: FreeViewingProtocol, name: str) -> Path:
+    path = Path(name)
+    if not path.is_absolute() and p.source_path is not None:
+        path = p.source_path.parent / path
+    return path
+
+
+def resolve_scene(protocol: FreeViewingProtocol, name: str):
+    """The :class:`stimuli.vr.scene.Scene` called ``name``: an inline ``[scenes.<name>]``
+    table, else a :func:`stimuli.vr.load_scenario` name, else a scene TOML file (relative to
+    the protocol).
+
+    Raises
+    ------
+    ConfigError
+        When nothing matches, or the scene is invalid (naming the field).
+    """
+    from stimuli.vr import load_scenario, load_scene, scenario_names, scene_from_dict
+
+    if name in protocol.scenes:
+        return scene_from_dict(dict(protocol.scenes[name]), origin=f"scenes.{name}")
+    if name in scenario_names():
+        return load_scenario(name)
+    path = _relative(protocol, name)
+    if path.suffix == ".toml" and path.exists():
+        return load_scene(path)
+    raise ConfigError(f"{name!r} is not a scene of the protocol ([scenes]), a stimuli.vr "
+                      f"scenario ({', '.join(scenario_names())}) or a scene file")
+
+
+# --------------------------------------------------------------------------------------------
+# Trials
+
+
+@dataclass(frozen=True)
+class VRTrial:
+    """One scheduled room presentation."""
+
+    number: int
+    scene: str
+    task_text: str
+    seed: int
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON form (saved in the plan)."""
+        return asdict(self)
+
+
+def make_vr_trials(protocol: FreeViewingProtocol, seed: int) -> list[VRTrial]:
+    """The session's trials: every room ``repetitions`` times, each repetition in a seeded
+    random order (``randomisation = "shuffle"``) or the file's order."""
+    from experiments.runner import trial_seed
+
+    rng = np.random.default_rng(seed)
+    order: list[VRTrialSpec] = []
+    for _ in range(protocol.design.repetitions):
+        specs = list(protocol.trials)
+        if protocol.design.randomisation == "shuffle":
+            specs = [specs[i] for i in rng.permutation(len(specs))]
+        order += specs
+    return [VRTrial(n, spec.scene, spec.task_text or protocol.task_text, trial_seed(seed, n))
+            for n, spec in enumerate(order, start=1)]
+
+
+def follow_gaze(pan: float, tilt: float, *, gaze_azimuth: float, gaze_elevation: float,
+                dt: float, dead_zone: float, gain_per_s: float, max_speed: float,
+                pan_limit: float = math.pi, tilt_limit: float = math.pi / 4
+                ) -> tuple[float, float]:
+    """One step of the gaze-following head (module docstring); angles in rad, ``dt`` in s.
+
+    Each axis turns toward the gaze by ``gain_per_s * (|gaze| - dead_zone)`` rad/s when the
+    eye-in-head angle exceeds the dead zone (capped at ``max_speed``), clipped to the limits.
+    Gaze azimuth is positive to the left (DESIGN sec. 3), as is pan.
+    """
+    def rate(angle: float) -> float:
+        excess = abs(angle) - dead_zone
+        if not math.isfinite(angle) or excess <= 0:
+            return 0.0
+        return math.copysign(min(gain_per_s * excess, max_speed), angle)
+
+    pan = min(max(pan + rate(gaze_azimuth) * dt, -pan_limit), pan_limit)
+    tilt = min(max(tilt + rate(gaze_elevation) * dt, -tilt_limit), tilt_limit)
+    return round(pan, 12), round(tilt, 12)
+
+
+# --------------------------------------------------------------------------------------------
+# The session
+
+
+@dataclass
+class FreeViewingResult:
+    """What :func:`run_free_viewing` did."""
+
+    participant: str
+    session: str
+    task: str
+    folder: Path
+    seed: int
+    n_trials: int
+    recorded_now: int
+    resumed: bool
+    trials: list[dict[str, Any]]
+
+
+def _tracker(protocol: FreeViewingProtocol, screen_px: tuple[int, int], clock):
+    from hardware.eyetrackers import MouseEyeTracker, ReplayEyeTracker
+
+    spec = protocol.eye_tracker
+    if spec.kind == "mouse":
+        return MouseEyeTracker(rate_hz=spec.rate_hz, screen_px=screen_px, clock=clock)
+    return ReplayEyeTracker(_relative(protocol, spec.file), realtime=True, clock=clock,
+                            loop=True)
+
+
+class _Session:
+    """One free-viewing session in the window (runs the trial loop)."""
+
+    def __init__(self, protocol: FreeViewingProtocol, recorder: FreeViewingRecorder,
+                 screen, tracker, display, emit: Callable):
+        from analysis.gaze import ScreenGeometry
+        from experiments.presentation.keys import normalise_key_name
+        from models.camera import StereoCameraModel
+
+        self.protocol = protocol
+        self.recorder = recorder
+        self.screen = screen
+        self.tracker = tracker
+        self.display = display
+        self.emit = emit
+        self.end_key = normalise_key_name(protocol.response.end_key)
+        self.info = ScreenInfo.from_display(display)
+        self.geometry = ScreenGeometry(self.info.width_m, self.info.height_m, display.width_px,
+                                       display.height_px, self.info.distance_m)
+        width = protocol.display.render_width_px
+        height = max(16, round(width * display.height_px / display.width_px))
+        focal = display.distance_cm * width / display.width_cm  # the screen's own geometry
+        self.camera = StereoCameraModel(width=width, height=height, focal_px=focal,
+                                        baseline_m=0.063)
+        self.keys: list[tuple[float, str, bool]] = []
+        self.pause_at: float | None = None
+        self.gaze: list[tuple[float, float, float, float]] = []
+
+    # keys and gaze ----------------------------------------------------------------------
+
+    def on_key(self, t: float, name: str, down: bool) -> None:
+        if name == "escape":
+            if down and self.pause_at is None:
+                self.pause_at = t
+            return
+        self.keys.append((t, name, down))
+
+    def on_focus(self, t: float, focused: bool) -> None:
+        self.keys.append((t, "focus", focused))
+
+    def read_gaze(self) -> None:
+        for sample in self.tracker.read(0.0):
+            self.gaze.append((sample.t, sample.x if sample.valid else math.nan,
+                              sample.y if sample.valid else math.nan, sample.pupil))
+
+    def latest_gaze(self) -> tuple[float, float] | None:
+        for _t, x, y, _ in reversed(self.gaze[-8:]):
+            if math.isfinite(x) and math.isfinite(y):
+                return x, y
+        return None
+
+    def wait_key(self, keys: tuple[str, ...]) -> str:
+        from experiments.presentation.window import _Paused
+
+        seen = len(self.keys)
+        while True:
+            self.screen.flip()
+            self.screen.poll()
+            self.read_gaze()
+            if self.pause_at is not None:
+                t, self.pause_at = self.pause_at, None
+                raise _Paused(t)
+            for _t, name, down in self.keys[seen:]:
+                if down and name in keys:
+                    return name
+            seen = len(self.keys)
+
+    def text(self, text: str, key: str = "space") -> None:
+        self.screen.show_text(f"{text}\n\nPress {key.upper()} to continue.")
+        self._guarded(lambda: self.wait_key((key,)))
+
+    def pause_dialog(self) -> str:
+        """The confirm-to-quit screen: ``"quit"`` (Escape again) or ``"continue"`` (Space)."""
+        from experiments.presentation.window import _PAUSE_TEXT
+
+        self.screen.show_text(_PAUSE_TEXT)
+        self.pause_at = None
+        start = self.screen.clock()
+        seen = len(self.keys)
+        while True:
+            self.screen.flip()
+            self.screen.poll()
+            self.read_gaze()
+            if self.pause_at is not None and self.pause_at > start:
+                self.pause_at = None
+                return "quit"
+            if any(down and name == "space" for _, name, down in self.keys[seen:]):
+                return "continue"
+            seen = len(self.keys)
+
+    def _quit(self) -> None:
+        from experiments.presentation.window import QuitRequested
+
+        raise QuitRequested("the experimenter quit with Escape; finished trials are saved "
+                            "(continue with impep run ... --resume)")
+
+    def _guarded(self, action: Callable[[], Any]) -> Any:
+        from experiments.presentation.window import _Paused
+
+        while True:
+            try:
+                return action()
+            except _Paused:
+                if self.pause_dialog() == "quit":
+                    self._quit()
+
+    # a trial --------------------------------------------------------------------------
+
+    def present(self, trial: VRTrial, attempt: int) -> TrialRecord:
+        """Present one room (again from its fixation after a pause)."""
+        from experiments.presentation.window import _Paused
+
+        while True:
+            try:
+                return self._present_once(trial, attempt)
+            except _Paused as paused:
+                self.recorder.session.note({"event": "presentation-aborted",
+                                            "trial": trial.number, "t": paused.t,
+                                            "reason": "paused with Escape"})
+                if self.pause_dialog() == "quit":
+                    self._quit()
+
+    def _present_once(self, trial: VRTrial, attempt: int) -> TrialRecord:
+        from experiments.presentation.timing import frame_statistics
+        from experiments.presentation.window import _Paused, fixation_image
+        from stimuli.vr import HeadPose, World, camera_frames, render_view
+
+        p = self.protocol
+        scene = resolve_scene(p, trial.scene)
+        stim_file = self.recorder.save_scene(trial.scene, scene.model_dump(mode="json"))
+        world = World(scene)
+        screen = self.screen
+        base = HeadPose(position=scene.head.position, pan=math.radians(scene.head.pan_deg),
+                        tilt=math.radians(scene.head.tilt_deg))
+        # warm the renderer (compiles once per scene size) before the clock starts
+        first = render_view(world, camera_frames(base, self.camera)["cyclopean"], self.camera,
+                            0.0).image
+        texture = screen.texture(first, smooth=True)
+        fixation = screen.texture(fixation_image(None, self.display))
+        try:
+            self.screen.show(fixation)
+            gaze_start = len(self.gaze)
+            fixation_onset = None
+            start = screen.clock()
+            while screen.clock() - start < p.timing.fixation_s or fixation_onset is None:
+                t = screen.flip()
+                if fixation_onset is None:
+                    fixation_onset = t
+                    self.recorder.session.note({"event": "fixation-onset",
+                                                "trial": trial.number, "t": t})
+                screen.poll()
+                self.read_gaze()
+                if self.pause_at is not None:
+                    t, self.pause_at = self.pause_at, None
+                    raise _Paused(t)
+            keys_seen = len(self.keys)
+            period = 1.0 / p.display.render_rate_hz
+            pan, tilt = base.pan, base.tilt
+            flips: list[float] = []
+            head_rows: list[list[float]] = []
+            onset = None
+            ended_by, key = "time-limit", None
+            image = first
+            last = None
+            while True:
+                scene_time = 0.0 if onset is None else screen.clock() - onset
+                gaze = self.latest_gaze()
+                azimuth = elevation = math.nan
+                if gaze is not None:
+                    az, el = self.geometry.eye_directions(gaze[0], gaze[1])
+                    azimuth, elevation = float(az), float(el)
+                if onset is not None and p.head.mode == "gaze-follow" and last is not None:
+                    pan, tilt = follow_gaze(
+                        pan, tilt, gaze_azimuth=azimuth, gaze_elevation=elevation,
+                        dt=screen.clock() - last, dead_zone=math.radians(p.head.dead_zone_deg),
+                        gain_per_s=p.head.gain_per_s,
+                        max_speed=math.radians(p.head.max_speed_deg_s),
+                        pan_limit=math.radians(p.head.pan_limit_deg),
+                        tilt_limit=math.radians(p.head.tilt_limit_deg))
+                last = screen.clock()
+                pose = base.replace(pan=pan, tilt=tilt)
+                if onset is not None:
+                    image = render_view(world, camera_frames(pose, self.camera)["cyclopean"],
+                                        self.camera, scene_time).image
+                    screen.update_texture(texture, image)
+                screen.show(texture, size=(self.display.width_px, self.display.height_px))
+                if flips:  # hold the render rate
+                    wait = flips[-1] + period - screen.clock() - 0.002
+                    if wait > 0:
+                        time.sleep(wait)
+                t = screen.flip()
+                if onset is None:
+                    onset = t
+                flips.append(t)
+                head_rows.append([t - fixation_onset, t - onset,
+                                  trial.number, pan, tilt, pose.roll, *pose.position,
+                                  azimuth, elevation])
+                screen.poll()
+                self.read_gaze()
+                if self.pause_at is not None:
+                    t, self.pause_at = self.pause_at, None
+                    raise _Paused(t)
+                pressed = [(tk, name) for tk, name, down in self.keys[keys_seen:]
+                           if down and name == self.end_key and tk - onset >= p.timing.min_trial_s]
+                keys_seen = len(self.keys)
+                if pressed:
+                    end, key, ended_by = pressed[0][0], self.end_key, "key"
+                    break
+                if t - onset >= p.timing.max_trial_s:
+                    end = t
+                    break
+            screen.show(fixation)
+            screen.flip()
+            self.read_gaze()
+        finally:
+            screen.release(texture)
+            screen.release(fixation)
+        t0 = fixation_onset  # the run's clock: 0 at the fixation point
+        gaze = np.asarray(self.gaze[gaze_start:], dtype=float).reshape(-1, 4)
+        gaze = gaze[gaze[:, 0] >= t0]
+        gaze[:, 0] -= t0
+        scene_onset, scene_end = onset - t0, end - t0
+        inside = gaze[(gaze[:, 0] >= scene_onset) & (gaze[:, 0] <= scene_end)]
+        from experiments.presentation.eyetracking import detect_trial_fixations
+
+        fixations = detect_trial_fixations(inside, self.info.pixels_per_degree)
+        stats = frame_statistics(flips, period)
+        head = np.asarray(head_rows, dtype=float)
+        return TrialRecord(
+            trial=trial.number, attempt=attempt, run=trial.number, scene=trial.scene,
+            stim_file=stim_file, fixation_onset=fixation_onset - t0, scene_onset=scene_onset,
+            scene_end=scene_end, ended_by=ended_by, key=key, gaze=gaze, head=head,
+            fixations=fixations,
+            frame_stats={"frames": len(flips),
+                         "frame_interval_mean": None if math.isnan(stats.mean_s)
+                         else stats.mean_s,
+                         "frame_interval_sd": None if math.isnan(stats.sd_s) else stats.sd_s,
+                         "dropped_frames": stats.dropped},
+            task_text=trial.task_text, seed=trial.seed)
+
+
+def run_free_viewing(protocol: FreeViewingProtocol | str | Path, *, dataset_root: str | Path,
+                     participant: str, session: str = "1", seed: int | None = None,
+                     resume: bool = False, window_options: Mapping[str, Any] | None = None,
+                     tracker=None, participant_info: Mapping[str, Any] | None = None,
+                     on_event: Callable[[str, Mapping[str, Any]], None] | None = None
+                     ) -> FreeViewingResult:
+    """Run (or resume) a free-viewing session in the ``window`` backend's window.
+
+    Parameters
+    ----------
+    protocol : FreeViewingProtocol, str or Path
+    dataset_root : str or Path
+        The BIDS dataset.
+    participant, session : str
+        Labels.
+    seed : int, optional
+        Default: derived from the protocol's seed and the labels
+        (:func:`experiments.runner.derive_seed`).
+    resume : bool
+        Continue an interrupted session at its first unrecorded trial.
+    window_options : mapping, optional
+        :class:`~experiments.presentation.window.WindowOptions` fields.
+    tracker : EyeTracker, optional
+        Replaces the protocol's tracker (tests, a real device).
+    participant_info : mapping, optional
+        ``age``, ``sex``.
+    on_event : callable, optional
+        ``on_event(kind, info)``: ``"session"``, ``"trial"``, ``"finished"``.
+
+    Raises
+    ------
+    DataError
+        When the session exists and ``resume`` is False, or was started with another protocol
+        or seed.
+    """
+    from analysis.schema import check_label
+    from experiments.cli import version
+    from experiments.data import Dataset
+    from experiments.presentation.window import Screen, WindowOptions, parse_options
+    from experiments.runner import derive_seed
+    from stimuli.display import Display
+
+    if not isinstance(protocol, FreeViewingProtocol):
+        protocol = load_free_viewing_protocol(protocol)
+    check_label("participant", participant)
+    check_label("session", session)
+    emit = on_event or (lambda kind, info: None)
+    dataset = Dataset(dataset_root)
+    dataset.ensure()
+    recorder = FreeViewingRecorder(dataset, participant, session, protocol.task)
+    seed_given = seed is not None
+    if seed is None:
+        seed = derive_seed(protocol.seed, protocol.task, participant, session)
+    session_recorder = recorder.session
+    options = parse_options(WindowOptions, dict(window_options or {}), "window")
+    display = Display.preset(protocol.display.preset)
+    with session_recorder.lock():
+        resumed = session_recorder.exists()
+        if resumed:
+            if not resume:
+                raise DataError(f"sub-{participant} ses-{session} task-{protocol.task} already "
+                                "exists: pass --resume to continue it, or choose another "
+                                "--session", path=str(session_recorder.folder))
+            plan = session_recorder.load_plan()
+            if plan["protocol"]["hash"] != protocol.canonical_hash():
+                raise DataError("refusing to resume: the protocol differs from the one this "
+                                "session was started with", path=str(session_recorder.folder))
+            if int(plan["seed"]) != int(seed):
+                how = "--seed" if seed_given else "the derived seed"
+                raise DataError(f"refusing to resume: {how} {seed} differs from the session's "
+                                f"seed {plan['seed']}", path=str(session_recorder.plan_path))
+            state = recorder.recover()
+            trials = [VRTrial(**t) for t in plan["trials"]]
+            if state.finished or len(state.done) == len(trials):
+                emit("finished", {"already": True})
+                return FreeViewingResult(participant, session, protocol.task,
+                                         session_recorder.folder, int(seed), len(trials), 0,
+                                         True, [])
+            session_recorder.note({"event": "resume", "completed": len(state.done)})
+        else:
+            from experiments.data import RecoveryState
+
+            state = RecoveryState()
+            trials = make_vr_trials(protocol, seed)
+            plan = {"impep_version": version(), "kind": KIND,
+                    "protocol": {"name": protocol.name, "hash": protocol.canonical_hash(),
+                                 "file": session_recorder.protocol_path.name},
+                    "participant": participant, "session": session, "task": protocol.task,
+                    "seed": int(seed), "backend": "window", "n_trials": len(trials),
+                    "trials": [t.to_dict() for t in trials]}
+            info = participant_info or {}
+            dataset.add_participant(participant, observer="human", age=info.get("age"),
+                                    sex=info.get("sex"))
+            session_recorder.beh_folder.mkdir(parents=True, exist_ok=True)
+            from experiments.data import atomic_write_text
+
+            atomic_write_text(session_recorder.protocol_path, protocol.source_text)
+            atomic_write_text(session_recorder.plan_path, json.dumps(plan, indent=1) + "\n")
+            session_recorder.note({"event": "begin", "n_trials": len(trials), "seed": seed,
+                                   "protocol_hash": protocol.canonical_hash()})
+        remaining = [t for t in trials if t.number not in state.done]
+        emit("session", {"n_trials": len(trials), "remaining": len(remaining),
+                         "resumed": resumed, "seed": seed,
+                         "folder": session_recorder.folder})
+        own_tracker = tracker is None
+        holder: dict[str, Any] = {}
+        screen = Screen(display, options, lambda t, n, d: holder["s"].on_key(t, n, d),
+                        lambda t, f: holder["s"].on_focus(t, f), caption="impep")
+        recorded: list[dict[str, Any]] = []
+        try:
+            calibration = screen.calibrate(options.calibration_flips, 1.0 / display.refresh_hz)
+            if own_tracker:
+                tracker = _tracker(protocol, (screen.width, screen.height), screen.clock)
+            vr = _Session(protocol, recorder, screen, tracker, display, emit)
+            holder["s"] = vr
+            tracker.open()
+            vr.read_gaze()
+            tracker_info = {"rate_hz": getattr(tracker, "rate_hz", protocol.eye_tracker.rate_hz),
+                            "recorded_eye": protocol.eye_tracker.recorded_eye,
+                            "manufacturer": "impep",
+                            "model": f"{tracker.info.driver} eye tracker "
+                                     f"({tracker.info.description})",
+                            "method": "the mouse pointer stands in for gaze"
+                            if tracker.info.driver == "mouse" else
+                            f"replay of {tracker.info.address}"}
+            recorder.write_sidecars(
+                screen=vr.info, tracker=tracker_info,
+                render_rate_hz=protocol.display.render_rate_hz,
+                task={"task": protocol.task, "title": protocol.title,
+                      "instructions": protocol.instructions.text, "version": version(),
+                      "OperatingSystem": f"{platform.system()} {platform.release()}"})
+            session_recorder.note({"event": "calibration", "result": {
+                "backend": "window", "measured": {**calibration, "renderer": screen.renderer,
+                                                  "key_clock": screen.key_clock},
+                "eye_tracker": tracker_info}})
+            vr.text(protocol.instructions.text)
+            previous = None
+            for trial in remaining:
+                if previous is not None and protocol.timing.rest_between_trials_s > 0:
+                    vr.text(protocol.instructions.rest)
+                attempt = state.next_attempt(trial.number)
+                state.attempts[trial.number] = attempt
+                session_recorder.start_trial(trial.number, attempt)
+                vr.screen.show_text(trial.task_text)
+                vr._guarded(lambda: vr.wait_key((vr.end_key, "space")))
+                try:
+                    record = vr.present(trial, attempt)
+                    recorder.write_trial(record)
+                except BaseException as exc:
+                    session_recorder.mark_interrupted(trial.number, attempt,
+                                                      f"{type(exc).__name__}: {exc}")
+                    raise
+                state.done[trial.number] = attempt
+                summary = {"trial": trial.number, "scene": trial.scene,
+                           "duration_s": record.scene_end - record.scene_onset,
+                           "ended_by": record.ended_by, "fixations": len(record.fixations),
+                           "gaze_samples": int(record.gaze.shape[0])}
+                recorded.append(summary)
+                emit("trial", summary)
+                previous = trial
+            vr.text(protocol.instructions.end)
+        finally:
+            if tracker is not None:
+                tracker.close()
+            screen.close()
+        if len(state.done) == len(trials):
+            from experiments.data import atomic_write_text
+
+            atomic_write_text(session_recorder.summary_path, json.dumps(
+                {"protocol": protocol.name, "task": protocol.task, "seed": int(seed),
+                 "n_trials": len(trials), "trials": recorded}, indent=2) + "\n")
+            session_recorder.note({"event": "finished"})
+        emit("finished", {"already": False})
+        return FreeViewingResult(participant, session, protocol.task, session_recorder.folder,
+                                 int(seed), len(trials), len(recorded), resumed, recorded)
+
+
+def run_from_cli(args, console) -> int:
+    """``impep run <free-viewing protocol> ...`` (dispatched by :mod:`experiments.commands.run`).
+
+    Raises
+    ------
+    ConfigError
+        For options that do not apply to a free-viewing session.
+    """
+    if args.participant is None:
+        raise ConfigError("a free-viewing session needs --participant LABEL (there is no "
+                          "simulated free-viewing observer)")
+    if args.backend not in (None, "window"):
+        raise ConfigError(f"free-viewing VR trials run in the window backend, not "
+                          f"{args.backend!r}")
+    options: dict[str, str] = {}
+    for item in getattr(args, "backend_option", None) or []:
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise ConfigError(f"--backend-option must be NAME=VALUE, got {item!r}")
+        options[name.strip().replace("-", "_")] = value.strip()
+    protocol = load_free_viewing_protocol(args.protocol)
+
+    def progress(kind: str, info: Mapping[str, Any]) -> None:
+        if kind == "trial" and not args.no_progress:
+            console.print(f"trial {info['trial']}: {info['scene']} for "
+                          f"{info['duration_s']:.1f} s (ended by {info['ended_by']}), "
+                          f"{info['fixations']} fixations")
+
+    result = run_free_viewing(protocol, dataset_root=args.data, participant=args.participant,
+                              session=args.session, seed=args.seed, resume=args.resume,
+                              window_options=options,
+                              participant_info={"age": args.age, "sex": args.sex},
+                              on_event=progress)
+    console.print(f"[bold]{protocol.name}[/bold] sub-{result.participant} ses-{result.session}: "
+                  f"{result.recorded_now} trial(s) recorded now, "
+                  f"{result.n_trials} in the session; seed {result.seed}")
+    console.print(f"data: {result.folder}")
+    return 0
