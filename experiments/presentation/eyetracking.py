@@ -343,7 +343,8 @@ class FreeViewingRecorder:
         common = {"TaskName": task["task"], "TaskDescription": task.get("title", ""),
                   "Instructions": task.get("instructions", "")}
         eye = sidecar(EYE_COLUMNS, extra={
-            "TaskName": task["task"], "SamplingFrequency": float(tracker["rate_hz"]), "StartTime": 0.0,
+            "TaskName": task["task"], "SamplingFrequency": float(tracker["rate_hz"]),
+            "StartTime": 0.0,
             "Columns": [c.name for c in EYE_COLUMNS], "PhysioType": "eyetrack",
             "RecordedEye": tracker.get("recorded_eye", "cyclopean"),
             "SampleCoordinateSystem": "gaze-on-screen", "SampleCoordinateUnits": "pixel",
@@ -354,7 +355,8 @@ class FreeViewingRecorder:
             **screen.bids()})
         eye["pupil_size"]["Description"] = EYE_COLUMNS[3].description
         events = sidecar(PHYSIOEVENTS_COLUMNS, extra={
-            "TaskName": task["task"], "Columns": [c.name for c in PHYSIOEVENTS_COLUMNS], "OnsetSource": "timestamp",
+            "TaskName": task["task"], "Columns": [c.name for c in PHYSIOEVENTS_COLUMNS],
+            "OnsetSource": "timestamp",
             "Description": "Fixations (I-VT, analysis.gaze.detect_fixations) and trial "
                            "markers of the gaze recording."})
         head = sidecar(HEAD_COLUMNS, extra={
