@@ -70,6 +70,7 @@ from models.observers import (
 
 __all__ = [
     "DEFAULT_FREE",
+    "DEFAULT_PROFILED",
     "OBSERVERS",
     "ObserverFit",
     "SubjectData",
@@ -96,6 +97,16 @@ DEFAULT_FREE: dict[str, tuple[str, ...]] = {
                                   "uncertain_max"),
     "AudioVisualDirectionObserver": ("visual_weight", "ild_rate_sensitivity_s_per_db",
                                      "leftward_bias", "uncertain_max", "redecision_rate_hz"),
+}
+
+#: Parameters set per subject by a grid search of the likelihood before sampling, because the
+#: likelihood is piecewise constant in them: the audio-visual observer's ``reaction_s`` moves
+#: report changes between 0.1 s bins, so a value off by half a bin costs a lapse at every
+#: decision (held at the population mean it biases everything else). The plateau of highest
+#: likelihood on a 10 ms grid is found and its middle kept.
+DEFAULT_PROFILED: dict[str, dict[str, tuple[float, ...]]] = {
+    "AudioVisualDirectionObserver": {
+        "reaction_s": tuple(float(v) for v in np.round(np.arange(0.10, 1.505, 0.01), 2))},
 }
 
 _SUPPORT = {"identity": (-math.inf, math.inf), "log": (0.0, math.inf), "logit": (0.0, 1.0)}
@@ -195,11 +206,43 @@ class _SubjectJob:
     burn: int | None
     seed: int
     pointwise_draws: int
+    profiled: Mapping[str, tuple[float, ...]]
 
 
-def _subject_loglik(job: _SubjectJob) -> tuple[Callable, Callable]:
+def _profile(job: _SubjectJob, prepared) -> dict[str, float]:
+    """Grid maximum likelihood of each profiled parameter (others at ``job.fixed``), the
+    middle of the best plateau."""
+    base = dict(job.fixed.flat())
+    chosen: dict[str, float] = {}
+    for name, grid in job.profiled.items():
+        values = []
+        for value in grid:
+            try:
+                params = job.cls.params_type.from_flat({**base, name: value})
+                values.append(float(job.cls.loglik_prepared(params, prepared)))
+            except ConfigError:
+                values.append(-math.inf)
+        values_arr = np.asarray(values)
+        best = np.flatnonzero(values_arr >= values_arr.max() - 1e-9)
+        run_start = best[0]
+        runs, current = [], [run_start]
+        for index in best[1:]:
+            if index == current[-1] + 1:
+                current.append(index)
+            else:
+                runs.append(current)
+                current = [index]
+        runs.append(current)
+        longest = max(runs, key=len)
+        chosen[name] = float(grid[longest[len(longest) // 2]])
+        base[name] = chosen[name]
+    return chosen
+
+
+def _subject_loglik(job: _SubjectJob) -> tuple[Callable, Callable, dict[str, float]]:
     prepared = job.cls.prepare(list(job.data.trials), [list(r) for r in job.data.responses])
-    base = job.fixed.flat()
+    profiled = _profile(job, prepared) if job.profiled else {}
+    base = {**job.fixed.flat(), **profiled}
     params_type = job.cls.params_type
     names = job.space.names
 
@@ -219,11 +262,11 @@ def _subject_loglik(job: _SubjectJob) -> tuple[Callable, Callable]:
                                                             pointwise=True), dtype=float)
                          for row in theta])
 
-    return loglik, pointwise
+    return loglik, pointwise, profiled
 
 
 def _fit_subject(job: _SubjectJob) -> Posterior:
-    loglik, pointwise = _subject_loglik(job)
+    loglik, pointwise, profiled = _subject_loglik(job)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ConvergenceWarning)
         posterior = sample(loglik, job.space, n_walkers=job.n_walkers, n_steps=job.n_steps,
@@ -232,6 +275,7 @@ def _fit_subject(job: _SubjectJob) -> Posterior:
                            pointwise=pointwise if job.pointwise_draws else None,
                            max_pointwise_draws=max(job.pointwise_draws, 1))
     del caught  # recorded in posterior.warnings; not re-emitted from worker processes
+    posterior.info["profiled"] = profiled
     return posterior
 
 
@@ -454,11 +498,15 @@ class ObserverFit:
                       "mu_covered", "true_sigma", "sigma_mean", "sigma_lower", "sigma_upper",
                       "sigma_covered"]]
 
+    def subject_fixed(self, subject: str) -> dict[str, float]:
+        """The subject's values of the parameters not sampled (fixed and profiled)."""
+        return {**self.fixed.flat(), **self.per_subject[subject].info.get("profiled", {})}
+
     def subject_parameters(self, subject: str):
         """The subject's posterior-mean parameters (under the population when hierarchical)."""
         flat, w = self._subject_samples(subject)
         values = dict(zip(self.names, (w[:, None] * flat).sum(axis=0), strict=True))
-        return type(self.fixed).from_flat({**self.fixed.flat(), **values})
+        return type(self.fixed).from_flat({**self.subject_fixed(subject), **values})
 
 
 def _observer_transforms(observer: str) -> dict[str, str]:
@@ -486,11 +534,10 @@ def _as_subject_data(dataset: Any) -> list[SubjectData]:
     return observer_data(dataset)
 
 
-def _predictive(cls: type, fixed: Any, names: tuple[str, ...], data: SubjectData,
-                flat: np.ndarray, weights: np.ndarray, n_draws: int,
+def _predictive(cls: type, base: Mapping[str, float], names: tuple[str, ...],
+                data: SubjectData, flat: np.ndarray, weights: np.ndarray, n_draws: int,
                 rng: np.random.Generator) -> pd.DataFrame:
     index = rng.choice(flat.shape[0], size=n_draws, replace=True, p=weights)
-    base = fixed.flat()
     predicted = np.zeros((n_draws, len(data.trials), 2))
     for d, k in enumerate(index):
         params = cls.params_type.from_flat({**base, **dict(zip(names, flat[k], strict=True))})
@@ -519,6 +566,7 @@ def fit_observer(observer: Any, dataset: Any, priors: Mapping[str, Any] | None =
                  hyperpriors: Mapping[str, Any] | None = None,
                  population_steps: int = 2000, max_samples: int = 1000,
                  n_predictive: int = 20, pointwise_draws: int = 0,
+                 profiled: Mapping[str, Sequence[float]] | None = None,
                  progress: Callable[[str, int, int], None] | None = None) -> ObserverFit:
     """Fit an observer's parameters to subjects' time lines with emcee.
 
@@ -559,6 +607,10 @@ def fit_observer(observer: Any, dataset: Any, priors: Mapping[str, Any] | None =
     pointwise_draws : int
         When > 0, per-trial log-likelihoods on that many draws are stored in each subject's
         ``inference_data`` (for PSIS-LOO / WAIC).
+    profiled : mapping of str to grid, or None
+        Parameters set per subject by grid maximum likelihood before sampling (default
+        :data:`DEFAULT_PROFILED` minus the free ones; ``{}`` for none). Their values are in
+        each posterior's ``info["profiled"]`` and used by the predictive simulations.
     progress : callable or None
         ``progress(stage, done, total)`` with stage ``"subjects"`` or ``"population"``.
 
@@ -588,10 +640,18 @@ def fit_observer(observer: Any, dataset: Any, priors: Mapping[str, Any] | None =
     labels = [s.subject for s in subjects]
     if len(set(labels)) != len(labels):
         raise DataError(f"subject labels must be unique, got {labels}")
+    if profiled is None:
+        profiled = {k: v for k, v in DEFAULT_PROFILED.get(cls.__name__, {}).items()
+                    if k not in space.names}
+    profiled = {str(k): tuple(float(v) for v in grid) for k, grid in profiled.items()}
+    for name in profiled:
+        if name in space.names or name not in cls.params_type.names():
+            raise ConfigError(f"profiled parameter {name!r} must be a parameter of "
+                              f"{cls.__name__} that is not sampled")
     root = np.random.SeedSequence(seed)
     children = root.spawn(len(subjects) + 2)
     jobs = [_SubjectJob(cls, fixed, space, data, n_walkers, n_steps, burn,
-                        int(child.generate_state(1)[0]), pointwise_draws)
+                        int(child.generate_state(1)[0]), pointwise_draws, profiled)
             for data, child in zip(subjects, children, strict=False)]
     how = resolve_scheduler(scheduler, len(jobs))
     posteriors = map_jobs(_fit_subject, jobs, scheduler=how, n_workers=n_workers,
@@ -623,7 +683,7 @@ def fit_observer(observer: Any, dataset: Any, priors: Mapping[str, Any] | None =
         tables = []
         for data in subjects:
             flat, w = fit._subject_samples(data.subject)
-            tables.append(_predictive(cls, fixed, space.names, data, flat, w, n_predictive,
-                                      rng))
+            tables.append(_predictive(cls, fit.subject_fixed(data.subject), space.names, data,
+                                      flat, w, n_predictive, rng))
         fit.posterior_predictive = pd.concat(tables, ignore_index=True)
     return fit

@@ -263,6 +263,8 @@ class Posterior:
         True when the kept chain spans at least 50 autocorrelation times of every coordinate.
     warnings : list of str
         The convergence warnings the run gave.
+    info : dict
+        Anything the caller attaches (e.g. parameters profiled before sampling).
     """
 
     space: ParameterSpace
@@ -277,6 +279,7 @@ class Posterior:
     seed: int
     converged: bool
     warnings: list[str] = field(default_factory=list)
+    info: dict[str, Any] = field(default_factory=dict)
 
     @property
     def names(self) -> tuple[str, ...]:
