@@ -760,8 +760,11 @@ def run_free_viewing(protocol: FreeViewingProtocol | str | Path, *, dataset_root
                          "folder": session_recorder.folder})
         own_tracker = tracker is None
         holder: dict[str, Any] = {}
-        screen = Screen(display, options, lambda t, n, d: holder["s"].on_key(t, n, d),
-                        lambda t, f: holder["s"].on_focus(t, f), caption="impep")
+        # (events before the session object exists -- the window's first focus -- are ignored)
+        screen = Screen(display, options,
+                        lambda t, n, d: holder["s"].on_key(t, n, d) if "s" in holder else None,
+                        lambda t, f: holder["s"].on_focus(t, f) if "s" in holder else None,
+                        caption="impep")
         recorded: list[dict[str, Any]] = []
         try:
             calibration = screen.calibrate(options.calibration_flips, 1.0 / display.refresh_hz)
