@@ -55,8 +55,9 @@ Examples
 ('free-viewing-vr', 4, 'space')
 >>> [t.scene for t in make_vr_trials(p, seed=1)] == [t.scene for t in make_vr_trials(p, 1)]
 True
->>> follow_gaze(0.0, 0.0, gaze_azimuth=0.5, gaze_elevation=0.0, dt=0.1, dead_zone=0.2,
-...             gain_per_s=2.0, max_speed=2.0)
+>>> pan, tilt = follow_gaze(0.0, 0.0, gaze_azimuth=0.5, gaze_elevation=0.0, dt=0.1,
+...                         dead_zone=0.2, gain_per_s=2.0, max_speed=2.0)
+>>> round(pan, 9), tilt          # 2/s x (0.5 - 0.2) rad x 0.1 s, toward the gaze (left)
 (0.06, 0.0)
 """
 
@@ -381,7 +382,7 @@ def follow_gaze(pan: float, tilt: float, *, gaze_azimuth: float, gaze_elevation:
 
     pan = min(max(pan + rate(gaze_azimuth) * dt, -pan_limit), pan_limit)
     tilt = min(max(tilt + rate(gaze_elevation) * dt, -tilt_limit), tilt_limit)
-    return round(pan, 12), round(tilt, 12)
+    return pan, tilt
 
 
 # --------------------------------------------------------------------------------------------

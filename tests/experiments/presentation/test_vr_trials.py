@@ -111,10 +111,9 @@ def test_the_head_follows_gaze_beyond_the_dead_zone(pan, azimuth, dt):
     assert abs(step) <= speed * dt + 1e-9                    # never faster than the cap
     if abs(azimuth) <= dead:
         assert step == pytest.approx(0.0, abs=1e-12)          # inside the dead zone: still
-    elif abs(pan) < math.radians(149) and dt > 0:
-        assert math.copysign(1.0, step) == math.copysign(1.0, azimuth)  # toward the gaze
-        expected = min(gain * (abs(azimuth) - dead), speed) * dt
-        assert abs(step) == pytest.approx(min(expected, abs(step) + 1), abs=1e-9)
+    elif abs(pan) < math.radians(140) and dt > 1e-6:
+        expected = min(gain * (abs(azimuth) - dead), speed) * dt   # toward the gaze
+        assert step == pytest.approx(math.copysign(expected, azimuth), abs=1e-12)
 
 
 def test_no_valid_gaze_leaves_the_head_alone():
