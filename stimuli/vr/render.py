@@ -242,6 +242,13 @@ def _solid_rects(camera: StereoCameraModel, frame: CameraFrame, solids: _Solids)
     return rects
 
 
+_CHUNK = 32768  # pixels per pass: the temporaries of one chunk stay in the CPU's L2 cache
+
+
+def _chunks(n: int):
+    return [slice(start, min(start + _CHUNK, n)) for start in range(0, n, _CHUNK)]
+
+
 # Room faces (code = 2 * axis + positive side): a shift of the pattern per face, so the four
 # walls do not repeat one another.
 _FACE_SHIFT = np.array([[0.0, 0.0], [1.7, 0.9], [3.4, 1.8], [5.1, 2.7], [6.8, 3.6], [8.5, 4.5]],
@@ -304,7 +311,7 @@ def _pairs(camera: StereoCameraModel, frame: CameraFrame, solids: _Solids, rays:
         rows, cols = r1 - r0, c1 - c0
         pixels.append((np.arange(r0, r1, dtype=np.int32)[:, None] * width
                        + np.arange(c0, c1, dtype=np.int32)[None, :]).ravel())
-        a.append(np.tile(rays.column[c0:c1], rows))
+        a.append(np.broadcast_to(rays.column[c0:c1], (rows, cols)).ravel())
         b.append(np.repeat(rays.row[r0:r1], cols))
         blocks.append(index)
         counts.append(rows * cols)
@@ -323,33 +330,41 @@ def _trace_view(room, frame: CameraFrame, camera: StereoCameraModel, solids: _So
     """
     rays = _camera_rays(camera)
     r = frame.rotation.tolist()
-    d = [np.float32(r[k][0]) * rays.a + np.float32(r[k][1]) * rays.b + np.float32(r[k][2])
-         for k in range(3)]
     o = [float(c) for c in frame.origin]
-
-    # where each ray leaves the room, and through which face
-    z_axis = []
-    for axis in range(3):
-        low = float(room.min_corner[axis]) - o[axis]
-        high = float(room.max_corner[axis]) - o[axis]
-        bound = np.where(d[axis] > 0, np.float32(high), np.float32(low))
-        # a ray parallel to a pair of walls never meets them: infinite distance
-        z_axis.append(np.divide(bound, d[axis], out=np.full_like(d[axis], np.inf),
-                                where=d[axis] != 0))
-    on_x = (z_axis[0] <= z_axis[1]) & (z_axis[0] <= z_axis[2])
-    on_y = ~on_x & (z_axis[1] <= z_axis[2])
-    on_z = ~on_x & ~on_y
-    z = np.minimum(np.minimum(z_axis[0], z_axis[1]), z_axis[2])
-    positive = np.where(on_x, d[0] > 0, np.where(on_y, d[1] > 0, d[2] > 0))
-    code = np.where(on_x, 0, np.where(on_y, 2, 4)) + positive
-    points = [o[k] + z * d[k] for k in range(3)]
-    sign = np.where(positive, np.float32(-1.0), np.float32(1.0))
-    zero = np.zeros_like(z)
-    normals = [np.where(on, sign, zero) for on in (on_x, on_y, on_z)]
-    u = np.where(on_x, points[2], points[0]) + _FACE_SHIFT[:, 0].take(code)
-    v = np.where(on_y, points[2], points[1]) + _FACE_SHIFT[:, 1].take(code)
-    row = face_rows.take(code)
-    label = np.zeros(z.shape, dtype=np.int16)
+    n = rays.a.size
+    d = [np.empty(n, np.float32) for _ in range(3)]
+    normals = [np.empty(n, np.float32) for _ in range(3)]
+    z, u, v = (np.empty(n, np.float32) for _ in range(3))
+    row = np.empty(n, np.int32)
+    low = [float(room.min_corner[k]) - o[k] for k in range(3)]
+    high = [float(room.max_corner[k]) - o[k] for k in range(3)]
+    for part in _chunks(n):
+        a, b = rays.a[part], rays.b[part]
+        dc = [np.float32(r[k][0]) * a + np.float32(r[k][1]) * b + np.float32(r[k][2])
+              for k in range(3)]
+        # where each ray leaves the room, and through which face; a ray parallel to a pair
+        # of walls never meets them (infinite depth)
+        z_axis = [np.divide(np.where(dc[k] > 0, np.float32(high[k]), np.float32(low[k])),
+                            dc[k], out=np.full_like(dc[k], np.inf), where=dc[k] != 0)
+                  for k in range(3)]
+        on_x = (z_axis[0] <= z_axis[1]) & (z_axis[0] <= z_axis[2])
+        on_y = ~on_x & (z_axis[1] <= z_axis[2])
+        on_z = ~on_x & ~on_y
+        zc = np.minimum(np.minimum(z_axis[0], z_axis[1]), z_axis[2])
+        positive = np.where(on_x, dc[0] > 0, np.where(on_y, dc[1] > 0, dc[2] > 0))
+        code = np.where(on_x, 0, np.where(on_y, 2, 4)) + positive
+        sign = np.where(positive, np.float32(-1.0), np.float32(1.0))
+        zero = np.zeros_like(zc)
+        for k, on in enumerate((on_x, on_y, on_z)):
+            d[k][part] = dc[k]
+            normals[k][part] = np.where(on, sign, zero)
+        z[part] = zc
+        u[part] = (np.where(on_x, o[2] + zc * dc[2], o[0] + zc * dc[0])
+                   + _FACE_SHIFT[:, 0].take(code))
+        v[part] = (np.where(on_y, o[2] + zc * dc[2], o[1] + zc * dc[1])
+                   + _FACE_SHIFT[:, 1].take(code))
+        row[part] = face_rows.take(code)
+    label = np.zeros(n, dtype=np.int16)
     face = None
 
     pairs = _pairs(camera, frame, solids, rays)
@@ -374,11 +389,16 @@ def _trace_view(room, frame: CameraFrame, camera: StereoCameraModel, solids: _So
         local_o = [spread(c) for c in origin_solid]
         quadric = [spread(c[blocks]) for c in solids.quadric]
         slab = [spread(c[blocks]) for c in solids.slab]
+        z_pair = np.empty(pixel.size, np.float32)
         with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-            z_in, z_out = local_intervals(local_o, local_d, quadric, slab)
-            # a chord shorter than 10 um is a grazing ray that float32 cannot decide
-            hit = (z_in > near_m) & (z_out - z_in > 1e-5)
-            z_pair = np.where(hit, z_in, np.float32(np.inf)).astype(np.float32)
+            for part in _chunks(pixel.size):
+                z_in, z_out = local_intervals([c[part] for c in local_o],
+                                              [c[part] for c in local_d],
+                                              [c[part] for c in quadric],
+                                              [c[part] for c in slab])
+                # a chord shorter than 10 um is a grazing ray that float32 cannot decide
+                hit = (z_in > near_m) & (z_out - z_in > 1e-5)
+                z_pair[part] = np.where(hit, z_in, np.float32(np.inf))
         # z-buffer: the room's exit depth, lowered by every nearer solid
         np.minimum.at(z, pixel, z_pair)
         won = np.flatnonzero(z_pair == z.take(pixel))
@@ -459,25 +479,34 @@ def render_views(world: World | Scene, frames: Sequence[CameraFrame],
     depth, u, v, row = (np.concatenate([view[i] for view in traced]) for i in (1, 3, 4, 5))
     length = np.tile(_camera_rays(camera).length, len(frames))
     distance = depth * length
-    # pixel footprint on the surface: distance / f over the cosine of incidence
-    incidence = np.abs(d[0] * normals[0] + d[1] * normals[1] + d[2] * normals[2]) / length
-    footprint = distance * np.float32(1.0 / camera.focal_px) / np.maximum(incidence,
-                                                                         np.float32(0.2))
-    colour = shade(table, row, u, v, footprint)
+    total = distance.size
+    image = np.empty((total, 3), np.uint8)
+    brightness = np.empty(total, np.float32)
+    footprint = np.empty(total, np.float32)
+    light = [np.float32(c) for c in lighting.unit_direction]
+    ambient = np.float32(lighting.ambient)
+    gain = np.float32(lighting.exposure * 255.0)
+    for part in _chunks(total):
+        dn = [c[part] for c in normals]
+        # pixel footprint on the surface: distance / f over the cosine of incidence
+        incidence = np.abs(d[0][part] * dn[0] + d[1][part] * dn[1] + d[2][part] * dn[2])
+        fp = distance[part] * np.float32(1.0 / camera.focal_px) / np.maximum(
+            incidence / length[part], np.float32(0.2))
+        lambert = np.maximum(light[0] * dn[0] + light[1] * dn[1] + light[2] * dn[2],
+                             np.float32(0.0))
+        br = (ambient + (1 - ambient) * lambert) * gain
+        colour = shade(table, row[part], u[part], v[part], fp)
+        image[part] = np.clip(colour * br[:, None] + np.float32(0.5), 0, 255)
+        footprint[part], brightness[part] = fp, br
     n_pixels = height * width
     for view, traced_view in enumerate(traced):
         if traced_view[7] is not None:
+            # faces: the photograph over the hair colour (row = the hair's material there)
             pixel, local, semi = traced_view[7]
             index = pixel + view * n_pixels
-            colour[index] = face_albedo(local, semi, footprint[index], colour[index])
-    light = [float(c) for c in lighting.unit_direction]
-    lambert = np.maximum(light[0] * normals[0] + light[1] * normals[1] + light[2] * normals[2],
-                         np.float32(0.0))
-    brightness = (lighting.ambient + (1.0 - lighting.ambient) * lambert) * (
-        lighting.exposure * 255.0)
-    image = colour * brightness[:, None]
-    image += 0.5
-    image = np.clip(image, 0, 255, out=image).astype(np.uint8)
+            hair = shade(table, row[index], u[index], v[index], footprint[index])
+            colour = face_albedo(local, semi, footprint[index], hair)
+            image[index] = np.clip(colour * brightness[index][:, None] + 0.5, 0, 255)
     out = []
     for view, traced_view in enumerate(traced):
         span = slice(view * n_pixels, (view + 1) * n_pixels)

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import zlib
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -95,10 +96,13 @@ def body_parts() -> tuple[BodyPart, ...]:
     return _BODY
 
 
+@lru_cache(maxsize=4096)
 def _texture_offset(*keys) -> np.ndarray:
     # Python's hash() is salted per process; CRC32 keeps renders identical across runs.
     code = zlib.crc32("/".join(str(k) for k in keys).encode())
-    return np.array([(code & 0xFFFF) / 0xFFFF, (code >> 16) / 0xFFFF]) * 10.0
+    offset = np.array([(code & 0xFFFF) / 0xFFFF, (code >> 16) / 0xFFFF]) * 10.0
+    offset.setflags(write=False)  # cached: shared by every call
+    return offset
 
 
 class World:
