@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml
 demo: $(STAMP)
 	$(BIN)/impep demo --out $(DEMO_OUT)
 
-test: $(STAMP)
+test: $(STAMP) system-deps
 	$(BIN)/python -m pytest
 
 lint: $(STAMP)
@@ -30,3 +30,24 @@ bench: $(STAMP)
 
 clean-venv:
 	rm -rf $(VENV)
+
+# --- system tools of the presentation tests (tests/experiments/presentation) ----------------
+# The window backend is tested under Debian's Xvfb with keys from xdotool, the browser backend
+# in Debian's chromium (driven by Playwright). `make test` installs them with apt-get when one
+# is missing (CI runs as root on a fresh machine): a no-op when all are there; when apt-get is
+# not available (or fails) it says so and the tests that need them are skipped with the reason.
+SYSTEM_TOOLS    := Xvfb xdotool chromium
+SYSTEM_PACKAGES := xvfb xauth xdotool chromium libgl1-mesa-dri libglx-mesa0 fonts-dejavu-core
+
+.PHONY: system-deps
+system-deps:
+	@missing=""; for tool in $(SYSTEM_TOOLS); do \
+	  command -v $$tool >/dev/null 2>&1 || missing="$$missing $$tool"; done; \
+	if [ -z "$$missing" ]; then echo "system-deps: $(SYSTEM_TOOLS) present"; exit 0; fi; \
+	if ! command -v apt-get >/dev/null 2>&1; then \
+	  echo "system-deps: skipping: missing$$missing and no apt-get on this machine (the window/browser tests will be skipped)"; exit 0; fi; \
+	sudo=""; [ "$$(id -u)" = 0 ] || sudo="sudo -n"; \
+	echo "system-deps: installing $(SYSTEM_PACKAGES) (missing:$$missing)"; \
+	( $$sudo apt-get update -qq && DEBIAN_FRONTEND=noninteractive $$sudo apt-get install -y -qq \
+	    --no-install-recommends $(SYSTEM_PACKAGES) ) \
+	  || echo "system-deps: apt-get failed (the window/browser tests will be skipped)"
