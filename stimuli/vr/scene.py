@@ -350,12 +350,17 @@ class Acoustics(_Model):
         Pressure reflection coefficient of the room surfaces, in [0, 1[.
     ambient_noise_db_spl : float or None
         Diffuse background noise at the ears (independent pink noise per ear), dB SPL, or None.
+    hrir_file : str or None
+        A SOFA file (``SimpleFreeFieldHRIR``) of measured head-related impulse responses to
+        use instead of the spherical head; a relative path is resolved against the scene
+        file's folder. Its sampling rate must be the microphones'.
     """
 
     speed_of_sound_m_s: float = Field(default=343.0, gt=100.0, le=2000.0)
     reflections: bool = False
     wall_reflection: float = Field(default=0.6, ge=0.0, lt=1.0)
     ambient_noise_db_spl: float | None = Field(default=30.0, ge=0.0, le=120.0)
+    hrir_file: str | None = Field(default=None, min_length=1)
 
 
 def _walls() -> Material:
@@ -542,7 +547,7 @@ def scene_from_dict(data: dict[str, Any], *, origin: str = "scene") -> Scene:
 def load_scene(path: str | Path) -> Scene:
     """Load and validate a scene TOML file.
 
-    Relative WAV paths in the file are resolved against the file's folder.
+    Relative WAV and SOFA paths in the file are resolved against the file's folder.
 
     Raises
     ------
@@ -558,6 +563,11 @@ def load_scene(path: str | Path) -> Scene:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as error:
         raise ConfigError(f"{path}: not valid TOML: {error}") from None
+    acoustics = data.get("acoustics")
+    if isinstance(acoustics, dict) and isinstance(acoustics.get("hrir_file"), str):
+        sofa = Path(acoustics["hrir_file"])
+        if not sofa.is_absolute():
+            acoustics["hrir_file"] = str((path.parent / sofa).resolve())
     for source in data.get("sources", []) if isinstance(data.get("sources"), list) else []:
         signal = source.get("signal") if isinstance(source, dict) else None
         if isinstance(signal, dict) and signal.get("kind") == "wav" and "path" in signal:

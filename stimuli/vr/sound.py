@@ -175,6 +175,11 @@ def _wav(path: str, fs: float) -> np.ndarray:
     return data / rms
 
 
+@lru_cache(maxsize=4)
+def _sofa(path: str) -> HRIRSet:
+    return HRIRSet.from_sofa(path)
+
+
 def source_signal(scene: Scene, source: SoundSource, t0: float, n: int, fs: float
                   ) -> np.ndarray:
     """The pressure a source emits, referred to 1 m, for samples ``t0 + k / fs``, pascals.
@@ -267,7 +272,7 @@ def _history_samples(scene: Scene, fs: float, reflections: bool) -> int:
 
 
 def render_ears(scene: Scene | World, head: HeadPose | HeadPath, t0: float, n: int, fs: float,
-                *, hrirs: HRIRSet | None = None, reflections: bool | None = None,
+                *, hrirs: HRIRSet | str | Path | None = None, reflections: bool | None = None,
                 full_scale_pa: float = 1.0, seed: int | None = None) -> np.ndarray:
     """Two-channel microphone signals of ``n`` samples starting at scene time ``t0``.
 
@@ -284,9 +289,10 @@ def render_ears(scene: Scene | World, head: HeadPose | HeadPath, t0: float, n: i
         Number of samples, >= 1.
     fs : float
         Sampling rate, Hz (>= 8 kHz).
-    hrirs : HRIRSet or None
-        Measured head-related impulse responses (same sampling rate); the spherical head when
-        None.
+    hrirs : HRIRSet, str, Path or None
+        Measured head-related impulse responses (same sampling rate), or the path of a SOFA
+        file of them; when None, the scene's ``acoustics.hrir_file`` if it names one, else the
+        spherical head.
     reflections : bool or None
         First-order image sources; None takes the scene's ``acoustics.reflections``.
     full_scale_pa : float
@@ -316,6 +322,10 @@ def render_ears(scene: Scene | World, head: HeadPose | HeadPath, t0: float, n: i
     positions, rotations = path(times)
     positions = np.asarray(positions, dtype=float)
     rotations = np.asarray(rotations, dtype=float)
+    if hrirs is None and acoustics.hrir_file is not None:
+        hrirs = acoustics.hrir_file
+    if isinstance(hrirs, str | Path):
+        hrirs = _sofa(str(hrirs))
     method = "spherical-head" if hrirs is None else hrirs
     ears = np.zeros((total, 2))
     for source in scene.sources:

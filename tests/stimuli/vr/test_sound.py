@@ -159,3 +159,22 @@ def test_ambient_noise_is_uncorrelated_between_the_ears_at_its_level():
     assert np.sqrt(np.mean(ears**2, axis=0)) == pytest.approx(
         [P_REF_PA * 10**2.5] * 2, rel=0.05)
     assert abs(np.corrcoef(ears[:, 0], ears[:, 1])[0, 1]) < 0.05
+
+
+def test_a_scene_can_name_a_sofa_file_of_hrirs(tmp_path):
+    grid = np.column_stack([np.radians(np.arange(-90, 91, 10.0)), np.zeros(19)])
+    HRIRSet.spherical_head(FS, grid).to_sofa(tmp_path / "head.sofa")
+    theta = np.radians(-40.0)
+    (tmp_path / "room.toml").write_text(
+        "[acoustics]\nhrir_file = \"head.sofa\"\nambient_noise_db_spl = 0.0\n\n[[sources]]\n"
+        f"name = \"s\"\nposition = [{1.5 * np.sin(theta)}, 1.5, {1.5 * np.cos(theta)}]\n"
+        "signal = { kind = \"noise\", colour = \"white\" }\n")
+    from stimuli.vr import load_scene
+
+    scene = load_scene(tmp_path / "room.toml")
+    assert scene.acoustics.hrir_file == str((tmp_path / "head.sofa").resolve())
+    ears = render_ears(scene, HEAD, 0.2, 4410, FS).astype(float)
+    assert np.std(ears[:, 1]) > 1.3 * np.std(ears[:, 0])  # source on the right
+    direct = render_ears(scene, HEAD, 0.2, 4410, FS, hrirs=HRIRSet.from_sofa(
+        tmp_path / "head.sofa")).astype(float)
+    np.testing.assert_allclose(ears, direct, atol=1e-7)
