@@ -168,9 +168,10 @@ def face_stack() -> TextureStack:
 
 def _level(footprint, texel_m, n_levels: int):
     # the blur level whose texel matches the pixel footprint: round(log2(footprint / texel))
-    xp = np
-    ratio = xp.log2(xp.maximum(footprint / texel_m, 1e-6))
-    return xp.clip(ratio + 0.5, 0, n_levels - 1).astype(xp.int32)
+    # = floor(log2(sqrt(2) * ratio)), read off the float's binary exponent (frexp gives
+    # floor(log2(x)) + 1), several times cheaper than a logarithm
+    ratio = np.maximum(np.asarray(footprint / texel_m) * np.float32(np.sqrt(2.0)), 1e-30)
+    return np.clip(np.frexp(ratio)[1] - 1, 0, n_levels - 1).astype(np.int32)
 
 
 def _square_wave(x, width):
@@ -258,12 +259,20 @@ def shade(table, index, u, v, footprint, *, noise_flat=None):
     stack = noise_stack()
     fine = stack.sample(u / texel, v / texel, _level(footprint, texel, stack.levels),
                         flat=noise_flat)[:, 0]
-    width = footprint / scale
-    a = _square_wave(u / scale, width)
-    b = _square_wave(v / scale, width)
-    base = xp.where(pattern == 1, a * b + (1 - a) * (1 - b), xp.where(pattern == 2, a, 1.0))
-    amount = _take(xp, amounts, index)
-    value = xp.where(is_noise, fine, (1.0 - amount) * base + amount * fine).astype(xp.float32)
+    checker, stripes = pattern == 1, pattern == 2
+    if checker.any() or stripes.any():
+        width = footprint / scale
+        a = _square_wave(u / scale, width)
+        b = _square_wave(v / scale, width) if checker.any() else a
+        base = xp.where(checker, a * b + (1 - a) * (1 - b), xp.where(stripes, a, 1.0))
+    else:
+        base = 1.0
+    if is_noise.all():
+        value = fine.astype(xp.float32)
+    else:
+        amount = _take(xp, amounts, index)
+        value = xp.where(is_noise, fine, (1.0 - amount) * base + amount * fine).astype(
+            xp.float32)
     colour2 = _take(xp, colours2, index)
     return colour2 + value[:, None] * (_take(xp, colours, index) - colour2)
 
