@@ -276,6 +276,8 @@ def test_a_whole_protocol_in_headless_chromium(tmp_path, helpers):
                         EVENTS_COLUMNS)
     assert (beh_dir / "sub-01_ses-1_task-browsere2e_events.json").exists()
     assert beh.backend.tolist() == ["browser", "browser"] and beh.attempt.tolist() == [1, 1]
+    assert beh.focus_losses.tolist() == [1, 0] and beh.key_repeats.tolist() == [1, 0]
+    assert set(beh.frame_timing) <= {"ok", "flagged"} and beh.frame_interval_mean.notna().all()
     journal = data / "sub-01" / "ses-1" / "sub-01_ses-1_task-browsere2e_journal.jsonl"
     records = [json.loads(line) for line in journal.read_text().splitlines()]
     notes = {r["trial"]: r for r in records if r.get("event") == "presentation"}
@@ -328,6 +330,9 @@ def test_a_whole_protocol_in_headless_chromium(tmp_path, helpers):
     audio = notes[1]["audio"]
     assert ("onset_offset_ms" in audio and abs(audio["onset_offset_ms"]) < 50) or \
         "reason" in audio, audio
+    if "onset_offset_ms" in audio:                         # written into the trial row
+        assert beh.audio_onset_offset[0] == pytest.approx(audio["onset_offset_ms"] / 1000,
+                                                          abs=1e-6)
 
 
 def test_urllib_without_token_is_refused(server):

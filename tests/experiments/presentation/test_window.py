@@ -8,6 +8,7 @@ import subprocess
 import time
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from analysis.schema import BEH_COLUMNS, EVENTS_COLUMNS, read_table
@@ -150,7 +151,14 @@ def test_time_line_matches_injected_keys_within_one_frame(tmp_path, xvfb):
         assert 125 <= len(flips) <= 251
         assert flips[-1] - flips[0] == pytest.approx(4.0, abs=0.1)
         recorded, row = _recorded_timeline(tmp_path, task, trial)
+        # the trial row: measured refresh intervals, dropped frames and their flag
         assert row.dropped_frames == stats.dropped
+        assert row.frame_interval_mean == pytest.approx(stats.mean_s, abs=3e-6)
+        assert row.frame_interval_sd == pytest.approx(stats.sd_s, abs=3e-6)
+        assert row.frame_interval_max == pytest.approx(stats.max_s, abs=3e-6)
+        assert row.frame_timing == ("flagged" if stats.dropped > 0 else "ok")
+        assert row.focus_losses == (1 if trial == 2 else 0)
+        assert pd.isna(row.audio_onset_offset)                 # no sound in this protocol
         # the expected time line from the injected presses (bracket midpoints) on the
         # recorded stimulus onset; the keys released by the focus loss end at the loss
         events = [((a + b) / 2, key, down) for a, b, key, down in inject[trial].events]
@@ -165,6 +173,7 @@ def test_time_line_matches_injected_keys_within_one_frame(tmp_path, xvfb):
     keys_1 = notes[1]["keys"]
     q_downs = [k for k in keys_1 if k[1] == "q" and k[2] == 1]
     assert len(q_downs) > 2                               # auto-repeat arrived and was kept
+    assert _recorded_timeline(tmp_path, task, 1)[1].key_repeats == len(q_downs) - 2
     assert any(i.state == "both" for i in _recorded_timeline(tmp_path, task, 1)[0].intervals)
     assert [f[1] for f in notes[2]["focus"]] == [0, 1]    # lost, then regained
 
