@@ -67,7 +67,8 @@ def normalise_key_name(name: str) -> str:
     >>> [normalise_key_name(k) for k in ("Q", "KeyP", "Space", "ArrowLeft", "ESCAPE", "Digit1")]
     ['q', 'p', 'space', 'left', 'escape', '1']
     """
-    text = str(name).strip()
+    text = str(name)
+    text = text.strip() or text  # " " (a browser's event.key for the space bar) stays " "
     lower = text.lower()
     if len(text) == 4 and lower.startswith("key") and text[3].isalpha():
         return lower[3]

@@ -233,3 +233,281 @@ def test_escape_pauses_repeats_quits_and_the_session_resumes(tmp_path, xvfb):
     notes = [r for r in journal_records(journal) if r.get("event") == "presentation"]
     assert [n["refreshes_per_frame"] for n in notes] == [4, 4]
     assert [n["n_refreshes"] for n in notes] == [250, 250]
+
+
+# --------------------------------------------------------------- the backend's logic, no X
+
+
+AUDIO = """
+[fixed]
+audio_motion = "alternating-lr"
+[stimulus.audio]
+generator = "panned_noise"
+[stimulus.audio.params]
+segment_s = 1.0
+sample_rate_hz = 8000
+"""
+
+
+class FakeTexture:
+    def __init__(self, image):
+        self.image = image
+        self.width, self.height = image.shape[1], image.shape[0]
+
+
+class FakeScreen:
+    """The Screen API on a simulated clock: flips advance it by one refresh (two for the flips
+    listed in ``late``); scripted key events are delivered by ``poll``."""
+
+    def __init__(self, display, options, on_key, on_focus, *, late=()):
+        self.period = 1.0 / display.refresh_hz
+        self.t = 10.0
+        self.on_key, self.on_focus = on_key, on_focus
+        self.width, self.height = display.width_px, display.height_px
+        self.renderer, self.key_clock, self._x_offset, self.pacer = "fake", "fake", None, None
+        self.script: list[tuple[float, str, bool]] = []
+        self.late = set(late)
+        self.flips: list[tuple[float, object]] = []
+        self.current = None
+
+    def clock(self):
+        return self.t
+
+    def at(self, offset, key, down):
+        self.script.append((self.t + offset, key, down))
+        self.script.sort()
+
+    def texture(self, image, smooth=False):
+        return FakeTexture(np.array(image))
+
+    def update_texture(self, texture, image):
+        texture.image = np.array(image)
+
+    def release(self, texture):
+        pass
+
+    def show(self, texture, size=None, background_grey=None):
+        self.current = texture
+
+    def show_text(self, text, **kwargs):
+        self.current = text
+
+    def flip(self):
+        self.t += self.period * (2 if len(self.flips) in self.late else 1)
+        self.flips.append((self.t, self.current))
+        return self.t
+
+    def poll(self):
+        while self.script and self.script[0][0] <= self.t:
+            t, key, down = self.script.pop(0)
+            if key == "focus":
+                self.on_focus(t, down)
+            else:
+                self.on_key(t, key, down)
+
+    def calibrate(self, n, nominal):
+        return {"vsync_effective": True, "measured_period_s": nominal, "pacing": "vsync",
+                "grey_levels_exact": True}
+
+    def close(self):
+        pass
+
+
+class FakeAudio:
+    def __init__(self):
+        from experiments.presentation.audio import AudioStatus
+
+        self.status = AudioStatus(True, "", "fake", 0.01)
+        self.played = []
+
+    def play_at(self, signal, fs, start):
+        self.played.append((signal.shape, fs, start))
+
+    def onset(self, timeout=0.0):
+        return self.played[-1][2] + 0.004 if self.played else None
+
+    def stop_sound(self):
+        pass
+
+    def close(self):
+        pass
+
+
+def _backend(tmp_path, helpers, *, late=(), audio=False):
+    from experiments.backends import SessionContext
+    from experiments.presentation.window import WindowBackend, WindowOptions
+    from experiments.protocol import load_protocol
+    from experiments.runner import build_stimulus, make_trial_list
+
+    protocol = load_protocol(helpers.write_protocol(
+        tmp_path, name="fake-window", display="crt-62.5hz", fixation_s=0.5, stimulus_s=2.0,
+        exact=True, extra=AUDIO if audio else ""))
+    screens = []
+
+    def factory(display, options, on_key, on_focus):
+        screens.append(FakeScreen(display, options, on_key, on_focus, late=late))
+        return screens[-1]
+
+    backend = WindowBackend(WindowOptions(), screen_factory=factory)
+    backend.start(SessionContext(protocol, "01", "1", tmp_path / "data", 1))
+    calibration = backend.calibrate()
+    trial = make_trial_list(protocol, 1)[0]
+    return backend, screens[0], trial, build_stimulus(protocol, trial), calibration
+
+
+def test_frames_follow_the_schedule_and_late_flips_skip_refreshes(tmp_path, helpers):
+    n_fix = round(0.5 * 62.5)
+    late_flip = n_fix + 10                                   # the 11th stimulus refresh is late
+    backend, screen, trial, stimulus, _ = _backend(tmp_path, helpers, late=(late_flip,))
+    screen.at(0.0, "space", True)
+    backend.instruct("hello")
+    start = len(screen.flips)
+    timeline = backend.present(trial, stimulus)
+    shown = screen.flips[start:]
+    cycle = backend._textures[next(iter(backend._textures))]
+    index = [cycle.index(texture) if texture in cycle else None for _, texture in shown]
+    assert index[:n_fix] == [None] * n_fix                   # the fixation screen
+    stimulus_index = index[n_fix:-1]
+    expected = [(r // 2) % 31 for r in range(125) if r != 11]  # refresh 11 was missed
+    assert stimulus_index == expected and index[-1] is None
+    assert timeline.meta["dropped_frames"] == 1 and timeline.meta["frame_timing"] == "flagged"
+    onset, end = shown[n_fix][0], shown[-1][0]
+    assert end - onset == pytest.approx(2.0)                 # 125 refreshes, on time
+    assert timeline.meta["frame_interval_max"] == pytest.approx(2 / 62.5)
+    backend.stop()
+
+
+def test_keys_on_the_flip_clock_both_focus_and_repeats(tmp_path, helpers):
+    backend, screen, trial, stimulus, _ = _backend(tmp_path, helpers)
+    screen.at(0.0, "space", True)
+    backend.instruct("hello")
+    onset = screen.t + (31 + 1) / 62.5      # after the fixation's round(0.5 x 62.5) refreshes
+    screen.at(0.3, "q", True)                                # held from the fixation: from 0
+    for dt, key, down in ((0.9, "q", True), (1.0, "q", True),   # auto-repeat
+                          (1.2, "p", True), (1.5, "q", False), (1.8, "focus", False),
+                          (1.9, "p", False), (2.1, "q", True), (2.4, "q", False)):
+        screen.script.append((onset + dt - 0.5, key, down))
+    screen.script.sort()
+    timeline = backend.present(trial, stimulus)
+    expected = [(0.0, 0.7, "A"), (0.7, 1.0, "both"), (1.0, 1.3, "B"), (1.3, 1.6, "none"),
+                (1.6, 1.9, "A"), (1.9, 2.0, "none")]
+    assert [(round(i.start_s, 6), round(i.end_s, 6), i.state) for i in timeline.intervals] == \
+        expected
+    assert timeline.meta["key_repeats"] == 2 and timeline.meta["focus_losses"] == 1
+    assert timeline.meta["unmatched_releases"] == 1          # P's key-up after the focus loss
+    backend.stop()
+
+
+def test_sound_starts_with_the_first_stimulus_frame_or_is_logged_missing(tmp_path, helpers):
+    backend, screen, trial, stimulus, calibration = _backend(tmp_path, helpers, audio=True)
+    # this machine has no PortAudio: a clear, logged state, and the trial goes on
+    audio = calibration["measured"]["audio"]
+    assert audio["available"] is False and "no audio device" in audio["reason"]
+    screen.at(0.0, "space", True)
+    backend.instruct("hello")
+    timeline = backend.present(trial, stimulus)
+    assert timeline.meta["audio_onset_offset"] is None
+    notes = [r for r in journal_records(tmp_path / "data" / "sub-01" / "ses-1" /
+                                        "sub-01_ses-1_task-fakewindow_journal.jsonl")
+             if r.get("event") == "presentation"]
+    assert "no audio device" in notes[-1]["audio"]["status"]["reason"]
+    # with an output: scheduled at the predicted onset, the measured offset reported
+    backend.audio = FakeAudio()
+    timeline = backend.present(trial, stimulus)
+    shape, fs, start = backend.audio.played[-1]
+    assert fs == 8000 and shape == (16000, 2)
+    assert timeline.meta["audio_onset_offset"] == pytest.approx(0.004)
+    backend.stop()
+
+
+def test_no_audio_output_and_require_audio():
+    from experiments.presentation.audio import NoAudio, open_audio_output
+    from models.errors import DeviceError
+
+    output = open_audio_output(44100.0)
+    if not isinstance(output, NoAudio):
+        output.close()
+        pytest.skip("this machine has an audio output")
+    assert output.onset() is None and "PortAudio" in output.status.reason
+    with pytest.raises(DeviceError, match="require_audio"):
+        open_audio_output(44100.0, require=True)
+
+
+def test_the_portaudio_callback_starts_at_the_scheduled_sample():
+    from experiments.presentation.audio import PortAudioOutput
+
+    class Stream:
+        def __init__(self, callback, **kwargs):
+            self.callback, self.kwargs = callback, kwargs
+            self.time, self.latency, self.device = 500.0, 0.02, 0
+
+        def start(self):
+            pass
+
+        def stop(self):
+            pass
+
+        def close(self):
+            pass
+
+    class SoundDevice:
+        def OutputStream(self, **kwargs):  # noqa: N802 - sounddevice's name
+            self.stream = Stream(**kwargs)
+            return self.stream
+
+        def query_devices(self, device, kind):
+            return {"name": "fake output"}
+
+    from types import SimpleNamespace
+
+    sd = SoundDevice()
+    now = [100.0]
+    output = PortAudioOutput(sd, 1000.0, clock=lambda: now[0])  # stream clock = ours + 400
+    signal = np.ones((50, 2), dtype=np.float32)
+    output.play_at(signal, 1000.0, start_time=100.105)         # due at stream time 500.105
+    buffers = []
+    for k in range(8):                                           # 32-sample buffers from 500.0
+        out = np.zeros((32, 2), dtype=np.float32)
+        sd.stream.callback(out, 32, SimpleNamespace(outputBufferDacTime=500.0 + k * 0.032),
+                           None)
+        buffers.append(out[:, 0].copy())
+    played = np.concatenate(buffers)
+    assert np.flatnonzero(played)[0] == 105 and played.sum() == 50
+    assert output.onset() == pytest.approx(100.105)
+    assert output.status.device == "fake output"
+
+
+def test_the_software_pacer_keeps_its_grid_and_skips_missed_refreshes():
+    from experiments.presentation.timing import SoftwarePacer
+
+    now = [0.0]
+
+    def sleep(seconds):
+        now[0] += seconds
+
+    def clock():
+        now[0] += 1e-5  # each reading costs a little time (the busy-wait ends)
+        return now[0]
+
+    pacer = SoftwarePacer(0.008, clock=clock, sleep=sleep)
+    first = pacer.wait()
+    times = [pacer.wait() - first for _ in range(3)]
+    assert times == pytest.approx([0.008, 0.016, 0.024], abs=1e-4)
+    now[0] += 0.020                                         # a stall: 2.5 refreshes lost
+    late = pacer.wait() - first
+    assert late == pytest.approx(0.048, abs=1e-4)            # the next grid point, not a burst
+    assert pacer.wait() - first == pytest.approx(0.056, abs=1e-4)
+
+
+def test_key_names_of_every_source():
+    from experiments.presentation.keys import KeyRecorder, normalise_key_name
+
+    assert [normalise_key_name(k) for k in ("Q", "KeyQ", "q", "SPACE", "Space", " ",
+                                            "ArrowUp", "LSHIFT", "ShiftLeft", "_1")] == [
+        "q", "q", "q", "space", "space", "space", "up", "lshift", "lshift", "1"]
+    recorder = KeyRecorder(("q", "p"))
+    recorder.key(1.0, "KeyQ", True)
+    recorder.begin_trial(5.0)                                # q still held into the next trial
+    assert [(e.t, e.key, e.down) for e in recorder.events] == [(5.0, "q", True)]
+    recorder.key(4.9, "q", False)                            # a coarser clock: kept in order
+    assert recorder.events[-1].t == 5.0
