@@ -370,7 +370,6 @@ def _trace_view(room, frame: CameraFrame, camera: StereoCameraModel, solids: _So
     pairs = _pairs(camera, frame, solids, rays)
     if pairs is not None:
         pixel, pa, pb, blocks, counts = pairs
-        owner = np.repeat(blocks, counts)
         # per solid: M = R_solid^T R_camera and the camera origin in the solid's frame;
         # per pair (repeated over each solid's contiguous block): local ray o_l + z M (a, b, 1)
         rot = solids.rotation[:, :, blocks]
@@ -403,25 +402,32 @@ def _trace_view(room, frame: CameraFrame, camera: StereoCameraModel, solids: _So
         np.minimum.at(z, pixel, z_pair)
         won = np.flatnonzero(z_pair == z.take(pixel))
         if won.size:
+            # winners keep the pairs' order, so they too come in one block per solid: their
+            # per-solid values are repeats, not gathers
+            ends = np.cumsum(counts)
+            per_block = np.diff(np.searchsorted(won, np.concatenate([[0], ends])))
+
+            def winners(values):
+                return np.repeat(np.asarray(values)[blocks], per_block)
+
             hit_pixel = pixel.take(won)
-            hit_solid = owner.take(won)
+            hit_solid = np.repeat(blocks, per_block)
             reach = z_pair.take(won)
-            local = [local_o[k].take(won) + reach * local_d[k].take(won) for k in range(3)]
+            local = [np.repeat(origin_solid[k].astype(np.float32), per_block)
+                     + reach * local_d[k].take(won) for k in range(3)]
             with np.errstate(invalid="ignore", divide="ignore"):
                 normal_local, su, sv = local_surface(
-                    local, [q.take(won) for q in quadric], [s.take(won) for s in slab],
-                    solids.uv_radius.take(hit_solid))
+                    local, [winners(q) for q in solids.quadric],
+                    [winners(q) for q in solids.slab], winners(solids.uv_radius))
             for k in range(3):
-                normals[k][hit_pixel] = (solids.rotation[k, 0].take(hit_solid) * normal_local[0]
-                                         + solids.rotation[k, 1].take(hit_solid)
-                                         * normal_local[1]
-                                         + solids.rotation[k, 2].take(hit_solid)
-                                         * normal_local[2])
-            u[hit_pixel] = su + solids.offset[0].take(hit_solid)
-            v[hit_pixel] = sv + solids.offset[1].take(hit_solid)
-            row[hit_pixel] = solids.row.take(hit_solid)
-            label[hit_pixel] = solids.label.take(hit_solid)
-            is_face = solids.is_face.take(hit_solid)
+                normals[k][hit_pixel] = (winners(solids.rotation[k, 0]) * normal_local[0]
+                                         + winners(solids.rotation[k, 1]) * normal_local[1]
+                                         + winners(solids.rotation[k, 2]) * normal_local[2])
+            u[hit_pixel] = su + winners(solids.offset[0])
+            v[hit_pixel] = sv + winners(solids.offset[1])
+            row[hit_pixel] = winners(solids.row)
+            label[hit_pixel] = winners(solids.label)
+            is_face = winners(solids.is_face)
             if is_face.any():
                 keep = np.flatnonzero(is_face)
                 semi = 1.0 / solids.quadric[:, hit_solid[keep]].T
