@@ -18,11 +18,16 @@ Shading is Lambertian under one directional light plus ambient light, on procedu
 each pixel sees (metres, NaN where nothing is seen), so that for a frontoparallel pair
 ``disparity = f b / depth`` holds exactly.
 
-Implementation (NumPy, float32, structure of arrays): the (pixel, solid) pairs of all
-rectangles of a view are intersected in one vectorised pass, a scatter-min
-(``numpy.minimum.at``) reduces them into the z-buffer, the winners' surface attributes are
-computed and scattered, and every pixel of both views is shaded in one pass. The number of
-NumPy calls per frame therefore does not grow with the number of solids.
+Implementation (NumPy, float32, structure of arrays). A pixel's ray is ``o + z R (a, b, 1)``
+with ``(a, b) = (-(u - cx) / f, -(v - cy) / f)``, so the ray parameter is the depth ``Z``
+itself and the z-buffer is the depth map. The (pixel, solid) pairs of all rectangles of a view
+are intersected in one vectorised pass (in each solid's frame, per-solid values repeated over
+its block of pairs), a scatter-min (``numpy.minimum.at``) reduces them into the z-buffer, the
+winners' surface attributes are computed and scattered, and every pixel of both views is
+shaded in one pass; passes run in chunks of 32k pixels so that their temporaries stay in
+cache. The number of NumPy calls per frame does not grow with the number of pixels and only
+mildly with the number of solids. (A JAX/XLA version of the same kernel was measured slower
+on this machine's CPU, so the renderer stays NumPy; it needs no compilation.)
 
 Examples
 --------
