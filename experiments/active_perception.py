@@ -34,7 +34,7 @@ Examples
 --------
 >>> protocol = load_session("impep-session-1")
 >>> protocol.hierarchy.preset, protocol.scenario
-('baseline', 'two-speakers')
+('baseline', 'session-1')
 """
 
 from __future__ import annotations

@@ -442,7 +442,8 @@ class PerceptionState:
     reference_rotation : ndarray (3, 3) or None
         Vestibular orientation at the first IMU sample (the neck-frame reference).
     reference_angles : tuple of float
-        Neck-frame head direction (pan, tilt) at that sample, radians (from the encoders).
+        Neck-frame head direction (pan, tilt) at that sample, radians (anchored to the
+        encoders at the end of the first step with IMU samples; 0 without encoders).
     head_direction : tuple of float
         The head's forward direction ``(theta, phi)`` in the neck frame, radians.
     map_offset : tuple of int
@@ -791,6 +792,7 @@ def _egomotion(config: PerceptionConfig, state: PerceptionState, m: Measurements
     direction = state.head_direction
     samples = m.imu if config.egomotion == "vestibular" else ()
     rotation = None
+    first = vestibular is None
     if samples:
         to_sensor = np.asarray(config.imu_to_sensor, dtype=np.float32)
         gyro = np.stack([np.asarray(s.gyro, np.float32) for s in samples]) @ to_sensor.T
@@ -800,7 +802,6 @@ def _egomotion(config: PerceptionConfig, state: PerceptionState, m: Measurements
             key, sub = jax.random.split(key)
             vestibular, estimate = vestibular_init(config.vestibular, accel[0], sub)
             reference = np.asarray(estimate.rotation, dtype=np.float64)
-            reference_angles = encoders if encoders is not None else (0.0, 0.0)
             gyro, accel, times, imu_t = gyro[1:], accel[1:], times[1:], times[0]
             rotation = reference
         if len(times):
@@ -814,9 +815,14 @@ def _egomotion(config: PerceptionConfig, state: PerceptionState, m: Measurements
     if rotation is not None:
         relative = reference.T @ rotation  # sensor axes at the reference
         forward = SENSOR_TO_EGOCENTRIC @ relative @ np.array([1.0, 0.0, 0.0])
-        direction = (reference_angles[0] + math.atan2(forward[0], forward[2]),
-                     reference_angles[1] + math.atan2(forward[1], math.hypot(forward[0],
-                                                                             forward[2])))
+        turned = (math.atan2(forward[0], forward[2]),
+                  math.atan2(forward[1], math.hypot(forward[0], forward[2])))
+        if first and encoders is not None:
+            # The reference is the first sample's orientation; the encoders are read at the
+            # step's end: anchor the neck frame so that both agree at the end of this step.
+            # Without encoders the first sample's orientation is the neck frame.
+            reference_angles = (encoders[0] - turned[0], encoders[1] - turned[1])
+        direction = (reference_angles[0] + turned[0], reference_angles[1] + turned[1])
     elif encoders is not None and (config.egomotion == "encoders" or vestibular is None
                                    or not samples):
         if config.egomotion == "vestibular":
