@@ -33,6 +33,9 @@ instruction and rest screens, trials, the end screen -- one at a time:
   (:class:`~experiments.presentation.keys.KeyRecorder` builds the time line server-side, the
   same code as the window backend).
 
+Escape has no special meaning in the page: the experimenter stops a session with Ctrl-C in the
+terminal (finished trials are saved; ``--resume`` continues it).
+
 Each finished trial is posted at once (kept in the page's ``localStorage`` until the server
 acknowledges it, and re-posted after a reload); :meth:`BrowserBackend.present` returns it to
 the runner, which writes it (fsync'ed, journal-committed) before it asks for the next trial.
@@ -262,8 +265,12 @@ class SessionServer:
     # -- the runner's side -------------------------------------------------------------------
 
     def publish(self, step: Mapping[str, Any],
-                assets: Mapping[str, tuple[bytes, str]] | None = None) -> int:
-        """Make ``step`` the current step (with its assets); return its sequence number."""
+                assets: Mapping[str, tuple[Any, str]] | None = None) -> int:
+        """Make ``step`` the current step (with its assets); return its sequence number.
+
+        An asset is ``(bytes, content_type)``, or ``(callable, content_type)`` to be rendered
+        when the page first asks for it.
+        """
         with self._lock:
             self._seq += 1
             self._step = {**step, "seq": self._seq}
@@ -334,7 +341,14 @@ class SessionServer:
         with self._lock:
             if self._step is None or seq != self._step["seq"]:
                 return None
-            return self._assets.get(name)
+            entry = self._assets.get(name)
+        if entry is None or not callable(entry[0]):
+            return entry
+        data = (entry[0](), entry[1])  # rendered on first request (a long movie's frames)
+        with self._lock:
+            if self._step is not None and seq == self._step["seq"]:
+                self._assets[name] = data
+        return data
 
 
 def _load_static() -> dict[str, bytes]:
@@ -566,10 +580,14 @@ class BrowserBackend(BackendBase):
         super().stop()
 
     def _assets(self, stimulus: TrialStimulus, movie) -> tuple[dict, int]:
-        """The PNG frames of the stimulus (cached per stimulus) and how many there are."""
+        """The PNG frames of the stimulus and how many there are: a cycle is rendered now
+        (and cached per stimulus), a long movie's frames when the page streams them."""
         if movie is None:
             return {}, 0
-        n_images = movie.cycle_frames or movie.n_frames
+        if not movie.cycle_frames:
+            return ({f"frame/{k}": (lambda k=k: encode_png(movie.frame(k, "grey")), "image/png")
+                     for k in range(movie.n_frames)}, movie.n_frames)
+        n_images = movie.cycle_frames
         key = (stimulus.visual_generator, json.dumps(dict(stimulus.visual_params),
                                                      sort_keys=True, default=str))
         if key not in self._frames_cache:
