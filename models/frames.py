@@ -20,6 +20,7 @@ Examples
 
 from __future__ import annotations
 
+import sys
 from typing import Any
 
 import numpy as np
@@ -33,16 +34,17 @@ __all__ = [
 
 
 def array_namespace(*values: Any):
-    """Return ``jax.numpy`` if any value is a JAX array (or tracer), else ``numpy``."""
-    try:
-        import jax
-    except ImportError:  # pragma: no cover - jax is a hard dependency
+    """Return ``jax.numpy`` if any value is a JAX array (or tracer), else ``numpy``.
+
+    JAX is not imported here: a value can only be a JAX array once JAX has been imported, so
+    NumPy-only callers never pay JAX's import time.
+    """
+    jax = sys.modules.get("jax")
+    if jax is None:
         return np
     for value in values:
         if isinstance(value, jax.Array):
-            import jax.numpy as jnp
-
-            return jnp
+            return jax.numpy
     return np
 
 
