@@ -699,6 +699,8 @@ def run_free_viewing(protocol: FreeViewingProtocol | str | Path, *, dataset_root
 
     if not isinstance(protocol, FreeViewingProtocol):
         protocol = load_free_viewing_protocol(protocol)
+    import analysis.gaze  # noqa: F401 - heavy (JAX, dask): loaded now, not after the first room
+
     check_label("participant", participant)
     check_label("session", session)
     emit = on_event or (lambda kind, info: None)
