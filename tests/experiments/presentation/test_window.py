@@ -511,3 +511,24 @@ def test_key_names_of_every_source():
     assert [(e.t, e.key, e.down) for e in recorder.events] == [(5.0, "q", True)]
     recorder.key(4.9, "q", False)                            # a coarser clock: kept in order
     assert recorder.events[-1].t == 5.0
+
+
+def test_rest_and_instruction_screens_wait_for_the_subject(tmp_path, helpers):
+    backend, screen, trial, stimulus, _ = _backend(tmp_path, helpers)
+    screen.at(0.05, "space", True)                 # too early: the rest is not over yet
+    screen.at(1.2, "p", True)                      # not the continue key
+    screen.at(1.5, "space", True)
+    start = screen.t
+    backend.rest(1.0, "Rest a little.")
+    assert screen.t - start == pytest.approx(1.5, abs=2 / 62.5)
+    texts = [c for _, c in screen.flips if isinstance(c, str)]
+    assert texts[0].startswith("Rest a little.\n\n1 s") and "Press SPACE" in texts[-1]
+    assert backend.shown[-1] == ("rest", "Rest a little.")
+    # Escape on a screen: the confirm screen; Escape again quits
+    from experiments.presentation.window import QuitRequested
+
+    screen.at(0.1, "escape", True)
+    screen.at(0.3, "escape", True)
+    with pytest.raises(QuitRequested, match="finished trials are saved"):
+        backend.instruct("Hold Q or P.")
+    backend.stop()
