@@ -3,6 +3,8 @@
     impep run PROTOCOL --participant 01 [--session 1] [--backend NAME] [--data DIR] [--seed N]
               [--resume]
     impep run PROTOCOL --backend simulated --participants 12     (a whole simulated study)
+    impep run PROTOCOL --participant 01 --backend window|browser [--backend-option NAME=VALUE]
+    impep run free-viewing-vr --participant 01      (sec. 6.2.1 free viewing, window backend)
 
 PROTOCOL is a protocol file or the name of a shipped protocol (``--list-protocols``). Every
 trial is written and fsync'ed when it ends; after Ctrl-C, a crash or ``kill -9``, the same
