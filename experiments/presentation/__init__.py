@@ -22,8 +22,9 @@ pacing), :mod:`~experiments.presentation.keys` (held keys, key repeat, focus los
 response time line), :mod:`~experiments.presentation.audio` (scheduled PortAudio output, or a
 logged "no audio device"), :mod:`~experiments.presentation.eyetracking` (BIDS eye-tracking
 files), :mod:`~experiments.presentation.vr_trials` (the ``free-viewing-vr`` protocol of
-sec. 6.2.1). The eye trackers themselves (``mouse``, log replay) are in
-:mod:`hardware.eyetrackers`.
+sec. 6.2.1), :mod:`~experiments.presentation.measure` (frame-interval and key-timestamp
+measurements of both backends, run by ``impep bench presentation``). The eye trackers
+themselves (``mouse``, log replay) are in :mod:`hardware.eyetrackers`.
 """
 
 from __future__ import annotations

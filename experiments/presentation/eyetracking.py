@@ -75,11 +75,7 @@ __all__ = [
     "FreeViewingRecorder",
     "gzip_rows",
     "detect_trial_fixations",
-    "BIDSIGNORE_EXTRA",
 ]
-
-#: Files of a free-viewing session kept out of BIDS validation (besides impep's own).
-BIDSIGNORE_EXTRA: tuple[str, ...] = ()
 
 EVENTS_COLUMNS: tuple[Column, ...] = (
     Column("onset", "float", "Start of the period, seconds on the run clock (0 = the "

@@ -42,7 +42,7 @@ Protocol file (``kind = "free-viewing-vr"``; every table refuses unknown fields)
 ``[display]`` ``preset``, ``render_width_px``, ``render_rate_hz``;
 ``[eye_tracker]`` ``kind`` (``mouse`` | ``replay``), ``rate_hz``, ``file`` (replay),
 ``recorded_eye``; ``[head]`` ``mode``, ``dead_zone_deg``, ``gain_per_s``, ``max_speed_deg_s``,
-``pan_limit_deg``, ``tilt_limit_deg``; ``[response]`` ``end_key``, ``min_dropped_check``;
+``pan_limit_deg``, ``tilt_limit_deg``; ``[response]`` ``end_key``;
 ``[instructions]`` ``text``, ``rest``, ``end``; ``[[trials]]`` ``scene`` (a table of
 ``[scenes]`` in the file, a :func:`stimuli.vr.load_scenario` name, or a scene TOML path
 relative to the protocol) and an optional ``task_text``; ``[scenes.<name>]`` inline scenes
