@@ -155,7 +155,7 @@ def _remodnav(t, x, y, ppd, min_duration_s, **options):
     from remodnav import EyegazeClassifier
 
     dt = np.diff(t)
-    rate = 1.0 / float(np.median(dt))
+    rate = float(np.round(1.0 / float(np.median(dt)), 3))
     if np.max(np.abs(dt * rate - 1.0)) > 0.01:
         raise ConfigError("method='remodnav' needs regularly sampled data (its filters assume "
                           "a constant rate); resample first or use method='ivt'")
@@ -163,9 +163,11 @@ def _remodnav(t, x, y, ppd, min_duration_s, **options):
     logging.getLogger("remodnav").setLevel(logging.ERROR)
     clf = EyegazeClassifier(px2deg=1.0 / ppd, sampling_rate=rate,
                             min_fixation_duration=min_duration_s, **options)
+    window = int(0.019 * rate)  # REMoDNaV's 19 ms Savitzky-Golay window, as an odd count
+    window += 1 - window % 2
     with np.errstate(all="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        events = clf(clf.preproc(data))
+        events = clf(clf.preproc(data, savgol_length=(window + 0.5) / rate))
     rows = []
     for event in events:
         if event["label"] != "FIXA":

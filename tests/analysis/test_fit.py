@@ -1,0 +1,128 @@
+"""Tests of analysis.mcmc and analysis.fit: transforms, sampling, observer fits and recovery."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from scipy import integrate, stats
+
+from analysis.fit import default_priors, fit_observer
+from analysis.mcmc import ConvergenceWarning, ParameterSpace, _fast_logpdf, sample
+from models.errors import ConfigError
+from models.observers import (
+    BistableCoherenceObserver,
+    BistableCoherenceParams,
+    ObserverTrial,
+    PopulationDistribution,
+)
+
+
+@pytest.mark.parametrize("prior", [stats.norm(1, 2), stats.lognorm(0.7, scale=2.0),
+                                   stats.beta(2.0, 5.0), stats.halfnorm(0, 1.5),
+                                   stats.gamma(3.0, scale=0.5), stats.uniform(-1, 3)])
+def test_prior_density_in_the_sampled_space_integrates_to_one(prior):
+    space = ParameterSpace.from_priors({"x": prior})
+    total, _ = integrate.quad(lambda z: np.exp(space.log_prior(np.array([[z]]))[0]), -40, 40,
+                              limit=400)
+    assert total == pytest.approx(1.0, abs=1e-6)
+    x = np.linspace(*np.clip(prior.support(), -5, 5), 13)[1:-1]
+    with np.errstate(all="ignore"):
+        np.testing.assert_allclose(_fast_logpdf(prior)(x), prior.logpdf(x), rtol=1e-10)
+
+
+@given(st.floats(-5, 5))
+def test_transforms_round_trip(z):
+    space = ParameterSpace.from_priors({"a": stats.norm(), "b": stats.lognorm(1.0),
+                                        "c": stats.beta(2, 2)})
+    row = np.array([[z, z, z]])
+    np.testing.assert_allclose(space.to_unconstrained(space.to_natural(row)), row, atol=1e-7)
+
+
+def test_conjugate_normal_posterior_and_determinism():
+    rng = np.random.default_rng(3)
+    data = rng.normal(1.5, 1.0, 40)
+    space = ParameterSpace.from_priors({"mu": stats.norm(0, 10)})
+
+    def loglik(theta):
+        return stats.norm.logpdf(data[None, :], theta[:, :1], 1.0).sum(axis=1)
+
+    post = sample(loglik, space, n_walkers=8, n_steps=1500, seed=5)
+    precision = 1 / 100 + data.size
+    mean = data.sum() / precision
+    assert post.column("mu").mean() == pytest.approx(mean, abs=0.02)
+    assert post.column("mu").std() == pytest.approx(precision ** -0.5, rel=0.1)
+    assert post.converged and post.summary().loc["mu", "r_hat"] < 1.05
+    assert 0.2 < post.acceptance_fraction.mean() < 0.9
+    again = sample(loglik, space, n_walkers=8, n_steps=1500, seed=5)
+    np.testing.assert_array_equal(post.samples, again.samples)
+    assert "mu" in post.inference_data.posterior
+
+
+def test_short_chain_warns_and_bad_settings_raise():
+    space = ParameterSpace.from_priors({"mu": stats.norm(0, 1), "s": stats.lognorm(1.0)})
+    with pytest.warns(ConvergenceWarning, match="50 autocorrelation times"):
+        post = sample(lambda th: np.zeros(len(th)), space, n_walkers=6, n_steps=20, seed=0)
+    assert not post.converged and post.warnings
+    with pytest.raises(ConfigError, match="n_walkers"):
+        sample(lambda th: np.zeros(len(th)), space, n_walkers=4, n_steps=50)
+    with pytest.raises(ConfigError, match="support"):
+        fit_observer(BistableCoherenceObserver, {}, {"mean_dwell_s": stats.norm(4, 1)})
+
+
+def _study(truth: PopulationDistribution, n: int, seed: int):
+    subjects = truth.draw(n, rng=seed)
+    rng = np.random.default_rng(seed + 1)
+    trials = [ObserverTrial(orientation_deg=o, visual_direction=d)
+              for o in [(-23, 45), (-45, 45), (-68, -45), (-90, 90)]
+              for d in ("left", "right", "up")] * 2
+    return {f"{k + 1:02d}": (trials, [BistableCoherenceObserver(p).simulate(t, rng)
+                                      for t in trials]) for k, p in enumerate(subjects)}
+
+
+def test_hierarchical_recovery_of_a_12_subject_study():
+    truth = PopulationDistribution(BistableCoherenceParams(),
+                                   {"coherence_bias": 0.5, "horizontal_bias": 0.3})
+    data = _study(truth, 12, seed=12)
+    priors = {"coherence_bias": stats.norm(2, 2), "horizontal_bias": stats.norm(0.5, 2)}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        fit = fit_observer(BistableCoherenceObserver, data, priors, n_walkers=8, n_steps=300,
+                           seed=3, scheduler="serial", n_predictive=4, population_steps=1000)
+    recovery = fit.recovery(truth, prob=0.9)
+    assert recovery["mu_covered"].all(), recovery
+    assert recovery["sigma_covered"].all(), recovery
+    # with 12 subjects sigma is learnt about the drawn sample: its spread is covered too
+    drawn = truth.draw(12, rng=12)
+    for _, row in recovery.iterrows():
+        spread = np.std([getattr(p, row.parameter) for p in drawn], ddof=1)
+        assert row.sigma_lower <= spread <= row.sigma_upper
+    table = fit.subject_table()
+    assert set(table.subject) == set(data) and (table.weights_ess > 50).all()
+    # shrinkage: the spread of subject means under the population is below the prior-only one
+    pivot = table[table.parameter == "coherence_bias"]
+    assert pivot["mean"].std() <= pivot["alone_mean"].std() + 1e-9
+    ppc = fit.posterior_predictive
+    assert len(ppc) == 12 * 24
+    assert np.corrcoef(ppc.observed_percent_a, ppc.predicted_percent_a)[0, 1] > 0.6
+    assert fit.subject_parameters("01").coherence_bias == pytest.approx(
+        pivot[pivot.subject == "01"]["mean"].item())
+
+
+def test_dask_local_cluster_gives_the_serial_results():
+    data = _study(BistableCoherenceObserver.population(), 3, seed=2)
+    priors = default_priors(BistableCoherenceObserver, ("coherence_bias",))
+    options = dict(n_walkers=4, n_steps=40, seed=9, hierarchical=False, n_predictive=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        serial = fit_observer(BistableCoherenceObserver, data, priors, scheduler="serial",
+                              **options)
+        parallel = fit_observer(BistableCoherenceObserver, data, priors, scheduler="local",
+                                n_workers=2, **options)
+    assert parallel.scheduler == "local"
+    for subject in data:
+        np.testing.assert_array_equal(serial.per_subject[subject].samples,
+                                      parallel.per_subject[subject].samples)
