@@ -1,0 +1,280 @@
+"""Tests of analysis.gaze and analysis.saliency: fixations, geometry, replay, hierarchy fits,
+fixation-prediction scores."""
+
+from __future__ import annotations
+
+import math
+import warnings
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from analysis.gaze import (
+    GazeSequence,
+    ScreenGeometry,
+    detect_fixations,
+    fit_hierarchy,
+    fixation_cells,
+    gaze_directions,
+    load_sequences,
+    posterior_maps,
+    random_maps,
+    replay_maps,
+    save_sequences,
+    simulate_gaze_sequence,
+    switching_loglik,
+)
+from analysis.mcmc import ConvergenceWarning
+from analysis.saliency import (
+    auc_judd,
+    auc_shuffled,
+    cc,
+    centre_bias_map,
+    fixation_density,
+    fixation_mask,
+    nss,
+    score_maps,
+)
+from models.bvm import BVMConfig
+from models.errors import ConfigError
+from models.hierarchy import HierarchyParams, gaze_sequence_loglik, ior_map, level_log_densities
+
+CFG = BVMConfig(n_distance=2, rho_min=0.5, rho_max=5.0, d_theta_deg=30.0, d_phi_deg=30.0)
+
+
+def _scanpath(rate_hz=500.0, noise_px=0.3, seed=0):
+    """Three fixations (300, 400, 300 ms) joined by 30 ms saccades, in pixels, 30 px/deg."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, 1.06, 1.0 / rate_hz)
+    targets = [(100.0, 100.0), (400.0, 100.0), (400.0, 500.0)]
+    spans = [(0.0, 0.30), (0.33, 0.73), (0.76, 1.06)]
+    x, y = np.empty_like(t), np.empty_like(t)
+    for n, (a, b) in enumerate(spans):
+        inside = (t >= a) & (t < b)
+        x[inside], y[inside] = targets[n]
+        if n + 1 < len(spans):
+            moving = (t >= b) & (t < spans[n + 1][0])
+            f = (t[moving] - b) / (spans[n + 1][0] - b)
+            x[moving] = targets[n][0] + f * (targets[n + 1][0] - targets[n][0])
+            y[moving] = targets[n][1] + f * (targets[n + 1][1] - targets[n][1])
+    return t, x + rng.normal(0, noise_px, t.size), y + rng.normal(0, noise_px, t.size), spans
+
+
+def test_ivt_finds_the_fixations():
+    t, x, y, spans = _scanpath()
+    fix = detect_fixations(t, x, y, pixels_per_degree=30.0)
+    assert len(fix) == 3
+    np.testing.assert_allclose(fix["x"], [100, 400, 400], atol=0.5)
+    np.testing.assert_allclose(fix["y"], [100, 100, 500], atol=0.5)
+    for (a, b), onset, duration in zip(spans, fix["onset"], fix["duration"], strict=True):
+        assert abs(onset - a) <= 0.006 and abs((onset + duration) - b) <= 0.006
+    assert (fix["dispersion_deg"] < 0.1).all()
+
+
+def test_blinks_split_fixations_and_short_gaps_are_bridged():
+    t, x, y, _ = _scanpath()
+    x, y = x.copy(), y.copy()
+    short = (t >= 0.10) & (t < 0.14)  # 40 ms track loss: interpolated (< 75 ms)
+    blink = (t >= 0.45) & (t < 0.60)  # 150 ms blink: no fixation spans it
+    x[short] = y[short] = np.nan
+    x[blink] = y[blink] = np.nan
+    fix = detect_fixations(t, x, y, pixels_per_degree=30.0)
+    assert len(fix) == 4
+    assert fix["onset"].iloc[0] == pytest.approx(0.0, abs=0.003)
+    assert fix["duration"].iloc[0] == pytest.approx(0.30, abs=0.006)
+    # the blink splits the second fixation in two, on either side of the gap
+    assert fix["onset"].iloc[1] + fix["duration"].iloc[1] <= 0.45 + 1e-9
+    assert fix["onset"].iloc[2] >= 0.60 - 1e-9
+
+
+def test_remodnav_agrees_with_ivt():
+    t, x, y, _ = _scanpath(rate_hz=1000.0)
+    fix = detect_fixations(t, x, y, pixels_per_degree=30.0, method="remodnav")
+    assert len(fix) == 3
+    np.testing.assert_allclose(fix["x"], [100, 400, 400], atol=2.0)
+    with pytest.raises(ConfigError, match="regularly sampled"):
+        t2 = np.sort(np.random.default_rng(0).uniform(0, 1, t.size))
+        detect_fixations(t2, x, y, pixels_per_degree=30.0, method="remodnav")
+
+
+def test_bad_input_is_refused():
+    t, x, y, _ = _scanpath()
+    with pytest.raises(ConfigError, match="pixels_per_degree"):
+        detect_fixations(t, x, y, pixels_per_degree=0)
+    with pytest.raises(ConfigError, match="increasing"):
+        detect_fixations(t[::-1], x, y, pixels_per_degree=30)
+    with pytest.raises(ConfigError, match="method"):
+        detect_fixations(t, x, y, pixels_per_degree=30, method="idt")
+
+
+def test_screen_geometry_and_head_rotation():
+    screen = ScreenGeometry(0.4, 0.3, 1024, 768, 0.6)
+    theta, phi = screen.eye_directions([511.5, 1023.5, 511.5], [383.5, 383.5, -0.5])
+    assert theta[0] == pytest.approx(0) and phi[0] == pytest.approx(0)
+    assert theta[1] == pytest.approx(-math.atan(0.2 / 0.6))  # right of centre: X < 0
+    assert phi[2] == pytest.approx(math.atan(0.15 / 0.6))  # top edge: up
+    fixations = pd.DataFrame({"onset": [0.0], "duration": [0.2], "x": [511.5], "y": [383.5]})
+    yaw = math.radians(20.0)
+
+    def head(times):  # the head turned 20 deg to the left (about +Y)
+        c, s = math.cos(yaw), math.sin(yaw)
+        return np.repeat(np.array([[[c, 0, s], [0, 1, 0], [-s, 0, c]]]), len(times), axis=0)
+
+    theta, phi = gaze_directions(fixations, screen, head)
+    assert theta[0] == pytest.approx(yaw) and phi[0] == pytest.approx(0, abs=1e-12)
+    cells = fixation_cells(CFG, theta, phi, [1.0])
+    assert tuple(cells[0]) == tuple(int(v) for v in CFG.cell_index(1.0, yaw, 0.0))
+    assert tuple(fixation_cells(CFG, theta, phi, [np.nan])[0]) == (-1, -1, -1)
+    assert fixation_cells(CFG, theta, phi, [50.0])[0][0] == CFG.n_distance - 1
+    assert ScreenGeometry.from_sidecar({"ScreenSize": [0.4, 0.3], "ScreenResolution": [1024, 768],
+                                        "ScreenDistance": [0, 0, 0.6]}) == screen
+
+
+def test_replay_calls_perceive_and_uses_the_subjects_own_ior():
+    calls = []
+
+    class Config:
+        bvm = CFG
+
+    def perceive(config, state, measurement):  # follows models.perception.perceive's contract
+        calls.append(measurement)
+        U = np.full(CFG.shape, 0.1 * measurement, np.float32)
+        return state + 1, {"U": U, "Q": {"face": U / 2}, "R": np.zeros(CFG.shape)}
+
+    cells = np.array([[0, 1, 1], [1, 4, 2]])
+    maps = replay_maps(Config(), 0, [1, 2, 3, 4, 5], [1, 3], fixated_cells=cells,
+                       perceive=perceive)
+    assert calls == [1, 2, 3, 4]  # stops after the last fixation's step
+    np.testing.assert_allclose(maps["U"][:, 0, 0, 0], [0.2, 0.4])
+    np.testing.assert_allclose(maps["Q"]["face"][1], 0.2)
+    np.testing.assert_array_equal(maps["R"][0], ior_map(CFG, None))
+    np.testing.assert_array_equal(maps["R"][1], ior_map(CFG, (0, 1, 1)))
+
+
+def test_replay_through_models_perception_when_available():
+    pytest.importorskip("models.perception", reason="models.perception not installed")
+    from models.perception import PerceptionConfig, init_perception
+
+    config = PerceptionConfig()
+    with pytest.raises(ConfigError):  # perceive validates its measurements
+        replay_maps(config, init_perception(config), [object()], [0])
+
+
+def test_sequence_files_round_trip(tmp_path):
+    U, Q = random_maps(CFG, 5, 1, saliency=("face",))
+    seq = simulate_gaze_sequence(HierarchyParams(), CFG, U, Q, rng=2, subject="03")
+    save_sequences(tmp_path / "s.npz", [seq], preset="baseline")
+    (back,), meta = load_sequences(tmp_path / "s.npz")
+    np.testing.assert_array_equal(back.cells, seq.cells)
+    np.testing.assert_array_equal(back.Q["face"], seq.Q["face"])
+    assert back.subject == "03" and meta == {"preset": "baseline"}
+
+
+def test_switching_likelihood_reduces_to_one_level():
+    U, Q = random_maps(CFG, 30, 4, saliency=("auditory",))
+    params = HierarchyParams().only("exploration", "auditory", "ior")
+    seq = simulate_gaze_sequence(params, CFG, U, Q, rng=5)
+    one_hot = switching_loglik(params, [0.0, 1.0, 0.0], seq,
+                               ("exploration", "auditory", "ior"), pointwise=True)
+    for t in range(3):
+        level = level_log_densities(params, seq.U[t], {"auditory": seq.Q["auditory"][t]},
+                                    seq.R[t])["auditory"]
+        expected = np.asarray(level).ravel()
+        expected = expected[seq.cells[t]] - np.log(np.exp(expected).sum())
+        assert float(one_hot[t]) == pytest.approx(expected, abs=1e-4)
+
+
+@pytest.fixture(scope="module")
+def presets():
+    """Fixations simulated from the Fig. 5.7 baseline and the swapped session 2, fitted.
+
+    The priors are vague (LogNormal(0, 3)): a Beta(1, 0.01) level is identified only through
+    ``beta - 1``, so a tighter prior on beta pulls it toward 1 and, along the alpha-beta ridge,
+    alpha with it.
+    """
+    from scipy import stats
+
+    U, Q = random_maps(CFG, 400, 0)
+    priors = {f"{p}[{n}]": stats.lognorm(3.0) for n in ("auditory", "face")
+              for p in ("alpha", "beta")}
+    out = {}
+    for name in ("baseline", "swapped"):
+        params = HierarchyParams.preset(name)
+        seq = simulate_gaze_sequence(params, CFG, U, Q, rng=1, subject="s1")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            fit = fit_hierarchy(seq, levels=("auditory", "face"), priors=priors, base=params,
+                                n_walkers=12, n_steps=400, seed=2, pointwise=False)
+        out[name] = (params, seq, fit)
+    return out
+
+
+def test_hierarchy_parameters_are_recovered(presets):
+    for params, seq, fit in presets.values():
+        # 95 % intervals: alpha and beta of a level trade off along a ridge, and the Beta(1,
+        # 0.01) level of Fig. 5.7 is only weakly identified by 400 fixations
+        summary = fit.summary(0.95).set_index("parameter")
+        for level in fit.levels:
+            for p in ("alpha", "beta"):
+                true = getattr(params.level(level), p)
+                row = summary.loc[f"{p}[{level}]"]
+                assert row["q2.5"] <= true <= row["q97.5"], (level, p, true, row)
+        total = float(gaze_sequence_loglik(fit.params(), seq.U, seq.Q, seq.R, seq.cells))
+        assert np.isfinite(total)
+
+
+def test_baseline_and_swapped_are_told_apart(presets):
+    for name, (_, _, fit) in presets.items():
+        posterior = fit.posteriors["all"]
+        below = np.mean(posterior.column("beta[auditory]") < posterior.column("beta[face]"))
+        # Fig. 5.7: auditory beta 0.01 < face beta 0.6 in the baseline; swapped in session 2
+        assert (below > 0.95) if name == "baseline" else (below < 0.05)
+    base_seq, swap_seq = presets["baseline"][1], presets["swapped"][1]
+    for seq, right, wrong in ((base_seq, "baseline", "swapped"), (swap_seq, "swapped",
+                                                                  "baseline")):
+        ll = {k: float(gaze_sequence_loglik(HierarchyParams.preset(k), seq.U, seq.Q, seq.R,
+                                            seq.cells)) for k in (right, wrong)}
+        assert ll[right] > ll[wrong] + 10
+
+
+def test_saliency_metrics_by_hand():
+    saliency = np.arange(12, dtype=float).reshape(1, 3, 4)
+    mask = fixation_mask(saliency.shape, [[0, 2, 3], [0, 0, 0]])
+    # positives 11 and 0 against the 10 others (1..10): 10/10 and 0/10 -> mean 0.5
+    assert auc_judd(saliency, mask) == pytest.approx(0.5)
+    z = (saliency - saliency.mean()) / saliency.std()
+    assert nss(saliency, mask) == pytest.approx((z[0, 2, 3] + z[0, 0, 0]) / 2)
+    other = fixation_mask(saliency.shape, [[0, 1, 1]])  # saliency 5
+    assert auc_shuffled(saliency, fixation_mask(saliency.shape, [[0, 2, 3]]), other) == 1.0
+    assert cc(saliency, saliency * 2 + 1) == pytest.approx(1.0)
+    assert cc(np.ones(5), np.arange(5.0)) == 0.0
+    density = fixation_density((2, 12, 6), [[0, 0, 3]], sigma_cells=1.0)
+    assert density.sum() == pytest.approx(1.0)
+    assert density[0, 11, 3] == pytest.approx(density[0, 1, 3])  # azimuth wraps
+    centre = centre_bias_map(CFG)
+    k, i, j = np.unravel_index(np.argmax(centre), CFG.shape)
+    _, theta, phi = CFG.cell_center(k, i, j)
+    assert abs(float(theta)) <= math.radians(15) and abs(float(phi)) <= math.radians(15)
+
+
+def test_fitted_posterior_predicts_held_out_fixations_better_than_baselines(presets):
+    params, _, fit = presets["baseline"]
+    U, Q = random_maps(CFG, 120, 9)
+    held_out = simulate_gaze_sequence(params, CFG, U, Q, rng=10)
+    maps = posterior_maps(fit.params(), held_out)
+    assert np.allclose(maps.reshape(120, -1).sum(axis=1), 1.0, atol=1e-4)
+    ours = score_maps(maps, held_out.cells)
+    uniform = score_maps(np.ones_like(maps), held_out.cells)
+    centre = score_maps(np.broadcast_to(centre_bias_map(CFG), maps.shape), held_out.cells)
+    assert uniform["auc"] == 0.5 and uniform["nss"] == 0.0 and uniform["cc"] == 0.0
+    assert ours["auc"] > 0.6 and ours["auc"] > centre["auc"] + 0.1
+    assert ours["nss"] > centre["nss"] + 0.2 and ours["sauc"] > 0.6
+    assert ours["cc"] > centre["cc"]
+
+
+def test_gaze_sequence_checks_shapes():
+    with pytest.raises(ConfigError, match="shape of U"):
+        GazeSequence(np.zeros((3, 2, 2)), {}, np.zeros((2, 2, 2)), [0, 1, 2])
+    with pytest.raises(ConfigError, match="cell indices"):
+        GazeSequence(np.zeros((3, 2, 2)), {}, np.zeros((3, 2, 2)), [0, 1, 9])

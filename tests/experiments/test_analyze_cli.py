@@ -1,0 +1,53 @@
+"""``impep analyze``: the thesis's tables for a simulated study, as CSV + Markdown."""
+
+from __future__ import annotations
+
+import pandas as pd
+import pytest
+
+from experiments.cli import main
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    from experiments.runner import run_study
+
+    root = tmp_path_factory.mktemp("study")
+    run_study("context-visual-on-auditory", dataset_root=root, n_participants=6, seed=5)
+    return root
+
+
+def test_analyze_writes_the_thesis_tables(study, tmp_path, capsys):
+    out = tmp_path / "tables"
+    assert main(["analyze", str(study), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "6 participants" in printed and "thesis: p << 0.0001" in printed
+    anova = pd.read_csv(out / "contextvisualonauditory_anova_visual_context.csv")
+    assert list(anova.columns[:8]) == ["Source", "F", "ddof1", "ddof2", "p_unc", "p_GG_corr",
+                                       "eps", "np2"]
+    assert (anova.loc[0, "ddof1"], anova.loc[0, "ddof2"]) == (2, 10)
+    assert anova.loc[0, "p_unc"] < 0.05  # visual context biases auditory direction (Fig. 3.4)
+    means = pd.read_csv(out / "contextvisualonauditory_means.csv")
+    left = means[means.visual_direction == "left"]["mean"].mean()
+    right = means[means.visual_direction == "right"]["mean"].mean()
+    assert left > 0 > right  # leftward context -> more "leftward" answers
+    assert (out / "prerunambiguity_anova_orientation.csv").exists()
+    markdown = (out / "analysis.md").read_text()
+    assert "## contextvisualonauditory" in markdown and "| Source | F |" in markdown
+
+
+def test_analyze_reports_a_missing_dataset(tmp_path, capsys):
+    assert main(["analyze", str(tmp_path / "none")]) == 2
+    assert "not a directory" in capsys.readouterr().err
+
+
+def test_analyze_lenient_skips_a_damaged_file(study, tmp_path, capsys):
+    import shutil
+
+    root = tmp_path / "damaged"
+    shutil.copytree(study, root)
+    next(root.glob("sub-03/ses-1/beh/*prerunambiguity_run-1_events.tsv")).write_text("x\n")
+    assert main(["analyze", str(root)]) == 2
+    assert "events.tsv" in capsys.readouterr().err
+    assert main(["analyze", str(root), "--lenient", "--out", str(tmp_path / "o")]) == 0
+    assert "skipped:" in capsys.readouterr().out
