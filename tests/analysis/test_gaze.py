@@ -152,11 +152,21 @@ def test_replay_calls_perceive_and_uses_the_subjects_own_ior():
     np.testing.assert_array_equal(maps["R"][1], ior_map(CFG, (0, 1, 1)))
 
 
-def test_replay_through_models_perception_when_available():
-    pytest.importorskip("models.perception", reason="models.perception not installed")
-    from models.perception import PerceptionConfig, init_perception
+def test_replay_through_models_perception():
+    from models.perception import Measurements, PerceptionConfig, init_perception, perceive
 
-    config = PerceptionConfig()
+    config = PerceptionConfig(bvm=CFG)
+    steps = [Measurements(t=0.1 * (k + 1)) for k in range(4)]  # no sensor data: prior maps
+    cells = np.array([[0, 3, 2], [1, 7, 4]])
+    maps = replay_maps(config, init_perception(config), steps, [1, 3], fixated_cells=cells)
+    state, direct = init_perception(config), []
+    for item in steps:
+        state, out = perceive(config, state, item)
+        direct.append(out)
+    np.testing.assert_array_equal(maps["U"][0], np.asarray(direct[1].U))
+    np.testing.assert_array_equal(maps["U"][1], np.asarray(direct[3].U))
+    assert set(maps["Q"]) == set(direct[3].Q)
+    np.testing.assert_array_equal(maps["R"][1], ior_map(CFG, (0, 3, 2)))
     with pytest.raises(ConfigError):  # perceive validates its measurements
         replay_maps(config, init_perception(config), [object()], [0])
 
