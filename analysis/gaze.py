@@ -75,6 +75,7 @@ __all__ = [
     "detect_fixations",
     "fit_hierarchy",
     "fixation_cells",
+    "fixation_targets",
     "gaze_directions",
     "load_sequences",
     "posterior_maps",
@@ -395,6 +396,64 @@ def fixation_cells(cfg: BVMConfig, theta, phi, distance_m) -> np.ndarray:
     out = np.stack([np.asarray(k), np.asarray(i), np.asarray(j)], axis=-1).astype(np.int32)
     out[~np.isfinite(np.asarray(distance_m, dtype=float))] = -1
     return out
+
+
+def fixation_targets(cfg: BVMConfig, scene: Any, head_poses: Sequence[Any], eye_theta,
+                     eye_phi, times_s, *, reference: Any = None) -> pd.DataFrame:
+    """Where each fixation landed in the scene: direction, distance and BVM cell.
+
+    For fixation ``n`` the subject's head pose (a :class:`stimuli.vr.pose.HeadPose` from the
+    head trajectory stored with the trial) is combined with the eye-in-head direction from the
+    screen (:meth:`ScreenGeometry.eye_directions`) into the pose's gaze, and the scene
+    (:mod:`stimuli.vr`) is ray cast along that line of sight from the cyclopean eye at the
+    fixation's time: the distance to the first surface is the fixated depth. The direction is
+    expressed in the egocentric frame of ``reference`` (the pose the map is anchored to, X
+    left, Y up, Z forward; default: the first pose), which with the distance gives the cell.
+
+    Parameters
+    ----------
+    cfg : BVMConfig
+    scene : stimuli.vr Scene or World
+    head_poses : sequence of HeadPose
+        One per fixation (eye-in-head gaze fields are replaced).
+    eye_theta, eye_phi : array, rad
+        Eye-in-head gaze of each fixation.
+    times_s : array, s
+        Scene time of each fixation (moving objects and people).
+    reference : HeadPose or None
+
+    Returns
+    -------
+    DataFrame
+        ``theta``, ``phi`` (rad, reference frame), ``distance_m`` (NaN when the gaze meets
+        nothing), ``k``, ``i``, ``j`` (``-1`` outside the map).
+    """
+    from models.camera import StereoCameraModel
+    from stimuli.vr.pose import camera_frames
+    from stimuli.vr.render import render_view
+
+    eye_theta = np.asarray(eye_theta, dtype=float)
+    eye_phi = np.asarray(eye_phi, dtype=float)
+    times = np.asarray(times_s, dtype=float)
+    if not (len(head_poses) == eye_theta.size == eye_phi.size == times.size):
+        raise ConfigError("head_poses, eye_theta, eye_phi and times_s need one entry per "
+                          "fixation")
+    reference = head_poses[0] if reference is None else reference
+    anchor = reference.head_rotation()
+    # a 3 x 3 pixel camera whose centre pixel looks along the optical axis (the gaze)
+    probe = StereoCameraModel(width=3, height=3, focal_px=100.0, baseline_m=0.01)
+    theta, phi, distance = [], [], []
+    for pose, a, e, t in zip(head_poses, eye_theta, eye_phi, times, strict=True):
+        gazing = pose.replace(gaze_azimuth=float(a), gaze_elevation=float(e), vergence=0.0)
+        frame = camera_frames(gazing, probe)["cyclopean"]
+        view = render_view(scene, frame, probe, float(t))
+        distance.append(float(view.distance[1, 1]))
+        direction = anchor.T @ (frame.rotation @ np.array([0.0, 0.0, 1.0]))
+        theta.append(math.atan2(direction[0], direction[2]))
+        phi.append(math.atan2(direction[1], math.hypot(direction[0], direction[2])))
+    cells = fixation_cells(cfg, theta, phi, distance)
+    return pd.DataFrame({"theta": theta, "phi": phi, "distance_m": distance,
+                         "k": cells[:, 0], "i": cells[:, 1], "j": cells[:, 2]})
 
 
 # ------------------------------------------------------------------------- sequences

@@ -16,6 +16,7 @@ from analysis.gaze import (
     detect_fixations,
     fit_hierarchy,
     fixation_cells,
+    fixation_targets,
     gaze_directions,
     load_sequences,
     posterior_maps,
@@ -288,3 +289,22 @@ def test_gaze_sequence_checks_shapes():
         GazeSequence(np.zeros((3, 2, 2)), {}, np.zeros((2, 2, 2)), [0, 1, 2])
     with pytest.raises(ConfigError, match="cell indices"):
         GazeSequence(np.zeros((3, 2, 2)), {}, np.zeros((3, 2, 2)), [0, 1, 9])
+
+
+def test_fixation_targets_ray_cast_the_scene():
+    from stimuli.vr.pose import HeadPose
+    from stimuli.vr.scene import Scene
+
+    cfg = BVMConfig(n_distance=10, rho_min=0.5, rho_max=8.0, d_theta_deg=10.0, d_phi_deg=10.0)
+    pose = HeadPose(position=(0.0, 1.45, 0.0))  # default room: walls at X = +-3 m, Z = 5.5 m
+    poses = [pose, pose.replace(pan=math.radians(30.0)), pose]
+    out = fixation_targets(cfg, Scene(), poses, [0.0, 0.0, math.radians(10.0)],
+                           [0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+    # straight ahead: the front wall; head turned 30 deg left: the left wall at 3 / sin 30;
+    # eyes 10 deg left: the front wall at 5.5 / cos 10
+    np.testing.assert_allclose(out["distance_m"], [5.5, 6.0, 5.5 / math.cos(math.radians(10))],
+                               rtol=1e-5)
+    np.testing.assert_allclose(out["theta"], [0.0, math.radians(30), math.radians(10)],
+                               atol=1e-9)
+    k, i, j = cfg.cell_index(5.5, 0.0, 0.0)
+    assert tuple(out.loc[0, ["k", "i", "j"]]) == (int(k), int(i), int(j))
