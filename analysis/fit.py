@@ -516,7 +516,7 @@ def _observer_transforms(observer: str) -> dict[str, str]:
     return {}
 
 
-def _as_subject_data(dataset: Any) -> list[SubjectData]:
+def _as_subject_data(dataset: Any, cls: type) -> list[SubjectData]:
     if isinstance(dataset, Mapping):
         items = []
         for subject, value in dataset.items():
@@ -531,7 +531,7 @@ def _as_subject_data(dataset: Any) -> list[SubjectData]:
         return list(dataset)
     from analysis.load import observer_data  # a loaded BIDS dataset
 
-    return observer_data(dataset)
+    return observer_data(dataset, cls)
 
 
 def _predictive(cls: type, base: Mapping[str, float], names: tuple[str, ...],
@@ -634,7 +634,7 @@ def fit_observer(observer: Any, dataset: Any, priors: Mapping[str, Any] | None =
                           f"{type(fixed).__name__}")
     priors = default_priors(cls) if priors is None else dict(priors)
     space = _check_priors(cls, priors)
-    subjects = _as_subject_data(dataset)
+    subjects = _as_subject_data(dataset, cls)
     if not subjects:
         raise DataError("the dataset has no subjects with trials for this observer")
     labels = [s.subject for s in subjects]
