@@ -484,7 +484,7 @@ def thesis_report(out: str | Path, *, quick: bool = False, seed: int = 0,
     section.text(
         f"**Ours:** yaw RMS error {_f(f['rms_yaw_deg'])} deg (gyro integration alone "
         f"{_f(f['rms_yaw_gyro_deg'])} deg), ending {_f(f['final_yaw_error_deg'])} deg off "
-        f"after 30 s: yaw drifts, as nothing observes it. Pitch RMS error "
+        f"after {_f(f['duration_s'])} s: yaw drifts, as nothing observes it. Pitch RMS error "
         f"{_f(f['rms_pitch_deg'])} deg against {_f(f['rms_pitch_gyro_deg'])} deg for gyro "
         f"integration, ending {_f(f['final_pitch_error_deg'])} deg off against "
         f"{_f(f['final_pitch_error_gyro_deg'])} deg: the accelerometer's view of gravity "
@@ -515,7 +515,7 @@ def thesis_report(out: str | Path, *, quick: bool = False, seed: int = 0,
         "favours low R_C, cells away from the last fixation) last.")
 
     say("Fig. 4.12: processing times against N (measured now)")
-    n_values = (5, 8, 11) if quick else (5, 6, 7, 8, 9, 10, 11)
+    n_values = (5, 8, 10) if quick else (5, 6, 7, 8, 9, 10, 11)
     data = F.compute_processing_times(n_values, (2.0, 1.0), repeats=3 if quick else 7,
                                       seed=seed, progress=lambda text: say(f"  {text}"))
     rows = data["rows"]
@@ -523,7 +523,8 @@ def thesis_report(out: str | Path, *, quick: bool = False, seed: int = 0,
     section = report.section("Fig. 4.12 -- BVM processing times against N")
     section.figure("fig-4-12-processing-times", F.fig_processing_times(data),
                    f"Median time per call of each activity of Fig. 4.5 on this machine (JAX "
-                   f"{data['backend']}), dtheta = 1 deg; error bars: interquartile range.")
+                   f"{data['backend']}), dtheta = {_f(data['d_theta_deg'])} deg; error bars: "
+                   "interquartile range.")
     table = rows.pivot_table(index=["d_phi_deg", "n_distance", "cells"], columns="activity",
                              values="median_ms").reset_index()
     table["sum_ms"] = table[[c for c in ("bvm", "vision", "audition", "exploration", "gaze")
@@ -536,19 +537,21 @@ def thesis_report(out: str | Path, *, quick: bool = False, seed: int = 0,
         "N while the other activities grow about linearly; the full active exploration "
         "system ran at 6 to 10 Hz, and the full hierarchy at about 5 Hz for N = 10, 1 x 2 deg "
         "cells (there, limited by the stereovision unit).")
-    low, high = min(n_values), max(n_values)
+    low, high = int(rows["n_distance"].min()), int(rows["n_distance"].max())
+    coarse = float(rows["d_phi_deg"].max())
     growth = []
     for name in ("bvm", "vision", "exploration", "gaze"):
-        part = rows[(rows["activity"] == name) & (rows["d_phi_deg"] == 2.0)].set_index(
+        part = rows[(rows["activity"] == name) & (rows["d_phi_deg"] == coarse)].set_index(
             "n_distance")["median_ms"]
         if low in part and high in part and part[low] > 0:
             growth.append(f"{name} x{_f(part[high] / part[low], 2)}")
-    at_10 = table[(table["d_phi_deg"] == 2.0)].set_index("n_distance")
+    at_10 = table[(table["d_phi_deg"] == coarse)].set_index("n_distance")
     closest = min(at_10.index, key=lambda n: abs(n - 10))
     section.text(
-        f"**Ours:** from N = {low} to {high} at dphi = 2 deg the times grow "
+        f"**Ours:** from N = {low} to {high} at dphi = {_f(coarse)} deg the times grow "
         + ", ".join(growth)
-        + f" (cells x{_f(high / low, 2)}); at N = {closest}, 1 x 2 deg cells, one step of "
+        + f" (cells x{_f(high / low, 2)}); at N = {closest}, {_f(data['d_theta_deg'])} x "
+        f"{_f(coarse)} deg cells, one step of "
         f"BVM filter, vision and audition sensor models, exploration and gaze posterior "
         f"takes {_f(at_10.loc[closest, 'sum_ms'])} ms ({_f(at_10.loc[closest, 'rate_hz'])} "
         f"Hz) on JAX {data['backend']}. Times were measured while this report ran "

@@ -312,6 +312,7 @@ def fig_line_of_sight(data: Mapping[str, Any], path=None) -> Figure:
 def compute_binaural_localisation(*, source=(1.32, 36.0, 20.0), threshold: float = 0.75,
                                   seed: int = 0, fs: float = 44100.0, n_channels: int = 16,
                                   snippet_s: float = 0.5, per_cell: int = 2,
+                                  auditory_cell_deg: float = 10.0,
                                   progress: Callable[[int, int], None] | None = None
                                   ) -> dict[str, Any]:
     """A single BVM inference step from the binaural processing of one audio snippet.
@@ -319,7 +320,8 @@ def compute_binaural_localisation(*, source=(1.32, 36.0, 20.0), threshold: float
     The snippet (white noise, 65 dB SPL at 1 m, ``snippet_s`` long) is rendered from
     ``source`` to the two ears (:func:`stimuli.spatial.render_binaural`, spherical head, with
     its distance); the calibration is the sec. 4.2.3 procedure with the same renderer on a
-    10 x 10 degree auditory grid (elevations -40..40 deg, symmetry-reduced); the binaural
+    10 x 10 degree auditory grid (``auditory_cell_deg``; elevations -40..40 deg,
+    symmetry-reduced); the binaural
     processor (:func:`models.frontends.binaural.analyse`) gives the ``Z`` vector(s) of the
     last window; :func:`models.sensors.audition.binaural_loglik` and one
     :func:`models.bvm.step` from the uninformed map give ``P(O)``.
@@ -338,6 +340,8 @@ def compute_binaural_localisation(*, source=(1.32, 36.0, 20.0), threshold: float
         Length of the snippet, seconds.
     per_cell : int
         Calibration recordings per auditory cell.
+    auditory_cell_deg : float
+        Azimuth and elevation size of the auditory grid's cells (10 deg).
     progress : callable or None
         ``progress(done, total)`` during the calibration.
 
@@ -368,8 +372,8 @@ def compute_binaural_localisation(*, source=(1.32, 36.0, 20.0), threshold: float
         ears = render_binaural(noise, fs, theta, phi, rho, method="spherical-head")
         return ears[:, 0], ears[:, 1]
 
-    grid = BVMConfig(n_distance=1, rho_min=0.5, rho_max=3.0, d_theta_deg=10.0,
-                     d_phi_deg=10.0, phi_range_deg=(-40.0, 40.0), log_unit=0.01)
+    grid = BVMConfig(n_distance=1, rho_min=0.5, rho_max=3.0, d_theta_deg=auditory_cell_deg,
+                     d_phi_deg=auditory_cell_deg, phi_range_deg=(-40.0, 40.0), log_unit=0.01)
     processor = BinauralConfig(fs=fs, n_channels=n_channels)
     measurements = collect_measurements(processor, grid, render, symmetric=True,
                                         distance_informative=False, positions="uniform",
@@ -579,6 +583,7 @@ def compute_vestibular(*, duration_s: float = 30.0, rate_hz: float = 100.0,
             "final_pitch_error_deg": math.degrees(float(estimate[-1, 1] - truth[-1, 1])),
             "final_pitch_error_gyro_deg": math.degrees(float(gyro_only[-1, 1] - truth[-1, 1])),
             "n_particles": n_particles, "sigma_a": sigma_a, "sigma_omega": sigma_omega,
+            "duration_s": float(duration_s),
             "gyro_bias_deg_s": [math.degrees(b) for b in gyro_bias], "rate_hz": rate_hz,
             "seed": seed,
         },
@@ -661,11 +666,12 @@ def fig_hierarchy_betas(data: Mapping[str, Any], path=None) -> Figure:
 # ======================================================================== Fig. 4.12
 def compute_processing_times(n_values: Sequence[int] = (5, 7, 9, 11),
                              d_phi_values: Sequence[float] = (2.0, 1.0), *, repeats: int = 5,
-                             seed: int = 0,
+                             d_theta_deg: float = 1.0, seed: int = 0,
                              progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Median time per call of each BVM activity of Fig. 4.5 against ``N`` (Fig. 4.12).
 
-    For every ``N`` and ``dphi`` (``dtheta = 1`` deg, the whole sphere, 1-2.5 m) the jitted
+    For every ``N`` and ``dphi`` (``dtheta = d_theta_deg``, 1 deg as the thesis; the whole
+    sphere, 1-2.5 m) the jitted
     kernels are called once to compile, then ``repeats`` times, each blocked until done:
     ``bvm`` (:func:`models.bvm.step` with an egomotion shift), ``vision`` (the depth-map kernel
     of :func:`models.sensors.vision.make_depth_to_loglik` on a 320 x 240 map of a plane 1.6 m
@@ -710,8 +716,8 @@ def compute_processing_times(n_values: Sequence[int] = (5, 7, 9, 11),
     rows = []
     for d_phi in d_phi_values:
         for n in n_values:
-            cfg = BVMConfig(n_distance=int(n), rho_min=1.0, rho_max=2.5, d_theta_deg=1.0,
-                            d_phi_deg=float(d_phi))
+            cfg = BVMConfig(n_distance=int(n), rho_min=1.0, rho_max=2.5,
+                            d_theta_deg=float(d_theta_deg), d_phi_deg=float(d_phi))
             if progress is not None:
                 progress(f"N = {n}, dphi = {d_phi:g} deg ({cfg.n_cells} cells)")
             state = init_state(cfg)
@@ -744,7 +750,7 @@ def compute_processing_times(n_values: Sequence[int] = (5, 7, 9, 11),
                              "median_ms": float(median), "iqr_ms": float(q3 - q1)})
             del state, loglik, maps, r_map, u_map
     return {"rows": pd.DataFrame(rows), "backend": jax.default_backend(), "repeats": check,
-            "seed": seed}
+            "d_theta_deg": float(d_theta_deg), "seed": seed}
 
 
 def fig_processing_times(data: Mapping[str, Any], path=None) -> Figure:
@@ -765,7 +771,8 @@ def fig_processing_times(data: Mapping[str, Any], path=None) -> Figure:
         ax.plot(total.index, total.values, "k--", lw=1, label="sum (one loop step)")
         ax.set_yscale("log")
         ax.set_xlabel("N (distance partitions)")
-        ax.set_title(f"dtheta = 1 deg, dphi = {d_phi:g} deg", fontsize=10)
+        ax.set_title(f"dtheta = {data.get('d_theta_deg', 1.0):g} deg, dphi = {d_phi:g} deg",
+                     fontsize=10)
         ax.grid(alpha=0.3, which="both")
     axes[0].set_ylabel("median time per call (ms)")
     axes[-1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
@@ -904,7 +911,7 @@ def fig_condition_bars(per_subject: pd.DataFrame, factor: str, dv: str, *, order
     levels = [lv for lv in (order or sorted(per_subject[factor].astype(str).unique()))
               if lv in set(per_subject[factor].astype(str))]
     groups = [None] if group is None else sorted(per_subject[group].astype(str).unique())
-    fig = _figure(max(4.5, 1.1 * len(levels) * max(1, len(groups)) + 2), 4.0)
+    fig = _figure(max(6.5, 1.1 * len(levels) * max(1, len(groups)) + 2), 4.2)
     ax = fig.subplots()
     width = 0.8 / len(groups)
     palette = ["#4c72b0", "#dd8452", "#55a868", "#c44e52", "#8172b3"]
@@ -933,7 +940,7 @@ def fig_condition_bars(per_subject: pd.DataFrame, factor: str, dv: str, *, order
     if group is not None:
         ax.legend(fontsize=8)
     n = per_subject["participant_id"].nunique()
-    ax.set_title(f"{title} (n = {n}; mean of subject means +- SEM)", fontsize=10)
+    ax.set_title(f"{title}\n(n = {n}; mean of subject means +- SEM)", fontsize=10)
     return save(fig, path)
 
 
@@ -946,9 +953,14 @@ def fig_observer_posteriors(subjects: pd.DataFrame, *, title: str, path=None) ->
     if subjects.empty:
         raise DataError("no fitted subjects")
     names = list(dict.fromkeys(subjects["parameter"]))
-    fig = _figure(3.2 * len(names), 1.0 + 0.3 * subjects["subject"].nunique())
-    axes = np.atleast_1d(fig.subplots(1, len(names), sharey=True))
+    columns = min(3, len(names))
+    rows = -(-len(names) // columns)
     order = sorted(subjects["subject"].astype(str).unique())
+    fig = _figure(3.6 * columns, (1.3 + 0.32 * len(order)) * rows)
+    grid = np.atleast_1d(fig.subplots(rows, columns, squeeze=False))
+    for ax in grid.ravel()[len(names):]:
+        ax.set_visible(False)
+    axes = grid.ravel()[: len(names)]
     for ax, name in zip(axes, names, strict=True):
         part = subjects[subjects["parameter"] == name].copy()
         part["y"] = [order.index(str(s)) for s in part["subject"]]
@@ -959,9 +971,10 @@ def fig_observer_posteriors(subjects: pd.DataFrame, *, title: str, path=None) ->
                     ms=6, label="true (simulated)")
         ax.set_title(name, fontsize=9)
         ax.grid(alpha=0.3)
-    axes[0].set_yticks(range(len(order)), [f"sub-{s}" for s in order], fontsize=7)
-    axes[0].invert_yaxis()
-    axes[-1].legend(fontsize=7, loc="lower right")
+    for ax in axes:
+        ax.set_yticks(range(len(order)), [f"sub-{s}" for s in order], fontsize=7)
+        ax.set_ylim(len(order) - 0.5, -0.5)
+    axes[-1].legend(fontsize=7, loc="best")
     fig.suptitle(f"{title}: posterior means and 90 % intervals", fontsize=10)
     return save(fig, path)
 
