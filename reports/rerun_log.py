@@ -432,6 +432,7 @@ class RerunLogger:
         self._rr = rr
         self._last_t: float | None = None
         self._last_map_t: float | None = None
+        self._blueprint_names: set[str] = set()
         self._averager = _DirectionAverager(cfg, camera) if camera is not None else None
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._rec = rr.RecordingStream(application_id, make_default=False,
@@ -441,6 +442,7 @@ class RerunLogger:
         self._rec.save(str(self.path))
         self._rec.send_recording_name(recording_name or self.path.stem)
         self._log_static(run_info or {})
+        self._rec.send_blueprint(_blueprint(set()))
 
     # ------------------------------------------------------------------------- lifecycle
     def __enter__(self) -> RerunLogger:
@@ -554,6 +556,11 @@ class RerunLogger:
         if not due:
             return 0
         self._last_map_t = t
+        views = ({"cyclopean"} if cyclopean is not None else set()) | set(images or {})
+        views |= {f"saliency/{name}" for name in (saliency or {})}
+        if not views <= self._blueprint_names:
+            self._blueprint_names |= views
+            rec.send_blueprint(_blueprint(self._blueprint_names))
         drawn = self._log_cells(occupancy, above, velocity, map_offset, cyclopean)
         self._log_pose(head, gaze, gaze_distance)
         if audio_directions is not None:
@@ -874,6 +881,37 @@ class _DirectionAverager:
         with np.errstate(invalid="ignore", divide="ignore"):
             mean = np.where(self.count > 0, total / np.maximum(self.count, 1), np.nan)
         return mean.reshape(self.shape)
+
+
+def _blueprint(names: set[str]):
+    """The viewer layout: the 3-D map beside camera images, map slices and time series."""
+    import rerun.blueprint as rrb
+
+    images = sorted(n for n in names if not n.startswith("saliency/"))
+    saliency = sorted(n for n in names if n.startswith("saliency/"))
+    image_views = [rrb.Spatial2DView(origin=f"images/{n}", name=n) for n in images]
+    map_views = [rrb.Spatial2DView(origin=f"maps/{n}", name=label) for n, label in (
+        ("gaze_posterior", "gaze posterior (eq. 5.5)"),
+        ("uncertainty_interest", "U_C (eq. 4.3)"),
+        ("inhibition_of_return", "R_C (eq. 5.4)"))]
+    map_views += [rrb.Spatial2DView(origin=f"maps/{n}", name=f"Q_C {n[9:]}") for n in saliency]
+    right = [rrb.Tabs(*image_views)] if image_views else []
+    right += [
+        rrb.Tabs(*map_views),
+        rrb.Tabs(
+            rrb.TimeSeriesView(origin="/", contents=["/head/**", "/gaze/**", "/audio/**"],
+                               name="head, gaze, audio (deg)"),
+            rrb.TimeSeriesView(origin="imu", name="IMU (deg)"),
+            rrb.TimeSeriesView(origin="map", name="occupied cells"),
+        ),
+        rrb.Tabs(rrb.TextLogView(origin="events", name="events"),
+                 rrb.TextDocumentView(origin="run", name="run")),
+    ]
+    left = rrb.Vertical(rrb.Spatial3DView(origin="world", name="BVM (neck frame)"),
+                        rrb.TimeSeriesView(origin="timings", name="stage timings (ms)"),
+                        row_shares=[3, 1])
+    return rrb.Blueprint(rrb.Horizontal(left, rrb.Vertical(*right), column_shares=[3, 2]),
+                         collapse_panels=True)
 
 
 def _yaw_pitch_quaternions(theta, phi) -> np.ndarray:
