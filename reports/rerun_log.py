@@ -432,7 +432,7 @@ class RerunLogger:
         self._rr = rr
         self._last_t: float | None = None
         self._last_map_t: float | None = None
-        self._blueprint_names: set[str] = set()
+        self._blueprint_names: set[str] | None = None
         self._averager = _DirectionAverager(cfg, camera) if camera is not None else None
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._rec = rr.RecordingStream(application_id, make_default=False,
@@ -442,7 +442,6 @@ class RerunLogger:
         self._rec.save(str(self.path))
         self._rec.send_recording_name(recording_name or self.path.stem)
         self._log_static(run_info or {})
-        self._rec.send_blueprint(_blueprint(set()))
 
     # ------------------------------------------------------------------------- lifecycle
     def __enter__(self) -> RerunLogger:
@@ -558,8 +557,9 @@ class RerunLogger:
         self._last_map_t = t
         views = ({"cyclopean"} if cyclopean is not None else set()) | set(images or {})
         views |= {f"saliency/{name}" for name in (saliency or {})}
-        if not views <= self._blueprint_names:
-            self._blueprint_names |= views
+        if self._blueprint_names is None or not views <= self._blueprint_names:
+            # the viewer layout, sent again (a new blueprint store) when new views appear
+            self._blueprint_names = (self._blueprint_names or set()) | views
             rec.send_blueprint(_blueprint(self._blueprint_names))
         drawn = self._log_cells(occupancy, above, velocity, map_offset, cyclopean)
         self._log_pose(head, gaze, gaze_distance)

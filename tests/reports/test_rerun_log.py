@@ -88,6 +88,10 @@ def test_recording_holds_expected_entities_and_time_points(tmp_path):
     # the run description (with the seed) is in the file
     text = _column(path, "run", "TextDocument:text")[0][0]
     assert '"seed": 7' in text and '"n_distance": 5' in text
+    # and a default viewer layout (blueprint store) beside the recording
+    from rerun.chunk import RrdReader
+
+    assert len(RrdReader(path).blueprints()) == 1          # the same views at every map
 
 
 def test_cells_colours_follow_fig_2_19_rule(tmp_path):
