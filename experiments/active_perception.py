@@ -128,6 +128,14 @@ class HierarchySpec(_Model):
                                  f"got {[a, b]}")
         return value
 
+    @model_validator(mode="after")
+    def _valid_levels(self):
+        try:
+            self.params()
+        except ConfigError as exc:
+            raise ValueError(str(exc)) from None
+        return self
+
     def params(self) -> HierarchyParams:
         """The :class:`HierarchyParams` this spec stands for."""
         params = HierarchyParams.preset(self.preset)
@@ -169,6 +177,14 @@ class GridSpec(_Model):
     theta_range_deg: tuple[float, float] = (-180.0, 180.0)
     log_unit: float = Field(0.001, gt=0.0)
     epsilon: float = Field(0.002, ge=0.0, le=0.5)
+
+    @model_validator(mode="after")
+    def _valid_grid(self):
+        try:
+            self.config()
+        except ConfigError as exc:
+            raise ValueError(str(exc)) from None
+        return self
 
     def config(self) -> BVMConfig:
         """The grid as a :class:`BVMConfig`."""
@@ -265,21 +281,20 @@ class SessionProtocol(_Model):
     audio: AudioSpec = AudioSpec()
     loop: LoopSpec = LoopSpec()
 
-    @model_validator(mode="after")
-    def _consistent(self):
+    @field_validator("scenario")
+    @classmethod
+    def _known_scenario(cls, value: str) -> str:
         from stimuli.vr import scenario_names
 
-        if self.scenario not in scenario_names():
-            raise ValueError(f"scenario {self.scenario!r} is unknown; choose one of "
+        if value not in scenario_names():
+            raise ValueError(f"scenario {value!r} is unknown; choose one of "
                              f"{scenario_names()}")
+        return value
+
+    @model_validator(mode="after")
+    def _consistent(self):
         if self.camera.num_disparities >= self.camera.width:
             raise ValueError("camera.num_disparities must be smaller than camera.width")
-        try:
-            self.grid.config()
-            self.audio.grid.config()
-            self.hierarchy.params()
-        except ConfigError as exc:
-            raise ValueError(str(exc)) from None
         return self
 
 
@@ -485,7 +500,8 @@ FIXATION_COLUMNS = {
     "theta_deg": "commanded pan, degrees (neck frame, positive left)",
     "phi_deg": "commanded tilt, degrees (positive up)",
     "dominant": "level that dominated the decision",
-    "target": "person of the scene within the fixation tolerance of the gaze, else n/a",
+    "target": "person of the scene within the fixation tolerance (by default half the "
+              "cameras' horizontal field of view) of the gaze azimuth, else n/a",
 }
 
 _TIMING_COLUMNS = {"onset": "time of the BVM step, s",
@@ -601,7 +617,7 @@ class SessionResult:
 
 def run_session(protocol: SessionProtocol, rig: Rig, config: PerceptionConfig, out: Path, *,
                 seconds: float | None = None, record: bool = False,
-                rerun: Path | None = None, fixation_tolerance_deg: float = 10.0,
+                rerun: Path | None = None, fixation_tolerance_deg: float | None = None,
                 progress: Callable[[float, float], None] | None = None,
                 command_script: Sequence[tuple[float, float, float]] | None = None
                 ) -> SessionResult:
@@ -623,9 +639,11 @@ def run_session(protocol: SessionProtocol, rig: Rig, config: PerceptionConfig, o
         Save every step's measurements (``measurements/step-NNNNN.npz``) for exact replay.
     rerun : Path or None
         Also write a rerun recording (``.rrd``) there.
-    fixation_tolerance_deg : float
+    fixation_tolerance_deg : float or None
         A fixation is on a person of the simulated scene when the gaze azimuth is within this
-        many degrees of the person's azimuth (summary, ``target`` column).
+        many degrees of the person's azimuth (summary, ``target`` column); None takes half the
+        cameras' horizontal field of view (the person is then inside the stereo region of
+        interest, as the thesis's Figs 4.14-4.15 judge a fixation).
     progress : callable ``(t_done, t_total)`` or None
         Called after every step.
     command_script : sequence of ``(t, pan, tilt)`` or None
@@ -711,11 +729,14 @@ def run_session(protocol: SessionProtocol, rig: Rig, config: PerceptionConfig, o
             rerun_log.close()
     wall = time.perf_counter() - wall_start
     people = speaker_directions(rig, t0) if rig.simulation is not None else {}
+    if fixation_tolerance_deg is None:
+        fixation_tolerance_deg = math.degrees(config.camera.horizontal_fov) / 2.0
     fixations = _fixations(shifts, n_steps * period, people, fixation_tolerance_deg)
     log.write_table("fixations", FIXATION_COLUMNS, [list(f.values()) for f in fixations])
     log.close()
     summary = _summary(protocol, config, n_steps, period, wall, stage_totals, fixations,
                        people, gaps, rig)
+    summary["fixation_tolerance_deg"] = fixation_tolerance_deg
     (out / "run.json").write_text(json.dumps(_run_record(protocol, rig, seconds, summary,
                                                          record), indent=2, default=str) + "\n")
     return SessionResult(folder=out, summary=summary, state=state, last_maps=maps,

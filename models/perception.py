@@ -59,12 +59,13 @@ Choices where the thesis is silent (each documented where it is made, and tested
   the full hierarchy (so a flat posterior keeps the gaze where it is).
 * **IoR.** ``G^{t-1}`` of eq. 5.4 is the fixated cell (the last commanded gaze), carried along
   by the egomotion shifts; before the first shift ``R_C = 1`` everywhere.
-* **Held saliency.** Visual saliency maps are recomputed from each accepted frame and held (and
-  shifted with the map) until the next one; face detection may run on every n-th accepted frame
-  only (``SaliencyParams.face_every``, the thesis's face detector ran at 6 Hz). Optical flow
-  is computed between consecutive accepted frames of one fixation only (across a shift the
-  whole image moves). The auditory map is that of the step's buffers (zero when no source
-  was heard).
+* **Held saliency.** Saliency maps are held (and shifted with the map) between the steps that
+  refresh them. Face detection may run on every n-th accepted frame only
+  (``SaliencyParams.face_every``; the thesis's detector ran at 6 Hz) and a face map survives
+  detection runs that miss the face for ``face_hold_s``; the auditory map of the last buffer
+  with a detected source survives ``auditory_hold_s`` of silent buffers (speech pauses, the
+  energy gate of eq. 2.5). Optical flow is computed between consecutive accepted frames of one
+  fixation only (across a shift the whole image moves) and is not held.
 
 Examples
 --------
@@ -204,6 +205,13 @@ class SaliencyParams:
         Viola-Jones image pyramid step, > 1.
     face_every : int
         Run face detection on every n-th accepted frame (>= 1) and hold its map in between.
+    face_hold_s : float
+        A face map stays (shifted with the map) through detection runs that find no face
+        for up to this long after its last detection, seconds >= 0 (a detector missing one
+        frame does not break a fixation).
+    auditory_hold_s : float
+        The auditory saliency map of the last buffer with a detected source stays for this
+        long through buffers without one (the gaps between syllables), seconds >= 0.
     flow_preset : {"ultrafast", "fast", "medium"}
         DIS optical-flow preset.
     flow_min_full_scale_px : float
@@ -215,6 +223,8 @@ class SaliencyParams:
     face_min_neighbors: int = 3
     face_scale_factor: float = 1.1
     face_every: int = 1
+    face_hold_s: float = 1.0
+    auditory_hold_s: float = 0.5
     flow_preset: str = "fast"
     flow_min_full_scale_px: float = 1.0
 
@@ -224,6 +234,8 @@ class SaliencyParams:
         check_range("face_min_size_px", self.face_min_size_px, low=8)
         check_range("face_min_neighbors", self.face_min_neighbors, low=0)
         check_range("face_scale_factor", self.face_scale_factor, low=1.0, low_inclusive=False)
+        check_range("face_hold_s", self.face_hold_s, low=0.0)
+        check_range("auditory_hold_s", self.auditory_hold_s, low=0.0)
         if int(self.face_every) != self.face_every or self.face_every < 1:
             raise ConfigError(f"face_every must be an integer >= 1, got {self.face_every!r}")
         if self.flow_preset not in ("ultrafast", "fast", "medium"):
@@ -458,8 +470,10 @@ class PerceptionState:
         Whether the head fixates or a commanded shift is under way.
     phase_since : float or None
         When the phase began, seconds.
-    visual_q : mapping of str to ndarray
-        The held visual saliency maps (map frame).
+    saliency_q : mapping of str to ndarray
+        The held saliency maps (map frame, shifted with it).
+    saliency_t : mapping of str to float
+        When each held map last had evidence (a detected face, a heard source), seconds.
     last_right : ndarray or None
         Grey right image of the last accepted frame of the current fixation (optical flow).
     frames_used : int
@@ -481,7 +495,8 @@ class PerceptionState:
     fixation_cell: tuple[int, int, int] | None
     phase: str
     phase_since: float | None
-    visual_q: Mapping[str, np.ndarray]
+    saliency_q: Mapping[str, np.ndarray]
+    saliency_t: Mapping[str, float]
     last_right: np.ndarray | None
     frames_used: int
 
@@ -593,7 +608,8 @@ def init_perception(config: PerceptionConfig) -> PerceptionState:
         key=jax.random.key(int(config.seed)), imu_t=None, reference_rotation=None,
         reference_angles=(0.0, 0.0), head_direction=(0.0, 0.0), map_offset=(0, 0),
         binaural=None, binaural_config=config.binaural, fixation_cell=None,
-        phase="fixating", phase_since=None, visual_q={}, last_right=None, frames_used=0)
+        phase="fixating", phase_since=None, saliency_q={}, saliency_t={}, last_right=None,
+        frames_used=0)
 
 
 def neck_cell(cfg: BVMConfig, cell, map_offset) -> tuple[int, int, int]:
@@ -673,7 +689,8 @@ def perceive(config: PerceptionConfig, state: PerceptionState,
     shift = (target[0] - state.map_offset[0], target[1] - state.map_offset[1])
     map_offset = target
     fixation_cell = _shift_cell(cfg, state.fixation_cell, shift)
-    visual_q = {name: _shift_map(cfg, q, shift) for name, q in state.visual_q.items()}
+    held = {name: _shift_map(cfg, q, shift) for name, q in state.saliency_q.items()}
+    held_t = dict(state.saliency_t)
     timings["vestibular"] = _ms(clock)
 
     # phase bookkeeping: a shift ends when the encoders report the head at rest again
@@ -693,21 +710,23 @@ def perceive(config: PerceptionConfig, state: PerceptionState,
         if bool(getattr(frame, "moving", False)) or head_moving or phase == "shifting":
             vision_suppressed = True
         else:
-            (loglik_occupied, loglik_empty, visual_q, last_right,
-             frames_used) = _vision(config, frame, visual_q, last_right, frames_used, timings)
+            (loglik_occupied, loglik_empty, fresh, last_right,
+             frames_used) = _vision(config, frame, last_right, frames_used, timings)
+            _refresh(held, held_t, fresh, t, config.saliency_params)
             vision_used = True
 
     # 3. audition
     binaural_state, binaural_config = state.binaural, state.binaural_config
     n_sources = 0
-    auditory_q = None
+    auditory = {}
     if config.audition_on and measurements.audio:
-        (binaural_state, binaural_config, audio_l1, audio_l0, auditory_q,
+        (binaural_state, binaural_config, audio_l1, audio_l0, auditory,
          n_sources) = _audition(config, binaural_state, binaural_config, measurements.audio,
                                 timings)
         if audio_l1 is not None:
             loglik_occupied = loglik_occupied + audio_l1
             loglik_empty = loglik_empty + audio_l0
+        _refresh(held, held_t, auditory, t, config.saliency_params)
     elif config.audition_on:
         notes.append("no audio buffer")
 
@@ -724,12 +743,13 @@ def perceive(config: PerceptionConfig, state: PerceptionState,
     U.block_until_ready()
     timings["exploration"] = _ms(clock)
     clock = time.perf_counter()
+    _refresh(held, held_t, {}, t, config.saliency_params)
     Q: dict[str, Any] = {}
     for name in config.active_saliency:
         if name == "auditory":
-            Q[name] = auditory_q if auditory_q is not None else zeros
+            Q[name] = held.get(name, zeros)
         else:
-            Q[name] = visual_q.get(name, zeros)
+            Q[name] = held.get(name, zeros)
     R = _ior(cfg, fixation_cell)
     log_posterior = gaze_log_posterior(config.hierarchy, U, Q, R)
     reach = _reach_mask(cfg, config.pan_range_deg, config.tilt_range_deg, map_offset)
@@ -765,7 +785,7 @@ def perceive(config: PerceptionConfig, state: PerceptionState,
         reference_rotation=reference, reference_angles=reference_angles,
         head_direction=direction, map_offset=map_offset, binaural=binaural_state,
         binaural_config=binaural_config, fixation_cell=fixation_cell, phase=phase,
-        phase_since=phase_since, visual_q=visual_q, last_right=last_right,
+        phase_since=phase_since, saliency_q=held, saliency_t=held_t, last_right=last_right,
         frames_used=frames_used)
     maps = PerceptionMaps(
         t=t, step=state.step, occupancy=occupancy, U=U, Q=Q, R=R, log_posterior=log_posterior,
@@ -846,7 +866,7 @@ def _vestibular_samples(params, state, key, gyro, accel, dts):
     return state, key, rotations[-1]
 
 
-def _vision(config: PerceptionConfig, frame, visual_q, last_right, frames_used, timings):
+def _vision(config: PerceptionConfig, frame, last_right, frames_used, timings):
     cfg, camera = config.bvm, config.camera
     clock = time.perf_counter()
     left, right = np.asarray(frame.left), np.asarray(frame.right)
@@ -863,7 +883,7 @@ def _vision(config: PerceptionConfig, frame, visual_q, last_right, frames_used, 
     timings["vision_model"] = _ms(clock)
     clock = time.perf_counter()
     names = [n for n in config.active_saliency if n in ("face", "optical_flow")]
-    visual_q = dict(visual_q)
+    fresh: dict[str, np.ndarray | None] = {}
     grey = to_grey(right, "right")
     if names:
         depth_right = measurement.depth_in_view("right")
@@ -878,17 +898,40 @@ def _vision(config: PerceptionConfig, frame, visual_q, last_right, frames_used, 
             centres = [(round(f.centre[0]), round(f.centre[1])) for f in faces]
             face = gaussian_spots(grey.shape, centres,
                                   [params.face_sigma_per_width * f.width for f in faces])
-            visual_q["face"] = project_to_grid(cfg, face, depth_right, camera, view="right")
+            fresh["face"] = (project_to_grid(cfg, face, depth_right, camera, view="right")
+                             if faces else None)
         if "optical_flow" in names:
             if last_right is not None:
                 flow = flow_conspicuity(last_right, grey, preset=params.flow_preset,
                                         min_full_scale_px=params.flow_min_full_scale_px)
-                visual_q["optical_flow"] = project_to_grid(cfg, flow, depth_right, camera,
-                                                           view="right")
+                fresh["optical_flow"] = project_to_grid(cfg, flow, depth_right, camera,
+                                                        view="right")
             else:
-                visual_q["optical_flow"] = np.zeros(cfg.shape, np.float32)
+                fresh["optical_flow"] = np.zeros(cfg.shape, np.float32)
     timings["saliency"] = _ms(clock)
-    return loglik_occupied, loglik_empty, visual_q, grey, frames_used + 1
+    return loglik_occupied, loglik_empty, fresh, grey, frames_used + 1
+
+
+def _refresh(held: dict, held_t: dict, fresh: Mapping, t: float,
+             params: SaliencyParams) -> None:
+    """Update the held saliency maps with a step's fresh ones, then expire old ones (in place).
+
+    ``fresh[name]`` is a new map, or None when the front-end ran and found nothing (no face,
+    no sound source). A map with evidence replaces the held one. Face and auditory maps are
+    dropped once ``face_hold_s`` / ``auditory_hold_s`` have passed since their last evidence;
+    optical flow is replaced by every accepted frame (a None drops it).
+    """
+    hold = {"face": params.face_hold_s, "auditory": params.auditory_hold_s}
+    for name, value in fresh.items():
+        if value is not None:
+            held[name], held_t[name] = value, t
+        elif name not in hold:
+            held.pop(name, None)
+            held_t.pop(name, None)
+    for name, seconds in hold.items():
+        if name in held and t - held_t.get(name, -math.inf) > seconds + 1e-9:
+            del held[name]
+            held_t.pop(name, None)
 
 
 def _audition(config: PerceptionConfig, state, processor, buffers, timings):
@@ -922,7 +965,8 @@ def _audition(config: PerceptionConfig, state, processor, buffers, timings):
             q = probability if q is None else np.maximum(q, probability)
         n_sources += len(frame.cues)
         timings["audition_model"] += _ms(clock)
-    return state, processor, l1, l0, q, n_sources
+    fresh = {"auditory": q} if "auditory" in config.active_saliency else {}
+    return state, processor, l1, l0, fresh, n_sources
 
 
 def _processor_from_calibration(calibration: BinauralCalibration, fs: float) -> BinauralConfig:

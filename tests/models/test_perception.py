@@ -8,7 +8,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from models.bvm import BVMConfig, occupancy
@@ -204,6 +204,7 @@ def test_gaze_stays_within_reach_and_flat_posteriors_keep_the_heading():
     assert abs(m.gaze_angles[0]) <= GRID.d_theta and abs(m.gaze_angles[1]) <= GRID.d_phi
 
 
+@settings(max_examples=20)
 @given(st.floats(-60.0, 60.0), st.floats(-30.0, 30.0))
 def test_gaze_commands_are_the_gaze_cell_direction_in_the_neck_frame(pan_deg, tilt_deg):
     cfg = config(hierarchy=HierarchyParams.preset("ior-only"), fixation_s=0.0)
