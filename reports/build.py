@@ -523,7 +523,7 @@ def thesis_report(out: str | Path, *, quick: bool = False, seed: int = 0,
     section = report.section("Fig. 4.12 -- BVM processing times against N")
     section.figure("fig-4-12-processing-times", F.fig_processing_times(data),
                    f"Median time per call of each activity of Fig. 4.5 on this machine (JAX "
-                   f"{data['backend']}), dtheta = {_f(data['d_theta_deg'])} deg; error bars: "
+                   f"{data['backend']}), dtheta = {data['d_theta_deg']:g} deg; error bars: "
                    "interquartile range.")
     table = rows.pivot_table(index=["d_phi_deg", "n_distance", "cells"], columns="activity",
                              values="median_ms").reset_index()
@@ -548,10 +548,10 @@ def thesis_report(out: str | Path, *, quick: bool = False, seed: int = 0,
     at_10 = table[(table["d_phi_deg"] == coarse)].set_index("n_distance")
     closest = min(at_10.index, key=lambda n: abs(n - 10))
     section.text(
-        f"**Ours:** from N = {low} to {high} at dphi = {_f(coarse)} deg the times grow "
+        f"**Ours:** from N = {low} to {high} at dphi = {coarse:g} deg the times grow "
         + ", ".join(growth)
-        + f" (cells x{_f(high / low, 2)}); at N = {closest}, {_f(data['d_theta_deg'])} x "
-        f"{_f(coarse)} deg cells, one step of "
+        + f" (cells x{_f(high / low, 2)}); at N = {closest}, {data['d_theta_deg']:g} x "
+        f"{coarse:g} deg cells, one step of "
         f"BVM filter, vision and audition sensor models, exploration and gaze posterior "
         f"takes {_f(at_10.loc[closest, 'sum_ms'])} ms ({_f(at_10.loc[closest, 'rate_hz'])} "
         f"Hz) on JAX {data['backend']}. Times were measured while this report ran "

@@ -39,8 +39,7 @@ def test_thesis_report_through_the_cli(tmp_path, monkeypatch, capsys):
 
     def small_times(n_values, d_phi_values, **options):
         assert tuple(n_values) == (5, 8, 10) and tuple(d_phi_values) == (2.0, 1.0)
-        return real_times((2, 3), (30.0, 20.0), repeats=1, d_theta_deg=30.0,
-                          seed=options["seed"])
+        return real_times((2, 3), (30.0,), repeats=1, d_theta_deg=30.0, seed=options["seed"])
 
     monkeypatch.setattr(F, "compute_processing_times", small_times)
     out = tmp_path / "thesis"
@@ -57,7 +56,8 @@ def test_thesis_report_through_the_cli(tmp_path, monkeypatch, capsys):
     record = json.loads((out / "report.json").read_text())
     assert record["meta"]["seed"] == 3 and record["meta"]["quick"] is True
     assert record["numbers"]["fig_2_17"]["n_above"] > 0
-    assert len(record["numbers"]["fig_4_12"]) == 2 * 2 * 5
+    assert len(record["numbers"]["fig_4_12"]) == 2 * 5
+    assert "from N = 2 to 3 at dphi = 30 deg" in page
     assert sorted(p.name for p in (out / "figures").iterdir()) == [
         "fig-2-14-direct-vision-model.png", "fig-2-15-line-of-sight.png",
         "fig-2-17-binaural-localisation.png", "fig-2-18-vestibular.png",
