@@ -25,7 +25,7 @@ Examples
 >>> def loglik(theta):  # theta: (n, 2) natural-space rows
 ...     mu, sigma = theta[:, :1], theta[:, 1:]
 ...     return stats.norm.logpdf(data, mu, sigma).sum(axis=1)
->>> post = sample(loglik, space, n_walkers=16, n_steps=600, seed=1)
+>>> post = sample(loglik, space, n_walkers=16, n_steps=900, seed=1)
 >>> lo, hi = post.interval("mu", 0.9)
 >>> bool(lo < 2.04 < hi), post.samples.shape[-1]
 (True, 2)

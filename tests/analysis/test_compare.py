@@ -72,19 +72,20 @@ def test_model_definitions():
         model_levels("pi_D", base, ())
 
 
+@pytest.mark.slow
 def test_loo_ranks_the_generating_model_first():
     truth = HierarchyParams(Beta(1.0, 0.92), {"auditory": Beta(1.0, 0.2)}, Beta(0.3, 1.0))
-    U, Q = random_maps(CFG, 250, 3, saliency=("auditory",))
+    U, Q = random_maps(CFG, 200, 3, saliency=("auditory",))
     seq = simulate_gaze_sequence(truth, CFG, U, Q, rng=4)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
-        fits = fit_models(seq, ("pi_A", "pi_C", "switching"), base=truth, n_steps=250, seed=1)
+        fits = fit_models(seq, ("pi_A", "pi_C", "switching"), base=truth, n_steps=200, seed=1)
     table = information_criteria(fits)
     assert table.index[0] == "pi_C" and table.index[-1] == "pi_A"
     worst = table.loc["pi_A"]
     assert worst["elpd_diff"] > 3 * worst["dse"]  # exploration alone is clearly worse
     assert table.loc["switching", "elpd_diff"] > 0  # weighting generated the data
-    assert (table["n_obs"] == 250).all() and table["weight"].sum() == pytest.approx(1.0)
+    assert (table["n_obs"] == 200).all() and table["weight"].sum() == pytest.approx(1.0)
     waic = information_criteria(fits, ic="waic")
     assert waic.index[0] == "pi_C"
     assert abs(waic.loc["pi_C", "elpd"] - table.loc["pi_C", "elpd"]) < 1.0

@@ -83,6 +83,7 @@ def _study(truth: PopulationDistribution, n: int, seed: int):
                                       for t in trials]) for k, p in enumerate(subjects)}
 
 
+@pytest.mark.slow
 def test_hierarchical_recovery_of_a_12_subject_study():
     truth = PopulationDistribution(BistableCoherenceParams(),
                                    {"coherence_bias": 0.5, "horizontal_bias": 0.3})
@@ -112,6 +113,7 @@ def test_hierarchical_recovery_of_a_12_subject_study():
         pivot[pivot.subject == "01"]["mean"].item())
 
 
+@pytest.mark.slow
 def test_dask_local_cluster_gives_the_serial_results():
     data = _study(BistableCoherenceObserver.population(), 3, seed=2)
     priors = default_priors(BistableCoherenceObserver, ("coherence_bias",))

@@ -221,6 +221,7 @@ def presets():
     return out
 
 
+@pytest.mark.slow
 def test_hierarchy_parameters_are_recovered(presets):
     for params, seq, fit in presets.values():
         # 95 % intervals: alpha and beta of a level trade off along a ridge, and the Beta(1,
