@@ -17,8 +17,15 @@ tracker's own fixations, saccades and blinks were written.
 * ``intervals`` -- one row per response interval, with ``start_s``/``end_s`` from stimulus
   onset;
 * ``gaze`` -- eye-tracking samples, ``time_s`` on the run clock;
-* ``fixations`` -- from the physioevents file when it lists fixations, else detected with
-  :func:`analysis.gaze.detect_fixations` (I-VT defaults) from the samples.
+* ``fixations`` -- from the physioevents file when it lists fixations (position: the mean of
+  the samples inside each, when the file gives none), else detected with
+  :func:`analysis.gaze.detect_fixations` (I-VT defaults) from the samples;
+* ``head`` -- head trajectories (physio recordings with ``head_pan``/``head_tilt`` columns, the
+  viewpoint of the free-viewing trials, Fig. 6.1);
+* ``viewing`` -- ``_beh.tsv`` rows of tasks without the ch. 3 response columns (the
+  free-viewing VR trials of sec. 6.2.1: scene, stimulus file, how the trial ended, ...).
+
+Sidecars are found beside their file or, by BIDS inheritance, at the task level.
 
 A missing or malformed file raises :class:`models.errors.DataError` naming the file and line;
 with ``strict=False`` the error is recorded in ``Dataset.errors`` and the rest still loads.
@@ -43,6 +50,7 @@ import json
 import math
 import re
 import tomllib
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -122,6 +130,8 @@ class Dataset:
     gaze: pd.DataFrame
     fixations: pd.DataFrame
     recordings: list[EyeRecording] = field(default_factory=list)
+    head: pd.DataFrame = field(default_factory=pd.DataFrame)
+    viewing: pd.DataFrame = field(default_factory=pd.DataFrame)
     protocols: dict[tuple[str, str, str], dict[str, Any]] = field(default_factory=dict)
     errors: list[DataError] = field(default_factory=list)
 
@@ -199,11 +209,23 @@ def _intervals(events: pd.DataFrame, beh: pd.DataFrame, path: Path) -> pd.DataFr
     return out
 
 
-def _read_physio(path: Path, sidecar: dict[str, Any]) -> pd.DataFrame:
+def _sidecar_path(path: Path) -> Path:
+    """The JSON sidecar of a data file: beside it, else the task-level one without the run
+    entity (BIDS inheritance)."""
+    own = path.with_name(re.sub(r"\.tsv(\.gz)?$", ".json", path.name))
+    if own.exists():
+        return own
+    inherited = own.with_name(re.sub(r"_run-\d+", "", own.name))
+    return inherited if inherited.exists() else own
+
+
+def _read_physio(path: Path, sidecar: dict[str, Any],
+                 required: Sequence[str] = ("timestamp", "x_coordinate", "y_coordinate"),
+                 ) -> pd.DataFrame:
     columns = sidecar.get("Columns")
     if not isinstance(columns, list) or not columns:
         raise DataError("the physio sidecar must list its Columns", path=str(path))
-    for name in ("timestamp", "x_coordinate", "y_coordinate"):
+    for name in required:
         if name not in columns:
             raise DataError(f"eye-tracking Columns must include {name!r}, got {columns}",
                             path=str(path))
@@ -263,21 +285,27 @@ def _read_physioevents(path: Path, sidecar: dict[str, Any], start_time: float,
 
 def _load_eyetracking(root: Path, beh_folder: Path, errors: list[DataError], strict: bool,
                       recordings: list[EyeRecording], gaze: list[pd.DataFrame],
-                      fixations: list[pd.DataFrame]) -> None:
+                      fixations: list[pd.DataFrame], head: list[pd.DataFrame]) -> None:
     for path in sorted(beh_folder.glob("*_physio.tsv*")):
         match = _PHYSIO_FILE.match(path.name)
         if match is None:
             continue
-        sidecar_path = path.with_name(re.sub(r"\.tsv(\.gz)?$", ".json", path.name))
+        sidecar_path = _sidecar_path(path)
+        run = int(match["run"]) if match["run"] else None
         try:
             sidecar = _read_json(sidecar_path)
             if sidecar.get("PhysioType") != "eyetrack":
+                columns = sidecar.get("Columns") or []
+                if {"head_pan", "head_tilt"} <= set(columns):  # a head trajectory
+                    trajectory = _read_physio(path, sidecar, required=("timestamp",))
+                    head.append(trajectory.assign(
+                        participant_id=f"sub-{match['sub']}", session=match["ses"] or "",
+                        task=match["task"], run=run, recording=match["rec"]))
                 continue
             samples = _read_physio(path, sidecar)
         except DataError as exc:
             _fail(errors, strict, exc)
             continue
-        run = int(match["run"]) if match["run"] else None
         recording = EyeRecording(f"sub-{match['sub']}", match["ses"] or "", match["task"], run,
                                  match["rec"], path, sidecar)
         recordings.append(recording)
@@ -287,8 +315,7 @@ def _load_eyetracking(root: Path, beh_folder: Path, errors: list[DataError], str
         unit = sidecar.get("timestamp", {}).get("Units", "s") if isinstance(
             sidecar.get("timestamp"), dict) else "s"
         events_path = Path(str(path).replace("_physio.tsv", "_physioevents.tsv"))
-        events_sidecar_path = events_path.with_name(
-            re.sub(r"\.tsv(\.gz)?$", ".json", events_path.name))
+        events_sidecar_path = _sidecar_path(events_path)
         try:
             events_sidecar = (_read_json(events_sidecar_path) if events_sidecar_path.exists()
                               else {})
@@ -301,9 +328,22 @@ def _load_eyetracking(root: Path, beh_folder: Path, errors: list[DataError], str
                   else DataError(str(exc), path=str(events_path)))
             listed = None
         if listed is not None:
-            table = pd.DataFrame({"onset": listed["onset"], "duration": listed["duration"],
-                                  "x": listed.get("x_coordinate", np.nan),
-                                  "y": listed.get("y_coordinate", np.nan)})
+            table = pd.DataFrame({"onset": listed["onset"].to_numpy(float),
+                                  "duration": listed["duration"].to_numpy(float)})
+            if "x_coordinate" in listed and "y_coordinate" in listed:
+                table["x"] = listed["x_coordinate"].to_numpy(float)
+                table["y"] = listed["y_coordinate"].to_numpy(float)
+            else:  # position from the samples inside each fixation
+                times = samples["time_s"].to_numpy()
+                positions = []
+                for onset, duration in zip(table["onset"], table["duration"], strict=True):
+                    inside = (times >= onset - 1e-9) & (times <= onset + duration + 1e-9)
+                    with np.errstate(all="ignore"), warnings.catch_warnings():
+                        warnings.simplefilter("ignore", RuntimeWarning)
+                        positions.append((np.nanmean(samples["x_coordinate"].to_numpy()[inside]),
+                                          np.nanmean(samples["y_coordinate"].to_numpy()[inside])))
+                table["x"] = [p[0] for p in positions]
+                table["y"] = [p[1] for p in positions]
             table["source"] = "physioevents"
         else:
             ppd = recording.pixels_per_degree
@@ -364,6 +404,8 @@ def load_dataset(root: str | Path, strict: bool = True) -> Dataset:
     recordings: list[EyeRecording] = []
     gaze: list[pd.DataFrame] = []
     fixations: list[pd.DataFrame] = []
+    head: list[pd.DataFrame] = []
+    viewing: list[pd.DataFrame] = []
     protocols: dict[tuple[str, str, str], dict[str, Any]] = {}
     folders = sorted(set(root.glob("sub-*/ses-*/beh")) | set(root.glob("sub-*/beh")))
     for folder in folders:
@@ -374,6 +416,12 @@ def load_dataset(root: str | Path, strict: bool = True) -> Dataset:
             sub, ses, task = match["sub"], match["ses"], match["task"]
             events_path = beh_path.with_name(beh_path.name.replace("_beh.tsv", "_events.tsv"))
             try:
+                first_line = beh_path.read_text(encoding="utf-8").split("\n", 1)[0]
+                if "report" not in first_line.split("\t"):  # not a ch. 3 response task
+                    other = schema.read_table(beh_path, schema.BEH_COLUMNS, required=["trial"])
+                    viewing.append(other.assign(participant_id=f"sub-{sub}", session=ses,
+                                                task=task, run=int(match["run"])))
+                    continue
                 beh = schema.read_table(beh_path, schema.BEH_COLUMNS)
                 events = schema.read_table(events_path, schema.EVENTS_COLUMNS)
                 intervals = _intervals(events, beh, events_path)
@@ -389,7 +437,7 @@ def load_dataset(root: str | Path, strict: bool = True) -> Dataset:
             trial_tables.append(beh)
             intervals = intervals.assign(**labels, run=int(match["run"]))
             interval_tables.append(intervals)
-        _load_eyetracking(root, folder, errors, strict, recordings, gaze, fixations)
+        _load_eyetracking(root, folder, errors, strict, recordings, gaze, fixations, head)
     trials = (pd.concat(trial_tables, ignore_index=True) if trial_tables
               else pd.DataFrame(columns=["participant_id", "session", "task",
                                          *schema.names(schema.BEH_COLUMNS), "protocol"]))
@@ -408,7 +456,9 @@ def load_dataset(root: str | Path, strict: bool = True) -> Dataset:
                      "time_s"]),
         fixations=pd.concat(fixations, ignore_index=True) if fixations else pd.DataFrame(
             columns=[*front, "run", "recording", "onset", "duration", "x", "y", "source"]),
-        recordings=recordings, protocols=protocols, errors=errors)
+        recordings=recordings, head=pd.concat(head, ignore_index=True) if head
+        else pd.DataFrame(), viewing=pd.concat(viewing, ignore_index=True) if viewing
+        else pd.DataFrame(), protocols=protocols, errors=errors)
 
 
 # ------------------------------------------------------------------ observer fit inputs

@@ -149,3 +149,45 @@ def test_bad_eye_tracking_file_is_reported(tmp_path):
     with pytest.raises(DataError, match=r"physio.tsv.gz:1001: expected 4 fields"):
         load_dataset(tmp_path)
     assert len(load_dataset(tmp_path, strict=False).errors) == 1
+
+
+def test_free_viewing_layout_with_inherited_sidecars(tmp_path):
+    """The free-viewing writer's layout (sec. 6.2.1): one run per room, task-level sidecars,
+    tracker fixations without positions, a head trajectory, beh rows without ch. 3 columns."""
+    (tmp_path / "dataset_description.json").write_text('{"Name": "vr", "BIDSVersion": "1.11"}')
+    (tmp_path / "participants.tsv").write_text("participant_id\nsub-01\n")
+    beh = tmp_path / "sub-01" / "ses-1" / "beh"
+    beh.mkdir(parents=True)
+    task = "sub-01_ses-1_task-freeviewingvr"
+    run = f"{task}_run-1"
+    t = np.arange(0.0, 1.0, 0.002)
+    x = np.where(t < 0.5, 200.0, 600.0)
+    with gzip.open(beh / f"{run}_recording-eye1_physio.tsv.gz", "wt") as handle:
+        handle.writelines(f"{a:.3f}\t{b:.1f}\t384.0\tn/a\n" for a, b in zip(t, x, strict=True))
+    with gzip.open(beh / f"{run}_recording-eye1_physioevents.tsv.gz", "wt") as handle:
+        handle.write("0.000\tn/a\ttrial\ttrial 1 start scene office\n"
+                     "0.000\t0.480\tfixation\tx=200.0 y=384.0\n"
+                     "0.520\t0.478\tfixation\tx=600.0 y=384.0\n")
+    with gzip.open(beh / f"{run}_recording-head_physio.tsv.gz", "wt") as handle:
+        handle.write("0.0\t0.0\t1\t0.1\t0.0\t0.0\t0.0\t1.45\t0.0\tn/a\tn/a\n"
+                     "0.5\t0.5\t1\t0.2\t0.0\t0.0\t0.0\t1.45\t0.0\t0.01\t0.0\n")
+    (beh / f"{task}_recording-eye1_physio.json").write_text(json.dumps({
+        "PhysioType": "eyetrack", "SamplingFrequency": 500.0, "StartTime": 0.0,
+        "Columns": ["timestamp", "x_coordinate", "y_coordinate", "pupil_size"],
+        "timestamp": {"Units": "s"}, "SampleCoordinateSystem": "gaze-on-screen",
+        "SampleCoordinateUnits": "pixel", "ScreenSize": [0.4, 0.3],
+        "ScreenResolution": [1024, 768], "ScreenDistance": 0.6}))
+    (beh / f"{task}_recording-eye1_physioevents.json").write_text(json.dumps(
+        {"Columns": ["onset", "duration", "trial_type", "message"], "OnsetSource": "timestamp"}))
+    (beh / f"{task}_recording-head_physio.json").write_text(json.dumps({
+        "PhysioType": "generic", "StartTime": 0.0, "timestamp": {"Units": "s"},
+        "Columns": ["timestamp", "scene_time", "trial", "head_pan", "head_tilt", "head_roll",
+                    "head_x", "head_y", "head_z", "gaze_azimuth", "gaze_elevation"]}))
+    (beh / f"{run}_beh.tsv").write_text("trial\trun\tattempt\tscene\tended_by\n"
+                                        "1\t1\t1\toffice\tkey\n")
+    data = load_dataset(tmp_path)
+    assert data.trials.empty and data.viewing.loc[0, "scene"] == "office"
+    fixations = data.fixations
+    assert list(fixations["source"]) == ["physioevents", "physioevents"]
+    np.testing.assert_allclose(fixations["x"], [200.0, 600.0])
+    assert list(data.head["head_pan"]) == [0.1, 0.2] and np.isnan(data.head["gaze_azimuth"][0])
