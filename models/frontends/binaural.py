@@ -42,7 +42,11 @@ Implementation choices (the thesis and Faller & Merimaa leave these open)
   tests check the impulse response against pyfar's and against the closed form).
 - The per-sample recursions (filterbank, hair cell, low-pass, running correlation) are
   compiled with Numba: SciPy filters one channel per call, and its per-call overhead alone at
-  16 channels x 2 ears x 20 buffers per second would exceed the real-time budget.
+  16 channels x 2 ears x 20 buffers per second would exceed the real-time budget. The
+  cochlear kernel runs the channel-ear streams as SIMD lanes (the innermost loops run across
+  channels, time in 256-sample chunks), and computes the hair cell's ``r^2 |y|^(2 (c - 1))``
+  (the same as ``(r^2 / |y|^2) |y|^(2c)``) with a single-precision power written for SIMD
+  (relative error ~2e-7, the float32 rounding of the gain; the filters run in float64).
 - The NAP is band-limited by the 425 Hz low-pass, so after it the signal is decimated to a rate
   of at least ``nap_rate_hz`` (8 kHz; 8.82 kHz at 44.1 kHz input, where the low-pass attenuates
   the new Nyquist frequency by 80 dB) before the cross-correlation; the ITD keeps sub-sample
@@ -101,6 +105,8 @@ import numba
 import numpy as np
 import scipy.ndimage
 import scipy.signal
+from llvmlite import ir as llvm_ir
+from numba.extending import intrinsic
 
 from models.errors import ConfigError, check_range
 
@@ -353,6 +359,23 @@ class BinauralConfig:
     def _lowpass_sos(self) -> np.ndarray:
         return scipy.signal.butter(self.lowpass_order, self.lowpass_hz, fs=self.fs,
                                    output="sos")
+
+    @cached_property
+    def _lanes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        # the cochlear kernel's lanes: lane = ear * m + channel; coefficient rows pole real
+        # and imaginary parts, stage gain, stage gain on the left-ear and right-ear lanes
+        a_re, a_im, gain = self._gammatone
+        m = self.n_channels
+        zeros = np.zeros(m)
+        coef = np.stack([np.tile(a_re, 2), np.tile(a_im, 2), np.tile(gain, 2),
+                         np.concatenate([gain, zeros]), np.concatenate([zeros, gain])])
+        lanes = np.arange(2 * m)
+        return np.ascontiguousarray(coef), lanes % m, lanes // m
+
+    @cached_property
+    def _power(self) -> tuple[np.float32, np.float32, np.float32]:
+        # exponent of |y|^2 in the hair cell's r^2 |y|^(2 (c - 1)) = r^2 (|y|^2)^(c - 1)
+        return _power_parts(self.compression - 1.0)
 
 
 def gammatone_coefficients(frequencies, fs: float) -> tuple[np.ndarray, np.ndarray]:
@@ -688,7 +711,7 @@ def _check_buffers(left, right) -> np.ndarray:
 
 def _run_cochlea(config: BinauralConfig, state: BinauralState, x: np.ndarray, parallel: bool,
                  *, keep_bm: bool):
-    a_re, a_im, gain = config._gammatone
+    coef, lane_channel, lane_ear = config._lanes
     d = config.decimation
     n = x.shape[1]
     start = (-state.n_samples) % d  # first sample of this buffer on the global NAP grid
@@ -698,7 +721,7 @@ def _run_cochlea(config: BinauralConfig, state: BinauralState, x: np.ndarray, pa
     nap = np.empty((config.n_channels, 2, n_out))
     bm = np.empty((config.n_channels, 2, n, 2) if keep_bm else (0, 0, 0, 0))
     kernel = _kernels(parallel)[0]
-    kernel(x, a_re, a_im, gain, config._lowpass_sos, config.compression, d, start,
+    kernel(x, coef, lane_channel, lane_ear, config._lowpass_sos, config._power, d, start,
            gammatone, lowpass, nap, bm)
     return nap, gammatone, lowpass, bm
 
@@ -746,66 +769,171 @@ def _run_binaural(config: BinauralConfig, state: BinauralState, nap: np.ndarray,
 # they are compiled with Numba. Each is checked against SciPy / closed forms in the tests.
 
 
-@numba.njit(cache=True)
-def _cochlea_stream(k, e, x, a_re, a_im, gain, sos, compression, decimation, start, gt, lp,
-                    nap, bm):  # pragma: no cover - compiled by numba
-    """One channel of one ear: gammatone -> compression, HWR, squaring -> low-pass -> decimate."""
-    ar = a_re[k]
-    ai = a_im[k]
-    g = gain[k]
-    r0, i0 = gt[k, e, 0, 0], gt[k, e, 0, 1]
-    r1, i1 = gt[k, e, 1, 0], gt[k, e, 1, 1]
-    r2, i2 = gt[k, e, 2, 0], gt[k, e, 2, 1]
-    r3, i3 = gt[k, e, 3, 0], gt[k, e, 3, 1]
+# Single-precision constants of the compression kernel (Numba freezes NumPy scalars as typed
+# constants, so its arithmetic stays in float32).
+_ONE32, _HALF32, _TWO32 = np.float32(1.0), np.float32(0.5), np.float32(2.0)
+_SQRT2_32 = np.float32(math.sqrt(2.0))
+_LOG2E_32, _LN2_32 = np.float32(1.0 / math.log(2.0)), np.float32(math.log(2.0))
+_THIRD32, _FIFTH32, _SEVENTH32 = np.float32(1 / 3), np.float32(1 / 5), np.float32(1 / 7)
+_INV_FACT32 = tuple(np.float32(1.0 / math.factorial(k)) for k in range(8))
+_ROUND32 = np.float32(1024.5)
+_TINY_POWER = 1e-30  # |y|^2 below this (amplitude 1e-15) is numerical noise: no activity
+_CHUNK = 256  # samples per pass of the cochlear kernel: its work arrays stay in the L2 cache
+_LANE_BLOCK = 8  # lanes (channel-ear streams) per thread of the parallel cochlear kernel
+
+
+@intrinsic
+def _float32_bits(typingctx, value):  # pragma: no cover - compiled by numba
+    """The IEEE-754 bits of a float32 as an int32 (a register bitcast, vectorisable)."""
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], llvm_ir.IntType(32))
+    return numba.types.int32(numba.types.float32), codegen
+
+
+@intrinsic
+def _bits_float32(typingctx, bits):  # pragma: no cover - compiled by numba
+    """The float32 whose IEEE-754 bits are the int32 ``bits``."""
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], llvm_ir.FloatType())
+    return numba.types.float32(numba.types.int32), codegen
+
+
+def _power_parts(exponent: float) -> tuple[np.float32, np.float32, np.float32]:
+    """``exponent`` as float32 ``(hi, lo, full)``: ``hi`` has 12 significant bits, so that
+    ``hi * e`` is exact in float32 for every binary exponent ``e`` of a float32."""
+    hi = round(exponent * 4096.0) / 4096.0
+    return np.float32(hi), np.float32(exponent - hi), np.float32(exponent)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _power32(values, hi, lo, exponent):  # pragma: no cover - compiled by numba
+    """``values <- values ** exponent`` in place, float32, for positive normal ``values``.
+
+    ``v = m 2^e`` (m in [sqrt(1/2), sqrt(2))) is read off the bits; ``log2 m`` comes from the
+    atanh series ``ln m = 2 (z + z^3/3 + z^5/5 + z^7/7)``, ``z = (m - 1) / (m + 1)``; the result
+    ``2^y``, ``y = exponent (e + log2 m)``, is ``2^j exp((y - j) ln 2)`` with ``j = round(y)``
+    (``hi e - j`` exact), a degree-7 Taylor polynomial and ``2^j`` built from its bits.
+    Relative error about 2e-7 (float32 rounding). Written out because Numba calls scalar libm
+    ``log``/``exp`` (no vector math library is installed), which cost half of the cochlear
+    stage; this loop compiles to SIMD code.
+    """
+    for i in range(values.size):
+        bits = _float32_bits(values[i])
+        e = np.float32((bits >> 23) - 127)
+        m = _bits_float32((bits & 0x007FFFFF) | 0x3F800000)  # in [1, 2)
+        big = m > _SQRT2_32
+        m = _HALF32 * m if big else m
+        e = e + _ONE32 if big else e
+        z = (m - _ONE32) / (m + _ONE32)
+        z2 = z * z
+        log2_m = (_TWO32 * z * (_ONE32 + z2 * (_THIRD32 + z2 * (_FIFTH32 + z2 * _SEVENTH32)))
+                  * _LOG2E_32)
+        whole = hi * e
+        rest = lo * e + exponent * log2_m
+        j = np.int32(whole + rest + _ROUND32) - 1024  # round(y), |y| < 1024
+        x = ((whole - np.float32(j)) + rest) * _LN2_32  # |x| <= ln(2) / 2
+        x2 = x * x
+        poly = ((_ONE32 + x) + x2 * ((_INV_FACT32[2] + x * _INV_FACT32[3])
+                + x2 * ((_INV_FACT32[4] + x * _INV_FACT32[5])
+                        + x2 * (_INV_FACT32[6] + x * _INV_FACT32[7]))))
+        values[i] = poly * _bits_float32((j + 127) << 23)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _cochlea_lanes(x, coef, lane_channel, lane_ear, sos, power, decimation, start, gt, lp, nap,
+                   bm, lane0, lane1):  # pragma: no cover - compiled by numba
+    """Lanes ``lane0 .. lane1`` (channel-ear streams) of the cochlear unit for one buffer.
+
+    gammatone -> envelope compression, half-wave rectification, squaring -> low-pass ->
+    decimation, with the lanes in the innermost loops (SIMD across channels) and time in
+    chunks of ``_CHUNK`` samples. ``coef`` rows: pole real and imaginary parts, stage gain, and
+    the stage gain masked to the left-ear and to the right-ear lanes (the first stage's input
+    ``g x`` is ``g_left x_left + g_right x_right``, exact since the other term is zero).
+    """
+    n = x.shape[1]
+    width = lane1 - lane0
     n_sections = sos.shape[0]
-    sections = sos.copy()
-    z = lp[k, e].copy()
-    # the compression gain is computed in single precision (about 1e-7 relative error, far
-    # below the model's own precision; double-precision log/exp cost a third of the kernel)
-    exponent32 = np.float32(compression)
+    hi, lo, exponent = power
     keep_bm = bm.shape[2] > 0
+    c = np.ascontiguousarray(coef[:, lane0:lane1])
+    st = np.empty((8, width))  # real and imaginary parts of the four stages
+    z = np.empty((n_sections, 2, width))
+    for w in range(width):
+        k, e = lane_channel[lane0 + w], lane_ear[lane0 + w]
+        for q in range(4):
+            st[2 * q, w] = gt[k, e, q, 0]
+            st[2 * q + 1, w] = gt[k, e, q, 1]
+        for q in range(n_sections):
+            z[q, 0, w] = lp[k, e, q, 0]
+            z[q, 1, w] = lp[k, e, q, 1]
+    amplitude = np.empty((_CHUNK, width))
+    envelope = np.empty((_CHUNK, width), dtype=np.float32)
+    flat_envelope = envelope.reshape(_CHUNK * width)
     j = 0
     countdown = start  # samples until the next one on the NAP grid
-    for t in range(x.shape[1]):
-        # four complex one-pole stages u <- a u + g * input (Hohmann 2002 eq. 1)
-        v = g * x[e, t]
-        nr = ar * r0 - ai * i0 + v
-        i0 = ar * i0 + ai * r0
-        r0 = nr
-        nr = ar * r1 - ai * i1 + g * r0
-        i1 = ar * i1 + ai * r1 + g * i0
-        r1 = nr
-        nr = ar * r2 - ai * i2 + g * r1
-        i2 = ar * i2 + ai * r2 + g * i1
-        r2 = nr
-        nr = ar * r3 - ai * i3 + g * r2
-        i3 = ar * i3 + ai * r3 + g * i2
-        r3 = nr
-        if keep_bm:
-            bm[k, e, t, 0] = r3
-            bm[k, e, t, 1] = i3
-        # inner hair cell: r3 |y|^(c - 1) compresses the envelope |y| to |y|^c and keeps the
-        # fine structure; half-wave rectified and squared this is r3^2 (|y|^2)^(c - 1)
-        power = r3 * r3 + i3 * i3
-        s = 0.0
-        if r3 > 0.0 and power > 1e-30:  # 1e-30: amplitude 1e-15, numerical noise
-            # r3^2 |y|^(2(c - 1)) = (r3^2 / |y|^2) (|y|^2)^c, the ratio in [0, 1]
-            s = (r3 * r3 / power) * math.exp(exponent32 * math.log(np.float32(power)))
-        for q in range(n_sections):  # low-pass, transposed direct form II as scipy's sosfilt
-            y = sections[q, 0] * s + z[q, 0]
-            z[q, 0] = sections[q, 1] * s - sections[q, 4] * y + z[q, 1]
-            z[q, 1] = sections[q, 2] * s - sections[q, 5] * y
-            s = y
-        if countdown == 0:
-            nap[k, e, j] = s
-            j += 1
-            countdown = decimation
-        countdown -= 1
-    lp[k, e] = z
-    gt[k, e, 0, 0], gt[k, e, 0, 1] = r0, i0
-    gt[k, e, 1, 0], gt[k, e, 1, 1] = r1, i1
-    gt[k, e, 2, 0], gt[k, e, 2, 1] = r2, i2
-    gt[k, e, 3, 0], gt[k, e, 3, 1] = r3, i3
+    for t0 in range(0, n, _CHUNK):
+        length = min(_CHUNK, n - t0)
+        for t in range(length):
+            x_left = x[0, t0 + t]
+            x_right = x[1, t0 + t]
+            for w in range(width):
+                # four complex one-pole stages u <- a u + g * input (Hohmann 2002 eq. 1)
+                ar, ai, g = c[0, w], c[1, w], c[2, w]
+                r0, i0, r1, i1 = st[0, w], st[1, w], st[2, w], st[3, w]
+                r2, i2, r3, i3 = st[4, w], st[5, w], st[6, w], st[7, w]
+                nr = ar * r0 - ai * i0 + (c[3, w] * x_left + c[4, w] * x_right)
+                i0 = ar * i0 + ai * r0
+                r0 = nr
+                nr = ar * r1 - ai * i1 + g * r0
+                i1 = ar * i1 + ai * r1 + g * i0
+                r1 = nr
+                nr = ar * r2 - ai * i2 + g * r1
+                i2 = ar * i2 + ai * r2 + g * i1
+                r2 = nr
+                nr = ar * r3 - ai * i3 + g * r2
+                i3 = ar * i3 + ai * r3 + g * i2
+                r3 = nr
+                st[0, w], st[1, w], st[2, w], st[3, w] = r0, i0, r1, i1
+                st[4, w], st[5, w], st[6, w], st[7, w] = r2, i2, r3, i3
+                # inner hair cell: r3 |y|^(c - 1) compresses the envelope |y| to |y|^c and
+                # keeps the fine structure; half-wave rectified and squared, r3^2 |y|^(2(c-1))
+                power = r3 * r3 + i3 * i3
+                active = (r3 > 0.0) & (power > _TINY_POWER)
+                amplitude[t, w] = r3 if active else 0.0
+                envelope[t, w] = np.float32(power) if active else _ONE32
+            if keep_bm:
+                for w in range(width):
+                    k, e = lane_channel[lane0 + w], lane_ear[lane0 + w]
+                    bm[k, e, t0 + t, 0] = st[6, w]
+                    bm[k, e, t0 + t, 1] = st[7, w]
+        _power32(flat_envelope[:length * width], hi, lo, exponent)
+        for t in range(length):
+            for w in range(width):
+                a = amplitude[t, w]
+                amplitude[t, w] = a * a * np.float64(envelope[t, w])
+            for q in range(n_sections):  # low-pass, transposed direct form II as sosfilt's
+                b0, b1, b2 = sos[q, 0], sos[q, 1], sos[q, 2]
+                a1, a2 = sos[q, 4], sos[q, 5]
+                for w in range(width):
+                    s = amplitude[t, w]
+                    y = b0 * s + z[q, 0, w]
+                    z[q, 0, w] = b1 * s - a1 * y + z[q, 1, w]
+                    z[q, 1, w] = b2 * s - a2 * y
+                    amplitude[t, w] = y
+            if countdown == 0:
+                for w in range(width):
+                    nap[lane_channel[lane0 + w], lane_ear[lane0 + w], j] = amplitude[t, w]
+                j += 1
+                countdown = decimation
+            countdown -= 1
+    for w in range(width):
+        k, e = lane_channel[lane0 + w], lane_ear[lane0 + w]
+        for q in range(4):
+            gt[k, e, q, 0] = st[2 * q, w]
+            gt[k, e, q, 1] = st[2 * q + 1, w]
+        for q in range(n_sections):
+            lp[k, e, q, 0] = z[q, 0, w]
+            lp[k, e, q, 1] = z[q, 1, w]
 
 
 @numba.njit(cache=True)
@@ -893,19 +1021,19 @@ def _binaural_channel(k, history, lag_max, alpha, first, hop, nap_fs, compressio
 
 
 @numba.njit(cache=True)
-def _cochlea_serial(x, a_re, a_im, gain, sos, compression, decimation, start, gt, lp, nap,
+def _cochlea_serial(x, coef, lane_channel, lane_ear, sos, power, decimation, start, gt, lp, nap,
                     bm):  # pragma: no cover - compiled by numba
-    for ke in range(2 * a_re.size):
-        _cochlea_stream(ke // 2, ke % 2, x, a_re, a_im, gain, sos, compression, decimation,
-                        start, gt, lp, nap, bm)
+    _cochlea_lanes(x, coef, lane_channel, lane_ear, sos, power, decimation, start, gt, lp, nap,
+                   bm, 0, lane_channel.size)
 
 
 @numba.njit(cache=True, parallel=True)
-def _cochlea_parallel(x, a_re, a_im, gain, sos, compression, decimation, start, gt, lp, nap,
-                      bm):  # pragma: no cover - compiled by numba
-    for ke in numba.prange(2 * a_re.size):
-        _cochlea_stream(ke // 2, ke % 2, x, a_re, a_im, gain, sos, compression, decimation,
-                        start, gt, lp, nap, bm)
+def _cochlea_parallel(x, coef, lane_channel, lane_ear, sos, power, decimation, start, gt, lp,
+                      nap, bm):  # pragma: no cover - compiled by numba
+    n_lanes = lane_channel.size
+    for block in numba.prange((n_lanes + _LANE_BLOCK - 1) // _LANE_BLOCK):
+        _cochlea_lanes(x, coef, lane_channel, lane_ear, sos, power, decimation, start, gt, lp,
+                       nap, bm, block * _LANE_BLOCK, min(n_lanes, (block + 1) * _LANE_BLOCK))
 
 
 @numba.njit(cache=True)
@@ -972,39 +1100,40 @@ def _sources(config: BinauralConfig, looks: BinauralLooks,
     n_bins, m = edges.size - 1, config.n_channels
     if len(looks) == 0:
         return (), np.zeros(n_bins)
-    bins = np.clip(np.floor((looks.tau - edges[0]) / width).astype(np.int64), 0, n_bins - 1)
-    flat = looks.channel * n_bins + bins
-
-    def per_bin(weights=None):
-        return np.bincount(flat, weights=weights, minlength=m * n_bins).reshape(m, n_bins)
-
-    count = per_bin().astype(float)
-    tau_sum, ild_sum, ic_sum = per_bin(looks.tau), per_bin(looks.ild), per_bin(looks.ic)
+    # per channel and ITD bin: number of looks and sums of tau, ILD and IC (rows of `sums`)
+    sums = _histograms(looks.tau, looks.channel, looks.ild, looks.ic, float(edges[0]), width,
+                       m, n_bins)
+    count, tau_sum, ild_sum, ic_sum = sums
     per_channel = np.maximum(count.sum(axis=1), 1.0)
     itd = config.itd_channels
-    summary = (count[itd] / per_channel[itd, None]).sum(axis=0)
+    count_itd, per_channel_itd = count[itd], per_channel[itd]
+    summary = (count_itd / per_channel_itd[:, None]).sum(axis=0)
     sigma = max(0.5, 0.5 * config.itd_match_s / width)
-    smooth = scipy.ndimage.gaussian_filter1d(summary, sigma, mode="constant")
+    # the summary and each channel's histogram smoothed in one call (row by row)
+    smoothed = scipy.ndimage.gaussian_filter1d(np.vstack([count, summary[None, :]]), sigma,
+                                               axis=1, mode="constant")
+    channel_smooth, smooth = smoothed[:m], smoothed[m]
     distance = max(1, round(config.min_source_separation_s / width))
     order = _peaks(smooth, distance)
     centres = 0.5 * (edges[:-1] + edges[1:])
     # each channel's histogram modes: local maxima of its smoothed ITD histogram
-    channel_smooth = scipy.ndimage.gaussian_filter1d(count, sigma, axis=1, mode="constant")
-    padded = np.pad(channel_smooth, ((0, 0), (1, 1)))
-    is_mode = ((padded[:, 1:-1] > padded[:, :-2]) & (padded[:, 1:-1] >= padded[:, 2:])
-               & (channel_smooth > 0))
+    before = np.concatenate([np.zeros((m, 1)), channel_smooth[:, :-1]], axis=1)
+    after = np.concatenate([channel_smooth[:, 1:], np.zeros((m, 1))], axis=1)
+    is_mode = (channel_smooth > before) & (channel_smooth >= after) & (channel_smooth > 0)
+    has_mode = is_mode.any(axis=1)
+    tau_itd, ic_itd = tau_sum[itd], ic_sum[itd]
     cues: list[BinauralCue] = []
     for peak in order:
         window = np.abs(centres - centres[peak]) <= config.itd_match_s
-        total = count[itd][:, window].sum()
+        total = count_itd[:, window].sum()
         if total == 0:
             continue
-        tau = float(tau_sum[itd][:, window].sum() / total)
+        tau = float(tau_itd[:, window].sum() / total)
         window = np.abs(centres - tau) <= config.itd_match_s  # re-centred on the cues' mean
-        support = count[itd][:, window].sum(axis=1)
+        support = count_itd[:, window].sum(axis=1)
         if support.sum() == 0:
             continue
-        saliency = float(np.mean(support / per_channel[itd]))
+        saliency = float(np.mean(support / per_channel_itd))
         if saliency < config.min_saliency:
             continue
         if any(abs(tau - c.tau) < config.min_source_separation_s for c in cues):
@@ -1012,18 +1141,37 @@ def _sources(config: BinauralConfig, looks: BinauralLooks,
         # per channel, the mode nearest the source's ITD and the looks around it
         mode = np.argmin(np.where(is_mode, np.abs(centres - tau)[None, :], np.inf), axis=1)
         near = np.abs(centres[None, :] - centres[mode][:, None]) <= config.itd_match_s
-        near &= is_mode.any(axis=1)[:, None]
+        near &= has_mode[:, None]
         n_near = (count * near).sum(axis=1)
         with np.errstate(invalid="ignore", divide="ignore"):
             ild = np.where(n_near > 0, (ild_sum * near).sum(axis=1) / n_near, np.nan)
         cues.append(BinauralCue(
-            t=t, tau=tau, ic=float(ic_sum[itd][:, window].sum() / support.sum()), ild=ild,
+            t=t, tau=tau, ic=float(ic_itd[:, window].sum() / support.sum()), ild=ild,
             saliency=saliency, frequencies=config.frequencies, n_looks=int(support.sum()),
         ))
         if len(cues) == config.max_sources:
             break
     cues.sort(key=lambda c: -c.saliency)
     return tuple(cues), summary
+
+
+@numba.njit(cache=True)
+def _histograms(tau, channel, ild, ic, first_edge, width, n_channels,
+                n_bins):  # pragma: no cover - compiled by numba
+    """Looks per (channel, ITD bin) and their sums of tau, ILD and IC, shape (4, m, bins).
+
+    One pass in the looks' order (the sums equal ``numpy.bincount``'s); a look beyond the
+    outer edges counts in the outer bin.
+    """
+    out = np.zeros((4, n_channels, n_bins))
+    for i in range(tau.size):
+        b = min(max(int(math.floor((tau[i] - first_edge) / width)), 0), n_bins - 1)
+        k = channel[i]
+        out[0, k, b] += 1.0
+        out[1, k, b] += tau[i]
+        out[2, k, b] += ild[i]
+        out[3, k, b] += ic[i]
+    return out
 
 
 def _peaks(values: np.ndarray, distance: int) -> np.ndarray:

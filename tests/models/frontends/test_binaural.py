@@ -133,6 +133,80 @@ def test_nap_is_nonnegative_lowpassed_and_compressed():
     np.testing.assert_allclose(ratio, 4 ** (2 * 0.23), rtol=1e-6)
 
 
+
+def _nap_reference(config, left, right):
+    """The cochlear stage in float64 SciPy/NumPy, by the equations (no compiled kernel).
+
+    Complex gammatone cascade by ``scipy.signal.sosfilt`` (four one-pole sections per
+    channel), exact ``|y|^(2 (c - 1))`` compression with half-wave rectification and squaring,
+    the Butterworth low-pass by ``sosfilt``, decimation on the global grid.
+    """
+    import scipy.signal
+
+    poles, gain = gammatone_coefficients(config.frequencies, config.fs)
+    lowpass = scipy.signal.butter(config.lowpass_order, config.lowpass_hz, fs=config.fs,
+                                  output="sos")
+    out = []
+    for pole, g in zip(poles, gain, strict=True):
+        sos = np.tile(np.array([g, 0, 0, 1, -pole, 0], dtype=complex), (4, 1))
+        y = scipy.signal.sosfilt(sos, np.stack([left, right]).astype(complex), axis=-1)
+        power = y.real ** 2 + y.imag ** 2
+        active = (y.real > 0) & (power > 1e-30)
+        hair = np.where(active, y.real ** 2 * np.where(active, power, 1.0)
+                        ** (config.compression - 1.0), 0.0)
+        out.append(scipy.signal.sosfilt(lowpass, hair, axis=-1)[:, :: config.decimation])
+    return np.stack(out)
+
+
+@pytest.mark.parametrize("fs, n_channels, compression", [
+    (44100, 16, 0.23), (16000, 5, 0.23), (22050, 9, 0.5), (44100, 3, 1.0)])
+def test_compiled_cochlea_equals_the_scipy_reference(fs, n_channels, compression):
+    # pins the SIMD kernel (channels as lanes, single-precision compression gain) to the
+    # equations: float32 rounding of |y|^(2 (c - 1)) only, relative 1e-6 of the NAP's range
+    config = BinauralConfig(fs=fs, n_channels=n_channels, compression=compression)
+    left, right = _delayed_pair(_noise(fs // 5, seed=21), 7, 4.0)
+    ours = neural_activity_pattern(config, left, right)
+    reference = _nap_reference(config, left, right)
+    scale = np.abs(reference).max(axis=-1, keepdims=True)
+    np.testing.assert_allclose(ours / scale, reference / scale, rtol=0, atol=1e-6)
+    parallel = _kernels_nap(config, left, right, parallel=True)
+    np.testing.assert_array_equal(parallel, ours)  # lane blocks on threads: same numbers
+
+
+def _kernels_nap(config, left, right, *, parallel):
+    from models.frontends.binaural import _check_buffers, _run_cochlea
+
+    nap, _, _, _ = _run_cochlea(config, init_state(config), _check_buffers(left, right),
+                                parallel, keep_bm=False)
+    return nap
+
+
+@given(st.floats(1e-30, 1e30), st.floats(-1.0, 0.0))
+def test_single_precision_power_is_accurate(value, exponent):
+    from models.frontends.binaural import _power32, _power_parts
+
+    values = np.full(11, value, dtype=np.float32) * np.float32(1.0 + 1e-3 * np.arange(11))
+    expected = values.astype(np.float64) ** exponent
+    _power32(values, *_power_parts(exponent))
+    np.testing.assert_allclose(values, expected, rtol=4e-7)
+
+
+def test_histograms_equal_bincount():
+    from models.frontends.binaural import _histograms
+
+    rng = np.random.default_rng(5)
+    n, m, n_bins = 5000, 7, 50
+    tau = rng.uniform(-1.2e-3, 1.2e-3, n)
+    channel = rng.integers(0, m, n)
+    ild, ic = rng.normal(0, 5, n), rng.random(n)
+    width, first = 2 * 1.0e-3 / n_bins, -1.0e-3
+    bins = np.clip(np.floor((tau - first) / width).astype(np.int64), 0, n_bins - 1)
+    flat = channel * n_bins + bins
+    sums = _histograms(tau, channel, ild, ic, first, width, m, n_bins)
+    for row, weights in enumerate((None, tau, ild, ic)):
+        expected = np.bincount(flat, weights=weights, minlength=m * n_bins).reshape(m, n_bins)
+        np.testing.assert_array_equal(sums[row], expected)
+
 def test_streaming_equals_one_buffer():
     config = BinauralConfig(fs=16000, n_channels=6)
     left, right = _delayed_pair(_noise(8000, seed=3), 4, 3.0)
