@@ -110,6 +110,22 @@ def cell_means(df: pd.DataFrame, dv: str, within: str | Sequence[str],
     return means
 
 
+def _anova_without_sphericity(means: pd.DataFrame, dv: str, factors: list[str],
+                              subject: str) -> pd.DataFrame:
+    from statsmodels.stats.anova import AnovaRM
+
+    fit = AnovaRM(means, depvar=dv, subject=subject, within=factors).fit().anova_table
+    df1 = fit["Num DF"].to_numpy(float)
+    df2 = fit["Den DF"].to_numpy(float)
+    f = fit["F Value"].to_numpy(float)
+    return pd.DataFrame({
+        "Source": [" * ".join(name.split(":")) for name in fit.index],
+        "F": f, "DF": df1, "ddof2": df2, "p_unc": fit["Pr > F"].to_numpy(float),
+        # partial eta squared from F: SS_eff / (SS_eff + SS_err) = F df1 / (F df1 + df2)
+        "np2": f * df1 / (f * df1 + df2),
+    })
+
+
 def rm_anova(df: pd.DataFrame, dv: str, within: str | Sequence[str], subject: str,
              ) -> pd.DataFrame:
     """Repeated-measures ANOVA with Mauchly's test and the Greenhouse-Geisser correction.
@@ -136,8 +152,9 @@ def rm_anova(df: pd.DataFrame, dv: str, within: str | Sequence[str], subject: st
         ``p_unc``; ``p_GG_corr`` (the p value at ``eps * ddof1``, ``eps * ddof2``); ``eps``
         (Greenhouse-Geisser epsilon, 1 for a two-level factor); ``np2`` (partial eta squared,
         ``SS_effect / (SS_effect + SS_error)``); ``sphericity``, ``W_spher``, ``p_spher``
-        (Mauchly's test; W = 1, p = 1 for a two-level factor, where sphericity always holds);
-        ``n_subjects`` (complete subjects used).
+        (Mauchly's test; W = 1, p = 1 for a two-level factor, where sphericity always holds;
+        all four, and ``eps``/``p_GG_corr``, are NaN when there are fewer subjects than levels,
+        where Mauchly's test is undefined); ``n_subjects`` (complete subjects used).
 
     Raises
     ------
@@ -154,9 +171,18 @@ def rm_anova(df: pd.DataFrame, dv: str, within: str | Sequence[str], subject: st
     means = cell_means(df, dv, factors, subject)
     with warnings.catch_warnings():  # pingouin 0.7 uses pandas' deprecated inplace= keyword
         warnings.simplefilter("ignore", DeprecationWarning)
-        table = pg.rm_anova(data=means, dv=dv,
-                            within=factors if len(factors) > 1 else factors[0],
-                            subject=subject, correction=True, detailed=False, effsize="np2")
+        arguments = dict(data=means, dv=dv, within=factors if len(factors) > 1 else factors[0],
+                         subject=subject, detailed=False, effsize="np2")
+        try:
+            table = pg.rm_anova(correction=True, **arguments)
+            mauchly_defined = True
+        except ZeroDivisionError:
+            # Mauchly's test needs n - 1 >= k - 1 residual degrees of freedom; with fewer
+            # subjects than levels it is undefined and pingouin (which always runs it) divides
+            # by zero. The F test is still valid: take it from statsmodels' AnovaRM and report
+            # eps, p_GG_corr and the sphericity columns as NaN.
+            table = _anova_without_sphericity(means, dv, factors, subject)
+            mauchly_defined = False
     table = table.rename(columns={"DF": "ddof1"})
     out = pd.DataFrame({"Source": table["Source"].astype(str)})
     out["F"] = table["F"].astype(float)
@@ -169,6 +195,9 @@ def rm_anova(df: pd.DataFrame, dv: str, within: str | Sequence[str], subject: st
     # pingouin omits the corrected p when eps == 1 (two levels): it equals the uncorrected one.
     out["p_GG_corr"] = out["p_GG_corr"].fillna(out["p_unc"])
     out["eps"] = eps.fillna(1.0)
+    if not mauchly_defined:
+        for column in ("p_GG_corr", "eps"):
+            out[column] = np.nan
     out["np2"] = table["np2"].astype(float)
     out["sphericity"] = (table["sphericity"].astype(bool) if "sphericity" in table
                          else pd.Series(True, index=table.index))
@@ -176,6 +205,10 @@ def rm_anova(df: pd.DataFrame, dv: str, within: str | Sequence[str], subject: st
                       else pd.Series(np.nan, index=table.index)).fillna(1.0)
     out["p_spher"] = (table["p_spher"].astype(float) if "p_spher" in table
                       else pd.Series(np.nan, index=table.index)).fillna(1.0)
+    if not mauchly_defined:
+        out["sphericity"] = pd.array([pd.NA] * len(out), dtype="boolean")
+        out["W_spher"] = np.nan
+        out["p_spher"] = np.nan
     out["n_subjects"] = int(means[subject].nunique())
     return out[list(ANOVA_COLUMNS)].reset_index(drop=True)
 

@@ -159,3 +159,13 @@ def test_posthoc_is_bonferroni_corrected_paired_t():
         assert row["p_unc"] == pytest.approx(t.pvalue, rel=1e-6)
         assert row["p_corr"] == pytest.approx(min(1.0, 6 * t.pvalue), rel=1e-6)
         assert row["mean_difference"] == pytest.approx((wide[row["A"]] - wide[row["B"]]).mean())
+
+
+def test_fewer_subjects_than_levels_reports_f_without_sphericity():
+    # Mauchly's test is undefined with n - 1 < k - 1 (pingouin divides by zero); F is not.
+    rng = np.random.default_rng(0)
+    rows = [dict(s=s, c=c, y=float(rng.normal()) + (c == "b")) for s in range(2) for c in "abc"]
+    table = rm_anova(pd.DataFrame(rows), "y", "c", "s")
+    assert table.loc[0, "ddof1"] == 2 and table.loc[0, "ddof2"] == 2
+    assert np.isfinite(table.loc[0, "F"]) and np.isfinite(table.loc[0, "p_unc"])
+    assert np.isnan(table.loc[0, "eps"]) and np.isnan(table.loc[0, "p_spher"])
