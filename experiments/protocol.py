@@ -351,10 +351,50 @@ def format_orientation(a: float, b: float) -> str:
 # Loading
 
 
-def shipped_protocols() -> list[str]:
-    """Names of the protocols installed with impep (``experiments.protocols``)."""
+#: Kinds of protocol file and the command that runs each; a file without a ``kind`` field is
+#: a psychophysics protocol of this module's schema.
+PROTOCOL_KINDS: dict[str, str] = {
+    "psychophysics": "impep run NAME --participant ID",
+    "free-viewing-vr": "impep run NAME --participant ID",
+    "active-perception": "impep simulate SCENARIO --protocol NAME",
+}
+
+
+def shipped_protocols(kind: str | None = None) -> list[str]:
+    """Names of the protocols installed with impep (``experiments.protocols``).
+
+    Parameters
+    ----------
+    kind : str or None
+        Only protocols of this kind (a key of :data:`PROTOCOL_KINDS`); all when None.
+    """
+    if kind is not None and kind not in PROTOCOL_KINDS:
+        raise ProtocolError(f"kind must be one of {sorted(PROTOCOL_KINDS)}, got {kind!r}")
     folder = resources.files("experiments.protocols")
-    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
+    names = sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
+    return [n for n in names if kind is None or protocol_kind(n) == kind]
+
+
+def protocol_kind(name_or_path: str | Path) -> str:
+    """The kind of a protocol file: its ``kind`` field, ``"psychophysics"`` when it has none.
+
+    Raises
+    ------
+    ProtocolError
+        If the file cannot be found, read or parsed, or names an unknown kind.
+    """
+    path = resolve_protocol_path(name_or_path)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ProtocolError(f"{path}: cannot read: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ProtocolError(f"{path}: TOML syntax: {exc}") from None
+    kind = data.get("kind", "psychophysics")
+    if kind not in PROTOCOL_KINDS:
+        raise ProtocolError(f"{path}: kind: must be one of {sorted(PROTOCOL_KINDS)}, "
+                            f"got {kind!r}")
+    return kind
 
 
 def resolve_protocol_path(name_or_path: str | Path, *, relative_to: Path | None = None) -> Path:
@@ -416,6 +456,12 @@ def parse_protocol(text: str, *, source: str | Path = "<protocol>") -> Protocol:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ProtocolError(f"{label}: TOML syntax: {exc}") from None
+    kind = data.get("kind", "psychophysics")
+    if kind != "psychophysics":
+        how = PROTOCOL_KINDS.get(kind)
+        raise ProtocolError(
+            f"{label}: kind: this is a protocol of kind {kind!r}, not a psychophysics one"
+            + (f"; run it with `{how}`" if how else f"; known kinds: {sorted(PROTOCOL_KINDS)}"))
     try:
         protocol = Protocol.model_validate(data)
     except ValidationError as exc:

@@ -199,7 +199,7 @@ def _run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
     from experiments.backends import available_backends
-    from experiments.protocol import load_protocol, shipped_protocols
+    from experiments.protocol import load_protocol, protocol_kind, shipped_protocols
     from experiments.runner import run_session, run_study
     from models.errors import ConfigError
 
@@ -213,10 +213,14 @@ def _run(args: argparse.Namespace) -> int:
     if args.list_protocols:
         for name in shipped_protocols():
             try:
-                if is_free_viewing_protocol(name):  # sec. 6.2.1: its own schema and runner
+                kind = protocol_kind(name)
+                if kind == "free-viewing-vr":  # sec. 6.2.1: its own schema and runner
                     console.print(f"{name}: {load_free_viewing_protocol(name).title}")
-                    continue
-                console.print(f"{name}: {load_protocol(name).title}")
+                elif kind == "active-perception":  # ch. 5 sessions on the IMPEP head
+                    console.print(f"{name}: active-perception session; run it with "
+                                  f"`impep simulate SCENARIO --protocol {name}`")
+                else:
+                    console.print(f"{name}: {load_protocol(name).title}")
             except Exception as exc:  # noqa: BLE001 - listing must go on; the reason is shown
                 console.print(f"{name}: [red]invalid[/red] ({exc})")
         return 0

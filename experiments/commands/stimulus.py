@@ -370,7 +370,7 @@ def _list(args: argparse.Namespace) -> int:
     for name in audio_preset_names():
         print(f"  {name}")
     print("protocols (use --trial N):")
-    for name in shipped_protocols():
+    for name in shipped_protocols(kind="psychophysics"):
         try:
             print(f"  {name}: {load_protocol(name).n_trials} trials")
         except ImpepError as exc:  # a broken shipped file should not hide the others

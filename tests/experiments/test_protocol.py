@@ -191,3 +191,19 @@ def test_protocol_files_are_data_not_code():
     root = Path(__file__).resolve().parents[2] / "protocols"
     for name in THESIS_PROTOCOLS:
         assert (root / f"{name}.toml").read_text().count("[factors.") >= 1
+
+
+def test_protocol_kinds_are_listed_and_dispatched():
+    from experiments.protocol import PROTOCOL_KINDS, protocol_kind, shipped_protocols
+
+    psychophysics = shipped_protocols(kind="psychophysics")
+    assert "prerun-ambiguity" in psychophysics and "impep-session-1" not in psychophysics
+    assert shipped_protocols(kind="free-viewing-vr") == ["free-viewing-vr"]
+    assert [f"impep-session-{n}" for n in range(1, 6)] == \
+        shipped_protocols(kind="active-perception")
+    assert protocol_kind("exp1-aperture-coherence") == "psychophysics"
+    with pytest.raises(ProtocolError, match="kind: this is a protocol of kind 'active-perc"):
+        load_protocol("impep-session-1")
+    with pytest.raises(ProtocolError, match="kind must be one of"):
+        shipped_protocols(kind="nope")
+    assert set(PROTOCOL_KINDS) == {"psychophysics", "free-viewing-vr", "active-perception"}
