@@ -730,9 +730,13 @@ def _run_binaural(config: BinauralConfig, state: BinauralState, nap: np.ndarray,
                   parallel: bool) -> dict:
     m, lag_max, n = config.n_channels, config.max_lag, nap.shape[2]
     history = np.concatenate([state.nap_tail, nap], axis=-1)
-    level_history = np.concatenate([state.level_tail, np.empty((m, 4, n))], axis=-1)
-    xcorr = state.xcorr.copy()
-    levels = state.levels.copy()
+    # the kernel's time-major layouts (channels last): ear histories, lags, levels
+    ear1 = np.ascontiguousarray(history[:, 0].T)
+    ear2 = np.ascontiguousarray(history[:, 1].T)
+    level_history = np.empty((4, lag_max + n, m))
+    level_history[:, :lag_max] = state.level_tail.transpose(1, 2, 0)
+    xcorr = np.ascontiguousarray(state.xcorr.T)
+    levels = np.ascontiguousarray(state.levels.T)
     hop = config.look_hop
     first = (-state.n_nap) % hop
     n_looks = max(0, -(-(n - first) // hop))
@@ -744,7 +748,7 @@ def _run_binaural(config: BinauralConfig, state: BinauralState, nap: np.ndarray,
     # looks while the exponential windows still fill (the first 2 T of the stream or after a
     # gated buffer) compare a few samples only and are trivially coherent: not selected
     warmup = state.warm_from_nap - state.n_nap
-    kernel(history, lag_max, config.alpha, first, hop, config.nap_fs, config.compression,
+    kernel(ear1, ear2, lag_max, config.alpha, first, hop, config.nap_fs, config.compression,
            config.c0, config.coherence_floor_removed, warmup, xcorr, levels, level_history,
            tau, ild, ic, ok)
     channel = np.broadcast_to(np.arange(m)[:, None], ok.shape)
@@ -755,9 +759,9 @@ def _run_binaural(config: BinauralConfig, state: BinauralState, nap: np.ndarray,
     return {
         "n_nap": state.n_nap + n,
         "nap_tail": np.ascontiguousarray(history[..., history.shape[-1] - lag_max:]),
-        "xcorr": xcorr,
-        "levels": levels,
-        "level_tail": np.ascontiguousarray(level_history[..., level_history.shape[-1] - lag_max:]),
+        "xcorr": np.ascontiguousarray(xcorr.T),
+        "levels": np.ascontiguousarray(levels.T),
+        "level_tail": np.ascontiguousarray(level_history[:, n:].transpose(2, 0, 1)),
         "looks": looks,
     }
 
@@ -936,88 +940,94 @@ def _cochlea_lanes(x, coef, lane_channel, lane_ear, sos, power, decimation, star
             lp[k, e, q, 1] = z[q, 1, w]
 
 
-@numba.njit(cache=True)
-def _binaural_channel(k, history, lag_max, alpha, first, hop, nap_fs, compression, c0, expand,
-                      warmup, xcorr, levels, level_history, tau, ild,
-                      ic, ok):  # pragma: no cover - numba
-    """Running normalised cross-correlation of one channel and its looks (Faller & Merimaa).
+@numba.njit(cache=True, error_model="numpy")
+def _binaural_lanes(ear1, ear2, lag_max, alpha, first, hop, nap_fs, compression, c0, expand,
+                    warmup, acc, levels, level_history, tau, ild, ic, ok, k0,
+                    k1):  # pragma: no cover - compiled by numba
+    """Running normalised cross-correlation of channels ``k0 .. k1`` and their looks.
 
-    ``a12(n, m) <- (1 - alpha) a12 + alpha x1(n - d1) x2(n - d2)`` with ``d1 = max(m, 0)``,
-    ``d2 = max(-m, 0)``; the windowed powers and levels at the same offsets are the windowed
-    powers and levels of each ear delayed by ``d1`` or ``d2`` (the window is linear and time
-    invariant), read from their recent history.
+    Faller & Merimaa's ``a12(n, m) <- (1 - alpha) a12 + alpha x1(n - d1) x2(n - d2)`` with
+    ``d1 = max(m, 0)``, ``d2 = max(-m, 0)``; the windowed powers and levels at the same offsets
+    are the windowed powers and levels of each ear delayed by ``d1`` or ``d2`` (the window is
+    linear and time invariant), read from their recent history. Arrays are time-major with the
+    channels last (``ear1[t, k]``, ``acc[lag, k]``, ``level_history[q, t, k]``) so that the
+    innermost loops run across channels (SIMD lanes); lag index ``li = lag_max + m``, ``m > 0``
+    delays ear 1 by ``m``, ``m < 0`` delays ear 2 by ``-m``.
     """
     n_lags = 2 * lag_max + 1
-    n = history.shape[2] - lag_max
+    n = ear1.shape[0] - lag_max
+    width = k1 - k0
     keep = 1.0 - alpha
-    gamma = np.empty(n_lags)
-    ear1 = history[k, 0]
-    ear2 = history[k, 1]
-    # local copies of the running sums (kept in registers / L1 by the compiler); lag index
-    # li = lag_max + m, m > 0 delays ear 1 by m, m < 0 delays ear 2 by -m
-    acc = xcorr[k].copy()
-    s1, s2, s11, s22 = levels[k, 0], levels[k, 1], levels[k, 2], levels[k, 3]
+    gamma = np.empty((n_lags, width))
+    best = np.empty(width, dtype=np.int64)
     countdown = first  # NAP samples until the next look
     j = -1
     for t in range(n):
         pos = lag_max + t
-        x1 = ear1[pos]
-        x2 = ear2[pos]
-        a2 = alpha * x2
-        a1 = alpha * x1
         for m in range(lag_max + 1):  # ear 1 delayed by m (and m = 0)
-            acc[lag_max + m] = keep * acc[lag_max + m] + a2 * ear1[pos - m]
+            li = lag_max + m
+            for k in range(k0, k1):
+                acc[li, k] = keep * acc[li, k] + (alpha * ear2[pos, k]) * ear1[pos - m, k]
         for m in range(1, lag_max + 1):  # ear 2 delayed by m
-            acc[lag_max - m] = keep * acc[lag_max - m] + a1 * ear2[pos - m]
-        s1 = keep * s1 + a1
-        s2 = keep * s2 + a2
-        s11 = keep * s11 + a1 * x1
-        s22 = keep * s22 + a2 * x2
-        level_history[k, 0, pos] = s1
-        level_history[k, 1, pos] = s2
-        level_history[k, 2, pos] = s11
-        level_history[k, 3, pos] = s22
+            li = lag_max - m
+            for k in range(k0, k1):
+                acc[li, k] = keep * acc[li, k] + (alpha * ear1[pos, k]) * ear2[pos - m, k]
+        for k in range(k0, k1):
+            a1 = alpha * ear1[pos, k]
+            a2 = alpha * ear2[pos, k]
+            levels[0, k] = keep * levels[0, k] + a1
+            levels[1, k] = keep * levels[1, k] + a2
+            levels[2, k] = keep * levels[2, k] + a1 * ear1[pos, k]
+            levels[3, k] = keep * levels[3, k] + a2 * ear2[pos, k]
+            for q in range(4):
+                level_history[q, pos, k] = levels[q, k]
         if countdown != 0:
             countdown -= 1
             continue
         countdown = hop - 1
         j += 1
-        best = 0
+        # normalised correlation at every lag, and its (first) largest value per channel
         for li in range(n_lags):
             d1 = li - lag_max if li > lag_max else 0
             d2 = lag_max - li if li < lag_max else 0
-            power = level_history[k, 2, pos - d1] * level_history[k, 3, pos - d2]
-            gamma[li] = acc[li] / math.sqrt(power) if power > 1e-300 else 0.0
-            if gamma[li] > gamma[best]:
-                best = li
-        interior = 0 < best < n_lags - 1
-        offset = 0.0
-        peak = gamma[best]
-        if interior:
-            g0, g1, g2 = gamma[best - 1], gamma[best], gamma[best + 1]
-            curvature = g0 - 2.0 * g1 + g2
-            if curvature < -1e-12:  # parabola through the three samples around the peak
-                offset = min(0.5, max(-0.5, 0.5 * (g0 - g2) / curvature))
-                peak = g1 - 0.25 * (g0 - g2) * offset
-        d1 = best - lag_max if best > lag_max else 0
-        d2 = lag_max - best if best < lag_max else 0
-        l1 = level_history[k, 0, pos - d1]
-        l2 = level_history[k, 1, pos - d2]
-        tau[k, j] = (best - lag_max + offset) / nap_fs
-        valid = l1 > 1e-300 and l2 > 1e-300
-        coherence = min(1.0, max(0.0, peak))
-        if expand and valid:
-            # the normalised correlation of independent signals with these windowed means and
-            # powers: the floor a of the range [a, 1] the rectified NAP compresses IC into
-            floor = l1 * l2 / math.sqrt(level_history[k, 2, pos - d1]
-                                        * level_history[k, 3, pos - d2])
-            coherence = (max(0.0, min(1.0, (peak - floor) / (1.0 - floor)))
-                         if floor < 1.0 - 1e-9 else 0.0)
-        ic[k, j] = coherence
-        ild[k, j] = 10.0 * math.log10(l1 / l2) / compression if valid else 0.0
-        ok[k, j] = interior and valid and coherence > c0 and t >= warmup
-    xcorr[k] = acc
-    levels[k, 0], levels[k, 1], levels[k, 2], levels[k, 3] = s1, s2, s11, s22
+            for k in range(k0, k1):
+                power = level_history[2, pos - d1, k] * level_history[3, pos - d2, k]
+                gamma[li, k - k0] = acc[li, k] / math.sqrt(power) if power > 1e-300 else 0.0
+        for w in range(width):
+            best[w] = 0
+        for li in range(1, n_lags):
+            for w in range(width):
+                if gamma[li, w] > gamma[best[w], w]:
+                    best[w] = li
+        for k in range(k0, k1):
+            w = k - k0
+            b = best[w]
+            interior = 0 < b < n_lags - 1
+            offset = 0.0
+            peak = gamma[b, w]
+            if interior:
+                g0, g1, g2 = gamma[b - 1, w], gamma[b, w], gamma[b + 1, w]
+                curvature = g0 - 2.0 * g1 + g2
+                if curvature < -1e-12:  # parabola through the three samples around the peak
+                    offset = min(0.5, max(-0.5, 0.5 * (g0 - g2) / curvature))
+                    peak = g1 - 0.25 * (g0 - g2) * offset
+            d1 = b - lag_max if b > lag_max else 0
+            d2 = lag_max - b if b < lag_max else 0
+            l1 = level_history[0, pos - d1, k]
+            l2 = level_history[1, pos - d2, k]
+            tau[k, j] = (b - lag_max + offset) / nap_fs
+            valid = l1 > 1e-300 and l2 > 1e-300
+            coherence = min(1.0, max(0.0, peak))
+            if expand and valid:
+                # the normalised correlation of independent signals with these windowed means
+                # and powers: the floor a of the range [a, 1] the rectified NAP compresses IC
+                floor = l1 * l2 / math.sqrt(level_history[2, pos - d1, k]
+                                            * level_history[3, pos - d2, k])
+                coherence = (max(0.0, min(1.0, (peak - floor) / (1.0 - floor)))
+                             if floor < 1.0 - 1e-9 else 0.0)
+            ic[k, j] = coherence
+            ild[k, j] = 10.0 * math.log10(l1 / l2) / compression if valid else 0.0
+            ok[k, j] = interior and valid and coherence > c0 and t >= warmup
 
 
 @numba.njit(cache=True)
@@ -1037,21 +1047,22 @@ def _cochlea_parallel(x, coef, lane_channel, lane_ear, sos, power, decimation, s
 
 
 @numba.njit(cache=True)
-def _binaural_serial(history, lag_max, alpha, first, hop, nap_fs, compression, c0, expand,
-                     warmup, xcorr, levels, level_history, tau, ild, ic,
-                     ok):  # pragma: no cover - numba
-    for k in range(history.shape[0]):
-        _binaural_channel(k, history, lag_max, alpha, first, hop, nap_fs, compression, c0,
-                          expand, warmup, xcorr, levels, level_history, tau, ild, ic, ok)
+def _binaural_serial(ear1, ear2, lag_max, alpha, first, hop, nap_fs, compression, c0, expand,
+                     warmup, acc, levels, level_history, tau, ild, ic,
+                     ok):  # pragma: no cover - compiled by numba
+    _binaural_lanes(ear1, ear2, lag_max, alpha, first, hop, nap_fs, compression, c0, expand,
+                    warmup, acc, levels, level_history, tau, ild, ic, ok, 0, ear1.shape[1])
 
 
 @numba.njit(cache=True, parallel=True)
-def _binaural_parallel(history, lag_max, alpha, first, hop, nap_fs, compression, c0, expand,
-                       warmup, xcorr, levels, level_history, tau, ild, ic,
-                       ok):  # pragma: no cover - numba
-    for k in numba.prange(history.shape[0]):
-        _binaural_channel(k, history, lag_max, alpha, first, hop, nap_fs, compression, c0,
-                          expand, warmup, xcorr, levels, level_history, tau, ild, ic, ok)
+def _binaural_parallel(ear1, ear2, lag_max, alpha, first, hop, nap_fs, compression, c0, expand,
+                       warmup, acc, levels, level_history, tau, ild, ic,
+                       ok):  # pragma: no cover - compiled by numba
+    m = ear1.shape[1]
+    for block in numba.prange((m + _LANE_BLOCK - 1) // _LANE_BLOCK):
+        _binaural_lanes(ear1, ear2, lag_max, alpha, first, hop, nap_fs, compression, c0,
+                        expand, warmup, acc, levels, level_history, tau, ild, ic, ok,
+                        block * _LANE_BLOCK, min(m, (block + 1) * _LANE_BLOCK))
 
 
 def _kernels(parallel: bool):

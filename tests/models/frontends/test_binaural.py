@@ -191,6 +191,46 @@ def test_single_precision_power_is_accurate(value, exponent):
     np.testing.assert_allclose(values, expected, rtol=4e-7)
 
 
+
+def test_running_cross_correlation_equals_a_numpy_reference():
+    # pins the compiled correlation kernel (channels as SIMD lanes) to Faller & Merimaa's
+    # windowed correlation computed lag by lag with scipy.signal.lfilter
+    import scipy.signal
+
+    from models.frontends.binaural import _run_binaural
+
+    config = BinauralConfig(fs=16000, n_channels=3)
+    left, right = _delayed_pair(_noise(6000, seed=8), 3, 2.0)
+    nap = neural_activity_pattern(config, left, right)
+    out = _run_binaural(config, init_state(config), nap, False)
+    lag_max, alpha, n = config.max_lag, config.alpha, nap.shape[2]
+
+    def window(signal):
+        return scipy.signal.lfilter([alpha], [1.0, alpha - 1.0], signal)
+
+    def delayed(signal, d):
+        return np.concatenate([np.zeros(d), signal[:n - d]])
+
+    looks = out["looks"]
+    assert len(looks) > 100
+    for k in range(config.n_channels):
+        x1, x2 = nap[k, 0], nap[k, 1]
+        a12, power = [], []
+        for li in range(2 * lag_max + 1):
+            d1, d2 = max(li - lag_max, 0), max(lag_max - li, 0)
+            a12.append(window(delayed(x1, d1) * delayed(x2, d2)))
+            power.append(delayed(window(x1 * x1), d1) * delayed(window(x2 * x2), d2))
+        a12, power = np.array(a12), np.array(power)
+        np.testing.assert_allclose(out["xcorr"][k], a12[:, -1], rtol=1e-12)
+        gamma = np.where(power > 1e-300, a12 / np.sqrt(np.maximum(power, 1e-300)), 0.0)
+        mine = looks.channel == k
+        for t_s, tau in zip(looks.t[mine], looks.tau[mine], strict=True):
+            g = gamma[:, round(t_s * config.nap_fs)]
+            best = int(np.argmax(g))
+            g0, g1, g2 = g[best - 1], g[best], g[best + 1]  # selected looks are interior
+            offset = np.clip(0.5 * (g0 - g2) / (g0 - 2 * g1 + g2), -0.5, 0.5)
+            assert tau == pytest.approx((best - lag_max + offset) / config.nap_fs, abs=1e-9)
+
 def test_histograms_equal_bincount():
     from models.frontends.binaural import _histograms
 
