@@ -24,7 +24,8 @@ Logs (:class:`RunLog`; BIDS-style TSV files, each with a JSON sidecar describing
 the run folder): the gaze time line (one row per step: time, gaze cell, angles, dominating
 level, decision, command), the fixation list, the BVM occupancy snapshot at each gaze shift
 (``snapshots/*.npz``), per-stage timings, the head commands, and ``run.json`` with the protocol,
-the seed, the device gaps and the summary. A simulated run is deterministic, so ``run.json`` is
+the seed, the device gaps and the summary; with ``rerun=`` a rerun recording
+(:class:`reports.rerun_log.RerunLogger`). A simulated run is deterministic, so ``run.json`` is
 also its replay recipe (:func:`replay_run` re-creates the simulated head from the scenario and
 seed, drives it with the logged commands and feeds the measurements through ``perceive``); with
 ``record=True`` the measurements themselves are saved (``measurements/*.npz``) and
@@ -665,9 +666,13 @@ def run_session(protocol: SessionProtocol, rig: Rig, config: PerceptionConfig, o
     recorder = _Recorder(out / "measurements") if record else None
     rerun_log = None
     if rerun is not None:
-        from experiments.perception_rerun import PerceptionRecording
+        from reports.rerun_log import RerunLogger
 
-        rerun_log = PerceptionRecording(Path(rerun), config.bvm, application=protocol.name)
+        scenario = None if rig.simulation is None else rig.simulation.scene.name
+        rerun_log = RerunLogger(Path(rerun), config.bvm, camera=config.camera,
+                                run_info={"protocol": protocol.name, "seed": protocol.seed,
+                                          "scenario": scenario,
+                                          "hierarchy": protocol.hierarchy.preset})
     devices = {"stereo-camera": rig.cameras, "audio-input": rig.microphones,
                "imu": rig.imu, "head": rig.head}
     gaps: list[dict] = []
@@ -716,7 +721,9 @@ def run_session(protocol: SessionProtocol, rig: Rig, config: PerceptionConfig, o
             for s in STAGES:
                 stage_totals[s] += maps.timings[s]
             if rerun_log is not None:
-                rerun_log.log_step(maps, command is not None)
+                images = {"left": frames[-1].left, "right": frames[-1].right} if frames else None
+                rerun_log.log_perception(maps, bvm_state=state.bvm, images=images,
+                                         key_frame=command is not None)
             if progress is not None:
                 progress(n * period, n_steps * period)
     finally:

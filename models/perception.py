@@ -108,7 +108,7 @@ from models.frontends.saliency import (
     project_to_grid,
 )
 from models.frontends.stereo import METHODS, StereoMatcher, to_grey
-from models.hierarchy import HierarchyParams, dominant_level, gaze_log_posterior, ior_map
+from models.hierarchy import HierarchyParams, ior_map, level_log_densities
 from models.sensors.audition import BinauralCalibration, binaural_loglik, sound_source_map
 from models.sensors.vestibular import (
     SENSOR_TO_EGOCENTRIC,
@@ -144,7 +144,7 @@ EGOMOTION_SOURCES = ("vestibular", "encoders")
 
 #: Stages whose wall-clock time :func:`perceive` reports, in ms (Fig. 4.5's lanes).
 STAGES = ("vestibular", "stereo", "vision_model", "saliency", "binaural", "audition_model",
-          "bvm", "exploration", "hierarchy", "total")
+          "bvm", "gaze", "total")
 
 #: Log-posterior values within this many nats of the maximum count as the same maximum.
 TIE_NATS = 1e-4
@@ -557,7 +557,8 @@ class PerceptionMaps:
     n_buffers, n_sources, n_imu : int
         Audio buffers processed, sound sources detected, IMU samples used.
     timings : dict of str to float
-        Wall-clock ms per stage of :data:`STAGES` (reported only; no result depends on it).
+        Wall-clock ms per stage of :data:`STAGES` (reported only; no result depends on it);
+        ``gaze`` is U, Q, R, the posterior and the decision.
     notes : tuple of str
         Anything unusual about the step (missing modality, fallbacks).
     """
@@ -737,28 +738,24 @@ def perceive(config: PerceptionConfig, state: PerceptionState,
     occupancy.block_until_ready()
     timings["bvm"] = _ms(clock)
 
-    # 5. U, Q, R -> gaze posterior
-    clock = time.perf_counter()
-    U = uncertainty_interest(cfg, bvm_state)
-    U.block_until_ready()
-    timings["exploration"] = _ms(clock)
+    # 5. U, Q, R -> gaze posterior (one compiled kernel: U, the level densities of eq. 5.5,
+    #    their sum, the reach mask, the tie-broken argmax and each level's pull there)
     clock = time.perf_counter()
     _refresh(held, held_t, {}, t, config.saliency_params)
-    Q: dict[str, Any] = {}
-    for name in config.active_saliency:
-        if name == "auditory":
-            Q[name] = held.get(name, zeros)
-        else:
-            Q[name] = held.get(name, zeros)
+    Q = {name: held.get(name, zeros) for name in config.active_saliency}
     R = _ior(cfg, fixation_cell)
-    log_posterior = gaze_log_posterior(config.hierarchy, U, Q, R)
     reach = _reach_mask(cfg, config.pan_range_deg, config.tilt_range_deg, map_offset)
     heading = (direction[0] + map_offset[0] * cfg.d_theta,
                direction[1] + map_offset[1] * cfg.d_phi)
-    log_posterior, choice = _choose(cfg, log_posterior, reach,
-                                    jnp.asarray(heading, jnp.float32))
-    flat, gaze_value = np.asarray(choice).tolist()  # one transfer: [flat index, its value]
-    gaze_cell = tuple(int(v) for v in np.unravel_index(int(flat), cfg.shape))
+    theta_axis, phi_axis = _direction_axes(cfg)
+    # a switched-off (uniform) saliency level adds 0 everywhere: it is left out of the kernel
+    weighted = {n: q for n, q in Q.items() if not config.hierarchy.saliency[n].is_uniform}
+    U, log_posterior, summary = _gaze_kernel(cfg, config.hierarchy, bvm_state, weighted, R,
+                                             reach, theta_axis, phi_axis,
+                                             jnp.asarray(heading, jnp.float32))
+    summary = np.asarray(summary)  # one transfer: flat index, its value, each level's pull
+    flat, gaze_value, pulls = int(summary[0]), float(summary[1]), summary[2:]
+    gaze_cell = tuple(int(v) for v in np.unravel_index(flat, cfg.shape))
     _, theta_c, phi_c = cfg.cell_center(*gaze_cell)
     gaze_angles = (float(theta_c), float(phi_c))
     gaze_neck = (gaze_angles[0] - map_offset[0] * cfg.d_theta,
@@ -769,7 +766,7 @@ def perceive(config: PerceptionConfig, state: PerceptionState,
                 and t - phase_since >= config.fixation_s - 1e-9)
     command = dominant = None
     if decision:
-        dominant = dominant_level(config.hierarchy, U, Q, R, gaze_cell)
+        dominant = _level_names(config.hierarchy, weighted)[int(np.argmax(pulls))]
         if gaze_cell != fixation_cell:
             pan = float(np.clip(gaze_neck[0], *np.radians(config.pan_range_deg)))
             tilt = float(np.clip(gaze_neck[1], *np.radians(config.tilt_range_deg)))
@@ -777,7 +774,7 @@ def perceive(config: PerceptionConfig, state: PerceptionState,
             fixation_cell = gaze_cell
             phase, phase_since = "shifting", t
             last_right = None
-    timings["hierarchy"] = _ms(clock)
+    timings["gaze"] = _ms(clock)
     timings["total"] = _ms(start)
 
     new_state = state.replace(
@@ -789,7 +786,7 @@ def perceive(config: PerceptionConfig, state: PerceptionState,
         frames_used=frames_used)
     maps = PerceptionMaps(
         t=t, step=state.step, occupancy=occupancy, U=U, Q=Q, R=R, log_posterior=log_posterior,
-        gaze_cell=gaze_cell, gaze_value=float(gaze_value), gaze_angles=gaze_angles,
+        gaze_cell=gaze_cell, gaze_value=gaze_value, gaze_angles=gaze_angles,
         gaze_neck=gaze_neck, gaze_neck_cell=neck_cell(cfg, gaze_cell, map_offset),
         decision=decision, command=command, dominant=dominant, phase=phase, shift=shift,
         head_direction=direction, map_offset=map_offset, vision_used=vision_used,
@@ -1055,9 +1052,21 @@ def _reach_mask(cfg: BVMConfig, pan_range_deg, tilt_range_deg, map_offset) -> ja
     return jnp.asarray(mask)
 
 
-@jax.jit
-def _choose_kernel(log_posterior, reach, theta, phi, heading):
-    masked = jnp.where(reach[None], log_posterior, -jnp.inf)
+def _level_names(params: HierarchyParams, Q: Mapping[str, Any]) -> tuple[str, ...]:
+    """Levels of eq. 5.5 in the order of the kernel's pulls: the keys of
+    :func:`models.hierarchy.level_log_densities`, which come out of ``jax.jit`` sorted."""
+    return tuple(sorted(("exploration", *[n for n in params.saliency if n in Q], "ior")))
+
+
+def _gaze(cfg: BVMConfig, params: HierarchyParams, bvm_state: BVMState, Q, R, reach, theta,
+          phi, heading):
+    U = uncertainty_interest(cfg, bvm_state)                       # eq. 4.3
+    levels = level_log_densities(params, U, Q, R)                  # eqs 5.1-5.4
+    total = levels["exploration"]     # eq. 5.5, summed in the order of gaze_log_posterior
+    for name, value in levels.items():
+        if name != "exploration":
+            total = total + value
+    masked = jnp.where(reach[None], total, -jnp.inf)
     best = jnp.max(masked)
     tied = masked >= best - TIE_NATS
     closeness = (jnp.sin(phi)[None, :] * jnp.sin(heading[1])
@@ -1065,13 +1074,15 @@ def _choose_kernel(log_posterior, reach, theta, phi, heading):
                  * jnp.cos(theta[:, None] - heading[0]))
     score = jnp.where(tied, jnp.broadcast_to(closeness[None], masked.shape), -jnp.inf)
     flat = jnp.argmax(score.reshape(-1))
-    return masked, jnp.stack([flat.astype(jnp.float32), masked.reshape(-1)[flat]])
+    # each level's pull at the chosen cell: its log-density there minus its mean over all
+    # cells (the advantage of models.hierarchy.dominant_level)
+    pulls = [levels[name].reshape(-1)[flat] - jnp.mean(levels[name])
+             for name in _level_names(params, Q)]
+    summary = jnp.stack([flat.astype(jnp.float32), masked.reshape(-1)[flat], *pulls])
+    return U, masked, summary
 
 
-def _choose(cfg: BVMConfig, log_posterior, reach, heading):
-    """Masked posterior and its argmax, ties to the direction nearest ``heading`` (map frame)."""
-    theta, phi = _direction_axes(cfg)
-    return _choose_kernel(log_posterior, reach, theta, phi, heading)
+_gaze_kernel = jax.jit(_gaze, static_argnums=0)
 
 
 @lru_cache(maxsize=8)

@@ -249,3 +249,21 @@ def test_replaying_the_same_measurements_gives_the_same_gazes_and_maps():
     np.testing.assert_array_equal(np.asarray(occupancy(first_state.bvm)),
                                   np.asarray(occupancy(second_state.bvm)))
     assert all(set(m.timings) >= {"bvm", "total"} for m in first)
+
+
+def test_the_fused_gaze_kernel_is_eq_5_5_of_the_hierarchy_module():
+    from models.hierarchy import dominant_level, gaze_log_posterior
+
+    cfg = config(fixation_s=0.0, hierarchy=HierarchyParams())
+    steps = [Measurements(t=0.05 * (n + 1), frames=[plane_frame(0.05 * n)], head=head())
+             for n in range(3)]
+    _, maps = run(cfg, steps)
+    for m in maps:
+        reference = np.asarray(gaze_log_posterior(cfg.hierarchy, m.U, m.Q, m.R))
+        ours = np.asarray(m.log_posterior)
+        reachable = np.isfinite(ours)
+        np.testing.assert_allclose(ours[reachable], reference[reachable], rtol=1e-6,
+                                   atol=1e-6)
+        assert m.gaze_value == pytest.approx(float(reference[m.gaze_cell]), abs=1e-5)
+        assert m.gaze_value >= ours[reachable].max() - 1e-4
+        assert m.dominant == dominant_level(cfg.hierarchy, m.U, m.Q, m.R, m.gaze_cell)
