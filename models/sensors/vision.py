@@ -565,10 +565,10 @@ def _cached_kernel(cfg, camera, sigma_min, p_empty, view, with_confidence):
         j = _fast_index(_fast_atan2(y, horizontal), cfg.phi_min, cfg.d_phi, cfg.n_phi, False, 0)
         log_distance = jnp.log(jnp.maximum(rho - cfg.rho_min, 1e-30) / cfg.log_unit)
         k = jnp.clip(jnp.ceil(log_distance * inv_log_base).astype(jnp.int32) - 1, 0, n - 1)
-        # Materialise the per-pixel geometry once: without the barrier XLA re-fuses the whole
-        # atan chain into every consumer below (measured: 3x slower).
-        i, j, k, beyond, too_near, valid = jax.lax.optimization_barrier(
-            (i, j, k, rho > rho_max, rho <= rho_near, valid))
+        # Materialise the per-pixel geometry once: otherwise XLA re-fuses the whole atan chain
+        # into every consumer below.
+        i, j, k, beyond, too_near, valid = _materialise(
+            (i, j, k, rho > rho_max, rho <= rho_near, valid), jnp.sum(valid) >= 0)
         in_field = (i >= 0) & (j >= 0)
         use = valid & in_field & ~too_near
         counts = jnp.stack([jnp.sum(m, dtype=jnp.int32) for m in (
@@ -582,15 +582,16 @@ def _cached_kernel(cfg, camera, sigma_min, p_empty, view, with_confidence):
             # Linear in 1 / sigma^2 between the two levels: exact for the Gaussian tails
             # (-r^2 / 2 sigma^2), which dominate the values far from the reading.
             frac = (lam * lam * jnp.exp(2.0 * step * low) - 1.0) * (1.0 / math.expm1(-2 * step))
-            row, frac, direction = jax.lax.optimization_barrier(
-                (reading * n_levels + low, jnp.clip(frac, 0.0, 1.0), direction))
+            # materialised, or the gathers recompute a pixel's row for each of its 2N values
+            row, frac, direction = _materialise(
+                (reading * n_levels + low, jnp.clip(frac, 0.0, 1.0), direction), counts[0] >= 0)
             row, frac, direction = row.ravel(), frac.ravel()[:, None], direction.ravel()
             values = table[row] * (1.0 - frac) + table[row + 1] * frac
             summed = jax.ops.segment_sum(values, direction, num_segments=n_dirs)  # (dirs, 2N)
         else:
             # Without confidence every pixel of a direction with the same reading contributes
             # the same table row: count pixels per (direction, reading), then one matmul.
-            slot = jax.lax.optimization_barrier(direction * (n + 1) + reading).ravel()
+            slot = _materialise(direction * (n + 1) + reading, counts[0] >= 0).ravel()
             counts_per_slot = jnp.zeros(n_dirs * (n + 1), jnp.float32).at[slot].add(
                 1.0, mode="drop")
             summed = counts_per_slot.reshape(n_dirs, n + 1) @ table
@@ -598,6 +599,20 @@ def _cached_kernel(cfg, camera, sigma_min, p_empty, view, with_confidence):
         return grid[0], grid[1], counts
 
     return jax.jit(kernel)
+
+
+def _materialise(values, predicate):
+    """``values``, computed once into buffers before any consumer reads them (inside jit).
+
+    XLA's CPU pipeline drops ``jax.lax.optimization_barrier`` before fusion (jax 0.10) and
+    then fuses cheap-looking producers into every consumer: the table gathers recomputed each
+    pixel's reading (a logarithm) and sigma level for every one of the ``2 N`` values they
+    read, and the pixel counts recomputed the atan chain (measured: the kernel ran 2x
+    slower). A conditional is a computation boundary that fusion does not cross;
+    ``predicate`` is always true but data-dependent, so XLA cannot fold the conditional away.
+    """
+    return jax.lax.cond(predicate, lambda v: v,
+                        lambda v: jax.tree_util.tree_map(jnp.zeros_like, v), values)
 
 
 def _is_measurement(obj: Any) -> bool:

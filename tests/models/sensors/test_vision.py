@@ -397,6 +397,27 @@ def test_kernel_composes_inside_jit():
     assert float(total) == pytest.approx(float(jnp.sum(lo - le)), rel=1e-5)
 
 
+
+@pytest.mark.parametrize("with_confidence", [True, False])
+def test_kernel_is_the_same_jitted_vmapped_and_direct(with_confidence):
+    # the kernel's materialisation points (conditionals, see vision._materialise) must be
+    # transparent: under an outer jit and under vmap (where a conditional becomes a select)
+    kernel = make_depth_to_loglik(SMALL_CFG, SMALL_CAM, view="left",
+                                  with_confidence=with_confidence)
+    rng = np.random.default_rng(4)
+    shape = (2, SMALL_CAM.height, SMALL_CAM.width)
+    depth = rng.uniform(1.2, 9.0, shape).astype(np.float32)
+    depth[:, :5] = np.nan
+    conf = rng.uniform(0.0, 1.0, shape).astype(np.float32)
+    direct = [kernel(depth[f], conf[f]) for f in range(2)]
+    jitted = jax.jit(lambda d, c: kernel(d, c))(depth[1], conf[1])
+    mapped = jax.vmap(kernel)(depth, conf)
+    for a, b in zip(direct[1], jitted, strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for f in range(2):
+        for a, b in zip(direct[f], mapped, strict=True):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b)[f], rtol=1e-6, atol=1e-4)
+
 @pytest.mark.parametrize(
     "depth, confidence, kwargs, match",
     [
