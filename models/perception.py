@@ -541,7 +541,8 @@ class PerceptionMaps:
         ``(pan, tilt)`` in radians to send to the head (a gaze shift), or None.
     dominant : str or None
         At a decision, the hierarchy level that pulled the gaze most
-        (:func:`models.hierarchy.dominant_level`).
+        (:func:`models.hierarchy.dominant_level`); None when no level pulled the chosen cell
+        above its average (a flat posterior: the gaze stays near the heading).
     phase : str
         ``"fixating"`` or ``"shifting"`` after the step.
     shift : tuple of int
@@ -766,7 +767,9 @@ def perceive(config: PerceptionConfig, state: PerceptionState,
                 and t - phase_since >= config.fixation_s - 1e-9)
     command = dominant = None
     if decision:
-        dominant = _level_names(config.hierarchy, weighted)[int(np.argmax(pulls))]
+        # the level with the largest pull; None when none pulled (a flat posterior)
+        best = int(np.argmax(pulls))
+        dominant = _level_names(config.hierarchy, weighted)[best] if pulls[best] > 0 else None
         if gaze_cell != fixation_cell:
             pan = float(np.clip(gaze_neck[0], *np.radians(config.pan_range_deg)))
             tilt = float(np.clip(gaze_neck[1], *np.radians(config.tilt_range_deg)))

@@ -183,7 +183,7 @@ def test_baseline_logs_are_bids_style_tables_with_sidecars(baseline):
     run = json.loads((folder / "run.json").read_text())
     assert run["seed"] == 0 and run["scenario"] == "two-speakers" and run["simulated"]
     assert {r["dominant"] for r in fixations} <= {"exploration", "auditory", "face",
-                                                  "optical_flow", "ior"}
+                                                  "optical_flow", "ior", "n/a"}
 
 
 # -------------------------------------------------------------------------------- replay

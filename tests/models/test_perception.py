@@ -266,4 +266,5 @@ def test_the_fused_gaze_kernel_is_eq_5_5_of_the_hierarchy_module():
                                    atol=1e-6)
         assert m.gaze_value == pytest.approx(float(reference[m.gaze_cell]), abs=1e-5)
         assert m.gaze_value >= ours[reachable].max() - 1e-4
-        assert m.dominant == dominant_level(cfg.hierarchy, m.U, m.Q, m.R, m.gaze_cell)
+        if m.decision:
+            assert m.dominant == dominant_level(cfg.hierarchy, m.U, m.Q, m.R, m.gaze_cell)
