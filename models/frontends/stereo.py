@@ -280,9 +280,9 @@ class StereoMatcher:
                               f"images are {w}x{h}")
         if self.method == "population":
             disparity, confidence = self._population(grey_l, grey_r)
+            cyclopean = _cyclopean(grey_l, grey_r, disparity)
         else:
-            disparity, confidence = self._consistency(grey_l, grey_r)
-        cyclopean = _cyclopean(grey_l, grey_r, disparity)
+            disparity, confidence, cyclopean = self._consistency(grey_l, grey_r)
         depth = None
         if self.camera is not None:
             depth = np.asarray(self.camera.depth_from_disparity(disparity), dtype=np.float32)
@@ -316,28 +316,29 @@ class StereoMatcher:
         return make(self.min_disparity), make(self.min_disparity)
 
     def _consistency(self, grey_l: np.ndarray, grey_r: np.ndarray):
-        raw_l = self._left.compute(grey_l, grey_r)
-        raw_r = self._right.compute(np.ascontiguousarray(grey_r[:, ::-1]),
-                                    np.ascontiguousarray(grey_l[:, ::-1]))[:, ::-1]
-        d_l = _from_fixed_point(raw_l, self.min_disparity)
-        d_r = _from_fixed_point(raw_r, self.min_disparity)
-        h, w = d_l.shape
-        u = np.arange(w, dtype=np.float32)[None, :] - np.nan_to_num(d_l, nan=0.0)
-        v = np.broadcast_to(np.arange(h, dtype=np.float32)[:, None], (h, w))
-        # d_R at the matching right pixel; NaN propagates from invalid right pixels
-        back = cv2.remap(d_r, np.ascontiguousarray(u, dtype=np.float32),
-                         np.ascontiguousarray(v, dtype=np.float32), cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
-        nearest = cv2.remap(d_r, np.ascontiguousarray(u, dtype=np.float32),
-                            np.ascontiguousarray(v, dtype=np.float32), cv2.INTER_NEAREST,
-                            borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
-        # at a depth edge the interpolation mixes two surfaces: fall back to the nearest pixel
-        back = np.where(np.isfinite(back), back, nearest)
-        difference = np.abs(d_l - back)
-        valid = np.isfinite(d_l) & np.isfinite(difference) & (difference <= self.lr_max_diff_px)
-        confidence = np.where(valid, np.exp(-0.5 * (difference / self.lr_sigma_px) ** 2), 0.0)
-        disparity = np.where(valid, d_l, np.nan)
-        return disparity.astype(np.float32), confidence.astype(np.float32)
+        disparity, difference, cyclopean = self._check(
+            self._left.compute(grey_l, grey_r),
+            # the right view's disparities, as left-view ones of the mirrored pair
+            self._right.compute(np.ascontiguousarray(grey_r[:, ::-1]),
+                                np.ascontiguousarray(grey_l[:, ::-1])),
+            grey_l, grey_r)
+        # lambda = exp(-(difference / sigma)^2 / 2) in float32, in place; NaN (invalid) -> 0
+        confidence = np.divide(difference, np.float32(self.lr_sigma_px))
+        np.square(confidence, out=confidence)
+        np.multiply(confidence, np.float32(-0.5), out=confidence)
+        np.exp(confidence, out=confidence)
+        return disparity, np.nan_to_num(confidence, copy=False, nan=0.0), cyclopean
+
+    def _check(self, raw_left, raw_mirrored, grey_l, grey_r):
+        """Left-right check and cyclopean image of the matchers' fixed-point outputs."""
+        h, w = raw_left.shape
+        disparity = np.empty((h, w), np.float32)
+        difference = np.empty((h, w), np.float32)
+        cyclopean = np.empty((h, w), np.float32)
+        _left_right_check(raw_left, raw_mirrored, 16 * self.min_disparity,
+                          np.float32(self.lr_max_diff_px), grey_l, grey_r, disparity,
+                          difference, cyclopean)
+        return disparity, difference, cyclopean
 
     # -- Henkel's coherence detection (eqs 2.1-2.2) --------------------------------------------
 
@@ -420,12 +421,6 @@ def to_grey(image, name: str = "image") -> np.ndarray:
     return np.ascontiguousarray(a)
 
 
-def _from_fixed_point(raw: np.ndarray, min_disparity: int) -> np.ndarray:
-    """OpenCV's 1/16-pixel disparities to pixels, NaN where the matcher rejected the pixel."""
-    disparity = raw.astype(np.float32) / 16.0
-    return np.where(raw < 16 * min_disparity, np.nan, disparity).astype(np.float32)
-
-
 def _cyclopean(grey_l: np.ndarray, grey_r: np.ndarray, disparity: np.ndarray) -> np.ndarray:
     """``(I_L(u) + I_R(u - d)) / 2`` on the left grid; ``I_L`` where ``d`` is invalid (eq. 2.3)."""
     h, w = grey_l.shape
@@ -438,6 +433,74 @@ def _cyclopean(grey_l: np.ndarray, grey_r: np.ndarray, disparity: np.ndarray) ->
                       borderMode=cv2.BORDER_REPLICATE)
     return np.where(valid, 0.5 * (left + right), left).astype(np.float32)
 
+
+@numba.njit(cache=True, error_model="numpy")
+def _left_right_check(raw_left, raw_mirrored, invalid_below, max_diff, grey_l, grey_r,
+                      disparity, difference, cyclopean):  # pragma: no cover - numba
+    """Left-right consistency and the cyclopean image in one pass over the pixels (eq. 2.3).
+
+    ``raw_left`` and ``raw_mirrored`` are OpenCV's 1/16-pixel disparities of the left image
+    and of the mirrored pair (column ``w - 1 - x`` of the latter is the right view's column
+    ``x``); values below ``invalid_below`` are rejections. Writes the left disparity (NaN where
+    invalid), ``|d_L(u) - d_R(u - d_L(u))|`` (NaN where invalid) and the cyclopean image.
+    ``d_R`` is read as ``cv2.remap`` reads it -- bilinear taps weighted by the fractional
+    column, NaN when any tap of the 2x2 neighbourhood is NaN or outside, then the nearest
+    pixel (column rounded half to even) where that is NaN -- and the cyclopean image as
+    ``cv2.remap`` with replicated borders does. The right pixel ``u - d`` is a multiple of
+    1/16 pixel, so its column and weights come exactly from integer arithmetic on
+    ``16 u - raw``; the results equal the NumPy/OpenCV formulation (pinned in the tests).
+    """
+    h, w = raw_left.shape
+    nan = np.float32(np.nan)
+    one, half, sixteenth = np.float32(1.0), np.float32(0.5), np.float32(1.0 / 16.0)
+    for y in range(h):
+        for x in range(w):
+            left = np.float32(grey_l[y, x])
+            raw = np.int64(raw_left[y, x])
+            gap = nan
+            d = nan
+            if raw >= invalid_below:
+                d = np.float32(raw) * sixteenth
+                position = 16 * x - raw  # 16 (u - d), an integer
+                x0 = position >> 4  # floor
+                fx = np.float32(position & 15) * sixteenth
+                back = nan
+                if 0 <= x0 and x0 + 1 < w and y + 1 < h:
+                    s0 = _right_disparity(raw_mirrored, invalid_below, y, x0, w)
+                    s1 = _right_disparity(raw_mirrored, invalid_below, y, x0 + 1, w)
+                    s2 = _right_disparity(raw_mirrored, invalid_below, y + 1, x0, w)
+                    s3 = _right_disparity(raw_mirrored, invalid_below, y + 1, x0 + 1, w)
+                    if s0 + s1 + s2 + s3 == s0 + s1 + s2 + s3:  # no NaN among the taps
+                        back = s0 * (one - fx) + s1 * fx
+                if back != back:  # at a depth edge: the nearest pixel
+                    nearest = (position + 8) >> 4
+                    if position & 15 == 8 and nearest & 1:
+                        nearest -= 1  # round half to even
+                    if 0 <= nearest < w:
+                        back = _right_disparity(raw_mirrored, invalid_below, y, nearest, w)
+                gap = abs(d - back)
+                if not gap <= max_diff:  # also NaN
+                    gap = nan
+            difference[y, x] = gap
+            if gap == gap:
+                disparity[y, x] = d
+                position = 16 * x - raw
+                x0 = position >> 4
+                fx = np.float32(position & 15) * sixteenth
+                a = np.float32(grey_r[y, min(max(x0, 0), w - 1)])
+                b = np.float32(grey_r[y, min(max(x0 + 1, 0), w - 1)])
+                cyclopean[y, x] = half * (left + (a * (one - fx) + b * fx))
+            else:
+                disparity[y, x] = nan
+                cyclopean[y, x] = left
+
+
+@numba.njit(inline="always")
+def _right_disparity(raw_mirrored, invalid_below, y, x, w):  # pragma: no cover - numba
+    """The right view's disparity at column ``x`` of row ``y`` (pixels, NaN if rejected)."""
+    raw = raw_mirrored[y, w - 1 - x]
+    return np.float32(raw) * np.float32(1.0 / 16.0) if raw >= invalid_below else np.float32(
+        np.nan)
 
 def _prefilter(grey: np.ndarray) -> np.ndarray:
     """Horizontal Sobel response plus a tenth of the intensity (robust to brightness offsets)."""

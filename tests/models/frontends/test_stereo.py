@@ -62,6 +62,50 @@ def test_synthetic_plane_and_box_disparity(scene, method, within, coverage):
     assert m.disparity.dtype == np.float32 and m.confidence.dtype == np.float32
 
 
+
+def _opencv_left_right_check(matcher, grey_l, grey_r):
+    """The left-right check and cyclopean image written with NumPy and ``cv2.remap``."""
+    def pixels(raw):
+        return np.where(raw < 16 * matcher.min_disparity, np.nan,
+                        raw.astype(np.float32) / 16.0).astype(np.float32)
+
+    d_l = pixels(matcher._left.compute(grey_l, grey_r))
+    d_r = pixels(matcher._right.compute(np.ascontiguousarray(grey_r[:, ::-1]),
+                                        np.ascontiguousarray(grey_l[:, ::-1]))[:, ::-1])
+    h, w = d_l.shape
+    v = np.ascontiguousarray(np.broadcast_to(np.arange(h, dtype=np.float32)[:, None], (h, w)))
+    u = (np.arange(w, dtype=np.float32)[None, :] - np.nan_to_num(d_l, nan=0.0)).astype(
+        np.float32)
+    d_r = np.ascontiguousarray(d_r)
+    back = cv2.remap(d_r, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                     borderValue=float("nan"))
+    nearest = cv2.remap(d_r, u, v, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
+                        borderValue=float("nan"))
+    difference = np.abs(d_l - np.where(np.isfinite(back), back, nearest))
+    valid = np.isfinite(d_l) & np.isfinite(difference) & (difference <= matcher.lr_max_diff_px)
+    confidence = np.where(valid, np.exp(-0.5 * (difference / matcher.lr_sigma_px) ** 2), 0.0)
+    disparity = np.where(valid, d_l, np.nan).astype(np.float32)
+    u = (np.arange(w, dtype=np.float32)[None, :] - np.where(valid, disparity, 0.0)).astype(
+        np.float32)
+    right = cv2.remap(grey_r.astype(np.float32), u, v, cv2.INTER_LINEAR,
+                      borderMode=cv2.BORDER_REPLICATE)
+    cyclopean = np.where(valid, 0.5 * (grey_l.astype(np.float32) + right), grey_l)
+    return disparity, confidence.astype(np.float32), cyclopean.astype(np.float32)
+
+
+@pytest.mark.parametrize("options", [
+    {}, {"method": "bm"}, {"min_disparity": 3, "lr_max_diff_px": 2.0, "lr_sigma_px": 0.8},
+    {"method": "bm", "min_disparity": -4, "block_size": 9}])
+def test_compiled_left_right_check_equals_the_opencv_formulation(scene, options):
+    # pins the one-pass kernel to cv2.remap's bilinear / nearest reads, bit for bit
+    left, right, _ = scene
+    matcher = StereoMatcher(num_disparities=32, **options)
+    m = matcher.compute(left, right)
+    disparity, confidence, cyclopean = _opencv_left_right_check(matcher, left, right)
+    np.testing.assert_array_equal(m.disparity, disparity)
+    np.testing.assert_array_equal(m.confidence, confidence)
+    np.testing.assert_array_equal(m.cyclopean, cyclopean)
+
 def test_occluded_pixels_fail_the_left_right_check(scene):
     left, right, truth = scene
     m = StereoMatcher(num_disparities=32).compute(left, right)
