@@ -18,16 +18,20 @@ Shading is Lambertian under one directional light plus ambient light, on procedu
 each pixel sees (metres, NaN where nothing is seen), so that for a frontoparallel pair
 ``disparity = f b / depth`` holds exactly.
 
-Implementation (NumPy, float32, structure of arrays). A pixel's ray is ``o + z R (a, b, 1)``
-with ``(a, b) = (-(u - cx) / f, -(v - cy) / f)``, so the ray parameter is the depth ``Z``
-itself and the z-buffer is the depth map. The (pixel, solid) pairs of all rectangles of a view
-are intersected in one vectorised pass (in each solid's frame, per-solid values repeated over
-its block of pairs), a scatter-min (``numpy.minimum.at``) reduces them into the z-buffer, the
-winners' surface attributes are computed and scattered, and every pixel of both views is
-shaded in one pass; passes run in chunks of 32k pixels so that their temporaries stay in
-cache. The number of NumPy calls per frame does not grow with the number of pixels and only
-mildly with the number of solids. (A JAX/XLA version of the same kernel was measured slower
-on this machine's CPU, so the renderer stays NumPy; it needs no compilation.)
+Implementation (float32, structure of arrays). A pixel's ray is ``o + z R (a, b, 1)`` with
+``(a, b) = (-(u - cx) / f, -(v - cy) / f)``, so the ray parameter is the depth ``Z`` itself and
+the z-buffer is the depth map. Three Numba kernels do the per-pixel work, each a scalar
+restatement, operation by operation in float32, of the vectorised functions the rest of
+:mod:`stimuli.vr` uses (:func:`stimuli.vr.primitives.local_intervals`,
+:func:`~stimuli.vr.primitives.local_surface`, :func:`stimuli.vr.textures.shade`), pinned to
+them bit for bit in the tests: the room pass (where each ray leaves the room box), the solid
+pass (every (pixel, solid) pair of each solid's rectangle, in solid order: entry depths into
+the z-buffer, then the pairs whose depth equals the final z-buffer value write their surface
+attributes, a later one overwriting an earlier one) and the shading pass (Lambertian lighting
+on the material's texture, 8-bit RGB). The per-pixel NumPy passes they replace made
+thousands of array temporaries per frame (twice as slow at 320x240); the kernels run on
+one thread (no thread pool to contend with the machine's other work).
+Faces are shaded afterwards on their pixels with :func:`face_albedo`.
 
 Examples
 --------
@@ -45,19 +49,21 @@ Examples
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 
+import numba
 import numpy as np
 
 from models.camera import StereoCameraModel
 from models.errors import ConfigError, check_range
 
 from .pose import CameraFrame, HeadPose, camera_frames
-from .primitives import Primitive, local_intervals, local_surface
+from .primitives import Primitive
 from .scene import Material, Scene
-from .textures import MaterialTable, face_albedo, shade
+from .textures import NOISE_TEXELS_PER_FEATURE, MaterialTable, face_albedo, noise_stack, shade
 from .world import World
 
 __all__ = [
@@ -247,11 +253,7 @@ def _solid_rects(camera: StereoCameraModel, frame: CameraFrame, solids: _Solids)
     return rects
 
 
-_CHUNK = 32768  # pixels per pass: the temporaries of one chunk stay in the CPU's L2 cache
-
-
-def _chunks(n: int):
-    return [slice(start, min(start + _CHUNK, n)) for start in range(0, n, _CHUNK)]
+_TINY32 = np.float32(1e-30)  # primitives' guard against division by zero, in float32
 
 
 # Room faces (code = 2 * axis + positive side): a shift of the pattern per face, so the four
@@ -305,27 +307,6 @@ class _Solids:
         )
 
 
-def _pairs(camera: StereoCameraModel, frame: CameraFrame, solids: _Solids, rays: _Rays):
-    # (pixel, solid) pairs: every pixel of every solid's bounding rectangle, with the pixels'
-    # ray coordinates (a, b); pairs come in one contiguous block per solid
-    width = camera.width
-    pixels, a, b, blocks, counts = [], [], [], [], []
-    for index, (r0, r1, c0, c1) in enumerate(_solid_rects(camera, frame, solids).tolist()):
-        if r0 >= r1 or c0 >= c1:
-            continue
-        rows, cols = r1 - r0, c1 - c0
-        pixels.append((np.arange(r0, r1, dtype=np.int32)[:, None] * width
-                       + np.arange(c0, c1, dtype=np.int32)[None, :]).ravel())
-        a.append(np.broadcast_to(rays.column[c0:c1], (rows, cols)).ravel())
-        b.append(np.repeat(rays.row[r0:r1], cols))
-        blocks.append(index)
-        counts.append(rows * cols)
-    if not pixels:
-        return None
-    return (np.concatenate(pixels), np.concatenate(a), np.concatenate(b),
-            np.array(blocks, dtype=np.int32), np.array(counts, dtype=np.int64))
-
-
 def _trace_view(room, frame: CameraFrame, camera: StereoCameraModel, solids: _Solids,
                 face_rows: np.ndarray, near_m: float):
     """Nearest surface and its attributes for every pixel of one view (component arrays).
@@ -334,110 +315,324 @@ def _trace_view(room, frame: CameraFrame, camera: StereoCameraModel, solids: _So
     holds the depth map itself.
     """
     rays = _camera_rays(camera)
-    r = frame.rotation.tolist()
     o = [float(c) for c in frame.origin]
     n = rays.a.size
-    d = [np.empty(n, np.float32) for _ in range(3)]
-    normals = [np.empty(n, np.float32) for _ in range(3)]
+    d = np.empty((3, n), np.float32)
+    normals = np.empty((3, n), np.float32)
     z, u, v = (np.empty(n, np.float32) for _ in range(3))
     row = np.empty(n, np.int32)
-    low = [float(room.min_corner[k]) - o[k] for k in range(3)]
-    high = [float(room.max_corner[k]) - o[k] for k in range(3)]
-    for part in _chunks(n):
-        a, b = rays.a[part], rays.b[part]
-        dc = [np.float32(r[k][0]) * a + np.float32(r[k][1]) * b + np.float32(r[k][2])
-              for k in range(3)]
-        # where each ray leaves the room, and through which face; a ray parallel to a pair
-        # of walls never meets them (infinite depth)
-        z_axis = [np.divide(np.where(dc[k] > 0, np.float32(high[k]), np.float32(low[k])),
-                            dc[k], out=np.full_like(dc[k], np.inf), where=dc[k] != 0)
-                  for k in range(3)]
-        on_x = (z_axis[0] <= z_axis[1]) & (z_axis[0] <= z_axis[2])
-        on_y = ~on_x & (z_axis[1] <= z_axis[2])
-        on_z = ~on_x & ~on_y
-        zc = np.minimum(np.minimum(z_axis[0], z_axis[1]), z_axis[2])
-        positive = np.where(on_x, dc[0] > 0, np.where(on_y, dc[1] > 0, dc[2] > 0))
-        code = np.where(on_x, 0, np.where(on_y, 2, 4)) + positive
-        sign = np.where(positive, np.float32(-1.0), np.float32(1.0))
-        zero = np.zeros_like(zc)
-        for k, on in enumerate((on_x, on_y, on_z)):
-            d[k][part] = dc[k]
-            normals[k][part] = np.where(on, sign, zero)
-        z[part] = zc
-        u[part] = (np.where(on_x, o[2] + zc * dc[2], o[0] + zc * dc[0])
-                   + _FACE_SHIFT[:, 0].take(code))
-        v[part] = (np.where(on_y, o[2] + zc * dc[2], o[1] + zc * dc[1])
-                   + _FACE_SHIFT[:, 1].take(code))
-        row[part] = face_rows.take(code)
+    low = np.array([float(room.min_corner[k]) - o[k] for k in range(3)], np.float32)
+    high = np.array([float(room.max_corner[k]) - o[k] for k in range(3)], np.float32)
+    _room_pass(rays.a, rays.b, frame.rotation.astype(np.float32), np.array(o, np.float32), low,
+               high, _FACE_SHIFT, face_rows, d, normals, z, u, v, row)
     label = np.zeros(n, dtype=np.int16)
     face = None
-
-    pairs = _pairs(camera, frame, solids, rays)
-    if pairs is not None:
-        pixel, pa, pb, blocks, counts = pairs
-        # per solid: M = R_solid^T R_camera and the camera origin in the solid's frame;
-        # per pair (repeated over each solid's contiguous block): local ray o_l + z M (a, b, 1)
-        rot = solids.rotation[:, :, blocks]
-        cam = frame.rotation
-        m = [[sum(rot[j, k] * cam[j, i] for j in range(3)) for i in range(3)]
-             for k in range(3)]
-        oc = [o[j] - solids.centre[j][blocks] for j in range(3)]
-        origin_solid = [rot[0, k] * oc[0] + rot[1, k] * oc[1] + rot[2, k] * oc[2]
-                        for k in range(3)]
-
-        def spread(values):
-            return np.repeat(values.astype(np.float32), counts)
-
-        local_d = [spread(m[k][0]) * pa + spread(m[k][1]) * pb + spread(m[k][2])
-                   for k in range(3)]
-        local_o = [spread(c) for c in origin_solid]
-        quadric = [spread(c[blocks]) for c in solids.quadric]
-        slab = [spread(c[blocks]) for c in solids.slab]
-        z_pair = np.empty(pixel.size, np.float32)
-        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-            for part in _chunks(pixel.size):
-                z_in, z_out = local_intervals([c[part] for c in local_o],
-                                              [c[part] for c in local_d],
-                                              [c[part] for c in quadric],
-                                              [c[part] for c in slab])
-                # a chord shorter than 10 um is a grazing ray that float32 cannot decide
-                hit = (z_in > near_m) & (z_out - z_in > 1e-5)
-                z_pair[part] = np.where(hit, z_in, np.float32(np.inf))
-        # z-buffer: the room's exit depth, lowered by every nearer solid
-        np.minimum.at(z, pixel, z_pair)
-        won = np.flatnonzero(z_pair == z.take(pixel))
-        if won.size:
-            # winners keep the pairs' order, so they too come in one block per solid: their
-            # per-solid values are repeats, not gathers
-            ends = np.cumsum(counts)
-            per_block = np.diff(np.searchsorted(won, np.concatenate([[0], ends])))
-
-            def winners(values):
-                return np.repeat(np.asarray(values)[blocks], per_block)
-
-            hit_pixel = pixel.take(won)
-            hit_solid = np.repeat(blocks, per_block)
-            reach = z_pair.take(won)
-            local = [np.repeat(origin_solid[k].astype(np.float32), per_block)
-                     + reach * local_d[k].take(won) for k in range(3)]
-            with np.errstate(invalid="ignore", divide="ignore"):
-                normal_local, su, sv = local_surface(
-                    local, [winners(q) for q in solids.quadric],
-                    [winners(q) for q in solids.slab], winners(solids.uv_radius))
-            for k in range(3):
-                normals[k][hit_pixel] = (winners(solids.rotation[k, 0]) * normal_local[0]
-                                         + winners(solids.rotation[k, 1]) * normal_local[1]
-                                         + winners(solids.rotation[k, 2]) * normal_local[2])
-            u[hit_pixel] = su + winners(solids.offset[0])
-            v[hit_pixel] = sv + winners(solids.offset[1])
-            row[hit_pixel] = winners(solids.row)
-            label[hit_pixel] = winners(solids.label)
-            is_face = winners(solids.is_face)
-            if is_face.any():
-                keep = np.flatnonzero(is_face)
-                semi = 1.0 / solids.quadric[:, hit_solid[keep]].T
-                face = (hit_pixel[keep], np.stack([c[keep] for c in local], axis=-1), semi)
+    rects = _solid_rects(camera, frame, solids)
+    visible = (rects[:, 0] < rects[:, 1]) & (rects[:, 2] < rects[:, 3])
+    if visible.any():
+        # per solid: M = R_solid^T R_camera and the camera origin in the solid's frame; a
+        # pixel's ray in the solid's frame is origin_solid + z M (a, b, 1)
+        rot, cam = solids.rotation, frame.rotation
+        m = np.stack([np.stack([(rot[0, k].astype(float) * cam[0, i]
+                                 + rot[1, k].astype(float) * cam[1, i])
+                                + rot[2, k].astype(float) * cam[2, i] for i in range(3)])
+                      for k in range(3)]).astype(np.float32)  # (3, 3, P): [k][i]
+        oc = [np.float32(o[j]) - solids.centre[j] for j in range(3)]
+        origin_solid = np.stack([rot[0, k] * oc[0] + rot[1, k] * oc[1] + rot[2, k] * oc[2]
+                                 for k in range(3)])
+        n_pairs = int(((rects[:, 1] - rects[:, 0]) * (rects[:, 3] - rects[:, 2]))[visible].sum())
+        face_pixel = np.empty(n_pairs, np.int64)
+        face_local = np.empty((n_pairs, 3), np.float32)
+        face_solid = np.empty(n_pairs, np.int64)
+        n_faces = _solid_pass(rays.column, rays.row, camera.width, rects, m, origin_solid,
+                              solids.quadric, solids.slab, solids.rotation, solids.uv_radius,
+                              solids.offset, solids.row, solids.label, solids.is_face,
+                              np.float32(near_m), z, normals, u, v, row, label, face_pixel,
+                              face_local, face_solid)
+        if n_faces:
+            semi = 1.0 / solids.quadric[:, face_solid[:n_faces]].T
+            face = (face_pixel[:n_faces], face_local[:n_faces], semi)
     return d, z, normals, u, v, row, label, face
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _room_pass(a, b, rotation, origin, low, high, face_shift, face_rows, d, normals, z, u, v,
+               row):  # pragma: no cover - compiled by numba
+    """Where each pixel's ray leaves the room box, through which face, and its coordinates.
+
+    Float32 throughout, operation by operation as the NumPy formulation (a ray parallel to a
+    pair of walls never meets them: infinite depth there).
+    """
+    inf = np.float32(np.inf)
+    for p in range(a.size):
+        dc0 = rotation[0, 0] * a[p] + rotation[0, 1] * b[p] + rotation[0, 2]
+        dc1 = rotation[1, 0] * a[p] + rotation[1, 1] * b[p] + rotation[1, 2]
+        dc2 = rotation[2, 0] * a[p] + rotation[2, 1] * b[p] + rotation[2, 2]
+        e0 = ((high[0] if dc0 > 0 else low[0]) / dc0) if dc0 != 0 else inf
+        e1 = ((high[1] if dc1 > 0 else low[1]) / dc1) if dc1 != 0 else inf
+        e2 = ((high[2] if dc2 > 0 else low[2]) / dc2) if dc2 != 0 else inf
+        if e0 <= e1 and e0 <= e2:
+            axis, positive = 0, dc0 > 0
+        elif e1 <= e2:
+            axis, positive = 1, dc1 > 0
+        else:
+            axis, positive = 2, dc2 > 0
+        zc = min(min(e0, e1), e2)
+        code = 2 * axis + (1 if positive else 0)
+        sign = np.float32(-1.0) if positive else np.float32(1.0)
+        d[0, p], d[1, p], d[2, p] = dc0, dc1, dc2
+        normals[0, p] = sign if axis == 0 else np.float32(0.0)
+        normals[1, p] = sign if axis == 1 else np.float32(0.0)
+        normals[2, p] = sign if axis == 2 else np.float32(0.0)
+        z[p] = zc
+        along_z = origin[2] + zc * dc2
+        u[p] = (along_z if axis == 0 else origin[0] + zc * dc0) + face_shift[code, 0]
+        v[p] = (along_z if axis == 1 else origin[1] + zc * dc1) + face_shift[code, 1]
+        row[p] = face_rows[code]
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _solid_pass(column, row_b, width, rects, m, origin_solid, quadric, slab, rotation,
+                uv_radius, offset, material_row, solid_label, is_face, near, z, normals, u, v,
+                row, label, face_pixel, face_local,
+                face_solid):  # pragma: no cover - compiled by numba
+    """Intersect every (pixel, solid) pair of the solids' rectangles, z-buffer, shade inputs.
+
+    Pass 1 takes each pair's entry depth (:func:`_interval`) and lowers the z-buffer; pass 2
+    visits the pairs again in the same order (solid by solid, rows then columns) and lets
+    every pair whose depth equals the final z-buffer value write its surface attributes (a
+    later one overwriting an earlier one), as the vectorised formulation did. Returns the
+    number of face-textured winners written to ``face_*``.
+    """
+    n_solids = rects.shape[0]
+    inf = np.float32(np.inf)
+    chord = np.float32(1e-5)  # a chord shorter than 10 um: a grazing ray float32 can't decide
+    total = 0
+    for s in range(n_solids):
+        if rects[s, 0] < rects[s, 1] and rects[s, 2] < rects[s, 3]:
+            total += (rects[s, 1] - rects[s, 0]) * (rects[s, 3] - rects[s, 2])
+    depth = np.empty(total, np.float32)
+    for second in (False, True):
+        pair = 0
+        n_faces = 0
+        for s in range(n_solids):
+            r0, r1, c0, c1 = rects[s, 0], rects[s, 1], rects[s, 2], rects[s, 3]
+            if r0 >= r1 or c0 >= c1:
+                continue
+            for y in range(r0, r1):
+                for x in range(c0, c1):
+                    pixel = y * width + x
+                    ld0 = m[0, 0, s] * column[x] + m[0, 1, s] * row_b[y] + m[0, 2, s]
+                    ld1 = m[1, 0, s] * column[x] + m[1, 1, s] * row_b[y] + m[1, 2, s]
+                    ld2 = m[2, 0, s] * column[x] + m[2, 1, s] * row_b[y] + m[2, 2, s]
+                    if not second:
+                        z_in, z_out = _interval(
+                            origin_solid[0, s], origin_solid[1, s], origin_solid[2, s], ld0,
+                            ld1, ld2, quadric[0, s], quadric[1, s], quadric[2, s], slab[0, s],
+                            slab[1, s], slab[2, s])
+                        hit = (z_in > near) and (z_out - z_in > chord)
+                        zp = z_in if hit else inf
+                        depth[pair] = zp
+                        if not zp >= z[pixel]:
+                            z[pixel] = zp
+                    elif depth[pair] == z[pixel]:
+                        reach = depth[pair]
+                        p0 = origin_solid[0, s] + reach * ld0
+                        p1 = origin_solid[1, s] + reach * ld1
+                        p2 = origin_solid[2, s] + reach * ld2
+                        n0, n1, n2, su, sv = _surface(p0, p1, p2, quadric[0, s],
+                                                      quadric[1, s], quadric[2, s], slab[0, s],
+                                                      slab[1, s], slab[2, s], uv_radius[s])
+                        for k in range(3):
+                            normals[k, pixel] = (rotation[k, 0, s] * n0 + rotation[k, 1, s] * n1
+                                                 + rotation[k, 2, s] * n2)
+                        u[pixel] = su + offset[0, s]
+                        v[pixel] = sv + offset[1, s]
+                        row[pixel] = material_row[s]
+                        label[pixel] = solid_label[s]
+                        if is_face[s]:
+                            face_pixel[n_faces] = pixel
+                            face_local[n_faces, 0] = p0
+                            face_local[n_faces, 1] = p1
+                            face_local[n_faces, 2] = p2
+                            face_solid[n_faces] = s
+                            n_faces += 1
+                    pair += 1
+    return n_faces
+
+
+@numba.njit(inline="always")
+def _nan_max(a, b):  # pragma: no cover - numba
+    # numpy.maximum: NaN if either is NaN
+    return a if (a != a or a >= b) else b
+
+
+@numba.njit(inline="always")
+def _nan_min(a, b):  # pragma: no cover - numba
+    # numpy.minimum: NaN if either is NaN
+    return a if (a != a or a <= b) else b
+
+
+@numba.njit(inline="always")
+def _interval(o0, o1, o2, d0, d1, d2, q0, q1, q2, h0, h1, h2):  # pragma: no cover - numba
+    """:func:`stimuli.vr.primitives.local_intervals` for one float32 ray and solid."""
+    one = np.float32(1.0)
+    dd = d0 * d0 + d1 * d1 + d2 * d2
+    t_c = -(o0 * d0 + o1 * d1 + o2 * d2) / (dd if dd > 0 else one)
+    o0 = o0 + t_c * d0
+    o1 = o1 + t_c * d1
+    o2 = o2 + t_c * d2
+    qo0, qo1, qo2 = o0 * q0, o1 * q1, o2 * q2
+    qd0, qd1, qd2 = d0 * q0, d1 * q1, d2 * q2
+    a = qd0 * qd0 + qd1 * qd1 + qd2 * qd2
+    b = qo0 * qd0 + qo1 * qd1 + qo2 * qd2
+    c = qo0 * qo0 + qo1 * qo1 + qo2 * qo2 - one
+    disc = b * b - a * c
+    root = np.sqrt(disc if disc > 0 else np.float32(0.0))
+    inverse = one / (a if a > 0 else one)
+    far, nan = np.float32(np.inf), np.float32(np.nan)
+    if a > 0 and disc >= 0:
+        t_in, t_out = (-b - root) * inverse, (-b + root) * inverse
+    elif a <= 0 and c <= 0:
+        t_in, t_out = -far, far
+    else:
+        t_in, t_out = nan, nan
+    for k in range(3):
+        h = h0 if k == 0 else (h1 if k == 1 else h2)
+        ok = o0 if k == 0 else (o1 if k == 1 else o2)
+        dk = d0 if k == 0 else (d1 if k == 1 else d2)
+        inverse_d = one / (_TINY32 if dk == 0.0 else dk)
+        t1 = (-h - ok) * inverse_d
+        t2 = (h - ok) * inverse_d
+        t_in = _nan_max(t_in, _nan_min(t1, t2))
+        t_out = _nan_min(t_out, _nan_max(t1, t2))
+    if not t_in <= t_out:
+        return nan, nan
+    return t_in + t_c, t_out + t_c
+
+
+@numba.njit(inline="always")
+def _surface(p0, p1, p2, q0, q1, q2, h0, h1, h2, uv_radius):  # pragma: no cover - numba
+    """:func:`stimuli.vr.primitives.local_surface` for one float32 point."""
+    one, zero = np.float32(1.0), np.float32(0.0)
+    s0, s1, s2 = q0 * q0, q1 * q1, q2 * q2
+    on_quadric = np.sqrt(p0 * p0 * s0 + p1 * p1 * s1 + p2 * p2 * s2)
+    on_x, on_y, on_z = abs(p0) / h0, abs(p1) / h1, abs(p2) / h2
+    best = _nan_max(on_quadric, _nan_max(on_x, _nan_max(on_y, on_z)))
+    is_q = on_quadric >= best
+    is_x = not is_q and on_x >= best
+    is_y = not is_q and not is_x and on_y >= best
+    is_z = not is_q and not is_x and not is_y
+    g0, g1, g2 = p0 * s0, p1 * s1, p2 * s2
+    norm = np.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
+    inverse = one / (norm if norm > _TINY32 else one)
+    if is_q:
+        n0, n1, n2 = g0 * inverse, g1 * inverse, g2 * inverse
+        su = _atan2(p0, p2) * uv_radius
+    else:
+        n0 = (-one if np.signbit(p0) else one) if is_x else zero
+        n1 = (-one if np.signbit(p1) else one) if is_y else zero
+        n2 = (-one if np.signbit(p2) else one) if is_z else zero
+        su = p2 if is_x else p0
+    sv = p2 if is_y else p1
+    return n0, n1, n2, su, sv
+
+
+@numba.njit(inline="always")
+def _atan2(y, x):  # pragma: no cover - numba
+    """:func:`stimuli.vr.primitives.fast_atan2` for one float32 pair."""
+    ax, ay = abs(x), abs(y)
+    big = max(ax, ay)
+    ratio = min(ax, ay) / (big if big > 0 else np.float32(1.0))
+    r2 = ratio * ratio
+    angle = ratio * (np.float32(0.99997726) + r2 * (np.float32(-0.33262347) + r2 * (
+        np.float32(0.19354346) + r2 * (np.float32(-0.11643287) + r2 * (
+            np.float32(0.05265332) + r2 * np.float32(-0.01172120))))))
+    if ay > ax:
+        angle = np.float32(0.5 * np.pi) - angle
+    if np.signbit(x):
+        angle = np.float32(np.pi) - angle
+    return -angle if np.signbit(y) else angle
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _shade_pixels(d, normals, distance, length, row, u, v, inv_focal, light, ambient, gain,
+                  pattern, scale, amount, colour, colour2, noise, image, footprint,
+                  brightness):  # pragma: no cover - compiled by numba
+    """Lambertian shading of every pixel on its material's texture, one pass (8-bit RGB).
+
+    Per pixel, float32 operation by operation as :func:`stimuli.vr.textures.shade` and the
+    lighting of :func:`render_views` (the tests pin the two): the footprint ``distance / f``
+    over the cosine of incidence picks the noise stack's blur level; the value noise is read
+    bilinearly (periodic tile); checkers and stripes are box-filtered square waves mixed with
+    the finer noise by the material's noise amount. Also writes each pixel's footprint and
+    brightness (the faces are shaded over them afterwards).
+    """
+    n_levels, tile_h, tile_w = noise.shape
+    zero, one, half = np.float32(0.0), np.float32(1.0), np.float32(0.5)
+    sqrt2 = np.float32(np.sqrt(2.0))
+    for p in range(distance.size):
+        n0, n1, n2 = normals[0, p], normals[1, p], normals[2, p]
+        incidence = abs(d[0, p] * n0 + d[1, p] * n1 + d[2, p] * n2)
+        fp = distance[p] * inv_focal / _max32(incidence / length[p], np.float32(0.2))
+        lambert = _max32(light[0] * n0 + light[1] * n1 + light[2] * n2, zero)
+        br = (ambient + (one - ambient) * lambert) * gain
+        k = row[p]
+        kind, size = pattern[k], scale[k]
+        texel = (size if kind == 0 else size / np.float32(3.0)) / np.float32(
+            NOISE_TEXELS_PER_FEATURE)
+        # the blur level whose texel matches the footprint: floor(log2(sqrt(2) ratio))
+        ratio = _max32(fp / texel * sqrt2, np.float32(1e-30))
+        level = min(max(math.frexp(ratio)[1] - 1, 0), n_levels - 1)
+        x, y = u[p] / texel, v[p] / texel
+        x0, y0 = np.floor(x), np.floor(y)
+        fx, fy = x - x0, y - y0
+        ix, iy = int(x0) & (tile_w - 1), int(y0) & (tile_h - 1)
+        jx, jy = (int(x0) + 1) & (tile_w - 1), (int(y0) + 1) & (tile_h - 1)
+        a, b = noise[level, iy, ix], noise[level, iy, jx]
+        c, e = noise[level, jy, ix], noise[level, jy, jx]
+        top = a + fx * (b - a)
+        bottom = c + fx * (e - c)
+        fine = top + fy * (bottom - top)
+        if kind == 0:
+            value = fine
+        else:
+            base = one
+            if kind == 1 or kind == 2:
+                width = fp / size
+                wave_u = _square_wave(u[p] / size, width)
+                if kind == 1:
+                    wave_v = _square_wave(v[p] / size, width)
+                    base = wave_u * wave_v + (one - wave_u) * (one - wave_v)
+                else:
+                    base = wave_u
+            value = (one - amount[k]) * base + amount[k] * fine
+        for channel in range(3):
+            low = colour2[k, channel]
+            shaded = (low + value * (colour[k, channel] - low)) * br + half
+            image[p, channel] = np.uint8(min(max(shaded, zero), np.float32(255.0)))
+        footprint[p] = fp
+        brightness[p] = br
+
+
+@numba.njit(inline="always")
+def _max32(a, b):  # pragma: no cover - numba
+    # numpy.maximum: NaN if either is NaN
+    return a if (a != a or a >= b) else b
+
+
+@numba.njit(inline="always")
+def _square_wave(x, width):  # pragma: no cover - numba
+    """``stimuli.vr.textures._square_wave`` for one float32 value."""
+    w = _max32(width, np.float32(1e-6))
+    return (_square_integral(x + np.float32(0.5) * w)
+            - _square_integral(x - np.float32(0.5) * w)) / w
+
+
+@numba.njit(inline="always")
+def _square_integral(t):  # pragma: no cover - numba
+    periods = np.floor(t * np.float32(0.5))
+    return periods + min(max(t - np.float32(2.0) * periods, np.float32(0.0)), np.float32(1.0))
 
 
 def render_views(world: World | Scene, frames: Sequence[CameraFrame],
@@ -485,8 +680,7 @@ def render_views(world: World | Scene, frames: Sequence[CameraFrame],
     # trace every view, then shade all pixels of all views in one pass
     traced = [_trace_view(room, frame, camera, solids, face_rows, near_m)
               for frame in frames]
-    d, normals = ([np.concatenate([view[i][k] for view in traced]) for k in range(3)]
-                  for i in (0, 2))
+    d, normals = (np.concatenate([view[i] for view in traced], axis=1) for i in (0, 2))
     depth, u, v, row = (np.concatenate([view[i] for view in traced]) for i in (1, 3, 4, 5))
     length = np.tile(_camera_rays(camera).length, len(frames))
     distance = depth * length
@@ -494,21 +688,12 @@ def render_views(world: World | Scene, frames: Sequence[CameraFrame],
     image = np.empty((total, 3), np.uint8)
     brightness = np.empty(total, np.float32)
     footprint = np.empty(total, np.float32)
-    light = [np.float32(c) for c in lighting.unit_direction]
-    ambient = np.float32(lighting.ambient)
-    gain = np.float32(lighting.exposure * 255.0)
-    for part in _chunks(total):
-        dn = [c[part] for c in normals]
-        # pixel footprint on the surface: distance / f over the cosine of incidence
-        incidence = np.abs(d[0][part] * dn[0] + d[1][part] * dn[1] + d[2][part] * dn[2])
-        fp = distance[part] * np.float32(1.0 / camera.focal_px) / np.maximum(
-            incidence / length[part], np.float32(0.2))
-        lambert = np.maximum(light[0] * dn[0] + light[1] * dn[1] + light[2] * dn[2],
-                             np.float32(0.0))
-        br = (ambient + (1 - ambient) * lambert) * gain
-        colour = shade(table, row[part], u[part], v[part], fp)
-        image[part] = np.clip(colour * br[:, None] + np.float32(0.5), 0, 255)
-        footprint[part], brightness[part] = fp, br
+    noise = noise_stack().data[..., 0]
+    _shade_pixels(d, normals, distance, length, row, u, v, np.float32(1.0 / camera.focal_px),
+                  lighting.unit_direction.astype(np.float32), np.float32(lighting.ambient),
+                  np.float32(lighting.exposure * 255.0), table.pattern, table.scale,
+                  table.noise, table.colour, table.colour2, noise, image, footprint,
+                  brightness)
     n_pixels = height * width
     for view, traced_view in enumerate(traced):
         if traced_view[7] is not None:

@@ -213,3 +213,100 @@ def test_ray_intervals_bound_the_solid_and_normals_face_the_ray(kind):
     world = normals @ rotation.T
     np.testing.assert_allclose(np.linalg.norm(world, axis=1), 1.0, atol=1e-9)
     assert np.all(np.einsum("ij,ij->i", world, directions[hit]) < 1e-9)
+
+
+# -- the compiled kernels against the NumPy formulations of primitives / textures ------------
+# The renderer's per-pixel Numba kernels restate, operation by operation in float32, the
+# vectorised functions that the occupancy and the texture API keep using; these tests pin the
+# two bit for bit (NaN where one is NaN).
+
+
+def _solid_columns(rng, n):
+    """Random float32 local rays and solids of all three kinds (with axis-parallel rays)."""
+    kinds = rng.integers(0, 3, n)
+    size = rng.uniform(0.05, 0.6, (3, n))
+    quadric = np.where(kinds == 0, 1.0 / size, np.where(kinds == 1, 1.0 / size, 0.0))
+    quadric[1] = np.where(kinds == 1, 0.0, quadric[1])  # cylinder: no quadric along local Y
+    slab = np.where(kinds == 2, size, np.inf)
+    slab[1] = np.where(kinds == 1, size[1], slab[1])
+    origin = rng.normal(0.0, 1.5, (3, n))
+    direction = -origin + rng.normal(0.0, 0.4, (3, n))  # mostly toward the solid
+    direction[rng.integers(0, 3, n // 4), np.arange(n // 4)] = 0.0
+    origin[:, : n // 8] = rng.uniform(-0.05, 0.05, (3, n // 8))  # rays from inside
+    return [a.astype(np.float32) for a in (origin, direction, quadric, slab)]
+
+
+def test_compiled_ray_interval_equals_local_intervals():
+    from stimuli.vr.primitives import local_intervals
+    from stimuli.vr.render import _interval
+
+    origin, direction, quadric, slab = _solid_columns(np.random.default_rng(11), 3000)
+    with np.errstate(all="ignore"):
+        t_in, t_out = local_intervals(origin, direction, quadric, slab)
+    assert 0.2 < np.isfinite(t_in).mean() < 0.9
+    ours = np.array([_interval(*origin[:, i], *direction[:, i], *quadric[:, i], *slab[:, i])
+                     for i in range(origin.shape[1])], dtype=np.float32)
+    np.testing.assert_array_equal(ours[:, 0], t_in)
+    np.testing.assert_array_equal(ours[:, 1], t_out)
+
+
+def test_compiled_surface_attributes_equal_local_surface():
+    from stimuli.vr.primitives import local_intervals, local_surface
+    from stimuli.vr.render import _surface
+
+    origin, direction, quadric, slab = _solid_columns(np.random.default_rng(12), 3000)
+    uv_radius = np.float32(0.5) * (1.0 / np.where(quadric[0] > 0, quadric[0], 4.0)).astype(
+        np.float32)
+    with np.errstate(all="ignore"):
+        t_in, _ = local_intervals(origin, direction, quadric, slab)
+    hit = np.isfinite(t_in)
+    points = [(origin[k] + t_in * direction[k])[hit] for k in range(3)]
+    q, h, r = quadric[:, hit], slab[:, hit], uv_radius[hit]
+    with np.errstate(all="ignore"):
+        normals, su, sv = local_surface(points, q, h, r)
+    ours = np.array([_surface(points[0][i], points[1][i], points[2][i], *q[:, i], *h[:, i], r[i])
+                     for i in range(hit.sum())], dtype=np.float32)
+    for k in range(3):
+        np.testing.assert_array_equal(ours[:, k], normals[k])
+    np.testing.assert_array_equal(ours[:, 3], su)
+    np.testing.assert_array_equal(ours[:, 4], sv)
+
+
+def test_compiled_shading_equals_textures_shade_and_the_lighting_model():
+    from stimuli.vr.render import Lighting, _shade_pixels
+    from stimuli.vr.scene import Material
+    from stimuli.vr.textures import MaterialTable, noise_stack, shade
+
+    table = MaterialTable.from_materials([
+        Material(), Material(pattern="checker", colour=(0.9, 0.2, 0.1), noise=0.3),
+        Material(pattern="stripes", colour=(0.1, 0.5, 0.9), scale_m=0.05, noise=0.6),
+        Material(pattern="plain", colour=(0.4, 0.4, 0.3), noise=0.1),
+        Material(pattern="noise", colour=(0.7, 0.6, 0.2), scale_m=0.3)])
+    rng = np.random.default_rng(13)
+    n = 20000
+    d = rng.normal(0.0, 1.0, (3, n)).astype(np.float32)
+    normals = rng.normal(0.0, 1.0, (3, n)).astype(np.float32)
+    normals /= np.linalg.norm(normals, axis=0)
+    length = np.linalg.norm(d, axis=0).astype(np.float32)
+    distance = rng.uniform(0.3, 12.0, n).astype(np.float32)
+    row = rng.integers(0, len(table.materials), n).astype(np.int32)
+    u, v = (rng.uniform(-20.0, 20.0, n).astype(np.float32) for _ in range(2))
+    lighting, focal = Lighting(), np.float32(1.0 / 300.0)
+    light = lighting.unit_direction.astype(np.float32)
+    ambient, gain = np.float32(lighting.ambient), np.float32(lighting.exposure * 255.0)
+    # the NumPy formulation (the renderer before it was compiled)
+    incidence = np.abs(d[0] * normals[0] + d[1] * normals[1] + d[2] * normals[2])
+    fp = distance * focal / np.maximum(incidence / length, np.float32(0.2))
+    lambert = np.maximum(light[0] * normals[0] + light[1] * normals[1]
+                         + light[2] * normals[2], np.float32(0.0))
+    br = (ambient + (1 - ambient) * lambert) * gain
+    expected = np.empty((n, 3), np.uint8)
+    expected[:] = np.clip(shade(table, row, u, v, fp) * br[:, None] + np.float32(0.5), 0, 255)
+    image = np.empty((n, 3), np.uint8)
+    footprint, brightness = np.empty(n, np.float32), np.empty(n, np.float32)
+    _shade_pixels(d, normals, distance, length, row, u, v, focal, light, ambient, gain,
+                  table.pattern, table.scale, table.noise, table.colour, table.colour2,
+                  noise_stack().data[..., 0], image, footprint, brightness)
+    np.testing.assert_array_equal(image, expected)
+    np.testing.assert_array_equal(footprint, fp)
+    np.testing.assert_array_equal(brightness, br)
