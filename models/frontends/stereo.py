@@ -242,6 +242,7 @@ class StereoMatcher:
         self.coherence_epsilon_px = float(coherence_epsilon_px)
         self.population_min_units = int(population_min_units)
         self._left, self._right = self._matchers()
+        self._table: np.ndarray | None = None
 
     def __repr__(self) -> str:
         return (f"StereoMatcher(num_disparities={self.num_disparities}, block_size="
@@ -281,11 +282,12 @@ class StereoMatcher:
         if self.method == "population":
             disparity, confidence = self._population(grey_l, grey_r)
             cyclopean = _cyclopean(grey_l, grey_r, disparity)
+            depth = None
+            if self.camera is not None:
+                depth = np.asarray(self.camera.depth_from_disparity(disparity),
+                                   dtype=np.float32)
         else:
-            disparity, confidence, cyclopean = self._consistency(grey_l, grey_r)
-        depth = None
-        if self.camera is not None:
-            depth = np.asarray(self.camera.depth_from_disparity(disparity), dtype=np.float32)
+            disparity, confidence, cyclopean, depth = self._consistency(grey_l, grey_r)
         return StereoMeasurement(disparity=disparity, confidence=confidence, depth=depth,
                                  cyclopean=cyclopean, camera=self.camera, method=self.method)
 
@@ -316,29 +318,37 @@ class StereoMatcher:
         return make(self.min_disparity), make(self.min_disparity)
 
     def _consistency(self, grey_l: np.ndarray, grey_r: np.ndarray):
-        disparity, difference, cyclopean = self._check(
+        return self._check(
             self._left.compute(grey_l, grey_r),
             # the right view's disparities, as left-view ones of the mirrored pair
             self._right.compute(np.ascontiguousarray(grey_r[:, ::-1]),
                                 np.ascontiguousarray(grey_l[:, ::-1])),
             grey_l, grey_r)
-        # lambda = exp(-(difference / sigma)^2 / 2) in float32, in place; NaN (invalid) -> 0
-        confidence = np.divide(difference, np.float32(self.lr_sigma_px))
-        np.square(confidence, out=confidence)
-        np.multiply(confidence, np.float32(-0.5), out=confidence)
-        np.exp(confidence, out=confidence)
-        return disparity, np.nan_to_num(confidence, copy=False, nan=0.0), cyclopean
 
     def _check(self, raw_left, raw_mirrored, grey_l, grey_r):
-        """Left-right check and cyclopean image of the matchers' fixed-point outputs."""
+        """Disparity, confidence, cyclopean image and depth from the matchers' outputs."""
         h, w = raw_left.shape
-        disparity = np.empty((h, w), np.float32)
-        difference = np.empty((h, w), np.float32)
-        cyclopean = np.empty((h, w), np.float32)
+        disparity, confidence, cyclopean = (np.empty((h, w), np.float32) for _ in range(3))
+        depth = np.empty((h, w) if self.camera is not None else (0, 0), np.float32)
+        fb = np.float32(np.nan if self.camera is None
+                        else self.camera.focal_px * self.camera.baseline_m)
         _left_right_check(raw_left, raw_mirrored, 16 * self.min_disparity,
-                          np.float32(self.lr_max_diff_px), grey_l, grey_r, disparity,
-                          difference, cyclopean)
-        return disparity, difference, cyclopean
+                          np.float32(self.lr_max_diff_px), self._confidence_table, fb, grey_l,
+                          grey_r, disparity, confidence, cyclopean, depth)
+        return disparity, confidence, cyclopean, depth if self.camera is not None else None
+
+    @property
+    def _confidence_table(self) -> np.ndarray:
+        # lambda of every possible left-right difference: a difference is a multiple of
+        # 1/256 px (1/16-px disparities, 1/16-px interpolation weights) below both
+        # lr_max_diff_px and the disparity range; computed by NumPy in float32 as
+        # exp(-0.5 (diff / sigma)^2), so the kernel's lookup equals that formula exactly
+        if self._table is None:
+            span = min(self.lr_max_diff_px, float(self.num_disparities))
+            gaps = np.arange(int(np.ceil(span * 256.0)) + 1, dtype=np.float32) / np.float32(256)
+            self._table = np.exp(np.float32(-0.5) * np.square(
+                np.divide(gaps, np.float32(self.lr_sigma_px))))
+        return self._table
 
     # -- Henkel's coherence detection (eqs 2.1-2.2) --------------------------------------------
 
@@ -435,24 +445,27 @@ def _cyclopean(grey_l: np.ndarray, grey_r: np.ndarray, disparity: np.ndarray) ->
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _left_right_check(raw_left, raw_mirrored, invalid_below, max_diff, grey_l, grey_r,
-                      disparity, difference, cyclopean):  # pragma: no cover - numba
-    """Left-right consistency and the cyclopean image in one pass over the pixels (eq. 2.3).
+def _left_right_check(raw_left, raw_mirrored, invalid_below, max_diff, confidence_table, fb,
+                      grey_l, grey_r, disparity, confidence, cyclopean,
+                      depth):  # pragma: no cover - numba
+    """Left-right consistency, confidence, cyclopean image and depth in one pass (eqs 2.3, 4.4).
 
     ``raw_left`` and ``raw_mirrored`` are OpenCV's 1/16-pixel disparities of the left image
     and of the mirrored pair (column ``w - 1 - x`` of the latter is the right view's column
-    ``x``); values below ``invalid_below`` are rejections. Writes the left disparity (NaN where
-    invalid), ``|d_L(u) - d_R(u - d_L(u))|`` (NaN where invalid) and the cyclopean image.
-    ``d_R`` is read as ``cv2.remap`` reads it -- bilinear taps weighted by the fractional
-    column, NaN when any tap of the 2x2 neighbourhood is NaN or outside, then the nearest
-    pixel (column rounded half to even) where that is NaN -- and the cyclopean image as
-    ``cv2.remap`` with replicated borders does. The right pixel ``u - d`` is a multiple of
-    1/16 pixel, so its column and weights come exactly from integer arithmetic on
-    ``16 u - raw``; the results equal the NumPy/OpenCV formulation (pinned in the tests).
+    ``x``); values below ``invalid_below`` are rejections. ``d_R(u - d_L(u))`` is read as
+    ``cv2.remap`` reads it -- bilinear taps weighted by the fractional column, NaN when any
+    tap of the 2x2 neighbourhood is NaN or outside, then the nearest pixel (column rounded
+    half to even) where that is NaN -- and the cyclopean image as ``cv2.remap`` with
+    replicated borders does. The right pixel ``u - d`` is a multiple of 1/16 pixel, so its
+    column and weights come exactly from integer arithmetic on ``16 u - raw``, and the
+    difference is a multiple of 1/256 pixel: ``confidence_table[256 * difference]`` is its
+    lambda. Depth is ``fb / d`` where ``d > 0`` (``depth`` may be empty: no camera). The
+    results equal the NumPy/OpenCV formulation (pinned in the tests).
     """
     h, w = raw_left.shape
     nan = np.float32(np.nan)
     one, half, sixteenth = np.float32(1.0), np.float32(0.5), np.float32(1.0 / 16.0)
+    with_depth = depth.shape[0] > 0
     for y in range(h):
         for x in range(w):
             left = np.float32(grey_l[y, x])
@@ -481,18 +494,23 @@ def _left_right_check(raw_left, raw_mirrored, invalid_below, max_diff, grey_l, g
                 gap = abs(d - back)
                 if not gap <= max_diff:  # also NaN
                     gap = nan
-            difference[y, x] = gap
             if gap == gap:
                 disparity[y, x] = d
+                confidence[y, x] = confidence_table[int(gap * np.float32(256.0))]
                 position = 16 * x - raw
                 x0 = position >> 4
                 fx = np.float32(position & 15) * sixteenth
                 a = np.float32(grey_r[y, min(max(x0, 0), w - 1)])
                 b = np.float32(grey_r[y, min(max(x0 + 1, 0), w - 1)])
                 cyclopean[y, x] = half * (left + (a * (one - fx) + b * fx))
+                if with_depth:
+                    depth[y, x] = fb / d if d > 0 else nan
             else:
                 disparity[y, x] = nan
+                confidence[y, x] = np.float32(0.0)
                 cyclopean[y, x] = left
+                if with_depth:
+                    depth[y, x] = nan
 
 
 @numba.njit(inline="always")
@@ -501,6 +519,7 @@ def _right_disparity(raw_mirrored, invalid_below, y, x, w):  # pragma: no cover 
     raw = raw_mirrored[y, w - 1 - x]
     return np.float32(raw) * np.float32(1.0 / 16.0) if raw >= invalid_below else np.float32(
         np.nan)
+
 
 def _prefilter(grey: np.ndarray) -> np.ndarray:
     """Horizontal Sobel response plus a tenth of the intensity (robust to brightness offsets)."""

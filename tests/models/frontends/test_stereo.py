@@ -99,12 +99,15 @@ def _opencv_left_right_check(matcher, grey_l, grey_r):
 def test_compiled_left_right_check_equals_the_opencv_formulation(scene, options):
     # pins the one-pass kernel to cv2.remap's bilinear / nearest reads, bit for bit
     left, right, _ = scene
-    matcher = StereoMatcher(num_disparities=32, **options)
+    camera = StereoCameraModel(width=320, height=240, focal_px=300.0, baseline_m=0.1)
+    matcher = StereoMatcher(num_disparities=32, camera=camera, **options)
     m = matcher.compute(left, right)
     disparity, confidence, cyclopean = _opencv_left_right_check(matcher, left, right)
     np.testing.assert_array_equal(m.disparity, disparity)
     np.testing.assert_array_equal(m.confidence, confidence)
     np.testing.assert_array_equal(m.cyclopean, cyclopean)
+    depth = np.asarray(camera.depth_from_disparity(disparity), dtype=np.float32)  # eq. 4.4
+    np.testing.assert_array_equal(m.depth, depth)
 
 def test_occluded_pixels_fail_the_left_right_check(scene):
     left, right, truth = scene
