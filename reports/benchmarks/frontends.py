@@ -7,12 +7,14 @@ Cases (``cases(quick)``):
   cropped to 640x480, beside a single OpenCV matcher call with its built-in left-right check
   (``disp12MaxDiff=1``, no confidence map). Target 66.7 ms (15 Hz, the thesis's rate).
   Metrics: fraction of pixels within 1 px of ground truth (of the matched pixels, and of all
-  pixels with ground truth) for ours and for the reference.
+  pixels with ground truth) for ours and for the reference; our CPU time per pair and the
+  wall time of our two OpenCV matcher calls alone (the floor of a two-view check).
 * ``stereo population`` -- Henkel's coherence detection (eqs 2.1-2.2), no reference.
 * ``binaural 16ch 44.1k`` -- :func:`models.frontends.binaural.process_buffer` over 1 s of stereo
   noise in 50 ms buffers, serial and on all cores, beside a SciPy implementation of the
   cochlear stage alone (complex ``sosfilt`` per channel, NumPy hair cell, ``sosfilt``
-  low-pass). Target 50 ms (20x real time). Metric: the real-time factor.
+  low-pass). Target 50 ms (20x real time). Metrics: the real-time factor and the CPU time per
+  second of audio.
 * ``saliency flow|faces|itti|projection 640x480`` -- each conspicuity map per frame; the flow
   beside OpenCV's Farneback flow.
 * ``localisation accuracy`` -- median azimuth error (deg) in the frontal hemifield of ``impep
@@ -26,6 +28,7 @@ Cases (``cases(quick)``):
 from __future__ import annotations
 
 import math
+import time
 from functools import lru_cache
 
 import cv2
@@ -43,10 +46,12 @@ from models.frontends.saliency import (
 )
 from models.frontends.stereo import StereoMatcher, to_grey
 from reports.bench import BenchCase
+from reports.benchmarks._timing import cpu_ms, wall_ms
 
 __all__ = ["cases", "stereo_pair", "cochlea_reference", "localisation_errors"]
 
 _SPEED_OF_SOUND = 343.0
+
 
 
 @lru_cache(maxsize=1)
@@ -97,8 +102,18 @@ def _stereo_cases(quick: bool) -> list[BenchCase]:
         def metrics(matcher=matcher, reference=reference):
             ours = _within(matcher.compute(left, right).disparity, truth)
             theirs = _within(reference(), truth)
+            grey_l, grey_r = to_grey(left), to_grey(right)
+            mirrored = (np.ascontiguousarray(grey_r[:, ::-1]),
+                        np.ascontiguousarray(grey_l[:, ::-1]))
+
+            def matcher_calls():  # what any check matching both views must spend
+                matcher._left.compute(grey_l, grey_r)
+                matcher._right.compute(*mirrored)
+
             return {"within1_of_matched_ours": ours[0], "within1_of_all_ours": ours[1],
-                    "within1_of_matched_ref": theirs[0], "within1_of_all_ref": theirs[1]}
+                    "within1_of_matched_ref": theirs[0], "within1_of_all_ref": theirs[1],
+                    "cpu_ms_ours": cpu_ms(lambda: matcher.compute(left, right)),
+                    "two_opencv_calls_ms": wall_ms(matcher_calls)}
 
         out.append(BenchCase(
             name=f"stereo {method} 640x480 64d", group="frontends",
@@ -153,11 +168,10 @@ def _binaural_cases(quick: bool) -> list[BenchCase]:
     out = []
     for parallel in (False, True):
         def metrics(parallel=parallel):
-            import time
-
             t0 = time.perf_counter()
             stream(parallel)
-            return {"real_time_factor": (left.size / fs) / (time.perf_counter() - t0)}
+            return {"real_time_factor": (left.size / fs) / (time.perf_counter() - t0),
+                    "cpu_ms_per_s_audio": cpu_ms(lambda: stream(parallel), 3)}
 
         out.append(BenchCase(
             name="binaural 16ch 44.1k 50ms buffers" + (" parallel" if parallel else ""),

@@ -2,9 +2,10 @@
 
 * ``depth_to_loglik``: a 640x480 depth map with per-pixel confidence into the (10, 360, 90) map
   (target >= 60 Hz; the thesis's CUDA stereo sensor model ran at 15 Hz) beside the exact float64
-  NumPy evaluation of the same equations (``depth_to_loglik_reference``); the metric is the
-  largest difference of the per-cell log-likelihood ratio (relative to max(1, |value|)). Also
-  without confidence (one table row per pixel: a histogram and one matrix product).
+  NumPy evaluation of the same equations (``depth_to_loglik_reference``); the metrics are the
+  largest difference of the per-cell log-likelihood ratio (relative to max(1, |value|)) and our
+  CPU time per frame (all threads). Also without confidence (one table row per pixel: a
+  histogram and one matrix product).
 * ``binaural_loglik`` for one measurement vector into the same map, from a 10 x 10 degree
   calibration, beside the same equations in NumPy (scipy.stats.norm per cell, then the lookup).
 * The vestibular filter (200 particles, the thesis's number; 2,000): one streaming step
@@ -37,6 +38,7 @@ from models.sensors.vestibular import (
 )
 from models.sensors.vision import depth_to_loglik, depth_to_loglik_reference
 from reports.bench import BenchCase
+from reports.benchmarks._timing import cpu_ms
 
 __all__ = ["cases"]
 
@@ -75,7 +77,8 @@ def _vision_cases(quick: bool) -> list[BenchCase]:
         error = np.abs(ratio - ref) / np.maximum(1.0, np.abs(ref))
         return {"pixels_used": info.n_used, "pixels_ignored": info.n_ignored,
                 "max_rel_error": float(error.max()),
-                "cells_rel_error_over_1e-3": float((error > 1e-3).mean())}
+                "cells_rel_error_over_1e-3": float((error > 1e-3).mean()),
+                "cpu_ms_ours": cpu_ms(ours(confidence), 10)}
 
     return [
         BenchCase(
@@ -91,6 +94,7 @@ def _vision_cases(quick: bool) -> list[BenchCase]:
             reference=lambda: depth_to_loglik_reference(cfg, depth, None, camera),
             reference_label="NumPy float64, exact per pixel", unit_label="frame",
             target_ms=1000.0 / 60.0, params=params,
+            metrics=lambda: {"cpu_ms_ours": cpu_ms(ours(None), 10)},
         ),
     ]
 

@@ -5,7 +5,8 @@
   frames/s -- and at 640x480 (the thesis cameras' 15 Hz is the bar there); beside a per-pixel
   Python loop that intersects every solid with every pixel's ray by the same equations but
   computes only the depth (no texturing or shading, so the ratio understates the gain); the
-  metric is the largest depth difference between the two, in metres;
+  metrics are the largest depth difference between the two, in metres, and our CPU time per
+  pair (the renderer is single-threaded);
 * binaural microphone buffers (50 ms at 44.1 kHz, the thesis's buffer) of the same scene,
   direct sound only and with the six first-order image sources: the target is real time;
 * ground-truth occupancy of the scene on the thesis's BVM of Figs 4.14-4.16 (N = 10,
@@ -22,6 +23,7 @@ import numpy as np
 from models.bvm import BVMConfig
 from models.camera import StereoCameraModel
 from reports.bench import BenchCase
+from reports.benchmarks._timing import cpu_ms
 from stimuli.vr import HeadPose, World, camera_frames, load_scenario, render_stereo
 from stimuli.vr.occupancy import ground_truth_occupancy
 from stimuli.vr.sound import render_ears
@@ -93,7 +95,8 @@ def _stereo_case(world: World, camera: StereoCameraModel, *, naive: bool) -> Ben
     def metrics():
         pair = ours()
         out = {"frames_per_s_target": 30.0 if camera.width <= 320 else 15.0,
-               "labelled_objects": float(len(np.unique(pair.left_view.labels)))}
+               "labelled_objects": float(len(np.unique(pair.left_view.labels))),
+               "cpu_ms_ours": cpu_ms(ours, 5)}
         if naive:
             diff = np.abs(_naive_depth(world, camera, _HEAD, 0.5) - pair.depth_left)
             out["max_abs_depth_diff_m"] = float(np.max(diff))
