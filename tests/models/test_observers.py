@@ -405,3 +405,130 @@ def test_population_draws_are_seeded_and_spread_as_specified():
     assert np.isfinite(population.logpdf(a[0]))
     with pytest.raises(ConfigError):
         PopulationDistribution(BistableCoherenceParams(), {"nonsense": 1.0})
+
+
+# ------------------------------------------------------------------------------------------
+# batched likelihoods (many parameter vectors per call, emcee's vectorize=True)
+
+
+def _mixed_study(seed: int):
+    """Trials exercising every branch of the batched likelihoods: visual-coherence trials
+    (aperture, plaid, vertical), auditory trials with left/right/vertical/no visual context,
+    alternating and one-direction (jumping) sweeps, a shorter trial (padding), a trial without
+    sound, and recorded "both" intervals."""
+    trials = [ObserverTrial(orientation_deg=o, visual_direction=d, stimulus_kind=k)
+              for o, d, k in [((-45, 45), "left", "aperture"), ((-23, 45), "right", "aperture"),
+                              ((-68, -45), "up", "plaid")]]
+    for visual in ("left", "right", "up", None):
+        for sweep in (alternating_ild("lr"), alternating_ild("rl"), one_direction_ild("rl")):
+            trials.append(ObserverTrial(report="audio_direction",
+                                        orientation_deg=(-45, 45) if visual else None,
+                                        visual_direction=visual, audio_times_s=sweep[0],
+                                        audio_ild_db=sweep[1]))
+    t, ild = alternating_ild("lr", duration=12.0)
+    trials.append(ObserverTrial(duration_s=12.0, report="audio_direction",
+                                orientation_deg=(-45, 45), visual_direction="left",
+                                audio_times_s=t, audio_ild_db=ild))
+    trials.append(ObserverTrial(report="audio_direction", orientation_deg=(-45, 45),
+                                visual_direction="right"))
+    observer = AudioVisualDirectionObserver(seed=seed)
+    responses = [observer.simulate(trial) for trial in trials]
+    start, end, _ = responses[4][1]
+    responses[4][1] = Interval(start, end, "both")  # a recorded both-keys interval
+    return trials, responses
+
+
+def test_audio_visual_batch_equals_the_scalar_loglik_to_1e9():
+    trials, responses = _mixed_study(3)
+    data = AudioVisualDirectionObserver.prepare(trials, responses)
+    # every parameter varies between rows, reaction_s included
+    rows = AudioVisualDirectionObserver.population().draw(9, rng=11)
+    batch = AudioVisualDirectionObserver.loglik_batch(rows, data)
+    pointwise = AudioVisualDirectionObserver.loglik_batch(rows, data, pointwise=True)
+    assert batch.shape == (9,) and pointwise.shape == (9, len(trials))
+    for n, params in enumerate(rows):
+        scalar = AudioVisualDirectionObserver.loglik_prepared(params, data)
+        assert np.isfinite(scalar)
+        assert abs(batch[n] - scalar) <= 1e-9 * abs(scalar)
+        np.testing.assert_allclose(pointwise[n], AudioVisualDirectionObserver.loglik_prepared(
+            params, data, pointwise=True), rtol=1e-9, atol=0)
+    # the same rows as an array in names() order, and a batch of one
+    array = np.array([list(p.flat().values()) for p in rows])
+    np.testing.assert_array_equal(AudioVisualDirectionObserver.loglik_batch(array, data), batch)
+    assert AudioVisualDirectionObserver.loglik_batch(array[4:5], data)[0] == batch[4]
+
+
+@given(st.floats(0.0, 4.0), st.floats(0.3, 8.0), st.floats(-1.5, 1.5), st.floats(0.02, 0.9),
+       st.floats(0.01, 1.0), st.floats(0.12, 1.4), st.floats(0.5, 12.0))
+def test_audio_visual_batch_matches_the_scalar_loglik_everywhere(weight, sensitivity, bias,
+                                                                 uncertain, rate, reaction,
+                                                                 dwell):
+    data = _MIXED_DATA
+    params = AudioVisualDirectionParams(
+        visual=BistableCoherenceParams(mean_dwell_s=dwell), visual_weight=weight,
+        ild_rate_sensitivity_s_per_db=sensitivity, leftward_bias=bias,
+        uncertain_max=uncertain, redecision_rate_hz=rate, reaction_s=reaction)
+    scalar = AudioVisualDirectionObserver.loglik_prepared(params, data)
+    batch = AudioVisualDirectionObserver.loglik_batch([params, params.replace(
+        leftward_bias=-bias)], data)
+    assert abs(batch[0] - scalar) <= 1e-9 * abs(scalar)
+    assert batch[1] == pytest.approx(AudioVisualDirectionObserver.loglik_prepared(
+        params.replace(leftward_bias=-bias), data), rel=1e-9)
+
+
+_MIXED_DATA = AudioVisualDirectionObserver.prepare(*_mixed_study(5))
+
+
+def test_batch_survives_underflow_of_long_improbable_time_lines():
+    # a 600 s trial whose report flips every 0.1 s bin: several nats per bin, so the forward
+    # probabilities underflow float64 after a few hundred bins and must be rescaled
+    t = np.arange(0.0, 600.05, 0.05)
+    ild = np.sin(2 * np.pi * t / 10.0)
+    trial = ObserverTrial(duration_s=600.0, report="audio_direction", orientation_deg=(0, 0),
+                          visual_direction="left", audio_times_s=t, audio_ild_db=ild)
+    flips = [Interval(k * 0.1, (k + 1) * 0.1, "AB"[k % 2]) for k in range(6000)]
+    data = AudioVisualDirectionObserver.prepare([trial], [flips])
+    params = AudioVisualDirectionParams()
+    scalar = AudioVisualDirectionObserver.loglik_prepared(params, data)
+    assert scalar < -10000 and np.isfinite(scalar)  # far below log(2.2e-308) = -708
+    batch = AudioVisualDirectionObserver.loglik_batch([params], data)[0]
+    assert abs(batch - scalar) <= 1e-9 * abs(scalar)
+
+
+def test_batch_gives_minus_infinity_outside_the_parameter_ranges():
+    trials, responses = _mixed_study(2)
+    data = AudioVisualDirectionObserver.prepare(trials, responses)
+    names = AudioVisualDirectionParams.names()
+    good = np.array(list(AudioVisualDirectionParams().flat().values()))
+    rows = np.tile(good, (4, 1))
+    rows[1, names.index("uncertain_max")] = 1.0       # a probability must be in (0, 1)
+    rows[2, names.index("visual.mean_dwell_s")] = -2.0  # a duration must be > 0
+    rows[3, names.index("leftward_bias")] = np.nan
+    values = AudioVisualDirectionObserver.loglik_batch(rows, data)
+    assert np.isfinite(values[0]) and np.all(values[1:] == -np.inf)
+    assert values[0] == pytest.approx(AudioVisualDirectionObserver.loglik_prepared(
+        AudioVisualDirectionParams(), data), rel=1e-9)
+    assert np.all(AudioVisualDirectionObserver.loglik_batch(rows, data, pointwise=True)[1:]
+                  == -np.inf)
+    with pytest.raises(ConfigError, match="rows must be an array"):
+        AudioVisualDirectionObserver.loglik_batch(rows[:, :5], data)
+    with pytest.raises(ConfigError, match="AudioVisualDirectionParams instances"):
+        AudioVisualDirectionObserver.loglik_batch([AudioVisualDirectionParams(),
+                                                   BistableCoherenceParams()], data)
+
+
+def test_bistable_batch_equals_the_scalar_loglik():
+    trials = [ObserverTrial(orientation_deg=o, visual_direction=d)
+              for o in [(-23, 45), (-45, 45), (-90, 90)] for d in ("left", "right", "up")]
+    observer = BistableCoherenceObserver(seed=8)
+    data = BistableCoherenceObserver.prepare(trials, [observer.simulate(t) for t in trials])
+    rows = BistableCoherenceObserver.population().draw(7, rng=2)
+    batch = BistableCoherenceObserver.loglik_batch(rows, data)
+    for n, params in enumerate(rows):
+        scalar = BistableCoherenceObserver.loglik_prepared(params, data)
+        assert abs(batch[n] - scalar) <= 1e-12 * abs(scalar)
+    np.testing.assert_allclose(BistableCoherenceObserver.loglik_batch(rows, data,
+                                                                      pointwise=True)[3],
+                               BistableCoherenceObserver.loglik_prepared(rows[3], data,
+                                                                         pointwise=True),
+                               rtol=1e-12)
