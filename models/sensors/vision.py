@@ -465,10 +465,16 @@ def _fast_atan2(y, x):
 
 
 def _fast_index(value, low: float, step: float, size: int, wraps: bool, period: float):
-    """Zero-based index of ``value`` in cells ``]low + i step, low + (i + 1) step]``; -1 outside."""
+    """Zero-based index of ``value`` in cells ``]low + i step, low + (i + 1) step]``; -1 outside.
+
+    With ``wraps``, ``value - low`` must lie in ``(-period, 2 period)`` (an angle from
+    :func:`_fast_atan2` does): one shift by ``period`` then equals ``jnp.mod`` exactly (the
+    shifted value is exact above, and the same addition below), without its remainder.
+    """
     relative = value - low
     if wraps:
-        relative = jnp.mod(relative, period)
+        relative = jnp.where(relative >= period, relative - period,
+                             jnp.where(relative < 0, relative + period, relative))
     index = jnp.ceil(relative / step).astype(jnp.int32) - 1
     if wraps:
         return jnp.where(index < 0, size - 1, jnp.minimum(index, size - 1))

@@ -433,3 +433,22 @@ def test_kernel_is_the_same_jitted_vmapped_and_direct(with_confidence):
 def test_depth_to_loglik_rejects_bad_input(depth, confidence, kwargs, match):
     with pytest.raises(ConfigError, match=match):
         depth_to_loglik(SMALL_CFG, depth, confidence, **kwargs)
+
+
+def test_fast_index_wrap_equals_the_modulo_over_all_atan_angles():
+    # the wrapped azimuth index shifts by one period instead of jnp.mod: equal on the angles
+    # _fast_atan2 returns (the whole float32 range [-pi, pi], both signed zeros included)
+    from models.sensors.vision import _fast_atan2, _fast_index
+
+    rng = np.random.default_rng(9)
+    y, x = (jnp.asarray(rng.normal(0.0, 1.0, 200_000), jnp.float32) for _ in range(2))
+    edges = jnp.asarray([0.0, -0.0, 1.0, -1.0, 1e-30, -1e-30], jnp.float32)
+    y = jnp.concatenate([y, edges, -edges, edges * 0.0])
+    x = jnp.concatenate([x, -jnp.ones(6, jnp.float32), -jnp.ones(6, jnp.float32), edges])
+    theta = _fast_atan2(y, x)
+    cfg = BVMConfig(n_distance=4, rho_min=1.0, rho_max=5.0, d_theta_deg=1, d_phi_deg=2)
+    ours = _fast_index(theta, cfg.theta_min, cfg.d_theta, cfg.n_theta, True, 2 * np.pi)
+    relative = jnp.mod(theta - cfg.theta_min, 2 * np.pi)
+    index = jnp.ceil(relative / cfg.d_theta).astype(jnp.int32) - 1
+    expected = jnp.where(index < 0, cfg.n_theta - 1, jnp.minimum(index, cfg.n_theta - 1))
+    np.testing.assert_array_equal(np.asarray(ours), np.asarray(expected))
