@@ -550,13 +550,11 @@ def _cached_kernel(cfg, camera, sigma_min, p_empty, view, with_confidence):
     inv_log_base = 1.0 / math.log(cfg.base)
     offset = camera.optical_centre(view)[0]
 
-    def kernel(depth, confidence):
-        depth = jnp.asarray(depth, jnp.float32)
+    def geometry(depth, conf):
         # eq. 4.4 for every pixel (models.camera.points_from_depth, written out to stay fused)
         x_ray = -(jax.lax.broadcasted_iota(jnp.float32, (height, width), 1) - camera.cx)
         y_ray = -(jax.lax.broadcasted_iota(jnp.float32, (height, width), 0) - camera.cy)
         if with_confidence:
-            conf = jnp.asarray(confidence, jnp.float32)
             valid = jnp.isfinite(depth) & (depth > 0) & jnp.isfinite(conf) & (conf > 0)
         else:
             valid = jnp.isfinite(depth) & (depth > 0)
@@ -571,33 +569,39 @@ def _cached_kernel(cfg, camera, sigma_min, p_empty, view, with_confidence):
         j = _fast_index(_fast_atan2(y, horizontal), cfg.phi_min, cfg.d_phi, cfg.n_phi, False, 0)
         log_distance = jnp.log(jnp.maximum(rho - cfg.rho_min, 1e-30) / cfg.log_unit)
         k = jnp.clip(jnp.ceil(log_distance * inv_log_base).astype(jnp.int32) - 1, 0, n - 1)
-        # Materialise the per-pixel geometry once: otherwise XLA re-fuses the whole atan chain
-        # into every consumer below.
-        i, j, k, beyond, too_near, valid = _materialise(
-            (i, j, k, rho > rho_max, rho <= rho_near, valid), jnp.sum(valid) >= 0)
+        return i, j, k, rho > rho_max, rho <= rho_near, valid
+
+    def rows(reading, conf, valid):
+        lam = jnp.clip(jnp.where(valid, conf, 1.0), MIN_CONFIDENCE, 1.0)
+        position = jnp.clip(-jnp.log(lam) * (1.0 / step), 0.0, n_levels - 1.0)
+        low = jnp.minimum(position.astype(jnp.int32), n_levels - 2)
+        # Linear in 1 / sigma^2 between the two levels: exact for the Gaussian tails
+        # (-r^2 / 2 sigma^2), which dominate the values far from the reading.
+        frac = (lam * lam * jnp.exp(2.0 * step * low) - 1.0) * (1.0 / math.expm1(-2 * step))
+        return (reading * n_levels + low).ravel(), jnp.clip(frac, 0.0, 1.0).ravel()[:, None]
+
+    def kernel(depth, confidence):
+        depth = jnp.asarray(depth, jnp.float32)
+        conf = jnp.asarray(confidence, jnp.float32) if with_confidence else depth
+        # the per-pixel geometry, computed once: otherwise XLA re-fuses the whole atan chain
+        # into every consumer below
+        i, j, k, beyond, too_near, valid = _materialise(geometry, (depth, conf), depth)
         in_field = (i >= 0) & (j >= 0)
         use = valid & in_field & ~too_near
         counts = jnp.stack([jnp.sum(m, dtype=jnp.int32) for m in (
             use, ~valid, valid & ~in_field, valid & in_field & too_near, use & beyond)])
         reading = jnp.where(beyond, n, k)
-        direction = jnp.where(use, i * cfg.n_phi + j, n_dirs)
+        direction = jnp.where(use, i * cfg.n_phi + j, n_dirs).ravel()
         if with_confidence:
-            lam = jnp.clip(jnp.where(valid, conf, 1.0), MIN_CONFIDENCE, 1.0)
-            position = jnp.clip(-jnp.log(lam) * (1.0 / step), 0.0, n_levels - 1.0)
-            low = jnp.minimum(position.astype(jnp.int32), n_levels - 2)
-            # Linear in 1 / sigma^2 between the two levels: exact for the Gaussian tails
-            # (-r^2 / 2 sigma^2), which dominate the values far from the reading.
-            frac = (lam * lam * jnp.exp(2.0 * step * low) - 1.0) * (1.0 / math.expm1(-2 * step))
-            # materialised, or the gathers recompute a pixel's row for each of its 2N values
-            row, frac, direction = _materialise(
-                (reading * n_levels + low, jnp.clip(frac, 0.0, 1.0), direction), counts[0] >= 0)
-            row, frac, direction = row.ravel(), frac.ravel()[:, None], direction.ravel()
+            # computed once, or the gathers recompute a pixel's row for each of its 2N values
+            row, frac = _materialise(rows, (reading, conf, valid), depth)
             values = table[row] * (1.0 - frac) + table[row + 1] * frac
             summed = jax.ops.segment_sum(values, direction, num_segments=n_dirs)  # (dirs, 2N)
         else:
             # Without confidence every pixel of a direction with the same reading contributes
             # the same table row: count pixels per (direction, reading), then one matmul.
-            slot = _materialise(direction * (n + 1) + reading, counts[0] >= 0).ravel()
+            slot = _materialise(lambda d, r: d * (n + 1) + r.ravel(), (direction, reading),
+                                depth)
             counts_per_slot = jnp.zeros(n_dirs * (n + 1), jnp.float32).at[slot].add(
                 1.0, mode="drop")
             summed = counts_per_slot.reshape(n_dirs, n + 1) @ table
@@ -607,18 +611,25 @@ def _cached_kernel(cfg, camera, sigma_min, p_empty, view, with_confidence):
     return jax.jit(kernel)
 
 
-def _materialise(values, predicate):
-    """``values``, computed once into buffers before any consumer reads them (inside jit).
+def _materialise(compute, operands, probe):
+    """``compute(*operands)``, evaluated into buffers before any consumer reads it (in jit).
 
     XLA's CPU pipeline drops ``jax.lax.optimization_barrier`` before fusion (jax 0.10) and
     then fuses cheap-looking producers into every consumer: the table gathers recomputed each
     pixel's reading (a logarithm) and sigma level for every one of the ``2 N`` values they
-    read, and the pixel counts recomputed the atan chain (measured: the kernel ran 2x
-    slower). A conditional is a computation boundary that fusion does not cross;
-    ``predicate`` is always true but data-dependent, so XLA cannot fold the conditional away.
+    read, and the pixel counts recomputed the atan chain (the kernel ran 2x slower). A
+    conditional is a computation boundary that fusion does not cross, so ``compute`` runs as
+    the branch of one, writing its results straight into the conditional's buffers; the other
+    branch (zeros) is never taken: the predicate ``x == x or x != x`` of one element of
+    ``probe`` is always true, yet data-dependent, so XLA cannot fold the conditional away.
     """
-    return jax.lax.cond(predicate, lambda v: v,
-                        lambda v: jax.tree_util.tree_map(jnp.zeros_like, v), values)
+    first = probe.ravel()[0]
+
+    def zeros(*args):
+        return jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype),
+                                      jax.eval_shape(compute, *args))
+
+    return jax.lax.cond((first == first) | (first != first), compute, zeros, *operands)
 
 
 def _is_measurement(obj: Any) -> bool:
