@@ -46,10 +46,12 @@ True
 
 from __future__ import annotations
 
+import json
 import math
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -71,13 +73,18 @@ from models.observers import (
 __all__ = [
     "DEFAULT_FREE",
     "DEFAULT_PROFILED",
+    "EXACT_HELD",
     "OBSERVERS",
     "ObserverFit",
+    "RecoveryReport",
     "SubjectData",
     "default_priors",
     "fit_observer",
     "observer_class",
     "population_posterior",
+    "read_recovery",
+    "recovery_population",
+    "recovery_report",
 ]
 
 #: Observer classes by the short names of ``impep fit observer --model``.
@@ -107,6 +114,13 @@ DEFAULT_FREE: dict[str, tuple[str, ...]] = {
 DEFAULT_PROFILED: dict[str, dict[str, tuple[float, ...]]] = {
     "AudioVisualDirectionObserver": {
         "reaction_s": tuple(float(v) for v in np.round(np.arange(0.10, 1.505, 0.01), 2))},
+}
+
+#: Held parameters of a recovery study (:func:`recovery_population`) set to the value for which
+#: the observer's likelihood is exact: the audio-visual likelihood's hidden visual percept is a
+#: Markov chain, exact for exponential (shape 1) dwells.
+EXACT_HELD: dict[str, dict[str, float]] = {
+    "AudioVisualDirectionObserver": {"visual.dwell_shape": 1.0},
 }
 
 _SUPPORT = {"identity": (-math.inf, math.inf), "log": (0.0, math.inf), "logit": (0.0, 1.0)}
@@ -209,20 +223,44 @@ class _SubjectJob:
     profiled: Mapping[str, tuple[float, ...]]
 
 
+def _batched(cls: type) -> Callable[[np.ndarray, Any], np.ndarray]:
+    """``rows (W, P), prepared -> (W,)`` log-likelihoods in the order of
+    ``cls.params_type.names()``: the observer's ``loglik_batch`` when it has one, else its
+    ``loglik_prepared`` row by row (-inf for rows that are not valid parameters)."""
+    if hasattr(cls, "loglik_batch"):
+        return lambda rows, prepared, **kw: cls.loglik_batch(rows, prepared, **kw)
+    names = cls.params_type.names()
+
+    def rows_one_by_one(rows, prepared, pointwise=False):
+        out = []
+        for row in rows:
+            try:
+                params = cls.params_type.from_flat(dict(zip(names, map(float, row),
+                                                            strict=True)))
+                out.append(cls.loglik_prepared(params, prepared, pointwise=pointwise))
+            except ConfigError:
+                out.append(-math.inf)
+        if pointwise:
+            width = max((np.size(v) for v in out), default=0)
+            return np.stack([np.broadcast_to(np.asarray(v, dtype=float), (width,))
+                             for v in out])
+        return np.asarray(out, dtype=float)
+
+    return rows_one_by_one
+
+
 def _profile(job: _SubjectJob, prepared) -> dict[str, float]:
     """Grid maximum likelihood of each profiled parameter (others at ``job.fixed``), the
-    middle of the best plateau."""
+    middle of the best plateau; the whole grid is one batched likelihood call."""
+    names = job.cls.params_type.names()
     base = dict(job.fixed.flat())
+    loglik = _batched(job.cls)
     chosen: dict[str, float] = {}
     for name, grid in job.profiled.items():
-        values = []
-        for value in grid:
-            try:
-                params = job.cls.params_type.from_flat({**base, name: value})
-                values.append(float(job.cls.loglik_prepared(params, prepared)))
-            except ConfigError:
-                values.append(-math.inf)
-        values_arr = np.asarray(values)
+        rows = np.tile(np.array([base[n] for n in names], dtype=float), (len(grid), 1))
+        rows[:, names.index(name)] = grid
+        values_arr = np.asarray(loglik(rows, prepared), dtype=float)
+        values_arr = np.where(np.isfinite(values_arr), values_arr, -math.inf)
         best = np.flatnonzero(values_arr >= values_arr.max() - 1e-9)
         run_start = best[0]
         runs, current = [], [run_start]
@@ -240,27 +278,28 @@ def _profile(job: _SubjectJob, prepared) -> dict[str, float]:
 
 
 def _subject_loglik(job: _SubjectJob) -> tuple[Callable, Callable, dict[str, float]]:
+    """The subject's vectorised log-likelihood ``theta (n, p) -> (n,)`` of the free parameters
+    (natural scale), its pointwise version, and the profiled values."""
     prepared = job.cls.prepare(list(job.data.trials), [list(r) for r in job.data.responses])
     profiled = _profile(job, prepared) if job.profiled else {}
     base = {**job.fixed.flat(), **profiled}
-    params_type = job.cls.params_type
-    names = job.space.names
+    names = job.cls.params_type.names()
+    base_row = np.array([base[n] for n in names], dtype=float)
+    free = [names.index(n) for n in job.space.names]
+    batched = _batched(job.cls)
 
-    def params_of(row):
-        return params_type.from_flat({**base, **dict(zip(names, map(float, row),
-                                                           strict=True))})
+    def rows_of(theta) -> np.ndarray:
+        theta = np.atleast_2d(np.asarray(theta, dtype=float))
+        rows = np.tile(base_row, (theta.shape[0], 1))
+        rows[:, free] = theta
+        return rows
 
-    def loglik(row) -> float:
-        try:
-            value = job.cls.loglik_prepared(params_of(row), prepared)
-        except ConfigError:
-            return -math.inf
-        return float(value) if np.isfinite(value) else -math.inf
+    def loglik(theta) -> np.ndarray:
+        values = np.asarray(batched(rows_of(theta), prepared), dtype=float)
+        return np.where(np.isfinite(values), values, -math.inf)
 
     def pointwise(theta) -> np.ndarray:
-        return np.stack([np.asarray(job.cls.loglik_prepared(params_of(row), prepared,
-                                                            pointwise=True), dtype=float)
-                         for row in theta])
+        return np.asarray(batched(rows_of(theta), prepared, pointwise=True), dtype=float)
 
     return loglik, pointwise, profiled
 
@@ -270,10 +309,11 @@ def _fit_subject(job: _SubjectJob) -> Posterior:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ConvergenceWarning)
         posterior = sample(loglik, job.space, n_walkers=job.n_walkers, n_steps=job.n_steps,
-                           burn=job.burn, seed=job.seed, vectorize=False,
+                           burn=job.burn, seed=job.seed, vectorize=True,
                            start=[job.fixed.flat()[n] for n in job.space.names],
                            pointwise=pointwise if job.pointwise_draws else None,
-                           max_pointwise_draws=max(job.pointwise_draws, 1))
+                           max_pointwise_draws=max(job.pointwise_draws, 1),
+                           log_likelihood_one=lambda row: float(loglik(row[None, :])[0]))
     del caught  # recorded in posterior.warnings; not re-emitted from worker processes
     posterior.info["profiled"] = profiled
     return posterior
@@ -508,6 +548,227 @@ class ObserverFit:
         values = dict(zip(self.names, (w[:, None] * flat).sum(axis=0), strict=True))
         return type(self.fixed).from_flat({**self.subject_fixed(subject), **values})
 
+
+
+def recovery_population(observer: Any, free: Sequence[str] | None = None, *,
+                        profiled: Sequence[str] | None = None) -> PopulationDistribution:
+    """The population to simulate a recovery study from: only the fitted parameters vary.
+
+    The observer's default population (:meth:`population` of
+    :mod:`models.observers`) with its between-subject SD kept on the parameters the fit
+    estimates per subject -- the sampled ones (``free``, default :data:`DEFAULT_FREE`) and the
+    profiled ones (default: the keys of :data:`DEFAULT_PROFILED`) -- and set to 0 on all the
+    others, which stay at the population mean for every subject.
+
+    Why: :func:`fit_observer` holds the parameters it does not fit at the population mean.
+    When they vary between the simulated subjects, every subject's held values are wrong and
+    the fitted parameters absorb the error, so the credible intervals miss the truth for a
+    reason that has nothing to do with the sampler (the audio-visual observer's ten
+    ``visual.*`` parameters, varying in the default population, gave 26 of 36 subject
+    intervals and 2 of 3 population means covered). Fitting those parameters instead is not
+    an option: the context experiment shows each subject one grating orientation (the most
+    ambiguous of the pre-run), which identifies the coherence of that one stimulus, not the
+    ten parameters behind it. The recovery check therefore simulates the model the fit
+    assumes; its means and SDs of the fitted parameters are those of the default population.
+
+    For the same reason, held parameters listed in :data:`EXACT_HELD` are set to the value
+    for which the observer's likelihood is exact rather than approximate: the audio-visual
+    likelihood treats the hidden visual percept as a two-state Markov chain (exponential
+    dwells), so the recovery study simulates ``visual.dwell_shape = 1`` (gamma dwells of
+    shape 1 are exponential; the coherent share and the mean dwells are unchanged). Measured
+    on 12-subject studies (seeds 1 and 2, 600 steps): with the default shape 4 the 90 %
+    intervals covered 8/10 population means, 7/10 SDs and 100/120 subject values, and a
+    6-fold longer single-subject study put ``visual_weight`` 1.6 posterior SDs high; with
+    shape 1, 9/10, 10/10 and 101/120, and 0.1 SD.
+
+    Parameters
+    ----------
+    observer : observer class, instance, or name in :data:`OBSERVERS`
+    free : sequence of str or None
+        Sampled parameters (default :data:`DEFAULT_FREE` of the observer).
+    profiled : sequence of str or None
+        Parameters set per subject by grid search (default :data:`DEFAULT_PROFILED`).
+
+    Returns
+    -------
+    PopulationDistribution
+
+    Examples
+    --------
+    >>> population = recovery_population("audiovisual")
+    >>> sorted(n for n, sd in population.sd.items() if sd > 0)[:2]
+    ['ild_rate_sensitivity_s_per_db', 'leftward_bias']
+    >>> population.sd["visual.coherence_bias"]
+    0.0
+    """
+    cls = observer_class(observer)
+    default = cls.population()
+    names = set(DEFAULT_FREE.get(cls.__name__, ()) if free is None else free)
+    names |= set(DEFAULT_PROFILED.get(cls.__name__, {}) if profiled is None else profiled)
+    unknown = names - set(cls.params_type.names())
+    if unknown:
+        raise ConfigError(f"unknown {cls.__name__} parameter(s) {sorted(unknown)}")
+    sd = {n: (float(default.sd.get(n, 0.0)) if n in names else 0.0)
+          for n in cls.params_type.names()}
+    exact = {n: v for n, v in EXACT_HELD.get(cls.__name__, {}).items() if n not in names}
+    mean = cls.params_type.from_flat({**default.mean.flat(), **exact})
+    return PopulationDistribution(mean, sd)
+
+
+@dataclass(frozen=True)
+class RecoveryReport:
+    """How well a fit recovered a simulated study (:func:`recovery_report`).
+
+    Attributes
+    ----------
+    table : DataFrame
+        One row per fitted parameter: ``parameter``, ``mu_covered``, ``sigma_covered``
+        (whether the 90 % intervals of the population mean and SD, unconstrained scale, cover
+        the simulating population's), ``subjects_covered``, ``subjects`` (how many subjects'
+        intervals, under the population, cover their true value), ``profiled`` (False), and
+        for profiled parameters (``profiled`` True) ``subjects_covered`` counting grid values
+        within one 0.1 s response bin of the truth.
+    held_varying : dict of str to float
+        Parameters the fit held fixed whose true values differ between subjects (their range):
+        non-empty means the recovery is biased by design.
+    prob : float
+        Credible-interval probability.
+    """
+
+    table: pd.DataFrame
+    held_varying: dict[str, float]
+    prob: float = 0.9
+
+    def totals(self) -> dict[str, tuple[int, int]]:
+        """``{"mu": (covered, total), "sigma": (...), "subjects": (...)}`` over the sampled
+        parameters."""
+        sampled = self.table[~self.table["profiled"]]
+        return {"mu": (int(sampled["mu_covered"].sum()), len(sampled)),
+                "sigma": (int(sampled["sigma_covered"].sum()), len(sampled)),
+                "subjects": (int(sampled["subjects_covered"].sum()),
+                             int(sampled["subjects"].sum()))}
+
+    @property
+    def honest(self) -> bool:
+        """Whether the simulated subjects differ only in the parameters the fit estimates."""
+        return not self.held_varying
+
+    def lines(self) -> list[str]:
+        """A few summary lines (for a terminal or a report)."""
+        t = self.totals()
+        out = [f"population means covered {t['mu'][0]}/{t['mu'][1]}, SDs {t['sigma'][0]}/"
+               f"{t['sigma'][1]}, subject intervals {t['subjects'][0]}/{t['subjects'][1]} "
+               f"({100 * self.prob:g} % intervals)"]
+        for row in self.table.itertuples():
+            if row.profiled:
+                out.append(f"  {row.parameter} (profiled): {row.subjects_covered}/"
+                           f"{row.subjects} subjects within one response bin")
+            else:
+                out.append(f"  {row.parameter}: mu {'covered' if row.mu_covered else 'MISSED'},"
+                           f" sigma {'covered' if row.sigma_covered else 'MISSED'}, subjects "
+                           f"{row.subjects_covered}/{row.subjects}")
+        if self.held_varying:
+            out.append("  biased by design: held parameters vary between subjects ("
+                       + ", ".join(sorted(self.held_varying)) + "); simulate from "
+                       "analysis.fit.recovery_population")
+        return out
+
+    def to_json(self) -> dict[str, Any]:
+        """A JSON-serialisable form (what ``impep fit observer`` writes as recovery.json)."""
+        return {"prob": self.prob, "totals": {k: list(v) for k, v in self.totals().items()},
+                "parameters": self.table.to_dict("records"),
+                "held_varying": self.held_varying, "honest": self.honest}
+
+
+def recovery_report(fit: ObserverFit, truth: Mapping[str, Mapping[str, float]],
+                    population: PopulationDistribution | None = None,
+                    prob: float = 0.9) -> RecoveryReport:
+    """Coverage of the simulated truth by a hierarchical fit, per parameter.
+
+    Parameters
+    ----------
+    fit : ObserverFit
+        A hierarchical fit.
+    truth : mapping
+        Each subject's true parameters by subject label (``"01"`` or ``"sub-01"``; flat
+        names), as :meth:`analysis.load.Dataset.observer_parameters` gives them.
+    population : PopulationDistribution or None
+        The simulating population (default :func:`recovery_population` of the fit's
+        observer, whose means and SDs of the fitted parameters are the default
+        population's).
+    prob : float
+        Interval probability.
+
+    Returns
+    -------
+    RecoveryReport
+
+    Raises
+    ------
+    ConfigError
+        When the fit is not hierarchical or a subject has no true parameters.
+    """
+    cls = observer_class(next(c for c in OBSERVERS.values() if c.__name__ == fit.observer))
+    population = recovery_population(cls) if population is None else population
+    truth = {str(k)[4:] if str(k).startswith("sub-") else str(k): dict(v)
+             for k, v in truth.items()}
+    missing = [s for s in fit.subjects if s not in truth]
+    if missing:
+        raise ConfigError(f"no true parameters for subjects {missing}")
+    pop = fit.recovery(population, prob).set_index("parameter")
+    subjects = fit.subject_table(prob)
+    rows = []
+    for name in fit.names:
+        part = subjects[subjects["parameter"] == name]
+        true = np.array([truth[s][name] for s in part["subject"]])
+        covered = int(((part["lower"].to_numpy() <= true)
+                       & (true <= part["upper"].to_numpy())).sum())
+        rows.append({"parameter": name, "mu_covered": bool(pop.loc[name, "mu_covered"]),
+                     "sigma_covered": bool(pop.loc[name, "sigma_covered"]),
+                     "subjects_covered": covered, "subjects": len(part), "profiled": False})
+    bin_s = float(getattr(cls, "bin_s", 0.1))
+    profiled_names = sorted({n for s in fit.subjects
+                             for n in fit.per_subject[s].info.get("profiled", {})})
+    for name in profiled_names:
+        close = [abs(fit.per_subject[s].info["profiled"][name] - truth[s][name]) <= bin_s
+                 for s in fit.subjects]
+        rows.append({"parameter": name, "mu_covered": True, "sigma_covered": True,
+                     "subjects_covered": int(sum(close)), "subjects": len(close),
+                     "profiled": True})
+    held = [n for n in cls.params_type.names() if n not in fit.names
+            and n not in profiled_names]
+    fixed = fit.fixed.flat()
+    held_varying = {}
+    for name in held:
+        values = [truth[s].get(name, fixed[name]) for s in fit.subjects]
+        spread = max(values) - min(values)
+        if spread > 1e-9 * max(1.0, abs(fixed[name])):
+            held_varying[name] = float(spread)
+    return RecoveryReport(pd.DataFrame(rows), held_varying, float(prob))
+
+
+def read_recovery(out: str | Path) -> RecoveryReport:
+    """The :class:`RecoveryReport` that ``impep fit observer ... --out DIR`` wrote
+    (``DIR/recovery.json``).
+
+    Raises
+    ------
+    DataError
+        When the file is missing (the dataset's participants were not simulated observers of
+        the fitted model, or the fit was not hierarchical) or malformed.
+    """
+    path = Path(out) / "recovery.json"
+    try:
+        record = json.loads(path.read_text())
+        return RecoveryReport(pd.DataFrame(record["parameters"]),
+                              {k: float(v) for k, v in record["held_varying"].items()},
+                              float(record["prob"]))
+    except FileNotFoundError:
+        raise DataError("no recovery.json: fit a simulated study hierarchically first",
+                        path=str(path)) from None
+    except (KeyError, TypeError, ValueError) as exc:
+        raise DataError(f"not a recovery file written by impep fit observer: {exc}",
+                        path=str(path)) from None
 
 def _observer_transforms(observer: str) -> dict[str, str]:
     for cls in OBSERVERS.values():

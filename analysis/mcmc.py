@@ -63,9 +63,9 @@ class ConvergenceWarning(UserWarning):
 _TRANSFORMS = ("identity", "log", "neglog", "logit")
 
 
-def _fast_logpdf(prior) -> Callable[[np.ndarray], np.ndarray]:
-    """Closed-form log-density of common frozen scipy.stats priors (scipy's generic ``logpdf``
-    costs about 0.3 ms a call, more than a likelihood); other families use ``prior.logpdf``."""
+def _family(prior) -> tuple[str, list[float], float, float] | None:
+    """``(name, shapes, loc, scale)`` of a frozen norm, halfnorm, lognorm, beta, gamma or
+    uniform prior; None for other families."""
     dist = getattr(prior, "dist", None)
     name = getattr(dist, "name", None)
     args, kwds = tuple(getattr(prior, "args", ())), dict(getattr(prior, "kwds", {}))
@@ -74,7 +74,7 @@ def _fast_logpdf(prior) -> Callable[[np.ndarray], np.ndarray]:
         n_shapes = {"norm": 0, "halfnorm": 0, "lognorm": 1, "beta": 2, "gamma": 1,
                     "uniform": 0}.get(name)
         if n_shapes is None:
-            return prior.logpdf
+            return None
         while len(shapes) < n_shapes:
             shapes.append(kwds.pop({"lognorm": "s", "gamma": "a"}.get(name, "ab"[len(shapes)])))
         rest = list(shapes[n_shapes:])
@@ -82,9 +82,19 @@ def _fast_logpdf(prior) -> Callable[[np.ndarray], np.ndarray]:
         loc = float(rest[0] if rest else kwds.pop("loc", 0.0))
         scale = float(rest[1] if len(rest) > 1 else kwds.pop("scale", 1.0))
         if kwds:
-            return prior.logpdf
+            return None
     except (KeyError, TypeError, ValueError):
+        return None
+    return name, shapes, loc, scale
+
+
+def _fast_logpdf(prior) -> Callable[[np.ndarray], np.ndarray]:
+    """Closed-form log-density of common frozen scipy.stats priors (scipy's generic ``logpdf``
+    costs about 0.3 ms a call, more than a likelihood); other families use ``prior.logpdf``."""
+    family = _family(prior)
+    if family is None:
         return prior.logpdf
+    name, shapes, loc, scale = family
     log_scale = math.log(scale)
     half_log_2pi = 0.5 * math.log(2 * math.pi)
 
@@ -130,6 +140,66 @@ def _transform_of(prior) -> tuple[str, float, float]:
 
 
 @dataclass(frozen=True, eq=False)
+class _VectorPrior:
+    """Column groups of a parameter space for :meth:`ParameterSpace.log_prior`: per family the
+    columns and their constants; the columns of other families; the Jacobian columns."""
+
+    families: tuple[tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+                    ...]  # (name, columns, loc, scale, shape a, shape b)
+    generic: tuple[int, ...]
+    log: np.ndarray  # columns with a log or neglog transform (Jacobian: + z)
+    logit: np.ndarray  # columns with a logit transform
+    log_width: np.ndarray  # log(high - low) of the logit columns
+
+    @classmethod
+    def build(cls, priors, transforms) -> _VectorPrior:
+        groups: dict[str, list] = {}
+        generic = []
+        for j, prior in enumerate(priors):
+            family = _family(prior)
+            if family is None:
+                generic.append(j)
+                continue
+            name, shapes, loc, scale = family
+            groups.setdefault(name, []).append((j, loc, scale, *(shapes + [1.0, 1.0])[:2]))
+        families = tuple((name, np.array([r[0] for r in rows]),
+                          *(np.array([r[k] for r in rows], dtype=float) for k in range(1, 5)))
+                         for name, rows in groups.items())
+        log = np.array([j for j, t in enumerate(transforms) if t[0] in ("log", "neglog")],
+                       dtype=int)
+        logit = np.array([j for j, t in enumerate(transforms) if t[0] == "logit"], dtype=int)
+        width = np.array([math.log(t[2] - t[1]) for t in transforms if t[0] == "logit"])
+        return cls(families, tuple(generic), log, logit, width)
+
+
+def _vector_log_prior(vector: _VectorPrior, theta: np.ndarray) -> np.ndarray:
+    """Sum over the closed-form families of :class:`_VectorPrior` of the log densities (the
+    formulas of :func:`_fast_logpdf`, on all of a family's columns at once)."""
+    from scipy.special import betaln, gammaln
+
+    total = np.zeros(theta.shape[:-1])
+    half_log_2pi = 0.5 * math.log(2 * math.pi)
+    for name, columns, loc, scale, a, b in vector.families:
+        y = (theta[..., columns] - loc) / scale
+        if name == "norm":
+            out = -0.5 * y * y - half_log_2pi
+        elif name == "halfnorm":
+            out = np.where(y >= 0, -0.5 * y * y - half_log_2pi + math.log(2.0), -np.inf)
+        elif name == "lognorm":
+            out = np.where(y > 0, -0.5 * (np.log(y) / a) ** 2 - np.log(y * a) - half_log_2pi,
+                           -np.inf)
+        elif name == "gamma":
+            out = np.where(y > 0, (a - 1) * np.log(y) - y - gammaln(a), -np.inf)
+        elif name == "beta":
+            out = np.where((y > 0) & (y < 1), (a - 1) * np.log(y) + (b - 1) * np.log1p(-y)
+                           - betaln(a, b), -np.inf)
+        else:  # uniform
+            out = np.where((y >= 0) & (y <= 1), 0.0, -np.inf)
+        total = total + (out - np.log(scale)).sum(axis=-1)
+    return total
+
+
+@dataclass(frozen=True, eq=False)
 class ParameterSpace:
     """Named parameters with priors, and the map to the unconstrained space emcee samples.
 
@@ -147,6 +217,7 @@ class ParameterSpace:
     priors: tuple[Any, ...]
     transforms: tuple[tuple[str, float, float], ...] = field(init=False)
     _logpdfs: tuple[Callable, ...] = field(init=False, repr=False)
+    _vector: Any = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if len(self.names) != len(self.priors) or not self.names:
@@ -156,6 +227,7 @@ class ParameterSpace:
             raise ConfigError(f"parameter names must be unique, got {list(self.names)}")
         object.__setattr__(self, "transforms", tuple(_transform_of(p) for p in self.priors))
         object.__setattr__(self, "_logpdfs", tuple(_fast_logpdf(p) for p in self.priors))
+        object.__setattr__(self, "_vector", _VectorPrior.build(self.priors, self.transforms))
 
     @classmethod
     def from_priors(cls, priors: Mapping[str, Any]) -> ParameterSpace:
@@ -208,20 +280,25 @@ class ParameterSpace:
         return out
 
     def log_prior(self, z) -> np.ndarray:
-        """Log prior density of unconstrained rows ``z`` (..., p), Jacobian included."""
+        """Log prior density of unconstrained rows ``z`` (..., p), Jacobian included.
+
+        Priors of one common family (normal, half-normal, log-normal, gamma, beta, uniform)
+        are evaluated together, as columns, in closed form (the sampler calls this once per
+        half-ensemble); the others column by column through their ``logpdf``.
+        """
         z = np.asarray(z, dtype=float)
         theta = self.to_natural(z)
-        total = np.zeros(z.shape[:-1])
         with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
-            for j, (logpdf, (kind, low, high)) in enumerate(zip(self._logpdfs, self.transforms,
-                                                                strict=True)):
-                v = z[..., j]
-                total = total + logpdf(theta[..., j])
-                if kind in ("log", "neglog"):
-                    total = total + v
-                elif kind == "logit":
-                    total = total + math.log(high - low) - np.logaddexp(0.0, -v) - np.logaddexp(
-                        0.0, v)
+            total = _vector_log_prior(self._vector, theta)
+            for j in self._vector.generic:
+                total = total + self._logpdfs[j](theta[..., j])
+            jac = self._vector
+            if jac.log.size:
+                total = total + z[..., jac.log].sum(axis=-1)
+            if jac.logit.size:
+                v = z[..., jac.logit]
+                total = total + (jac.log_width - np.logaddexp(0.0, -v)
+                                 - np.logaddexp(0.0, v)).sum(axis=-1)
         return np.where(np.isfinite(total), total, -np.inf)
 
     def prior_draws(self, n: int, rng: np.random.Generator) -> np.ndarray:

@@ -11,7 +11,11 @@
 
 ``impep fit hierarchy SOURCE --out DIR``
     Fits the Beta parameters of the gaze hierarchy (ch. 5, eq. 5.5) to fixation sequences
-    (:func:`analysis.gaze.fit_hierarchy`); SOURCE is a gaze-sequence ``.npz`` file
+    (:func:`analysis.gaze.fit_hierarchy`). SOURCE is a free-viewing BIDS dataset written by
+    ``impep run free-viewing-vr --participant P ...`` -- every room presentation is re-rendered
+    along the subject's own head trajectory, run through ``models.perception.perceive`` and its
+    fixations mapped to cells (:func:`analysis.gaze.dataset_sequences`; the sequences are saved
+    as ``OUT/sequences.npz`` for refits) -- or a gaze-sequence ``.npz`` file
     (:func:`analysis.gaze.save_sequences`). ``--simulate PRESET`` first writes SOURCE with
     fixations drawn from a Fig. 5.7 / sec. 5.4 preset on random maps, a check that the fit
     recovers known parameters. ``--compare`` also fits pi_A, pi_B, pi_C and the switching model
@@ -117,7 +121,14 @@ def _trace_and_corner(posterior, names, out: Path, stem: str, title: str) -> lis
 def _observer(args: argparse.Namespace) -> int:
     from rich.console import Console
 
-    from analysis.fit import DEFAULT_FREE, OBSERVERS, default_priors, fit_observer
+    from analysis.fit import (
+        DEFAULT_FREE,
+        OBSERVERS,
+        default_priors,
+        fit_observer,
+        recovery_population,
+        recovery_report,
+    )
     from analysis.load import load_dataset, observer_data
     from models.errors import ConfigError
 
@@ -163,6 +174,7 @@ def _observer(args: argparse.Namespace) -> int:
         args.model]
     simulated = (not dataset.participants.empty and "observer" in dataset.participants
                  and (dataset.participants["observer"] == kind).all())
+    report = None
     if fit.population is not None:
         population = fit.population_table()
         population.to_csv(out / "population.csv", index=False)
@@ -171,7 +183,8 @@ def _observer(args: argparse.Namespace) -> int:
                      ["parameter", "scale", "mu_mean", "mu_lower", "mu_upper", "sigma_mean",
                       "sigma_lower", "sigma_upper", "median_natural", "r_hat_mu", "tau_mu"])
         if simulated:
-            recovery = fit.recovery(cls.population())
+            truth_population = recovery_population(cls, names)
+            recovery = fit.recovery(truth_population)
             recovery.to_csv(out / "recovery.csv", index=False)
             files.append(out / "recovery.csv")
             _print_table(console, recovery, "recovery of the simulating population",
@@ -180,6 +193,13 @@ def _observer(args: argparse.Namespace) -> int:
             record["population_covered"] = {
                 "mu": int(recovery["mu_covered"].sum()),
                 "sigma": int(recovery["sigma_covered"].sum()), "of": len(recovery)}
+            if truth and all(f"sub-{s}" in truth for s in fit.subjects):
+                report = recovery_report(fit, truth, truth_population)
+                (out / "recovery.json").write_text(json.dumps(report.to_json(), indent=2,
+                                                              default=str) + "\n")
+                files.append(out / "recovery.json")
+                record["recovery"] = report.to_json()["totals"]
+                record["recovery_honest"] = report.honest
         files += _trace_and_corner(fit.population, fit.population.names[:len(names)], out,
                                    "population", "population means mu")
     if simulated and truth:
@@ -204,6 +224,8 @@ def _observer(args: argparse.Namespace) -> int:
         console.print(f"[yellow]warning:[/yellow] {message}")
     if len(fit.warnings) > 5:
         console.print(f"[yellow]... {len(fit.warnings) - 5} more warnings in fit.json[/yellow]")
+    if report is not None:
+        console.print("[bold]recovery[/bold] " + "\n".join(report.lines()))
     console.print(f"wrote {len(files)} files under {out}")
     if not subjects:
         raise ConfigError("no subjects were fitted")
@@ -245,9 +267,7 @@ def _hierarchy(args: argparse.Namespace) -> int:
         console.print(f"simulated {args.subjects} x {args.fixations} fixations from preset "
                       f"{args.simulate!r} into {source}")
     elif source.is_dir():
-        raise ConfigError(f"{source} is a folder: fitting a BIDS dataset needs its eye-tracking "
-                          "fixations replayed through models.perception (analysis.gaze."
-                          "replay_maps) into a gaze-sequence file first; give that .npz file")
+        source = _replay_dataset(console, args, source, out)
     sequences, metadata = load_sequences(source)
     levels = tuple(args.levels.split(",")) if args.levels else None
     console.print(f"[bold]impep fit hierarchy[/bold] {len(sequences)} sequences, "
@@ -300,6 +320,47 @@ def _hierarchy(args: argparse.Namespace) -> int:
     return 0
 
 
+def _replay_dataset(console, args: argparse.Namespace, root: Path, out: Path) -> Path:
+    """Replay a free-viewing BIDS dataset into ``OUT/sequences.npz`` (its path)."""
+    from analysis.gaze import ReplayOptions, dataset_sequences, save_sequences
+    from analysis.load import load_dataset
+    from models.bvm import BVMConfig
+    from models.errors import DataError
+
+    try:
+        dataset = load_dataset(root)
+    except DataError as exc:
+        raise DataError(f"{root} is not a BIDS dataset whose free-viewing runs can be replayed "
+                        f"({exc})") from None
+    calibration = None
+    if args.calibration:
+        from models.sensors.audition import BinauralCalibration
+
+        calibration = BinauralCalibration.load(args.calibration)
+    options = ReplayOptions(
+        bvm=BVMConfig(n_distance=args.n_distance, rho_min=args.rho_min, rho_max=args.rho_max,
+                      d_theta_deg=args.d_theta_deg, d_phi_deg=args.d_phi_deg),
+        render_width_px=args.render_width, step_s=args.step, calibration=calibration,
+        seed=args.seed)
+    info: list[dict] = []
+    console.print(f"replaying the free-viewing runs of {root} through models.perception "
+                  f"(map {options.bvm.shape}, {options.render_width_px} px frames, "
+                  f"{1 / options.step_s:g} Hz steps, audition "
+                  f"{'on' if calibration is not None else 'off (no --calibration)'})")
+    with _progress_bar(console) as progress:
+        task = progress.add_task("replay", total=None)
+        sequences = dataset_sequences(dataset, options, info=info,
+                                      progress=lambda done, total: progress.update(
+                                          task, completed=done, total=total))
+    import pandas as pd
+
+    _print_table(console, pd.DataFrame(info), "replayed runs (fixations used / left out)")
+    path = out / "sequences.npz"
+    save_sequences(path, sequences, dataset=str(root), replay=options.describe(), runs=info,
+                   grid=list(options.bvm.shape))
+    return path
+
+
 def _positive(text: str) -> int:
     value = int(text)
     if value < 1:
@@ -337,8 +398,8 @@ def register(subparsers) -> None:
     observer.set_defaults(func=_observer)
     hierarchy = kinds.add_parser("hierarchy", help="fit the gaze hierarchy to fixations")
     hierarchy.add_argument("source", metavar="SOURCE", nargs="?",
-                           help="gaze-sequence .npz file (default OUT/sequences.npz with "
-                                "--simulate)")
+                           help="free-viewing BIDS dataset, or gaze-sequence .npz file "
+                                "(default OUT/sequences.npz with --simulate)")
     hierarchy.add_argument("--out", metavar="DIR", required=True)
     hierarchy.add_argument("--simulate", metavar="PRESET",
                            help="first simulate fixations from a preset (baseline, swapped, ...)")
@@ -355,4 +416,16 @@ def register(subparsers) -> None:
     hierarchy.add_argument("--scheduler", default="serial",
                            help="'serial' (default), 'local' or a dask scheduler address")
     hierarchy.add_argument("--workers", type=_positive, default=None)
+    replay = hierarchy.add_argument_group(
+        "replay of a free-viewing dataset (analysis.gaze.ReplayOptions)")
+    replay.add_argument("--n-distance", type=_positive, default=8, help="distance shells")
+    replay.add_argument("--rho-min", type=float, default=0.5, help="map near edge, m")
+    replay.add_argument("--rho-max", type=float, default=8.0, help="map far edge, m")
+    replay.add_argument("--d-theta-deg", type=float, default=5.0, help="azimuth cell, deg")
+    replay.add_argument("--d-phi-deg", type=float, default=5.0, help="elevation cell, deg")
+    replay.add_argument("--render-width", type=_positive, default=160,
+                        help="width of the re-rendered stereo frames, px")
+    replay.add_argument("--step", type=float, default=0.05, help="BVM time step, s")
+    replay.add_argument("--calibration", metavar="FILE",
+                        help="binaural calibration (impep calibrate binaural): audition on")
     hierarchy.set_defaults(func=_hierarchy)

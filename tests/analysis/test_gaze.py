@@ -38,7 +38,7 @@ from analysis.saliency import (
     score_maps,
 )
 from models.bvm import BVMConfig
-from models.errors import ConfigError
+from models.errors import ConfigError, DataError
 from models.hierarchy import HierarchyParams, gaze_sequence_loglik, ior_map, level_log_densities
 
 CFG = BVMConfig(n_distance=2, rho_min=0.5, rho_max=5.0, d_theta_deg=30.0, d_phi_deg=30.0)
@@ -309,3 +309,170 @@ def test_fixation_targets_ray_cast_the_scene():
                                atol=1e-9)
     k, i, j = cfg.cell_index(5.5, 0.0, 0.0)
     assert tuple(out.loc[0, ["k", "i", "j"]]) == (int(k), int(i), int(j))
+
+
+# --------------------------------------------------------- free-viewing datasets -> sequences
+FV_CFG = BVMConfig(n_distance=3, rho_min=0.5, rho_max=8.0, d_theta_deg=15.0, d_phi_deg=15.0)
+FV_SCREEN = dict(width_m=0.4064, height_m=0.3048, width_px=1024, height_px=768,
+                 distance_m=0.36, refresh_hz=62.5)
+# scene-time spans of three fixations (a blink separates the first two, a saccade the others)
+FV_FIXATIONS = [(0.10, 0.40), (0.55, 0.85), (0.95, 1.30)]
+FV_PAN = math.radians(35.0)  # cell edges (15 deg) are avoided: 35 and 47 deg are inside
+FV_EYE_DEG = (5.0, 12.0)  # eye-in-head azimuth of the first two fixations, of the third
+FV_ROW = 383.5 + math.tan(math.radians(3.0)) * 0.36 * 768 / 0.3048  # about 3 deg down
+
+
+def _eye_left_px(angle_deg: float) -> float:
+    """Screen column of an eye-in-head azimuth (positive left) on FV_SCREEN."""
+    return 511.5 - math.tan(math.radians(angle_deg)) * FV_SCREEN["distance_m"] * (
+        FV_SCREEN["width_px"] / FV_SCREEN["width_m"])
+
+
+def _write_free_viewing_dataset(root, scene_onset=0.3, duration=1.3):
+    """One free-viewing run written by the presentation's own writer
+    (experiments.presentation.eyetracking.FreeViewingRecorder), as a window session writes it:
+    the default room (walls at X = +-3 m and Z = 5.5 m), the eyes 5 deg left, the head turning
+    35 deg left between the first two fixations, the eyes 12 deg left in the third, all 3 deg
+    below the horizon."""
+    from experiments.data import Dataset
+    from experiments.presentation.eyetracking import (
+        FreeViewingRecorder,
+        ScreenInfo,
+        TrialRecord,
+        detect_trial_fixations,
+    )
+    from stimuli.vr.scene import Scene
+
+    dataset = Dataset(root)
+    dataset.ensure()
+    dataset.add_participant("01", observer="human")
+    recorder = FreeViewingRecorder(dataset, "01", "1", "fvtest")
+    screen = ScreenInfo(**FV_SCREEN)
+    recorder.write_sidecars(screen=screen, tracker={"rate_hz": 250.0},
+                            render_rate_hz=20.0, task={"task": "fvtest", "title": "test"})
+    scene = Scene()
+    stim_file = recorder.save_scene("room", scene.model_dump(mode="json"))
+    t = np.arange(0.0, scene_onset + duration, 0.004)  # run clock, 250 Hz
+    s = t - scene_onset
+    x = np.full_like(t, _eye_left_px(FV_EYE_DEG[0]))
+    y = np.full_like(t, FV_ROW)
+    x[s < FV_FIXATIONS[0][0]] = np.nan  # no valid gaze before the first fixation
+    x[(s > FV_FIXATIONS[0][1]) & (s < FV_FIXATIONS[1][0])] = np.nan  # a 150 ms blink
+    moving = (s >= FV_FIXATIONS[1][1]) & (s < FV_FIXATIONS[2][0])
+    x[moving] = np.linspace(_eye_left_px(FV_EYE_DEG[0]), _eye_left_px(FV_EYE_DEG[1]),
+                            int(moving.sum()))
+    x[s >= FV_FIXATIONS[2][0]] = _eye_left_px(FV_EYE_DEG[1])
+    y[np.isnan(x)] = np.nan
+    gaze = np.column_stack([t, x, y, np.full_like(t, np.nan)])
+    inside = gaze[(s >= 0) & (s <= duration)]
+    fixations = detect_trial_fixations(inside, screen.pixels_per_degree)
+    frames = np.arange(0.0, duration, 0.05)  # head trajectory, one row per frame (20 Hz)
+    pan = np.clip((frames - 0.45) / 0.05, 0.0, 1.0) * FV_PAN
+    head = np.column_stack([frames + scene_onset, frames, np.ones_like(frames), pan,
+                            np.zeros_like(frames), np.zeros_like(frames),
+                            np.zeros_like(frames), np.full_like(frames, 1.45),
+                            np.zeros_like(frames), np.zeros_like(frames),
+                            np.zeros_like(frames)])
+    recorder.write_trial(TrialRecord(
+        trial=1, attempt=1, run=1, scene="room", stim_file=stim_file, fixation_onset=0.0,
+        scene_onset=scene_onset, scene_end=scene_onset + duration, ended_by="time-limit",
+        key=None, gaze=gaze, head=head, fixations=fixations,
+        frame_stats={"frames": len(frames), "frame_interval_mean": 0.05,
+                     "frame_interval_sd": 0.0, "dropped_frames": 0},
+        task_text="Look around.", seed=1))
+    return root
+
+
+@pytest.fixture(scope="module")
+def free_viewing(tmp_path_factory):
+    from analysis.load import load_dataset
+
+    return load_dataset(_write_free_viewing_dataset(tmp_path_factory.mktemp("fv")))
+
+
+def test_free_viewing_runs_read_the_presentation_files(free_viewing):
+    from analysis.gaze import free_viewing_runs
+
+    (run,) = free_viewing_runs(free_viewing)
+    assert (run.participant, run.session, run.task, run.run) == ("01", "1", "fvtest", 1)
+    assert run.scene.room.max_corner[2] == pytest.approx(5.5)
+    assert run.scene_duration == pytest.approx(1.3)
+    # fixations on the scene clock, found by the session's I-VT
+    assert len(run.fixations) == 3
+    for (start, end), onset, duration in zip(FV_FIXATIONS, run.fixations["onset"],
+                                             run.fixations["duration"], strict=True):
+        assert onset == pytest.approx(start, abs=0.01)
+        assert onset + duration == pytest.approx(end, abs=0.01)
+    assert run.pose_at(0.2).pan == 0.0 and run.pose_at(0.7).pan == pytest.approx(FV_PAN)
+    assert run.geometry == ScreenGeometry(0.4064, 0.3048, 1024, 768, 0.36)
+
+
+def test_replay_puts_each_fixation_in_the_map_cell_of_its_step(free_viewing):
+    from analysis.gaze import (
+        ReplayOptions,
+        free_viewing_runs,
+        map_cell,
+        replay_config,
+        replay_measurements,
+        replay_run,
+    )
+    from models.perception import init_perception, perceive
+
+    (run,) = free_viewing_runs(free_viewing)
+    options = ReplayOptions(bvm=FV_CFG, render_width_px=48, num_disparities=16)
+    sequence, info = replay_run(run, options)
+    assert info["fixations"] == 3 and info["used"] == 3 and info["off_map"] == 0
+    # neck-frame targets: the front wall 5 deg left; the left wall with the head turned 35 deg
+    # left, then with the eyes 12 deg further left (a pan turns the azimuth only)
+    columns = [_eye_left_px(FV_EYE_DEG[0])] * 2 + [_eye_left_px(FV_EYE_DEG[1])]
+    theta_eye, phi_eye = run.geometry.eye_directions(columns, [FV_ROW] * 3)
+    theta = theta_eye + np.array([0.0, FV_PAN, FV_PAN])
+    wall = [5.5 / (math.cos(phi_eye[0]) * math.cos(theta[0]))] + [
+        3.0 / (math.cos(p) * math.sin(a)) for a, p in zip(theta[1:], phi_eye[1:], strict=True)]
+    neck = [tuple(int(v) for v in FV_CFG.cell_index(r, a, p))
+            for r, a, p in zip(wall, theta, phi_eye, strict=True)]
+    assert [c[1] for c in neck] == [12, 14, 15]  # 5, 40 and 47 deg: inside the cells
+    # the egocentric map is shifted against the head's pan: round(-35 / 15) = -2 cells
+    offsets = [(0, 0), (-2, 0), (-2, 0)]
+    expected = [map_cell(FV_CFG, c, o) for c, o in zip(neck, offsets, strict=True)]
+    np.testing.assert_array_equal(
+        sequence.cells, [np.ravel_multi_index(c, FV_CFG.shape) for c in expected])
+    # R: none before the first fixation, then the previous fixation in the current map
+    np.testing.assert_array_equal(sequence.R[0], ior_map(FV_CFG, None))
+    np.testing.assert_array_equal(sequence.R[1], ior_map(FV_CFG, map_cell(FV_CFG, neck[0],
+                                                                          offsets[1])))
+    np.testing.assert_array_equal(sequence.R[2], ior_map(FV_CFG, expected[1]))
+    # U and Q are the pipeline's own maps at the step before each fixation's onset
+    config = replay_config(run, options)
+    steps = replay_measurements(run, options, 1.0)
+    assert steps[12].head.pan == pytest.approx(FV_PAN) and steps[3].head.pan == 0.0
+    assert steps[0].frames and steps[0].frames[0].left.shape == (36, 48, 3)
+    state, direct = init_perception(config), []
+    for item in steps:
+        state, out = perceive(config, state, item)
+        direct.append(out)
+    for t in range(len(FV_FIXATIONS)):
+        step = int(math.floor(run.fixations["onset"][t] / options.step_s + 1e-9)) - 1
+        np.testing.assert_array_equal(sequence.U[t], np.asarray(direct[step].U))
+        assert tuple(direct[step].map_offset) == offsets[t]
+    assert set(sequence.Q) == set(direct[0].Q) == {"face", "optical_flow"}
+
+
+def test_fit_hierarchy_takes_a_free_viewing_dataset(free_viewing):
+    from analysis.gaze import ReplayOptions, dataset_sequences, informative_levels
+
+    info = []
+    sequences = dataset_sequences(free_viewing, ReplayOptions(
+        bvm=FV_CFG, render_width_px=48, num_disparities=16), info=info)
+    assert len(sequences) == 1 and sequences[0].subject == "01" and info[0]["used"] == 3
+    levels = informative_levels(sequences)
+    assert "exploration" in levels and "ior" in levels
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        fit = fit_hierarchy(sequences, n_steps=30, n_walkers=None, seed=1, pointwise=False)
+    assert fit.levels == levels and fit.n_fixations == {"all": 3}
+    constant = [n for n in ("face", "optical_flow") if n not in levels]
+    assert all(any(n in w for w in fit.warnings) for n in constant)
+    with pytest.raises(DataError, match="no free-viewing runs"):
+        dataset_sequences(type(free_viewing)(**{**free_viewing.__dict__,
+                                                "viewing": pd.DataFrame()}))
