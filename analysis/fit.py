@@ -227,7 +227,7 @@ def _batched(cls: type) -> Callable[[np.ndarray, Any], np.ndarray]:
     """``rows (W, P), prepared -> (W,)`` log-likelihoods in the order of
     ``cls.params_type.names()``: the observer's ``loglik_batch`` when it has one, else its
     ``loglik_prepared`` row by row (-inf for rows that are not valid parameters)."""
-    if hasattr(cls, "loglik_batch"):
+    if getattr(cls, "loglik_batch", None) is not None:
         return lambda rows, prepared, **kw: cls.loglik_batch(rows, prepared, **kw)
     names = cls.params_type.names()
 
@@ -624,10 +624,14 @@ class RecoveryReport:
     table : DataFrame
         One row per fitted parameter: ``parameter``, ``mu_covered``, ``sigma_covered``
         (whether the 90 % intervals of the population mean and SD, unconstrained scale, cover
-        the simulating population's), ``subjects_covered``, ``subjects`` (how many subjects'
-        intervals, under the population, cover their true value), ``profiled`` (False), and
-        for profiled parameters (``profiled`` True) ``subjects_covered`` counting grid values
-        within one 0.1 s response bin of the truth.
+        the simulating population's), ``sample_mu_covered``, ``sample_sigma_covered``
+        (whether they cover the mean and SD of the simulated subjects' own values: 12
+        subjects tell about their sample, which is itself drawn from the population -- a
+        population miss with the sample covered is sampling, not a failure of the fit),
+        ``subjects_covered``, ``subjects`` (how many subjects' intervals, under the population,
+        cover their true value), ``profiled`` (False), and for profiled parameters
+        (``profiled`` True) ``subjects_covered`` counting grid values within one response bin
+        of the truth.
     held_varying : dict of str to float
         Parameters the fit held fixed whose true values differ between subjects (their range):
         non-empty means the recovery is biased by design.
@@ -640,13 +644,14 @@ class RecoveryReport:
     prob: float = 0.9
 
     def totals(self) -> dict[str, tuple[int, int]]:
-        """``{"mu": (covered, total), "sigma": (...), "subjects": (...)}`` over the sampled
-        parameters."""
+        """``{"mu": (covered, total), "sigma": ..., "sample_mu": ..., "sample_sigma": ...,
+        "subjects": ...}`` over the sampled parameters."""
         sampled = self.table[~self.table["profiled"]]
-        return {"mu": (int(sampled["mu_covered"].sum()), len(sampled)),
-                "sigma": (int(sampled["sigma_covered"].sum()), len(sampled)),
-                "subjects": (int(sampled["subjects_covered"].sum()),
-                             int(sampled["subjects"].sum()))}
+        out = {key: (int(sampled[f"{key}_covered"].sum()), len(sampled))
+               for key in ("mu", "sigma", "sample_mu", "sample_sigma")}
+        out["subjects"] = (int(sampled["subjects_covered"].sum()),
+                           int(sampled["subjects"].sum()))
+        return out
 
     @property
     def honest(self) -> bool:
@@ -657,15 +662,22 @@ class RecoveryReport:
         """A few summary lines (for a terminal or a report)."""
         t = self.totals()
         out = [f"population means covered {t['mu'][0]}/{t['mu'][1]}, SDs {t['sigma'][0]}/"
-               f"{t['sigma'][1]}, subject intervals {t['subjects'][0]}/{t['subjects'][1]} "
-               f"({100 * self.prob:g} % intervals)"]
+               f"{t['sigma'][1]} (the simulated sample's: {t['sample_mu'][0]}/"
+               f"{t['sample_mu'][1]}, {t['sample_sigma'][0]}/{t['sample_sigma'][1]}), subject "
+               f"intervals {t['subjects'][0]}/{t['subjects'][1]} ({100 * self.prob:g} % "
+               f"intervals)"]
+
+        def word(flag) -> str:
+            return "covered" if flag else "MISSED"
+
         for row in self.table.itertuples():
             if row.profiled:
                 out.append(f"  {row.parameter} (profiled): {row.subjects_covered}/"
                            f"{row.subjects} subjects within one response bin")
             else:
-                out.append(f"  {row.parameter}: mu {'covered' if row.mu_covered else 'MISSED'},"
-                           f" sigma {'covered' if row.sigma_covered else 'MISSED'}, subjects "
+                out.append(f"  {row.parameter}: mu {word(row.mu_covered)} (sample "
+                           f"{word(row.sample_mu_covered)}), sigma {word(row.sigma_covered)} "
+                           f"(sample {word(row.sample_sigma_covered)}), subjects "
                            f"{row.subjects_covered}/{row.subjects}")
         if self.held_varying:
             out.append("  biased by design: held parameters vary between subjects ("
@@ -717,14 +729,21 @@ def recovery_report(fit: ObserverFit, truth: Mapping[str, Mapping[str, float]],
         raise ConfigError(f"no true parameters for subjects {missing}")
     pop = fit.recovery(population, prob).set_index("parameter")
     subjects = fit.subject_table(prob)
+    drawn = fit.space.to_unconstrained(np.array([[truth[s][n] for n in fit.names]
+                                                 for s in fit.subjects]))
     rows = []
-    for name in fit.names:
+    for j, name in enumerate(fit.names):
         part = subjects[subjects["parameter"] == name]
         true = np.array([truth[s][name] for s in part["subject"]])
         covered = int(((part["lower"].to_numpy() <= true)
                        & (true <= part["upper"].to_numpy())).sum())
-        rows.append({"parameter": name, "mu_covered": bool(pop.loc[name, "mu_covered"]),
-                     "sigma_covered": bool(pop.loc[name, "sigma_covered"]),
+        sample_mu, sample_sigma = float(drawn[:, j].mean()), float(drawn[:, j].std(ddof=1))
+        row = pop.loc[name]
+        rows.append({"parameter": name, "mu_covered": bool(row["mu_covered"]),
+                     "sigma_covered": bool(row["sigma_covered"]),
+                     "sample_mu_covered": bool(row["mu_lower"] <= sample_mu <= row["mu_upper"]),
+                     "sample_sigma_covered": bool(row["sigma_lower"] <= sample_sigma
+                                                  <= row["sigma_upper"]),
                      "subjects_covered": covered, "subjects": len(part), "profiled": False})
     bin_s = float(getattr(cls, "bin_s", 0.1))
     profiled_names = sorted({n for s in fit.subjects
@@ -733,6 +752,7 @@ def recovery_report(fit: ObserverFit, truth: Mapping[str, Mapping[str, float]],
         close = [abs(fit.per_subject[s].info["profiled"][name] - truth[s][name]) <= bin_s
                  for s in fit.subjects]
         rows.append({"parameter": name, "mu_covered": True, "sigma_covered": True,
+                     "sample_mu_covered": True, "sample_sigma_covered": True,
                      "subjects_covered": int(sum(close)), "subjects": len(close),
                      "profiled": True})
     held = [n for n in cls.params_type.names() if n not in fit.names

@@ -825,8 +825,11 @@ class ReplayOptions:
     frame_rate_hz : float
         Rate of the re-rendered stereo frames (default 15 Hz, the IMPEP cameras'); a step
         receives the newest frame exposed during it.
-    num_disparities : int
-        Disparities searched by the stereo matcher (a multiple of 16, < ``render_width_px``).
+    num_disparities : int or None
+        Disparities searched by the stereo matcher (a multiple of 16, < ``render_width_px``);
+        None (default): enough for the map's nearest distance ``rho_min``
+        (``f b / rho_min`` pixels, rounded up to a multiple of 16), at most half the image
+        width (the matcher finds no match in the first ``num_disparities`` columns).
     calibration : BinauralCalibration or None
         A binaural calibration recording its processor (``impep calibrate binaural``): audition
         then runs on binaural sound rendered along the head trajectory (``audio_fs_hz``) and
@@ -849,7 +852,7 @@ class ReplayOptions:
     baseline_m: float = 0.063
     step_s: float = 0.05
     frame_rate_hz: float = 15.0
-    num_disparities: int = 32
+    num_disparities: int | None = None
     calibration: Any = None
     audio_fs_hz: float = 16000.0
     saliency: tuple[str, ...] = ("auditory", "face", "optical_flow")
@@ -865,7 +868,7 @@ class ReplayOptions:
             value = getattr(self, name)
             if not (np.isfinite(value) and value > 0):
                 raise ConfigError(f"{name} must be > 0, got {value!r}")
-        if self.num_disparities >= self.render_width_px:
+        if self.num_disparities is not None and self.num_disparities >= self.render_width_px:
             raise ConfigError(f"num_disparities ({self.num_disparities}) must be smaller than "
                               f"render_width_px ({self.render_width_px})")
         object.__setattr__(self, "saliency", tuple(self.saliency))
@@ -878,7 +881,7 @@ class ReplayOptions:
                         "d_phi_deg": cfg.d_phi_deg, "shape": list(cfg.shape)},
                 "render_width_px": int(self.render_width_px), "baseline_m": self.baseline_m,
                 "step_s": self.step_s, "frame_rate_hz": self.frame_rate_hz,
-                "num_disparities": int(self.num_disparities),
+                "num_disparities": self.num_disparities,
                 "audition": self.calibration is not None, "audio_fs_hz": self.audio_fs_hz,
                 "saliency": list(self.saliency), "seed": int(self.seed)}
 
@@ -1050,10 +1053,13 @@ def replay_config(run: FreeViewingRun, options: ReplayOptions):
     """The ``models.perception.PerceptionConfig`` of a replay (see :func:`replay_run`)."""
     from models.perception import PerceptionConfig, StereoParams
 
+    camera = replay_camera(run.geometry, options.render_width_px, options.baseline_m)
+    disparities = options.num_disparities
+    if disparities is None:
+        nearest = camera.focal_px * camera.baseline_m / options.bvm.rho_min
+        disparities = min(16 * math.ceil(nearest / 16), max(16, 16 * (camera.width // 32)))
     return PerceptionConfig(
-        bvm=options.bvm, camera=replay_camera(run.geometry, options.render_width_px,
-                                              options.baseline_m),
-        stereo=StereoParams(num_disparities=int(options.num_disparities)),
+        bvm=options.bvm, camera=camera, stereo=StereoParams(num_disparities=int(disparities)),
         calibration=options.calibration, use_audition=options.calibration is not None,
         egomotion="encoders", saliency=options.saliency, pan_range_deg=(-180.0, 180.0),
         tilt_range_deg=(-90.0, 90.0), seed=int(options.seed))

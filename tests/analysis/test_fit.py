@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import warnings
 
 import numpy as np
@@ -128,3 +129,104 @@ def test_dask_local_cluster_gives_the_serial_results():
     for subject in data:
         np.testing.assert_array_equal(serial.per_subject[subject].samples,
                                       parallel.per_subject[subject].samples)
+
+
+# ------------------------------------------------------------------ the audio-visual observer
+def _context_study(population: PopulationDistribution, n: int, seed: int):
+    """A simulated first context experiment (sec. 3.2.2): per subject 60 trials of alternating
+    panned sound, visual context left / right / none on the -45/+45 gratings."""
+    from models.observers import AudioVisualDirectionObserver
+
+    t = np.arange(0.0, 30.0 + 0.025, 0.05)
+    theta0 = math.atan2(28.0, 36.0)
+    trials = []
+    for first in ("lr", "rl"):
+        phase = np.mod(t, 10.0)
+        tri = np.where(phase < 5.0, phase, 10.0 - phase) * 2.0
+        azimuth = np.radians(5.0 - tri if first == "lr" else tri - 5.0)
+        x = np.tan(azimuth) / np.tan(theta0)
+        ild = 20 * np.log10((1 + x) / (1 - x))
+        for visual in ("left", "right", None):
+            trials += [ObserverTrial(report="audio_direction",
+                                     orientation_deg=(-45, 45) if visual else None,
+                                     visual_direction=visual, audio_times_s=t,
+                                     audio_ild_db=ild)] * 10
+    rng = np.random.default_rng(seed + 1)
+    subjects = population.draw(n, rng=seed)
+    data = {f"{k + 1:02d}": (trials, [AudioVisualDirectionObserver(p).simulate(tr, rng)
+                                      for tr in trials]) for k, p in enumerate(subjects)}
+    truth = {label: p.flat() for label, p in zip(data, subjects, strict=True)}
+    return data, truth
+
+
+def test_recovery_population_varies_only_the_fitted_parameters():
+    from analysis.fit import DEFAULT_FREE, EXACT_HELD, recovery_population
+    from models.observers import AudioVisualDirectionObserver
+
+    population = recovery_population("audiovisual")
+    default = AudioVisualDirectionObserver.population()
+    varying = {n for n, sd in population.sd.items() if sd > 0}
+    assert varying == set(DEFAULT_FREE["AudioVisualDirectionObserver"]) | {"reaction_s"}
+    assert all(population.sd[n] == default.sd[n] for n in varying)
+    assert population.mean.visual.dwell_shape == EXACT_HELD[
+        "AudioVisualDirectionObserver"]["visual.dwell_shape"] == 1.0
+    drawn = population.draw(5, rng=1)
+    assert len({p.visual.coherence_bias for p in drawn}) == 1  # held: identical in everyone
+    assert len({p.visual_weight for p in drawn}) == 5
+    narrow = recovery_population(BistableCoherenceObserver, ["coherence_bias"], profiled=[])
+    assert {n for n, sd in narrow.sd.items() if sd > 0} == {"coherence_bias"}
+    with pytest.raises(ConfigError, match="unknown"):
+        recovery_population("audiovisual", ["no_such_parameter"])
+
+
+def test_batched_subject_likelihood_equals_the_scalar_one():
+    from analysis.fit import _batched
+    from models.observers import AudioVisualDirectionObserver
+
+    data, _ = _context_study(AudioVisualDirectionObserver.population(), 1, seed=4)
+    trials, responses = data["01"]
+    prepared = AudioVisualDirectionObserver.prepare(trials[::6], responses[::6])
+    names = AudioVisualDirectionObserver.params_type.names()
+    rows = np.array([list(p.flat().values())
+                     for p in AudioVisualDirectionObserver.population().draw(6, rng=3)])
+    rows[2, names.index("uncertain_max")] = 2.0  # not a probability: -inf, not an error
+
+    class RowByRow(AudioVisualDirectionObserver):
+        loglik_batch = None  # an observer without a batched likelihood: row by row
+
+    fast = _batched(AudioVisualDirectionObserver)(rows, prepared)
+    slow = _batched(RowByRow)(rows, prepared)
+    assert fast[2] == slow[2] == -np.inf
+    np.testing.assert_allclose(fast, slow, rtol=1e-9)
+    np.testing.assert_allclose(_batched(AudioVisualDirectionObserver)(rows, prepared,
+                                                                      pointwise=True)[0],
+                               _batched(RowByRow)(rows, prepared, pointwise=True)[0],
+                               rtol=1e-9)
+
+
+@pytest.mark.slow
+def test_audio_visual_recovery_of_a_12_subject_study():
+    from analysis.fit import recovery_population, recovery_report
+    from models.observers import AudioVisualDirectionObserver
+
+    truth_population = recovery_population(AudioVisualDirectionObserver)
+    data, truth = _context_study(truth_population, 12, seed=21)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        fit = fit_observer(AudioVisualDirectionObserver, data, n_walkers=12, n_steps=300,
+                           seed=5, scheduler="local", n_workers=2, n_predictive=0,
+                           population_steps=800)
+    report = recovery_report(fit, truth)
+    totals = report.totals()
+    # this draw of 12 subjects is itself off the population (uncertain_max's sample mean is
+    # 1.7 standard errors low): the population intervals miss what the sample cannot show,
+    # and cover the sample's mean and spread, which the data do show
+    assert report.honest and totals["sample_mu"] == (5, 5), report.lines()
+    assert totals["sample_sigma"] == (5, 5), report.lines()
+    assert totals["mu"][0] >= 3 and totals["subjects"][0] >= 48, report.lines()
+    profiled = report.table[report.table["profiled"]].iloc[0]
+    assert profiled.parameter == "reaction_s" and profiled.subjects_covered == 12
+    # held parameters varying between subjects are reported as a bias by design
+    varied = {k: {**v, "visual.coherence_bias": v["visual.coherence_bias"] + 0.1 * i}
+              for i, (k, v) in enumerate(truth.items())}
+    assert set(recovery_report(fit, varied).held_varying) == {"visual.coherence_bias"}
