@@ -51,6 +51,7 @@ import math
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -348,29 +349,64 @@ def population_posterior(per_subject: Sequence[Posterior], space: ParameterSpace
     hyper_space = ParameterSpace.from_priors(hyper)
     p = space.n_params
 
-    n_subjects, k = z.shape[:2]
-    flat_z = z.reshape(-1, p)
-    features = np.hstack([flat_z ** 2, flat_z])  # (S K, 2p): the quadratic form as a product
-    log_k = math.log(k)
+    z_c = np.ascontiguousarray(z, dtype=float)
+    neg_log_pi0 = np.ascontiguousarray(-log_pi0, dtype=float)
+    kernel = _population_kernel()
 
-    @np.errstate(over="ignore", divide="ignore", invalid="ignore")
     def loglik(theta: np.ndarray) -> np.ndarray:
-        mu, sigma = theta[:, :p], theta[:, p:]
-        precision = 1.0 / sigma ** 2
-        coefficients = np.hstack([-0.5 * precision, mu * precision])  # (W, 2p)
-        constant = (-0.5 * mu ** 2 * precision - np.log(sigma)).sum(axis=1)
-        # log N(z | mu, sigma) - log pi0(z), up to -p/2 log(2 pi), for every walker and sample
-        log_w = (features @ coefficients.T).T.reshape(-1, n_subjects, k) + (
-            constant[:, None, None] - log_pi0[None])
-        top = log_w.max(axis=-1, keepdims=True)  # log-mean-exp over the K samples
-        top = np.where(np.isfinite(top), top, 0.0)
-        return (np.log(np.exp(log_w - top).sum(axis=-1)) - log_k + top[..., 0]).sum(axis=-1)
+        theta = np.ascontiguousarray(theta, dtype=float)
+        out = np.empty(theta.shape[0])
+        kernel(z_c, neg_log_pi0, theta[:, :p].copy(), theta[:, p:].copy(), out)
+        return out
 
     walkers = max(n_walkers + n_walkers % 2, 4 * p + 2)
     return sample(loglik, hyper_space, n_walkers=walkers,
                   n_steps=n_steps, seed=seed, vectorize=True, progress=progress,
                   start=np.concatenate([z.reshape(-1, p).mean(axis=0),
                                         np.maximum(z.mean(axis=1).std(axis=0), 0.05)]))
+
+
+@lru_cache(maxsize=1)
+def _population_kernel():
+    """The compiled stage-2 likelihood (numba, cached on disk): for each walker ``(mu,
+    sigma)``, ``sum_s log mean_k N(z_sk | mu, sigma) / pi0(z_sk)`` (up to ``-p/2 log 2 pi``
+    per subject), a log-mean-exp over each subject's samples. A loop because NumPy needs six
+    temporaries of ``walkers x subjects x samples`` per call (measured 4-6 times slower)."""
+    import numba
+
+    @numba.njit(cache=True, error_model="numpy")
+    def kernel(z, neg_log_pi0, mu, sigma, out):
+        n_subjects, n_samples, p = z.shape
+        values = np.empty(n_samples)
+        log_k = math.log(n_samples)
+        inverse = np.empty(p)
+        for w in range(mu.shape[0]):
+            log_norm = 0.0
+            for j in range(p):
+                log_norm -= math.log(sigma[w, j])
+                inverse[j] = 1.0 / sigma[w, j]
+            total = 0.0
+            for s in range(n_subjects):
+                top = -np.inf
+                for k in range(n_samples):
+                    q = 0.0
+                    for j in range(p):
+                        d = (z[s, k, j] - mu[w, j]) * inverse[j]
+                        q += d * d
+                    v = -0.5 * q + neg_log_pi0[s, k]
+                    values[k] = v
+                    if v > top:
+                        top = v
+                if not np.isfinite(top):
+                    total = -np.inf if top < 0 else np.nan
+                    break
+                acc = 0.0
+                for k in range(n_samples):
+                    acc += math.exp(values[k] - top)
+                total += math.log(acc) - log_k + top + log_norm
+            out[w] = total
+
+    return kernel
 
 
 def _hyperpriors(space: ParameterSpace) -> dict[str, Any]:

@@ -215,7 +215,7 @@ def test_audio_visual_recovery_of_a_12_subject_study():
         warnings.simplefilter("ignore", ConvergenceWarning)
         fit = fit_observer(AudioVisualDirectionObserver, data, n_walkers=12, n_steps=300,
                            seed=5, scheduler="local", n_workers=2, n_predictive=0,
-                           population_steps=800)
+                           population_steps=2000)
     report = recovery_report(fit, truth)
     totals = report.totals()
     # this draw of 12 subjects is itself off the population (uncertain_max's sample mean is
@@ -230,3 +230,26 @@ def test_audio_visual_recovery_of_a_12_subject_study():
     varied = {k: {**v, "visual.coherence_bias": v["visual.coherence_bias"] + 0.1 * i}
               for i, (k, v) in enumerate(truth.items())}
     assert set(recovery_report(fit, varied).held_varying) == {"visual.coherence_bias"}
+
+
+def test_population_likelihood_kernel_is_the_log_mean_of_importance_weights():
+    """Stage 2, per walker: sum_s log mean_k N(z_sk | mu, sigma) / pi0(z_sk), computed here
+    with scipy (the -p/2 log 2 pi per subject added back)."""
+    from analysis.fit import _population_kernel
+
+    rng = np.random.default_rng(3)
+    n_subjects, n_samples, p, walkers = 4, 50, 3, 6
+    z = rng.normal(size=(n_subjects, n_samples, p))
+    log_pi0 = rng.normal(size=(n_subjects, n_samples))
+    mu = rng.normal(size=(walkers, p))
+    sigma = rng.uniform(0.3, 2.0, size=(walkers, p))
+    out = np.empty(walkers)
+    _population_kernel()(z, -log_pi0, mu, sigma, out)
+    for w in range(walkers):
+        log_w = stats.norm.logpdf(z, mu[w], sigma[w]).sum(axis=-1) - log_pi0
+        expected = sum(np.logaddexp.reduce(row) - math.log(n_samples) for row in log_w)
+        assert out[w] - n_subjects * p * 0.5 * math.log(2 * math.pi) == pytest.approx(
+            expected, rel=1e-12, abs=1e-9)
+    log_pi0[1, :] = np.inf  # pi0 = infinity everywhere for one subject: no finite weight
+    _population_kernel()(z, -log_pi0, mu, sigma, out)
+    assert np.all(out == -np.inf)
