@@ -48,6 +48,7 @@ Examples
 from __future__ import annotations
 
 import datetime as _dt
+import io
 import json
 import math
 from collections.abc import Callable, Sequence
@@ -61,6 +62,7 @@ import numpy as np
 from models.calibration import rotation_from_verticals
 from models.camera import StereoCameraModel
 from models.errors import ConfigError, DataError, check_range
+from models.files import atomic_write_bytes, check_writable
 
 __all__ = [
     "CALIBRATION_VERSION",
@@ -437,18 +439,25 @@ class StereoCalibration:
                              "cx": model.cx, "cy": model.cy},
         }
 
-    def save(self, path: str | Path, *, maps: bool = True) -> Path:
-        """Write the JSON file (and ``<stem>.maps.npz`` with the rectification maps)."""
-        path = Path(path)
+    def save(self, path: str | Path, *, maps: bool = True, overwrite: bool = False) -> Path:
+        """Write the JSON file (and ``<stem>.maps.npz`` with the rectification maps).
+
+        Each file is written whole and renamed into place
+        (:func:`models.files.atomic_write_bytes`); existing files are replaced only with
+        ``overwrite=True`` (else :class:`DataError`, before anything is written).
+        """
+        path = check_writable(path, overwrite=overwrite)
         data = self.to_dict()
         if maps:
-            maps_path = path.with_suffix(".maps.npz")
+            maps_path = check_writable(path.with_suffix(".maps.npz"), overwrite=overwrite)
             mlx, mly, mrx, mry = self.rectification_maps()
-            np.savez_compressed(maps_path, map_left_x=mlx, map_left_y=mly, map_right_x=mrx,
+            buffer = io.BytesIO()
+            np.savez_compressed(buffer, map_left_x=mlx, map_left_y=mly, map_right_x=mrx,
                                 map_right_y=mry)
+            atomic_write_bytes(maps_path, buffer.getvalue(), overwrite=overwrite)
             data["rectification_maps"] = maps_path.name
-        path.write_text(json.dumps(data, indent=2) + "\n")
-        return path
+        return atomic_write_bytes(path, (json.dumps(data, indent=2) + "\n").encode(),
+                                  overwrite=overwrite)
 
 
 def _array(data: dict, key: str, shape: tuple[int, ...], path: Path) -> np.ndarray:
@@ -802,11 +811,11 @@ class CameraImuCalibration:
             "frame_names": list(self.frame_names), "rejected": list(self.rejected),
         }
 
-    def save(self, path: str | Path) -> Path:
-        """Write the JSON file."""
-        path = Path(path)
-        path.write_text(json.dumps(self.to_dict(), indent=2) + "\n")
-        return path
+    def save(self, path: str | Path, *, overwrite: bool = False) -> Path:
+        """Write the JSON file (whole, renamed into place; an existing file is replaced only
+        with ``overwrite=True``, else :class:`DataError`)."""
+        return atomic_write_bytes(path, (json.dumps(self.to_dict(), indent=2) + "\n").encode(),
+                                  overwrite=overwrite)
 
 
 def load_camera_imu_calibration(path: str | Path) -> CameraImuCalibration:

@@ -18,6 +18,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from experiments.commands.calibrate import seed
+
 __all__ = ["add_binaural_head"]
 
 
@@ -41,6 +43,7 @@ def _run(args: argparse.Namespace) -> int:
     )
     from models.bvm import BVMConfig
     from models.errors import ConfigError
+    from models.files import check_writable
 
     grid = BVMConfig(n_distance=args.n_distance, rho_min=args.rho_min, rho_max=args.rho_max,
                      d_theta_deg=args.d_theta_deg, d_phi_deg=args.d_phi_deg,
@@ -48,6 +51,7 @@ def _run(args: argparse.Namespace) -> int:
     options = {"n_channels": args.channels, "f_lo": args.f_lo}
     if args.f_hi is not None:
         options["f_hi"] = args.f_hi
+    check_writable(args.out, overwrite=args.force)  # before the head turns, not after
     devices = []
     if args.head == "sim":
         station = simulated_station(_scene(args.scene), level_db_spl=args.level_db_spl,
@@ -79,7 +83,7 @@ def _run(args: argparse.Namespace) -> int:
     finally:
         for device in devices:
             device.close()
-    out = calibration.save(args.out)
+    out = calibration.save(args.out, overwrite=args.force)
     meta = calibration.meta
     print(f"binaural calibration written to {out}")
     print(f"  procedure: Fig. 4.11 on the {where}; loudspeaker at "
@@ -105,6 +109,8 @@ def add_binaural_head(procedures: argparse._SubParsersAction) -> None:
                         help="the simulated head, or the real Dynamixel head")
     parser.add_argument("--out", type=Path, required=True, metavar="CAL.npz",
                         help="calibration file to write")
+    parser.add_argument("--force", action="store_true",
+                        help="replace an existing calibration file (default: refuse)")
     parser.add_argument("--scene", default=None,
                         help="sim: scenario name or scene file for the room (empty room)")
     parser.add_argument("--level-db-spl", type=float, default=70.0,
@@ -118,7 +124,7 @@ def add_binaural_head(procedures: argparse._SubParsersAction) -> None:
                         help="recording per cell, s (0.6)")
     parser.add_argument("--no-symmetric", action="store_true",
                         help="do not use the front-back / left-right symmetry reduction")
-    parser.add_argument("--seed", type=int, default=0, help="noise and sensor seed (sim)")
+    parser.add_argument("--seed", type=seed, default=0, help="noise and sensor seed (sim)")
     grid = parser.add_argument_group("auditory grid (log-spherical, sec. 2.3.1)")
     grid.add_argument("--n-distance", type=int, default=4, help="distance cells = loudspeaker "
                       "distances N_d (4)")

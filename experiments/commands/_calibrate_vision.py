@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from models.errors import ConfigError, DataError
+from models.files import check_writable
 
 __all__ = ["add_camera_imu", "add_stereo"]
 
@@ -102,6 +103,9 @@ def _progress():
 def _stereo(args: argparse.Namespace) -> int:
     from hardware.calibration import ChessboardSpec, calibrate_stereo
 
+    check_writable(args.out, overwrite=args.force)  # before the images are read
+    if not args.no_maps:
+        check_writable(args.out.with_suffix(".maps.npz"), overwrite=args.force)
     spec = ChessboardSpec.parse(args.pattern, args.square_mm)
     names, left, right = _load_pairs(args)
     with _progress() as progress:
@@ -109,7 +113,7 @@ def _stereo(args: argparse.Namespace) -> int:
         cal = calibrate_stereo(left, right, spec, image_names=names,
                                progress=lambda done, total: progress.update(task,
                                                                             completed=done))
-    out = cal.save(args.out, maps=not args.no_maps)
+    out = cal.save(args.out, maps=not args.no_maps, overwrite=args.force)
     if args.plot is not None:
         _plot_stereo(cal, args.plot)
     if args.json:
@@ -195,6 +199,11 @@ def _camera_imu(args: argparse.Namespace) -> int:
         load_stereo_calibration,
     )
 
+    for name, source in (("--stereo", args.stereo), ("--imu", args.imu)):
+        if args.out.resolve() == Path(source).resolve():
+            raise ConfigError(f"--out {args.out} is the {name} input; write the camera-IMU "
+                              "calibration to another file")
+    check_writable(args.out, overwrite=args.force)
     stereo = load_stereo_calibration(args.stereo)
     spec = (ChessboardSpec.parse(args.pattern, args.square_mm) if args.pattern
             else stereo.pattern)
@@ -209,7 +218,7 @@ def _camera_imu(args: argparse.Namespace) -> int:
                                   vertical_lines=args.vertical,
                                   gravity_tolerance=args.gravity_tolerance,
                                   frame_names=[p.name for p in paths])
-    out = result.save(args.out)
+    out = result.save(args.out, overwrite=args.force)
     if args.plot is not None:
         _plot_camera_imu(result, args.plot)
     rejected = list(result.rejected) + [f"{name}: no IMU reading" for name in missing]
@@ -273,6 +282,8 @@ def add_stereo(procedures: argparse._SubParsersAction) -> None:
                         help="side of one chessboard square, mm")
     parser.add_argument("--out", type=Path, required=True, metavar="STEREO.json",
                         help="calibration file to write")
+    parser.add_argument("--force", action="store_true",
+                        help="replace an existing calibration file (default: refuse)")
     parser.add_argument("--no-maps", action="store_true",
                         help="do not write the rectification maps (recomputed on load)")
     parser.add_argument("--plot", type=Path, metavar="PNG",
@@ -308,6 +319,8 @@ def add_camera_imu(procedures: argparse._SubParsersAction) -> None:
                         help="accepted relative deviation of |a| from g (default 0.02)")
     parser.add_argument("--out", type=Path, required=True, metavar="CAMIMU.json",
                         help="calibration file to write")
+    parser.add_argument("--force", action="store_true",
+                        help="replace an existing calibration file (default: refuse)")
     parser.add_argument("--plot", type=Path, metavar="PNG",
                         help="also plot the verticals and per-frame residuals (Fig. 4.10)")
     parser.set_defaults(func=_camera_imu)

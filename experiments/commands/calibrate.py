@@ -18,7 +18,18 @@ import argparse
 import sys
 from pathlib import Path
 
-__all__ = ["register"]
+__all__ = ["register", "seed"]
+
+
+def seed(text: str) -> int:
+    """An argparse type: a seed for numpy, an integer in [0, 2**63)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+    if not 0 <= value < 2**63:
+        raise argparse.ArgumentTypeError(f"must be in [0, 2**63), got {value}")
+    return value
 
 
 def _binaural(args: argparse.Namespace) -> int:
@@ -27,11 +38,13 @@ def _binaural(args: argparse.Namespace) -> int:
     from hardware.binaural_calibration import virtual_calibration
     from models.bvm import BVMConfig
     from models.errors import ConfigError
+    from models.files import check_writable
     from stimuli.spatial import HRIRSet
 
     if args.hrir is None:
         raise ConfigError("give --hrir SET.sofa (the head-based procedure of Fig. 4.11 needs "
                           "the IMPEP head)")
+    check_writable(args.out, overwrite=args.force)  # before the calibration runs
     hrirs = HRIRSet.from_sofa(args.hrir)
     grid = BVMConfig(n_distance=args.n_distance, rho_min=args.rho_min, rho_max=args.rho_max,
                      d_theta_deg=args.d_theta_deg, d_phi_deg=args.d_phi_deg,
@@ -50,7 +63,7 @@ def _binaural(args: argparse.Namespace) -> int:
             symmetric=args.symmetric, fs=args.fs, positions=args.positions,
             per_cell=args.per_cell, progress=report, **options)
     calibration.meta["hrir_file"] = str(args.hrir)
-    out = calibration.save(args.out)
+    out = calibration.save(args.out, overwrite=args.force)
     meta = calibration.meta
     print(f"binaural calibration written to {out}")
     print(f"  HRIR set: {args.hrir} ({meta['hrir_directions']} directions, "
@@ -76,6 +89,8 @@ def _add_binaural(procedures: argparse._SubParsersAction) -> None:
                         help="HRIR set (SOFA, SimpleFreeFieldHRIR)")
     parser.add_argument("--out", type=Path, required=True, metavar="CAL.npz",
                         help="calibration file to write")
+    parser.add_argument("--force", action="store_true",
+                        help="replace an existing calibration file (default: refuse)")
     grid = parser.add_argument_group("auditory grid (log-spherical, sec. 2.3.1)")
     grid.add_argument("--n-distance", type=int, default=4, help="distance cells (default 4)")
     grid.add_argument("--rho-min", type=float, default=0.5, help="nearest distance, m")
@@ -97,7 +112,7 @@ def _add_binaural(procedures: argparse._SubParsersAction) -> None:
     stim.add_argument("--duration-s", type=float, default=0.4,
                       help="noise per position, s (default 0.4)")
     stim.add_argument("--level-db", type=float, default=-20.0, help="noise RMS, dB FS")
-    stim.add_argument("--seed", type=int, default=0,
+    stim.add_argument("--seed", type=seed, default=0,
                       help="seed of the noise and positions (written to the file)")
     stim.add_argument("--positions", choices=("uniform", "centre"), default="uniform",
                       help="noise at uniform positions inside each cell (default) or at its "

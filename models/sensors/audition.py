@@ -54,6 +54,7 @@ True
 
 from __future__ import annotations
 
+import io
 import json
 import math
 from dataclasses import dataclass, field
@@ -67,6 +68,7 @@ import numpy as np
 
 from models.bvm import BVMConfig
 from models.errors import ConfigError, DataError, check_range
+from models.files import atomic_write_bytes, check_writable
 
 __all__ = [
     "BinauralCalibration",
@@ -272,9 +274,18 @@ class BinauralCalibration:
         )
 
     # ---------------------------------------------------------------------------- file I/O
-    def save(self, path) -> Path:
-        """Write the calibration to an ``.npz`` file (with a format version) and return its path."""
-        path = Path(path)
+    def save(self, path, *, overwrite: bool = False) -> Path:
+        """Write the calibration to an ``.npz`` file (with a format version) and return its path.
+
+        The file is written whole to a temporary file and renamed over ``path``
+        (:func:`models.files.atomic_write_bytes`), so an interrupted save leaves the previous
+        file intact; an existing file is replaced only with ``overwrite=True``.
+
+        Raises
+        ------
+        DataError
+            If ``path`` exists (and ``overwrite`` is False), is a folder, or cannot be written.
+        """
         header = {
             "format": "impep.binaural_calibration",
             "version": CALIBRATION_VERSION,
@@ -283,17 +294,18 @@ class BinauralCalibration:
             "symmetric": self.symmetric,
             "meta": self.meta,
         }
-        with path.open("wb") as handle:
-            np.savez(
-                handle,
-                header=np.array(json.dumps(header, default=str)),
-                mean_source=self.mean_source,
-                sd_source=self.sd_source,
-                mean_background=self.mean_background,
-                sd_background=self.sd_background,
-                n_measurements=self.n_measurements,
-            )
-        return path
+        check_writable(path, overwrite=overwrite)  # before the arrays are serialised
+        buffer = io.BytesIO()
+        np.savez(
+            buffer,
+            header=np.array(json.dumps(header, default=str)),
+            mean_source=self.mean_source,
+            sd_source=self.sd_source,
+            mean_background=self.mean_background,
+            sd_background=self.sd_background,
+            n_measurements=self.n_measurements,
+        )
+        return atomic_write_bytes(path, buffer.getvalue(), overwrite=overwrite)
 
     @classmethod
     def load(cls, path) -> BinauralCalibration:
@@ -305,30 +317,41 @@ class BinauralCalibration:
             If the file is missing, not a calibration, or of an unknown format version.
         """
         path = Path(path)
+        names = ("mean_source", "sd_source", "mean_background", "sd_background",
+                 "n_measurements")
         try:
+            with open(path, "rb") as handle:
+                magic = handle.read(4)
+            if magic != b"PK\x03\x04":  # an .npz is a zip archive
+                raise DataError("not a binaural calibration file (not an .npz archive)",
+                                path=str(path))
             with np.load(path, allow_pickle=False) as data:
                 header = json.loads(str(data["header"]))
-                arrays = {name: np.array(data[name]) for name in (
-                    "mean_source", "sd_source", "mean_background", "sd_background",
-                    "n_measurements")}
+                arrays = {name: np.array(data[name]) for name in names}
         except FileNotFoundError:
             raise DataError("binaural calibration file not found", path=str(path)) from None
-        except (OSError, ValueError, KeyError) as exc:
+        except (OSError, ValueError, KeyError, UnicodeDecodeError) as exc:
             raise DataError(f"not a binaural calibration file ({exc})", path=str(path)) from None
-        if header.get("format") != "impep.binaural_calibration":
+        if not isinstance(header, dict) or header.get("format") != "impep.binaural_calibration":
             raise DataError("not a binaural calibration file", path=str(path))
         if header.get("version") != CALIBRATION_VERSION:
             raise DataError(f"binaural calibration version {header.get('version')!r} is not "
                             f"supported (expected {CALIBRATION_VERSION})", path=str(path))
-        grid_fields = dict(header["grid"])
-        for name in ("theta_range_deg", "phi_range_deg"):
-            grid_fields[name] = tuple(grid_fields[name])
         try:
+            grid_fields = dict(header["grid"])
+            for name in ("theta_range_deg", "phi_range_deg"):
+                grid_fields[name] = tuple(grid_fields[name])
             return cls(grid=BVMConfig(**grid_fields), frequencies_hz=header["frequencies_hz"],
                        symmetric=bool(header["symmetric"]), meta=header.get("meta", {}),
                        **arrays)
+        except KeyError as exc:
+            raise DataError(f"incomplete binaural calibration: no {exc.args[0]!r} in its "
+                            "header", path=str(path)) from None
         except ConfigError as exc:
             raise DataError(f"inconsistent binaural calibration: {exc}", path=str(path)) from None
+        except (TypeError, ValueError) as exc:
+            raise DataError(f"inconsistent binaural calibration header ({exc})",
+                            path=str(path)) from None
 
 
 def _cell_statistics(flat: np.ndarray, z: np.ndarray, n_cells: int):

@@ -189,3 +189,48 @@ def test_binaural_head_on_a_bus_without_servos(tmp_path, capsys):
     assert cli.main(["calibrate", "binaural-head", "--head", "dynamixel", "--out",
                      str(tmp_path / "x.npz")]) == 2
     assert "--head dynamixel needs --port" in capsys.readouterr().err
+
+
+# ------------------------------------------------------- recorded calibrations are kept
+def test_an_existing_calibration_is_refused_before_any_work_and_kept(stereo_file, pair_folder,
+                                                                     tmp_path, capsys):
+    out = tmp_path / "stereo.json"
+    out.write_text("measured last week\n")
+    status = cli.main(["calibrate", "stereo", "--pairs", str(pair_folder), "--square-mm", "25",
+                       "--out", str(out)])
+    assert status == 2
+    err = capsys.readouterr().err
+    assert "already exists" in err and "--force" in err and err.count("\n") == 1
+    assert out.read_text() == "measured last week\n"
+    # --force replaces it (atomically); parent folders of a new --out are created
+    assert cli.main(["calibrate", "stereo", "--pairs", str(pair_folder), "--square-mm", "25",
+                     "--out", str(out), "--force", "--no-maps"]) == 0
+    assert load_stereo_calibration(out).image_size == SIZE
+    deep = tmp_path / "new" / "rig" / "stereo.json"
+    assert cli.main(["calibrate", "stereo", "--pairs", str(pair_folder), "--square-mm", "25",
+                     "--out", str(deep), "--no-maps"]) == 0 and deep.exists()
+
+
+def test_camera_imu_never_writes_over_its_inputs(stereo_file, tmp_path, capsys):
+    before = stereo_file.read_bytes()
+    (tmp_path / "imu.csv").write_text("image,ax,ay,az\nv.png,0,9.8,0\n")
+    status = cli.main(["calibrate", "camera-imu", "--stereo", str(stereo_file), "--images",
+                       str(tmp_path / "v.png"), "--imu", str(tmp_path / "imu.csv"), "--out",
+                       str(stereo_file), "--force"])
+    assert status == 2
+    assert "is the --stereo input" in capsys.readouterr().err
+    assert stereo_file.read_bytes() == before
+
+
+@pytest.mark.parametrize("procedure", [["binaural", "--hrir", "x.sofa"],
+                                       ["binaural-head", "--head", "sim"]])
+def test_binaural_calibrations_check_out_and_seed_first(procedure, tmp_path, capsys):
+    out = tmp_path / "cal.npz"
+    out.write_bytes(b"PK measured")
+    assert cli.main(["calibrate", *procedure, "--out", str(out)]) == 2
+    assert "already exists" in capsys.readouterr().err
+    assert out.read_bytes() == b"PK measured"
+    with pytest.raises(SystemExit) as exit_info:
+        cli.main(["calibrate", *procedure, "--out", str(tmp_path / "b.npz"), "--seed", "-1"])
+    assert exit_info.value.code == 2
+    assert "must be in [0, 2**63)" in capsys.readouterr().err

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -200,6 +201,37 @@ def test_load_rejects_missing_foreign_and_future_files(tmp_path, calibration):
     np.savez(path, **arrays)
     with pytest.raises(DataError, match="version 99"):
         BinauralCalibration.load(path)
+
+
+def test_load_rejects_incomplete_headers_and_text_files(tmp_path, calibration):
+    path = calibration.save(tmp_path / "cal.npz")
+    with np.load(path) as data:
+        arrays = dict(data)
+    header = json.loads(str(arrays["header"]))
+    for damage, match in [(lambda h: h.pop("grid"), "no 'grid'"),
+                          (lambda h: h["grid"].update(future_field=1), "header"),
+                          (lambda h: h.pop("symmetric"), "no 'symmetric'")]:
+        broken = json.loads(json.dumps(header))
+        damage(broken)
+        np.savez(tmp_path / "broken.npz", **{**arrays, "header": np.array(json.dumps(broken))})
+        with pytest.raises(DataError, match=match):
+            BinauralCalibration.load(tmp_path / "broken.npz")
+    (tmp_path / "notes.txt").write_text("tau 0.3 ms\n")
+    with pytest.raises(DataError, match="not an .npz archive"):
+        BinauralCalibration.load(tmp_path / "notes.txt")
+
+
+def test_save_never_replaces_a_calibration_unless_asked(tmp_path, calibration):
+    path = calibration.save(tmp_path / "new" / "folder" / "cal.npz")  # parents created
+    before = path.read_bytes()
+    with pytest.raises(DataError, match="already exists"):
+        calibration.save(path)
+    assert path.read_bytes() == before
+    with pytest.raises(DataError, match="folder"):
+        calibration.save(tmp_path)
+    assert calibration.save(path, overwrite=True) == path
+    assert BinauralCalibration.load(path).grid == calibration.grid
+    assert not list(path.parent.glob(".*.tmp"))  # no temporary left behind
 
 
 # ----------------------------------------------------------------------- BVM evidence

@@ -1,0 +1,117 @@
+"""Durable, non-destructive file writes for results that cannot be remade cheaply.
+
+Calibrations (binaural, stereo, camera-IMU) come from a measuring session with the head; a
+half-written file or a silently replaced one throws that session away. Every writer of such a
+file goes through :func:`atomic_write_bytes`: the bytes go to a temporary file in the same
+folder, are fsync'ed, and replace the target in one ``os.replace`` (a crash leaves the old file
+or the new one, never a mixture), and an existing file is only replaced when the caller says so.
+:func:`check_writable` runs the same checks before a measurement starts, so that a mistyped
+``--out`` is refused before the session, not after it.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from models.errors import DataError
+
+__all__ = ["atomic_write_bytes", "check_writable"]
+
+
+def check_writable(path: str | Path, *, overwrite: bool = False) -> Path:
+    """Refuse a target that cannot be written, or that exists when ``overwrite`` is False.
+
+    Parameters
+    ----------
+    path : str or Path
+        The file to be written. Missing parent folders are allowed (they are created).
+    overwrite : bool
+        Whether an existing file may be replaced.
+
+    Returns
+    -------
+    Path
+
+    Raises
+    ------
+    DataError
+        If ``path`` is a folder, exists and ``overwrite`` is False, or lies under a file.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> folder = Path(tempfile.mkdtemp())
+    >>> check_writable(folder / "cal.npz").name
+    'cal.npz'
+    >>> (folder / "cal.npz").write_bytes(b"measured")
+    8
+    >>> check_writable(folder / "cal.npz")
+    Traceback (most recent call last):
+    ...
+    models.errors.DataError: ... already exists; ...
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise DataError("is a folder, not a file to write", path=str(path))
+    if path.exists() and not overwrite:
+        raise DataError("already exists; refusing to replace it (choose another name, or "
+                        "ask for it to be overwritten, e.g. --force)", path=str(path))
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise DataError(f"cannot create the file: {parent} is not a folder",
+                                path=str(path))
+            if not os.access(parent, os.W_OK | os.X_OK):
+                raise DataError(f"cannot create the file: no write permission in {parent}",
+                                path=str(path))
+            break
+    return path
+
+
+def atomic_write_bytes(path: str | Path, data: bytes, *, overwrite: bool = False) -> Path:
+    """Write ``data`` to ``path`` through a temporary file, fsync and ``os.replace``.
+
+    Parameters
+    ----------
+    path : str or Path
+        Target file; missing parent folders are created.
+    data : bytes
+        The whole content.
+    overwrite : bool
+        Whether an existing ``path`` may be replaced (else :class:`DataError`).
+
+    Returns
+    -------
+    Path
+        ``path``.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> target = Path(tempfile.mkdtemp()) / "sub" / "a.bin"
+    >>> atomic_write_bytes(target, b"one").read_bytes()
+    b'one'
+    >>> atomic_write_bytes(target, b"two", overwrite=True).read_bytes()
+    b'two'
+    """
+    path = check_writable(path, overwrite=overwrite)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        with open(temporary, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        if not overwrite and path.exists():  # appeared while writing: keep it
+            temporary.unlink()
+            raise DataError("already exists; refusing to replace it", path=str(path))
+        os.replace(temporary, path)
+        fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    except OSError as exc:
+        raise DataError(f"cannot write the file ({exc.strerror or exc})", path=str(path)) from None
+    return path
