@@ -441,7 +441,7 @@ def simulator_calibration(audio: AudioSpec, *, seed: int = 0, cache: bool = True
     if cache:
         path.parent.mkdir(parents=True, exist_ok=True)
         partial = path.with_suffix(".part.npz")
-        calibration.save(partial)
+        calibration.save(partial, overwrite=True)  # a crashed earlier save may have left one
         partial.replace(path)
     return calibration
 
