@@ -66,7 +66,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         status = args.func(args)
     except ImpepError as exc:
-        print(f"impep {args.command}: error: {exc}", file=sys.stderr)
+        status = getattr(exc, "exit_status", EXIT_USAGE)
+        word = "stopped" if status == EXIT_INTERRUPTED else "error"
+        print(f"impep {args.command}: {word}: {exc}", file=sys.stderr)
+        return status
+    except OSError as exc:  # a path the user gave that the system refused (exists, not a dir)
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"impep {args.command}: error: {where}{exc.strerror or exc}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         print(f"impep {args.command}: interrupted; everything recorded so far is saved",

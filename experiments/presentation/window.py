@@ -94,7 +94,12 @@ _PAUSE_TEXT = ("Paused.\n\nPress ESCAPE again to quit (finished trials are saved
 
 
 class QuitRequested(ImpepError):
-    """The experimenter confirmed quitting with Escape (finished trials are saved)."""
+    """The experimenter confirmed quitting with Escape (finished trials are saved).
+
+    Not bad input: the CLI reports it as a stop and exits with 130, like Ctrl-C.
+    """
+
+    exit_status = 130
 
 
 class _Paused(Exception):

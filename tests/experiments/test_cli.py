@@ -96,3 +96,22 @@ def test_doctor_reports_every_check_on_this_machine():
     for line in body:
         if line.startswith("--"):
             assert len(line.split(None, 2)[-1]) > 10, f"no reason given: {line}"
+
+
+def test_a_refused_path_is_one_line_and_exit_2(monkeypatch, capsys, tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("x")
+    monkeypatch.setattr(cli, "build_parser", lambda: _parser_raising(
+        NotADirectoryError(20, "Not a directory", str(blocker / "out"))))
+    assert cli.main(["boom"]) == 2
+    err = capsys.readouterr().err
+    assert err == f"impep boom: error: {blocker / 'out'}: Not a directory\n"
+
+
+def test_an_escape_quit_is_a_stop_not_bad_input(monkeypatch, capsys):
+    from experiments.presentation.window import QuitRequested
+
+    monkeypatch.setattr(cli, "build_parser", lambda: _parser_raising(
+        QuitRequested("the experimenter quit with Escape; finished trials are saved")))
+    assert cli.main(["boom"]) == 130
+    assert capsys.readouterr().err.startswith("impep boom: stopped: the experimenter quit")
