@@ -324,6 +324,18 @@ def project_to_grid(cfg: BVMConfig, conspicuity, depth, camera: StereoCameraMode
     land in one cell only the highest value is kept. Cells no pixel reaches get 0 (no evidence
     of saliency), as do pixels outside the grid.
 
+    A choice where the thesis is ambiguous: sec. 5.3.1 says that "if two or more different
+    saliency values are projected throughout the same direction, only the highest saliency
+    value is used", but not which distance cells of that direction then carry it. Here each
+    pixel's value stays at its own depth and the maximum is taken per *cell*: two pixels of one
+    direction cell ``(i, j)`` at different depths (a face at 1.5 m before a wall at 3 m) keep
+    their own values in their own distance cells, and only pixels meeting in the same cell are
+    reduced to the highest. This keeps ``Q_C`` a statement about the cell that was seen, the
+    occupied cell the gaze posterior (eq. 5.5) is combined with; a per-direction maximum
+    spread over every distance cell of the direction would mark as salient the free space in
+    front of the face and the wall behind it. The test
+    ``test_projection_keeps_the_maximum_per_cell_not_per_direction`` pins this down.
+
     Parameters
     ----------
     cfg : BVMConfig

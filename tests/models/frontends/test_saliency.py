@@ -116,6 +116,24 @@ def test_projection_keeps_the_maximum_per_cell():
     assert np.count_nonzero(grid) == 1
 
 
+def test_projection_keeps_the_maximum_per_cell_not_per_direction():
+    """Two pixels of one direction cell at 1.5 m and 3 m keep their own values in their own
+    distance cells (the documented reading of sec. 5.3.1 step 2)."""
+    cfg = BVMConfig(n_distance=10, rho_min=0.5, rho_max=5.0, d_theta_deg=5, d_phi_deg=5)
+    camera = StereoCameraModel(width=64, height=48, focal_px=60.0)
+    q = np.zeros((48, 64), np.float32)
+    q[24, 32], q[24, 33] = 0.9, 0.4
+    depth = np.full((48, 64), np.nan)
+    depth[24, 32], depth[24, 33] = 1.5, 3.0
+    grid = project_to_grid(cfg, q, depth, camera, view="right")
+    rho, theta, phi = camera.spherical_from_depth(depth, view="right")
+    near = tuple(int(c) for c in cfg.cell_index(rho[24, 32], theta[24, 32], phi[24, 32]))
+    far = tuple(int(c) for c in cfg.cell_index(rho[24, 33], theta[24, 33], phi[24, 33]))
+    assert near[1:] == far[1:] and near[0] < far[0]  # one direction, two distance cells
+    assert grid[near] == pytest.approx(0.9) and grid[far] == pytest.approx(0.4)
+    assert np.count_nonzero(grid) == 2  # nothing in the cells between or beyond
+
+
 @settings(max_examples=20, deadline=None)
 @given(st.integers(0, 10_000))
 def test_projection_equals_a_brute_force_maximum(seed):
