@@ -389,7 +389,7 @@ class BistableCoherenceParams(_Parameters):
 
     The defaults make +-45 and -23/+45 about 50 % coherent for leftward motion, the most
     ambiguous conditions of the thesis (sec. 3.2.1), coherence fall with separation
-    (0 deg: 92 %, +-90 deg: 12 % for leftward motion; Fig. 3.1b), -68/-45 less coherent than its
+    (0 deg: 92 %, +-90 deg: 8 % for leftward motion; Fig. 3.1b), -68/-45 less coherent than its
     small separation alone predicts, and right > left > up = down (sec. 3.3).
 
     Parameters
@@ -423,6 +423,18 @@ class BistableCoherenceParams(_Parameters):
     ------
     ConfigError
         When a value is outside its range.
+
+    Examples
+    --------
+    Coherent share ``sigmoid(eta)`` of leftward motion at zero and at the largest separation
+    (``eta = 2 + 0.5 = 2.5`` and ``eta = 2 - 2.5 * 180 / 90 + 0.5 = -2.5``):
+
+    >>> p = BistableCoherenceParams()
+    >>> def percent_coherent(orientation):
+    ...     trial = ObserverTrial(orientation_deg=orientation, visual_direction="left")
+    ...     return round(100 / (1 + math.exp(-coherence_log_odds(p, trial))), 1)
+    >>> percent_coherent((0, 0)), percent_coherent((-90, 90))
+    (92.4, 7.6)
     """
 
     coherence_bias: float = 2.0

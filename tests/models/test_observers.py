@@ -98,6 +98,21 @@ def test_coherence_log_odds_by_hand():
         coherence_log_odds(p, ObserverTrial(report="audio_direction"))
 
 
+def test_documented_coherent_shares_of_the_defaults():
+    """Review finding 5: the docstring said +-90 deg gives 12 % coherent for leftward motion;
+    eta = 2 - 2.5 * 180 / 90 + 0.5 = -2.5 gives 7.6 % (and 0 deg: eta = 2.5, 92.4 %)."""
+    p = BistableCoherenceParams()
+
+    def percent(orientation):
+        trial = ObserverTrial(orientation_deg=orientation, visual_direction="left")
+        return 100 * expit(coherence_log_odds(p, trial))
+
+    assert percent((0, 0)) == pytest.approx(92.4, abs=0.05)
+    assert percent((-90, 90)) == pytest.approx(7.6, abs=0.05)
+    doc = BistableCoherenceParams.__doc__
+    assert "+-90 deg: 8 %" in doc and "12 %" not in doc
+
+
 def test_thesis_ordering_of_conditions():
     """Fig. 3.1b: coherence falls with angular separation; -68/-45 lower than its separation
     predicts; sec. 3.3: right > left > up = down."""
