@@ -29,6 +29,7 @@ import numpy as np
 import pandas as pd
 
 from models.errors import DataError, check_range
+from models.observers import checked_intervals
 
 __all__ = [
     "STATES",
@@ -43,6 +44,7 @@ __all__ = [
 STATES = ("A", "B", "both", "none")
 
 
+
 def timeline_measures(intervals: Iterable[Sequence], duration_s: float) -> dict[str, Any]:
     """Percentages of the trial in each state, A/B switches and first-answer latency.
 
@@ -50,7 +52,11 @@ def timeline_measures(intervals: Iterable[Sequence], duration_s: float) -> dict[
     ----------
     intervals : iterable of (start_s, end_s, state)
         The response time line; times in s from stimulus onset, clipped to
-        ``[0, duration_s]``; time not covered by an interval counts as no answer.
+        ``[0, duration_s]``; time not covered by an interval counts as no answer. The
+        intervals may come in any order but must not overlap: a time line holds one state at a
+        time (both keys held is the state ``"both"``, sec. 3.2.2). Overlaps up to
+        :data:`models.observers.OVERLAP_TOLERANCE_S` (10 us) are the rounding of recorded
+        times and are clipped (:func:`models.observers.checked_intervals`).
     duration_s : float
         The full trial length (the 30 s stimulus), s, > 0.
 
@@ -65,18 +71,22 @@ def timeline_measures(intervals: Iterable[Sequence], duration_s: float) -> dict[
     Raises
     ------
     DataError
-        On an unknown state or an interval that ends before it starts.
+        On an unknown state, a time that is not a finite number (a NaN end time), an interval
+        that ends before it starts, or intervals that overlap (a duplicated row).
+
+    Examples
+    --------
+    >>> try:
+    ...     timeline_measures([(0, 20, "A"), (10, 30, "B")], 30)
+    ... except DataError as error:
+    ...     print(error)
+    response intervals overlap by 10 s: (0.0, 20.0, 'A') and (10.0, 30.0, 'B')
     """
     check_range("duration_s", duration_s, low=0.0, low_inclusive=False)
     time_in = dict.fromkeys(STATES, 0.0)
     answers: list[str] = []
     first = math.nan
-    for item in sorted((float(i[0]), float(i[1]), str(i[2])) for i in intervals):
-        start, end, state = item
-        if state not in STATES:
-            raise DataError(f"response state must be one of {STATES}, got {state!r}")
-        if end < start:
-            raise DataError(f"interval ends before it starts: {item}")
+    for start, end, state in checked_intervals(intervals):
         start, end = max(start, 0.0), min(end, float(duration_s))
         if end <= start:
             continue

@@ -71,7 +71,7 @@ from typing import Any, ClassVar, Literal, NamedTuple
 
 import numpy as np
 
-from models.errors import ConfigError, check_range
+from models.errors import ConfigError, DataError, check_range
 
 __all__ = [
     "Interval",
@@ -85,7 +85,9 @@ __all__ = [
     "coherence_log_odds",
     "ild_rate",
     "audio_visual_congruence",
+    "checked_intervals",
     "RESPONSE_STATES",
+    "OVERLAP_TOLERANCE_S",
     "DIRECTIONS",
     "MAX_MOTION_RATE_DB_S",
     "INITIAL_PERCEPT_PROBABILITY",
@@ -109,6 +111,13 @@ INITIAL_PERCEPT_PROBABILITY = 0.01
 #: observed report change that the model does not explain (a lapse). A robustness floor of the
 #: likelihood only; simulated observers do not lapse.
 LAPSE_PROBABILITY = 1e-4
+
+#: Largest overlap of two consecutive response intervals taken as rounding, s
+#: (:func:`checked_intervals`). The events files store onsets and durations to 1 us, so the end
+#: of one interval recomputed as onset + duration can pass the next onset by up to 1.5 us
+#: (1.0 us is common in impep's own datasets); a real overlap -- two states at once, or a
+#: duplicated row -- is far longer.
+OVERLAP_TOLERANCE_S = 1e-5
 
 _A, _B, _N = 0, 1, 2  # internal state codes; "both" is coded as _N
 _CODE = {"A": _A, "B": _B, "none": _N, "both": _N}
@@ -681,10 +690,64 @@ def _merged(intervals: list[Interval]) -> list[Interval]:
     return out
 
 
-def _as_intervals(response: Any) -> list[tuple[float, float, str]]:
-    """Accept a sequence of (start, end, state) or an object with ``.intervals``."""
-    items = getattr(response, "intervals", response)
-    return [(float(i[0]), float(i[1]), str(i[2])) for i in items]
+def checked_intervals(response: Any) -> list[Interval]:
+    """A recorded response time line, sorted by start and checked.
+
+    Parameters
+    ----------
+    response : sequence of (start_s, end_s, state), or an object with ``.intervals``
+        In any order. Times in s from stimulus onset; states :data:`RESPONSE_STATES`.
+
+    Returns
+    -------
+    list of Interval
+        Sorted by start. An overlap with the previous interval of at most
+        :data:`OVERLAP_TOLERANCE_S` (rounding of the recorded times) is clipped: the interval
+        then starts where the previous one ends.
+
+    Raises
+    ------
+    DataError
+        On an unknown state, a time that is not a finite number, an interval that ends before
+        it starts, or two intervals that overlap by more than :data:`OVERLAP_TOLERANCE_S` (a
+        time line holds one state at a time; both keys held is the state ``"both"``).
+
+    Examples
+    --------
+    >>> checked_intervals([(5.0, 30.0, "B"), (0.0, 5.0000005, "A")])[1]
+    Interval(start_s=5.0000005, end_s=30.0, state='B')
+    >>> checked_intervals([(0, 20, "A"), (0, 20, "A")])
+    Traceback (most recent call last):
+    ...
+    models.errors.DataError: response intervals overlap by 20 s: (0.0, 20.0, 'A') and \
+(0.0, 20.0, 'A')
+    """
+    items = []
+    for item in getattr(response, "intervals", response):
+        try:
+            start, end, state = float(item[0]), float(item[1]), str(item[2])
+        except (TypeError, ValueError, IndexError) as exc:
+            raise DataError(f"a response interval must be (start_s, end_s, state), got "
+                            f"{item!r} ({exc})") from None
+        if state not in _CODE:
+            raise DataError(f"response state must be one of {RESPONSE_STATES}, got {state!r}")
+        if not (math.isfinite(start) and math.isfinite(end)):
+            raise DataError("response interval times must be finite numbers, got "
+                            f"{(start, end, state)}")
+        if end < start:
+            raise DataError(f"a response interval ends before it starts: {(start, end, state)}")
+        items.append((start, end, state))
+    items.sort()
+    out: list[Interval] = []
+    for start, end, state in items:
+        if out and start < out[-1].end_s:
+            overlap = out[-1].end_s - start
+            if overlap > OVERLAP_TOLERANCE_S:
+                raise DataError(f"response intervals overlap by {overlap:.6g} s: "
+                                f"{tuple(out[-1])} and {(start, end, state)}")
+            start = min(out[-1].end_s, end)
+        out.append(Interval(start, end, state))
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -736,9 +799,7 @@ class _BistableData:
 def _coded_intervals(response: Any, duration: float) -> list[tuple[int, float, bool]]:
     """(state code, dwell, censored) after mapping both->none, clipping and merging."""
     coded: list[list] = []
-    for start, end, state in _as_intervals(response):
-        if state not in _CODE:
-            raise ConfigError(f"response state must be one of {RESPONSE_STATES}, got {state!r}")
+    for start, end, state in checked_intervals(response):
         start, end = max(start, 0.0), min(end, duration)
         if end - start <= 1e-9:
             continue
@@ -1074,10 +1135,7 @@ class _DirectionData:
 
 def _observed_codes(response: Any, duration: float, centres: np.ndarray) -> np.ndarray:
     """Report code at each bin centre (none in gaps; -1 past the trial's end)."""
-    items = sorted(_as_intervals(response))
-    for _, _, state in items:
-        if state not in _CODE:
-            raise ConfigError(f"response state must be one of {RESPONSE_STATES}, got {state!r}")
+    items = checked_intervals(response)
     starts = np.array([i[0] for i in items])
     ends = np.array([i[1] for i in items])
     codes = np.array([_CODE[i[2]] for i in items], dtype=int)

@@ -55,6 +55,28 @@ def test_bad_states_and_intervals_are_refused():
         timeline_measures([(5, 1, "A")], 30)
 
 
+def test_overlapping_duplicated_or_nan_intervals_are_refused():
+    """Review finding 4: overlaps were counted twice (A = B = 66.7 %, a duplicated row 133 %)
+    and a NaN end time gave NaN percentages."""
+    with pytest.raises(DataError, match="overlap by 10 s"):
+        timeline_measures([(0, 20, "A"), (10, 30, "B")], 30)
+    with pytest.raises(DataError, match="overlap by 20 s"):
+        timeline_measures([(0, 20, "A"), (0, 20, "A")], 30)
+    with pytest.raises(DataError, match="finite"):
+        timeline_measures([(0, math.nan, "A")], 30)
+    with pytest.raises(DataError, match="finite"):
+        timeline_measures([(math.inf, 5, "A")], 30)
+
+
+def test_recorded_rounding_overlaps_are_clipped_and_order_does_not_matter():
+    # the events files round to 1 us: consecutive intervals overlap by about 1e-6 s
+    intervals = [(10.0000012, 30.0, "B"), (0.0, 0.5, "none"), (0.5, 10.0000022, "A")]
+    m = timeline_measures(intervals, 30.0)
+    assert m["percent_a"] + m["percent_b"] + m["percent_none"] == pytest.approx(100.0, abs=1e-12)
+    assert m["percent_a"] == pytest.approx(100 * 9.5000022 / 30, abs=1e-12)
+    assert m["switches"] == 1 and m["first_response_s"] == 0.5
+
+
 @given(st.lists(st.tuples(st.floats(0, 40), st.floats(0, 10),
                           st.sampled_from(["A", "B", "none", "both"])), max_size=12))
 def test_percentages_sum_to_100(raw):

@@ -12,7 +12,7 @@ from scipy import stats
 from scipy.optimize import minimize_scalar
 from scipy.special import expit
 
-from models.errors import ConfigError
+from models.errors import ConfigError, DataError
 from models.observers import (
     DIRECTIONS,
     INITIAL_PERCEPT_PROBABILITY,
@@ -111,6 +111,27 @@ def test_documented_coherent_shares_of_the_defaults():
     assert percent((-90, 90)) == pytest.approx(7.6, abs=0.05)
     doc = BistableCoherenceParams.__doc__
     assert "+-90 deg: 8 %" in doc and "12 %" not in doc
+
+
+def test_overlapping_or_nan_time_lines_are_refused_by_the_likelihoods():
+    """Review finding 4: _coded_intervals concatenated loose input without sorting or checks."""
+    visual = ObserverTrial(orientation_deg=(-45, 45), visual_direction="left", duration_s=10)
+    params = BistableCoherenceParams()
+    ordered = [(0.0, 1.0, "none"), (1.0, 6.0, "A"), (6.0, 10.0, "B")]
+    shuffled = [ordered[2], ordered[0], ordered[1]]
+    assert BistableCoherenceObserver.loglik(params, [visual], [shuffled]) == pytest.approx(
+        BistableCoherenceObserver.loglik(params, [visual], [ordered]), rel=1e-12)
+    bad = {"overlap": [(0.0, 6.0, "A"), (5.0, 10.0, "B")],
+           "duplicate": [(0.0, 6.0, "A"), (0.0, 6.0, "A")],
+           "finite": [(0.0, math.nan, "A")]}
+    audio = ObserverTrial(report="audio_direction", duration_s=10,
+                          audio_times_s=np.array([0.0, 10.0]),
+                          audio_ild_db=np.array([0.0, 5.0]))
+    for word, line in bad.items():
+        with pytest.raises(DataError, match="overlap" if word != "finite" else "finite"):
+            BistableCoherenceObserver.loglik(params, [visual], [line])
+        with pytest.raises(DataError, match="overlap" if word != "finite" else "finite"):
+            AudioVisualDirectionObserver.loglik(AudioVisualDirectionParams(), [audio], [line])
 
 
 def test_thesis_ordering_of_conditions():
