@@ -150,11 +150,15 @@ def rm_anova(df: pd.DataFrame, dv: str, within: str | Sequence[str], subject: st
         One row per effect (each factor, and their interaction for two factors) with columns
         :data:`ANOVA_COLUMNS`: ``F``; ``ddof1``, ``ddof2`` (uncorrected degrees of freedom);
         ``p_unc``; ``p_GG_corr`` (the p value at ``eps * ddof1``, ``eps * ddof2``); ``eps``
-        (Greenhouse-Geisser epsilon, 1 for a two-level factor); ``np2`` (partial eta squared,
-        ``SS_effect / (SS_effect + SS_error)``); ``sphericity``, ``W_spher``, ``p_spher``
-        (Mauchly's test; W = 1, p = 1 for a two-level factor, where sphericity always holds;
-        all four, and ``eps``/``p_GG_corr``, are NaN when there are fewer subjects than levels,
-        where Mauchly's test is undefined); ``n_subjects`` (complete subjects used).
+        (Greenhouse-Geisser epsilon); ``np2`` (partial eta squared,
+        ``SS_effect / (SS_effect + SS_error)``); ``sphericity`` (nullable boolean), ``W_spher``,
+        ``p_spher`` (Mauchly's test); ``n_subjects`` (complete subjects used). For an effect
+        with one degree of freedom (``ddof1 = 1``: a two-level factor, or the interaction of
+        two) sphericity always holds: ``eps = W = p_spher = 1``, ``sphericity`` True and
+        ``p_GG_corr = p_unc``. When ``n_subjects - 1 < ddof1`` (too few subjects for the
+        effect's ``ddof1 = prod(levels - 1)`` contrasts) Mauchly's test and eps are undefined:
+        ``eps``, ``p_GG_corr``, ``W_spher``, ``p_spher`` are NaN and ``sphericity`` NA; the
+        uncorrected F test is still valid.
 
     Raises
     ------
@@ -184,32 +188,43 @@ def rm_anova(df: pd.DataFrame, dv: str, within: str | Sequence[str], subject: st
             table = _anova_without_sphericity(means, dv, factors, subject)
             mauchly_defined = False
     table = table.rename(columns={"DF": "ddof1"})
+    n_subjects = int(means[subject].nunique())
     out = pd.DataFrame({"Source": table["Source"].astype(str)})
     out["F"] = table["F"].astype(float)
     out["ddof1"] = table["ddof1"].astype(int)
     out["ddof2"] = table["ddof2"].astype(int)
     out["p_unc"] = table["p_unc"].astype(float)
-    eps = table["eps"].astype(float) if "eps" in table else pd.Series(1.0, index=table.index)
-    out["p_GG_corr"] = (table["p_GG_corr"].astype(float) if "p_GG_corr" in table
-                        else out["p_unc"])
-    # pingouin omits the corrected p when eps == 1 (two levels): it equals the uncorrected one.
-    out["p_GG_corr"] = out["p_GG_corr"].fillna(out["p_unc"])
-    out["eps"] = eps.fillna(1.0)
-    if not mauchly_defined:
-        for column in ("p_GG_corr", "eps"):
-            out[column] = np.nan
     out["np2"] = table["np2"].astype(float)
-    out["sphericity"] = (table["sphericity"].astype(bool) if "sphericity" in table
-                         else pd.Series(True, index=table.index))
-    out["W_spher"] = (table["W_spher"].astype(float) if "W_spher" in table
-                      else pd.Series(np.nan, index=table.index)).fillna(1.0)
-    out["p_spher"] = (table["p_spher"].astype(float) if "p_spher" in table
-                      else pd.Series(np.nan, index=table.index)).fillna(1.0)
-    if not mauchly_defined:
-        out["sphericity"] = pd.array([pd.NA] * len(out), dtype="boolean")
-        out["W_spher"] = np.nan
-        out["p_spher"] = np.nan
-    out["n_subjects"] = int(means[subject].nunique())
+
+    def column(name: str) -> pd.Series:
+        return (table[name].astype(float) if name in table
+                else pd.Series(np.nan, index=table.index))
+
+    out["eps"] = column("eps")
+    out["p_GG_corr"] = column("p_GG_corr")
+    out["W_spher"] = column("W_spher")
+    out["p_spher"] = column("p_spher")
+    sphericity = (table["sphericity"] if "sphericity" in table
+                  else pd.Series(pd.NA, index=table.index))
+    out["sphericity"] = pd.array([None if pd.isna(v) else bool(v) for v in sphericity],
+                                 dtype="boolean")
+    # Per effect, with df1 = prod(levels - 1) its within-subject degrees of freedom:
+    # * df1 = 1 (a two-level factor, or the interaction of two): sphericity holds trivially,
+    #   eps = W = p_spher = 1 and the corrected p is the uncorrected one (pingouin leaves some
+    #   of these empty);
+    # * n - 1 < df1: the sample covariance of the df1 contrasts is singular, so Mauchly's W
+    #   (pingouin gives 0 or 4.9e-33, and p 0 or 1) and the Greenhouse-Geisser eps are not
+    #   estimates of anything: NaN / NA, whatever pingouin returned;
+    # * otherwise pingouin's values, NaN left as NaN.
+    one_df = (out["ddof1"] == 1).to_numpy()
+    undefined = (n_subjects - 1 < out["ddof1"]).to_numpy() | (not mauchly_defined)
+    undefined &= ~one_df
+    out.loc[one_df, ["eps", "W_spher", "p_spher"]] = 1.0
+    out.loc[one_df, "p_GG_corr"] = out.loc[one_df, "p_unc"]
+    out.loc[one_df, "sphericity"] = True
+    out.loc[undefined, ["eps", "p_GG_corr", "W_spher", "p_spher"]] = np.nan
+    out.loc[undefined, "sphericity"] = pd.NA
+    out["n_subjects"] = n_subjects
     return out[list(ANOVA_COLUMNS)].reset_index(drop=True)
 
 

@@ -169,3 +169,52 @@ def test_fewer_subjects_than_levels_reports_f_without_sphericity():
     assert table.loc[0, "ddof1"] == 2 and table.loc[0, "ddof2"] == 2
     assert np.isfinite(table.loc[0, "F"]) and np.isfinite(table.loc[0, "p_unc"])
     assert np.isnan(table.loc[0, "eps"]) and np.isnan(table.loc[0, "p_spher"])
+
+
+def _random_design(n_subjects, levels_a, levels_b=None, seed=0):
+    rng = np.random.default_rng(seed)
+    rows = [dict(s=s, a=a, b=b, y=float(rng.normal()) + a)
+            for s in range(n_subjects) for a in range(levels_a)
+            for b in range(levels_b or 1)]
+    return pd.DataFrame(rows), (["a", "b"] if levels_b else "a")
+
+
+def _undefined(row) -> bool:
+    return (all(np.isnan(row[c]) for c in ("eps", "p_GG_corr", "W_spher", "p_spher"))
+            and row["sphericity"] is pd.NA and np.isfinite(row["F"])
+            and np.isfinite(row["p_unc"]))
+
+
+@pytest.mark.parametrize("n_subjects", [2, 3])
+def test_sphericity_is_undefined_with_fewer_subjects_than_the_effect_needs(n_subjects):
+    """Review finding 2: with k = 4 levels (df1 = 3) and n - 1 < 3, pingouin runs and reports
+    W = 0 or 4.9e-33 with p = 0 or 1, eps = 1 / (k - 1) and a 'corrected' p; these are not
+    estimates: NaN / NA."""
+    df, within = _random_design(n_subjects, 4)
+    row = rm_anova(df, "y", within, "s").iloc[0]
+    assert row["ddof1"] == 3 and row["n_subjects"] == n_subjects
+    assert _undefined(row), row
+
+
+def test_two_way_interaction_with_too_few_subjects_has_no_sphericity():
+    """3 x 3 with n = 3: the main effects (df1 = 2 = n - 1) have Mauchly's test, the
+    interaction (df1 = 4 > n - 1) does not (pingouin gave W = 0, p = 0)."""
+    df, within = _random_design(3, 3, 3, seed=1)
+    table = rm_anova(df, "y", within, "s").set_index("Source")
+    assert _undefined(table.loc["a * b"])
+    for effect in ("a", "b"):
+        row = table.loc[effect]
+        assert 0.5 <= row["eps"] <= 1.0 and 0 < row["W_spher"] <= 1 and 0 <= row["p_spher"] <= 1
+        assert row["p_GG_corr"] >= row["p_unc"] and row["sphericity"] in (True, False)
+
+
+def test_one_degree_of_freedom_effects_have_sphericity_and_others_are_not_filled():
+    # 2 x 3 with n = 2: the two-level factor (df1 = 1) has eps = W = 1; the three-level factor
+    # and the interaction (df1 = 2 > n - 1 = 1) have nothing
+    df, within = _random_design(2, 2, 3, seed=2)
+    table = rm_anova(df, "y", within, "s").set_index("Source")
+    row = table.loc["a"]
+    assert (row["eps"], row["W_spher"], row["p_spher"]) == (1.0, 1.0, 1.0)
+    assert bool(row["sphericity"])  # True, not NA (bool(NA) raises)
+    assert row["p_GG_corr"] == row["p_unc"]
+    assert _undefined(table.loc["b"]) and _undefined(table.loc["a * b"])
