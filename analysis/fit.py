@@ -667,7 +667,8 @@ class RecoveryReport:
         ``subjects_covered``, ``subjects`` (how many subjects' intervals, under the population,
         cover their true value), ``profiled`` (False), and for profiled parameters
         (``profiled`` True) ``subjects_covered`` counting grid values within one response bin
-        of the truth.
+        of the truth and the four population coverage columns None (no interval is computed
+        for them; null in recovery.json).
     held_varying : dict of str to float
         Parameters the fit held fixed whose true values differ between subjects (their range):
         non-empty means the recovery is biased by design.
@@ -682,8 +683,8 @@ class RecoveryReport:
     def totals(self) -> dict[str, tuple[int, int]]:
         """``{"mu": (covered, total), "sigma": ..., "sample_mu": ..., "sample_sigma": ...,
         "subjects": ...}`` over the sampled parameters."""
-        sampled = self.table[~self.table["profiled"]]
-        out = {key: (int(sampled[f"{key}_covered"].sum()), len(sampled))
+        sampled = self.table[~self.table["profiled"].astype(bool)]
+        out = {key: (int(sampled[f"{key}_covered"].astype(bool).sum()), len(sampled))
                for key in ("mu", "sigma", "sample_mu", "sample_sigma")}
         out["subjects"] = (int(sampled["subjects_covered"].sum()),
                            int(sampled["subjects"].sum()))
@@ -787,8 +788,10 @@ def recovery_report(fit: ObserverFit, truth: Mapping[str, Mapping[str, float]],
     for name in profiled_names:
         close = [abs(fit.per_subject[s].info["profiled"][name] - truth[s][name]) <= bin_s
                  for s in fit.subjects]
-        rows.append({"parameter": name, "mu_covered": True, "sigma_covered": True,
-                     "sample_mu_covered": True, "sample_sigma_covered": True,
+        # no interval is computed for a profiled parameter (a grid maximum per subject, no
+        # population stage): its coverage columns are None (null in recovery.json)
+        rows.append({"parameter": name, "mu_covered": None, "sigma_covered": None,
+                     "sample_mu_covered": None, "sample_sigma_covered": None,
                      "subjects_covered": int(sum(close)), "subjects": len(close),
                      "profiled": True})
     held = [n for n in cls.params_type.names() if n not in fit.names

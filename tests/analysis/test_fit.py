@@ -253,3 +253,42 @@ def test_population_likelihood_kernel_is_the_log_mean_of_importance_weights():
     log_pi0[1, :] = np.inf  # pi0 = infinity everywhere for one subject: no finite weight
     _population_kernel()(z, -log_pi0, mu, sigma, out)
     assert np.all(out == -np.inf)
+
+
+@pytest.fixture(scope="module")
+def small_audio_visual_fit():
+    """A quick hierarchical audio-visual fit of 2 simulated subjects (10 trials each)."""
+    from analysis.fit import recovery_population
+    from models.observers import AudioVisualDirectionObserver
+
+    data, truth = _context_study(recovery_population(AudioVisualDirectionObserver), 2, seed=7)
+    data = {k: (trials[::6], responses[::6]) for k, (trials, responses) in data.items()}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        fit = fit_observer(AudioVisualDirectionObserver, data, n_walkers=12, n_steps=20,
+                           seed=2, scheduler="serial", n_predictive=0, population_steps=20)
+    return fit, truth
+
+
+def test_profiled_rows_of_the_recovery_report_claim_no_coverage(small_audio_visual_fit,
+                                                                 tmp_path):
+    """Review finding 3: profiled parameters had mu/sigma/sample coverage hard-coded True in
+    recovery.json although no interval was computed for them."""
+    import json
+
+    from analysis.fit import read_recovery, recovery_report
+
+    fit, truth = small_audio_visual_fit
+    report = recovery_report(fit, truth)
+    profiled = report.table[report.table["profiled"]]
+    assert list(profiled["parameter"]) == ["reaction_s"]
+    columns = ["mu_covered", "sigma_covered", "sample_mu_covered", "sample_sigma_covered"]
+    assert profiled[columns].isna().all(axis=None)
+    record = report.to_json()
+    (row,) = [r for r in record["parameters"] if r["profiled"]]
+    assert all(row[c] is None for c in columns)
+    (tmp_path / "recovery.json").write_text(json.dumps(record))
+    back = read_recovery(tmp_path)
+    assert back.totals() == report.totals()
+    assert back.totals()["mu"][1] == 5  # the five sampled parameters only
+    assert any("reaction_s (profiled)" in line for line in back.lines())
