@@ -209,7 +209,15 @@ def test_recorded_measurements_replay_through_perceive(tmp_path, calibration):
     maps = replay_measurements(tmp_path / "run", config)
     assert [m.gaze_cell for m in maps] == [
         (int(r["cell_k"]), int(r["cell_i"]), int(r["cell_j"])) for r in result.gaze]
-    assert [m.command for m in maps][-len(result.gaze):] is not None
+    # the replayed pipeline decides the same gaze shifts, at the same steps, to the same
+    # pan/tilt as the run logged them (gaze.tsv 'command' flags, commands.tsv rows)
+    assert [m.command is not None for m in maps] == [bool(r["command"]) for r in result.gaze]
+    logged = read_tsv(tmp_path / "run" / "task-impepsession1_commands.tsv")
+    assert logged, "the 1.5 s run commanded no gaze shift: nothing to compare"
+    replayed = [(m.t, *m.command) for m in maps if m.command is not None]
+    np.testing.assert_array_equal(  # the TSV holds repr(float): exact
+        np.asarray(replayed, dtype=float),
+        np.asarray([[float(r[k]) for k in ("onset", "pan_rad", "tilt_rad")] for r in logged]))
     np.testing.assert_array_equal(np.asarray(maps[-1].occupancy),
                                   np.asarray(result.last_maps.occupancy))
 
