@@ -825,7 +825,7 @@ def read_recovery(out: str | Path) -> RecoveryReport:
     except FileNotFoundError:
         raise DataError("no recovery.json: fit a simulated study hierarchically first",
                         path=str(path)) from None
-    except (KeyError, TypeError, ValueError) as exc:
+    except (KeyError, TypeError, ValueError, OSError) as exc:  # bad JSON, not UTF-8, a folder
         raise DataError(f"not a recovery file written by impep fit observer: {exc}",
                         path=str(path)) from None
 

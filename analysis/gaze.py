@@ -970,7 +970,7 @@ def free_viewing_runs(dataset: Any) -> list[FreeViewingRun]:
             scene = scene_from_dict(json.loads(path.read_text()), origin=str(path))
         except FileNotFoundError:
             raise DataError(f"{where}: the scene file is missing", path=str(path)) from None
-        except (ValueError, ConfigError) as exc:
+        except (ValueError, ConfigError, OSError) as exc:  # bad JSON or UTF-8, a folder, ...
             raise DataError(f"{where}: unreadable scene file: {exc}", path=str(path)) from None
         head = dataset.head
         if len(head):

@@ -44,7 +44,6 @@ Examples
 
 from __future__ import annotations
 
-import gzip
 import io
 import json
 import math
@@ -164,10 +163,9 @@ def _fail(errors: list[DataError], strict: bool, error: DataError) -> None:
 
 
 def _read_json(path: Path) -> dict[str, Any]:
+    text = schema.read_utf8(path)
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise DataError("file not found", path=str(path)) from None
+        return json.loads(text)
     except json.JSONDecodeError as exc:
         raise DataError(f"invalid JSON: {exc.msg}", path=str(path), line=exc.lineno) from None
 
@@ -182,8 +180,9 @@ def _protocol_copy(root: Path, sub: str, ses: str, task: str) -> dict[str, Any] 
     path = schema.session_file(root, sub, ses, task, "protocol.toml")
     if not path.exists():
         return None
+    text = schema.read_utf8(path)
     try:
-        return tomllib.loads(path.read_text(encoding="utf-8"))
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise DataError(f"invalid protocol copy: {exc}", path=str(path)) from None
 
@@ -229,12 +228,7 @@ def _read_physio(path: Path, sidecar: dict[str, Any],
         if name not in columns:
             raise DataError(f"eye-tracking Columns must include {name!r}, got {columns}",
                             path=str(path))
-    opener = gzip.open if path.suffix == ".gz" else open
-    try:
-        with opener(path, "rt", encoding="utf-8") as handle:
-            text = handle.read()
-    except (OSError, EOFError) as exc:
-        raise DataError(f"cannot read: {exc}", path=str(path)) from None
+    text = schema.read_utf8(path)
     rows = []
     for number, line in enumerate(text.splitlines(), start=1):
         if not line:
@@ -268,11 +262,12 @@ def _read_physioevents(path: Path, sidecar: dict[str, Any], start_time: float,
     if not path.exists():
         return None
     columns = sidecar.get("Columns") or ["onset", "duration", "trial_type", "blink", "message"]
-    opener = gzip.open if path.suffix == ".gz" else open
-    with opener(path, "rt", encoding="utf-8") as handle:
-        text = handle.read()
-    frame = pd.read_csv(io.StringIO(text), sep="\t", header=None, names=columns,
-                        na_values=["n/a"], keep_default_na=False)
+    text = schema.read_utf8(path)  # a truncated .gz (a crash while recording): DataError
+    try:
+        frame = pd.read_csv(io.StringIO(text), sep="\t", header=None, names=columns,
+                            na_values=["n/a"], keep_default_na=False)
+    except (ValueError, pd.errors.EmptyDataError) as exc:
+        raise DataError(f"malformed physioevents table: {exc}", path=str(path)) from None
     if "onset" not in frame or "trial_type" not in frame:
         raise DataError("physioevents need onset and trial_type columns", path=str(path))
     fixations = frame[frame["trial_type"].astype(str) == "fixation"].copy()
@@ -416,7 +411,7 @@ def load_dataset(root: str | Path, strict: bool = True) -> Dataset:
             sub, ses, task = match["sub"], match["ses"], match["task"]
             events_path = beh_path.with_name(beh_path.name.replace("_beh.tsv", "_events.tsv"))
             try:
-                first_line = beh_path.read_text(encoding="utf-8").split("\n", 1)[0]
+                first_line = schema.read_utf8(beh_path).split("\n", 1)[0]
                 if "report" not in first_line.split("\t"):  # not a ch. 3 response task
                     other = schema.read_table(beh_path, schema.BEH_COLUMNS, required=["trial"])
                     viewing.append(other.assign(participant_id=f"sub-{sub}", session=ses,

@@ -70,6 +70,7 @@ __all__ = [
     "format_row",
     "parse_row",
     "read_table",
+    "read_utf8",
     "check_label",
     "subject_dir",
     "session_dir",
@@ -404,6 +405,55 @@ def parse_row(columns: Sequence[Column], fields: Sequence[str],
             for name, text in zip(header_names, fields, strict=True)}
 
 
+def read_utf8(path: str | Path) -> str:
+    """The text of a UTF-8 file (gzip-decompressed first when the name ends in ``.gz``).
+
+    Every reader of recorded data goes through here, so that a damaged file -- a stray
+    non-UTF-8 byte, a truncated gzip stream left by a crash during recording, no read
+    permission, a folder where a file should be -- is a :class:`models.errors.DataError`
+    naming the file (and, for a bad byte, its line) rather than a traceback.
+
+    Raises
+    ------
+    DataError
+        ``file not found``; ``not UTF-8 text`` (with the line and the byte); ``truncated or
+        corrupt gzip data``; ``cannot read`` (permission, a directory, other OS errors).
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> path = pathlib.Path(tempfile.mkdtemp()) / "x.tsv"
+    >>> _ = path.write_bytes(b"trial\\n1\\n\\xff\\n")
+    >>> try:
+    ...     read_utf8(path)
+    ... except DataError as error:
+    ...     print(str(error).split(": ", 1)[1])
+    not UTF-8 text: byte 0xff at offset 8
+    """
+    import gzip
+    import zlib
+
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise DataError("file not found", path=str(path)) from None
+    except OSError as exc:
+        raise DataError(f"cannot read: {exc.strerror or exc}", path=str(path)) from None
+    if path.suffix == ".gz":
+        try:
+            data = gzip.decompress(data)
+        except (OSError, EOFError, zlib.error) as exc:
+            raise DataError(f"truncated or corrupt gzip data ({exc or type(exc).__name__}); "
+                            "a recording cut short?", path=str(path)) from None
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data[:exc.start].count(b"\n") + 1
+        raise DataError(f"not UTF-8 text: byte {data[exc.start]:#04x} at offset {exc.start}",
+                        path=str(path), line=line) from None
+
+
 def read_table(path: str | Path, columns: Sequence[Column], *,
                required: Iterable[str] | None = None):
     """Read a TSV file of this schema into a typed pandas DataFrame.
@@ -420,17 +470,14 @@ def read_table(path: str | Path, columns: Sequence[Column], *,
     Raises
     ------
     DataError
-        Naming the file and line: a missing file, a missing required column, a wrong field
-        count or a malformed value. A last line without its newline (a write cut short by a
-        crash) is reported as such.
+        Naming the file and line: a missing or unreadable file (:func:`read_utf8`), a missing
+        required column, a wrong field count or a malformed value. A last line without its
+        newline (a write cut short by a crash) is reported as such.
     """
     import pandas as pd
 
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise DataError("file not found", path=str(path)) from None
+    text = read_utf8(path)
     if not text:
         raise DataError("empty file (no header line)", path=str(path), line=1)
     lines = text.split("\n")

@@ -90,6 +90,40 @@ def test_missing_events_file_is_named(context_study, tmp_path):
         load_dataset(tmp_path / "nowhere")
 
 
+@pytest.mark.parametrize("name", [
+    "sub-02/ses-1/beh/sub-02_ses-1_task-contextvisualonauditory_run-1_beh.tsv",
+    "sub-02/ses-1/beh/sub-02_ses-1_task-contextvisualonauditory_run-1_events.tsv",
+    "participants.tsv",
+    "dataset_description.json",
+    "sub-02/ses-1/sub-02_ses-1_task-contextvisualonauditory_protocol.toml",
+])
+def test_a_non_utf8_byte_is_a_data_error_naming_file_and_line(context_study, tmp_path, name):
+    """Review finding 6: a stray non-UTF-8 byte raised UnicodeDecodeError (traceback, rc 1)."""
+    root = tmp_path / "latin1"
+    shutil.copytree(context_study, root)
+    path = root / name
+    data = path.read_bytes()
+    cut = data.index(b"\n") + 1  # the first byte of line 2
+    path.write_bytes(data[:cut] + b"\xe9" + data[cut:])  # a Latin-1 e-acute
+    with pytest.raises(DataError, match="not UTF-8 text: byte 0xe9") as info:
+        load_dataset(root)
+    assert f"{path.name}:2:" in str(info.value)
+    lenient = load_dataset(root, strict=False)  # the rest still loads (the protocol copy is
+    assert {e.path for e in lenient.errors} == {str(path)}  # reported for each of its runs)
+    assert len(lenient.trials) >= 3 * 68 - 60
+
+
+def test_unreadable_paths_are_data_errors(context_study, tmp_path):
+    root = tmp_path / "folder"
+    shutil.copytree(context_study, root)
+    events = root / "sub-01/ses-1/beh/sub-01_ses-1_task-prerunambiguity_run-1_events.tsv"
+    events.unlink()
+    events.mkdir()  # a folder where the file should be
+    with pytest.raises(DataError, match="run-1_events.tsv: cannot read"):
+        load_dataset(root)
+    assert len(load_dataset(root, strict=False).errors) == 1
+
+
 def _eyetracking_dataset(root, *, with_events: bool):
     """A BIDS dataset with one eye-tracking recording: 2 s at 500 Hz, three fixations."""
     (root / "dataset_description.json").write_text('{"Name": "eye", "BIDSVersion": "1.10.0"}')
@@ -149,6 +183,25 @@ def test_bad_eye_tracking_file_is_reported(tmp_path):
     with pytest.raises(DataError, match=r"physio.tsv.gz:1001: expected 4 fields"):
         load_dataset(tmp_path)
     assert len(load_dataset(tmp_path, strict=False).errors) == 1
+
+
+@pytest.mark.parametrize("suffix", ["physioevents", "physio"])
+def test_truncated_gzip_recordings_are_data_errors(tmp_path, suffix):
+    """Review finding 7: half a .tsv.gz (a crash while recording) raised EOFError from
+    load_dataset, even with strict=False."""
+    _eyetracking_dataset(tmp_path, with_events=True)
+    path = next(tmp_path.glob(f"sub-07/ses-1/beh/*_{suffix}.tsv.gz"))
+    data = path.read_bytes()
+    path.write_bytes(data[:len(data) // 2])
+    with pytest.raises(DataError, match="truncated or corrupt gzip") as info:
+        load_dataset(tmp_path)
+    assert path.name in str(info.value)
+    lenient = load_dataset(tmp_path, strict=False)
+    assert len(lenient.errors) == 1 and lenient.errors[0].path == str(path)
+    if suffix == "physioevents":  # the samples are intact: fixations detected from them
+        assert list(lenient.fixations["source"].unique()) == ["ivt"]
+    else:
+        assert lenient.gaze.empty
 
 
 def test_free_viewing_layout_with_inherited_sidecars(tmp_path):
