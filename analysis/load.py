@@ -145,15 +145,50 @@ class Dataset:
         return str(names[0]) if len(names) else None
 
     def observer_parameters(self) -> dict[str, dict[str, float]]:
-        """Simulated subjects' true parameters (``participants.tsv``), by participant_id."""
+        """Simulated subjects' true parameters (``participants.tsv``), by participant_id.
+
+        The column is checked when the dataset is loaded (:func:`load_dataset`), so this does
+        not fail after a long fit.
+
+        Raises
+        ------
+        DataError
+            When a cell is not a JSON object of numbers (only for a table not read by
+            :func:`load_dataset`).
+        """
         out: dict[str, dict[str, float]] = {}
         if "observer_parameters" not in self.participants:
             return out
+        path = self.root / "participants.tsv"
         for pid, text in zip(self.participants["participant_id"],
                              self.participants["observer_parameters"], strict=True):
-            if isinstance(text, str) and text:
-                out[str(pid)] = {k: float(v) for k, v in json.loads(text).items()}
+            values = _observer_parameters(pid, text, path)
+            if values is not None:
+                out[str(pid)] = values
         return out
+
+
+def _observer_parameters(pid: Any, text: Any, path: Path) -> dict[str, float] | None:
+    """One ``observer_parameters`` cell of ``participants.tsv``: None when empty, else a JSON
+    object of numbers (flat parameter names)."""
+    if not isinstance(text, str) or not text or text == schema.NA:
+        return None
+    try:
+        values = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise DataError(f"observer_parameters of {pid} is not JSON ({exc.msg} at character "
+                        f"{exc.pos}): {text[:60]!r}{'...' if len(text) > 60 else ''}",
+                        path=str(path)) from None
+    if not isinstance(values, dict):
+        raise DataError(f"observer_parameters of {pid} must be a JSON object of parameter "
+                        f"values, got {type(values).__name__}", path=str(path))
+    out = {}
+    for name, value in values.items():
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise DataError(f"observer_parameters of {pid}: {name} must be a number, got "
+                            f"{value!r}", path=str(path))
+        out[str(name)] = float(value)
+    return out
 
 
 def _fail(errors: list[DataError], strict: bool, error: DataError) -> None:
@@ -170,9 +205,20 @@ def _read_json(path: Path) -> dict[str, Any]:
         raise DataError(f"invalid JSON: {exc.msg}", path=str(path), line=exc.lineno) from None
 
 
-def _read_participants(root: Path) -> pd.DataFrame:
+def _read_participants(root: Path, errors: list[DataError], strict: bool) -> pd.DataFrame:
+    """``participants.tsv``, with each ``observer_parameters`` cell checked now (a broken one
+    is an error at load time, not after a fit; with ``strict=False`` it is recorded and the
+    cell emptied)."""
     path = root / "participants.tsv"
     frame = schema.read_table(path, schema.PARTICIPANTS_COLUMNS, required=["participant_id"])
+    if "observer_parameters" in frame:
+        for index, pid, text in zip(frame.index, frame["participant_id"],
+                                    frame["observer_parameters"], strict=True):
+            try:
+                _observer_parameters(pid, text, path)
+            except DataError as exc:
+                _fail(errors, strict, exc)
+                frame.loc[index, "observer_parameters"] = None
     return frame
 
 
@@ -378,8 +424,9 @@ def load_dataset(root: str | Path, strict: bool = True) -> Dataset:
     Raises
     ------
     DataError
-        Naming the file (and line): no dataset description, an unreadable ``participants.tsv``,
-        a ``_beh.tsv`` without its ``_events.tsv``, a malformed row, ...
+        Naming the file (and line): no dataset description, an unreadable ``participants.tsv``
+        or a malformed ``observer_parameters`` cell in it, a ``_beh.tsv`` without its
+        ``_events.tsv``, a malformed row, ...
     """
     root = Path(root)
     errors: list[DataError] = []
@@ -391,7 +438,7 @@ def load_dataset(root: str | Path, strict: bool = True) -> Dataset:
         _fail(errors, strict, exc)
         description = {}
     try:
-        participants = _read_participants(root)
+        participants = _read_participants(root, errors, strict)
     except DataError as exc:
         _fail(errors, strict, exc)
         participants = pd.DataFrame({"participant_id": pd.Series([], dtype="string")})

@@ -135,6 +135,7 @@ def _observer(args: argparse.Namespace) -> int:
     console = Console()
     cls = OBSERVERS[args.model]
     dataset = load_dataset(args.dataset)
+    truth = dataset.observer_parameters()  # checked at load time: nothing fails after the fit
     subjects = observer_data(dataset, cls, tasks=args.task)
     names = (tuple(n.strip() for n in args.params.split(",") if n.strip()) if args.params
              else DEFAULT_FREE[cls.__name__])
@@ -169,7 +170,6 @@ def _observer(args: argparse.Namespace) -> int:
               "n_walkers": args.walkers, "n_steps": args.steps, "scheduler": fit.scheduler,
               "hierarchical": not args.no_hierarchical, "warnings": fit.warnings,
               "subjects": list(fit.subjects)}
-    truth = dataset.observer_parameters()
     kind = {"bistable": "bistable-coherence", "audiovisual": "audio-visual-direction"}[
         args.model]
     simulated = (not dataset.participants.empty and "observer" in dataset.participants

@@ -244,3 +244,29 @@ def test_free_viewing_layout_with_inherited_sidecars(tmp_path):
     assert list(fixations["source"]) == ["physioevents", "physioevents"]
     np.testing.assert_allclose(fixations["x"], [200.0, 600.0])
     assert list(data.head["head_pan"]) == [0.1, 0.2] and np.isnan(data.head["gaze_azimuth"][0])
+
+
+@pytest.mark.parametrize("cell, message", [
+    ('{"visual_weight": 2.0, "leftward_b', "is not JSON"),
+    ("[1, 2]", "JSON object"),
+    ('{"visual_weight": "two"}', "visual_weight must be a number"),
+])
+def test_a_broken_observer_parameters_cell_fails_at_load_time(context_study, tmp_path, cell,
+                                                               message):
+    """Review finding 8: a truncated JSON cell raised JSONDecodeError from
+    Dataset.observer_parameters, which impep fit observer called after the whole fit."""
+    root = tmp_path / "cells"
+    shutil.copytree(context_study, root)
+    path = root / "participants.tsv"
+    lines = path.read_text().split("\n")
+    header = lines[0].split("\t")
+    fields = lines[2].split("\t")
+    fields[header.index("observer_parameters")] = cell
+    lines[2] = "\t".join(fields)
+    path.write_text("\n".join(lines))
+    with pytest.raises(DataError, match=f"participants.tsv: observer_parameters of sub-02.*"
+                                        f"{message}"):
+        load_dataset(root)
+    lenient = load_dataset(root, strict=False)
+    assert len(lenient.errors) == 1
+    assert set(lenient.observer_parameters()) == {"sub-01", "sub-03"}  # the cell is emptied
