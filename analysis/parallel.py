@@ -14,29 +14,59 @@ Examples
 from __future__ import annotations
 
 import os
+import re
 from collections.abc import Callable, Sequence
 from typing import Any
 
 from models.errors import ConfigError
 
-__all__ = ["SERIAL", "LOCAL", "map_jobs", "resolve_scheduler"]
+__all__ = ["ADDRESS_SCHEMES", "LOCAL", "SERIAL", "map_jobs", "resolve_scheduler"]
 
 SERIAL = "serial"
 LOCAL = "local"
+
+
+#: Transports of a dask scheduler address ``scheme://host:port`` that :func:`map_jobs` accepts.
+ADDRESS_SCHEMES = ("tcp", "tls", "ucx", "ws", "wss")
+
+_ADDRESS = re.compile(r"^(?P<scheme>[a-z]+)://(?P<host>\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):"
+                      r"(?P<port>[0-9]{1,5})$")
 
 
 def resolve_scheduler(scheduler: str | None, n_jobs: int) -> str:
     """The scheduler :func:`map_jobs` will use.
 
     ``None`` means a ``LocalCluster`` when there are at least two jobs and two CPUs, else
-    serial; ``"serial"``, ``"local"`` and a scheduler address (``"tcp://host:8786"``) are
-    taken as given.
+    serial; ``"serial"``, ``"local"`` and a scheduler address ``scheme://host:port``
+    (``"tcp://host:8786"``; schemes :data:`ADDRESS_SCHEMES`) are taken as given.
+
+    Raises
+    ------
+    ConfigError
+        For anything else (a typo such as ``"locall"``, an address without its scheme or
+        port), naming the choices.
+
+    Examples
+    --------
+    >>> resolve_scheduler("tcp://10.0.0.5:8786", 4)
+    'tcp://10.0.0.5:8786'
+    >>> try:
+    ...     resolve_scheduler("locall", 4)
+    ... except ConfigError as error:
+    ...     print(str(error).split("host:port ")[1])
+    (scheme tcp, tls, ucx, ws or wss), got 'locall'
     """
     if scheduler is None:
         return LOCAL if n_jobs >= 2 and (os.cpu_count() or 1) >= 2 else SERIAL
-    if not isinstance(scheduler, str) or not scheduler:
-        raise ConfigError(f"scheduler must be 'serial', 'local' or an address such as "
-                          f"'tcp://127.0.0.1:8786', got {scheduler!r}")
+    if scheduler in (SERIAL, LOCAL):
+        return scheduler
+    match = _ADDRESS.match(scheduler) if isinstance(scheduler, str) else None
+    if (match is None or match["scheme"] not in ADDRESS_SCHEMES
+            or not 0 < int(match["port"]) < 65536):
+        raise ConfigError(
+            "scheduler must be 'serial', 'local' or a dask scheduler address "
+            f"scheme://host:port (scheme {', '.join(ADDRESS_SCHEMES[:-1])} or "
+            f"{ADDRESS_SCHEMES[-1]}), got {scheduler!r}")
     return scheduler
 
 
@@ -68,7 +98,8 @@ def map_jobs(fn: Callable[[Any], Any], jobs: Sequence[Any], *, scheduler: str | 
     Raises
     ------
     ConfigError
-        If the scheduler cannot be reached or ``n_workers`` < 1.
+        If ``scheduler`` is not one of the choices of :func:`resolve_scheduler`, the scheduler
+        cannot be reached (or dask refuses its address), or ``n_workers`` < 1.
     """
     jobs = list(jobs)
     how = resolve_scheduler(scheduler, len(jobs))
@@ -92,7 +123,7 @@ def map_jobs(fn: Callable[[Any], Any], jobs: Sequence[Any], *, scheduler: str | 
     else:
         try:
             client = Client(how, timeout="10s")
-        except OSError as exc:
+        except (OSError, ValueError, TypeError) as exc:  # dask: ValueError for a bad address
             raise ConfigError(f"cannot reach the dask scheduler at {how!r}: {exc}") from exc
     try:
         futures = client.map(fn, jobs, pure=False)
