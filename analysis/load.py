@@ -563,6 +563,12 @@ def observer_data(dataset: Dataset, observer: Any = None, *,
         Keeps the trials whose report the observer can give (its ``reports``).
     reports, tasks : sequence of str or None
         Further restrict to these reports / task labels.
+
+    Raises
+    ------
+    DataError
+        When no trial is left, a trial's stimulus cannot be rebuilt, or a trial has no
+        response rows in its ``_events.tsv`` (named with the participant, task and trial).
     """
     from analysis.fit import SubjectData
 
@@ -592,7 +598,15 @@ def observer_data(dataset: Dataset, observer: Any = None, *,
                 items.append(observer_trial(row, protocol))
             except ConfigError as exc:
                 raise DataError(f"{pid} trial {row['trial']} ({row['task']}): {exc}") from exc
-            responses.append(tuple(lines.get(key, [])))
+            if key not in lines:
+                run = row.get("run")
+                events = (schema.run_file(dataset.root, pid[4:], row["session"], row["task"],
+                                          int(run), "events")
+                          if run is not None and not pd.isna(run) else dataset.root)
+                raise DataError(f"{pid} task {row['task']} trial {row['trial']} has no response "
+                                "rows (trial_type 'response') in its _events.tsv: a trial needs "
+                                "its recorded time line to be fitted", path=str(events))
+            responses.append(tuple(lines[key]))
         out.append(SubjectData(str(pid[4:] if pid.startswith("sub-") else pid), tuple(items),
                                tuple(responses)))
     return out

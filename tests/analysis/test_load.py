@@ -270,3 +270,23 @@ def test_a_broken_observer_parameters_cell_fails_at_load_time(context_study, tmp
     lenient = load_dataset(root, strict=False)
     assert len(lenient.errors) == 1
     assert set(lenient.observer_parameters()) == {"sub-01", "sub-03"}  # the cell is emptied
+
+
+def test_a_trial_without_response_rows_is_named(context_study, tmp_path):
+    """Review finding 11: a trial with no response rows got an empty time line and the fit
+    failed inside its job with a message naming no subject, trial or file."""
+    root = tmp_path / "no-responses"
+    shutil.copytree(context_study, root)
+    events = root / "sub-03/ses-1/beh/sub-03_ses-1_task-contextvisualonauditory_run-2_events.tsv"
+    lines = events.read_text().split("\n")
+    header = lines[0].split("\t")
+    trial_at, kind_at = header.index("trial"), header.index("trial_type")
+    rows = [line.split("\t") for line in lines[1:] if line]
+    first = rows[0][trial_at]
+    kept = [r for r in rows if not (r[trial_at] == first and r[kind_at] == "response")]
+    events.write_text("\n".join([lines[0], *("\t".join(r) for r in kept)]) + "\n")
+    data = load_dataset(root)
+    with pytest.raises(DataError, match=f"sub-03 task contextvisualonauditory trial {first} has "
+                                        "no response rows") as info:
+        observer_data(data, AudioVisualDirectionObserver)
+    assert str(info.value).startswith(str(events))
