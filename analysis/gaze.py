@@ -93,6 +93,7 @@ __all__ = [
     "replay_measurements",
     "replay_run",
     "save_sequences",
+    "sequence_path",
     "simulate_gaze_sequence",
     "switching_loglik",
 ]
@@ -522,11 +523,63 @@ class GazeSequence:
         return tuple(self.U.shape[1:])
 
 
-def save_sequences(path, sequences: Sequence[GazeSequence], **metadata) -> None:
-    """Write gaze sequences to one ``.npz`` file (``seq<n>_U``, ``seq<n>_R``,
-    ``seq<n>_cells``, ``seq<n>_Q_<name>``, labels and any JSON-serialisable metadata)."""
-    import json
+def sequence_path(path: str | Path) -> Path:
+    """The file :func:`save_sequences` writes for ``path``: ``path`` itself when it ends in
+    ``.npz``, else ``path`` with ``.npz`` appended (what NumPy's ``savez`` would do).
 
+    Examples
+    --------
+    >>> sequence_path("fit/seqs").as_posix(), sequence_path("fit/seqs.npz").as_posix()
+    ('fit/seqs.npz', 'fit/seqs.npz')
+    """
+    path = Path(path)
+    return path if path.suffix == ".npz" else path.with_name(path.name + ".npz")
+
+
+def save_sequences(path: str | Path, sequences: Sequence[GazeSequence], *,
+                   overwrite: bool = False, **metadata) -> Path:
+    """Write gaze sequences to one ``.npz`` file (``seq<n>_U``, ``seq<n>_R``,
+    ``seq<n>_cells``, ``seq<n>_Q_<name>``, labels and any JSON-serialisable metadata).
+
+    The file is written whole to a temporary file in the same folder, flushed to disk and
+    then renamed over the target (``os.replace``), so an interrupted or failed write leaves
+    any earlier file intact and never a half-written one.
+
+    Parameters
+    ----------
+    path : str or Path
+        Target file; ``.npz`` is appended when missing (:func:`sequence_path`). Its folder is
+        created when needed.
+    sequences : sequence of GazeSequence
+    overwrite : bool
+        Replace an existing file (default: refuse, since the file may hold sequences replayed
+        from a recorded session).
+    **metadata
+        JSON-serialisable values stored with the sequences (:func:`load_sequences` returns
+        them).
+
+    Returns
+    -------
+    Path
+        The file written (the name :func:`load_sequences` finds).
+
+    Raises
+    ------
+    DataError
+        When the file exists and ``overwrite`` is False, the path is a folder, or the file
+        cannot be written.
+    """
+    import json
+    import os
+    import tempfile
+
+    target = sequence_path(path)
+    if target.is_dir():
+        raise DataError("is a folder: gaze sequences are written to a .npz file",
+                        path=str(target))
+    if target.exists() and not overwrite:
+        raise DataError("exists: refusing to overwrite gaze sequences (pass overwrite=True, "
+                        "or --force on the command line, to replace them)", path=str(target))
     arrays: dict[str, np.ndarray] = {}
     labels = []
     for n, s in enumerate(sequences):
@@ -536,11 +589,29 @@ def save_sequences(path, sequences: Sequence[GazeSequence], **metadata) -> None:
             arrays[f"seq{n}_Q_{name}"] = q
         labels.append({"subject": s.subject, "trial": s.trial, "saliency": sorted(s.Q)})
     arrays["index"] = np.array(json.dumps({"sequences": labels, "metadata": metadata}))
-    np.savez_compressed(path, **arrays)
+    temporary = None
+    try:
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=target.parent, prefix=f".{target.name}.",
+                                         suffix=".tmp", delete=False) as handle:
+            temporary = Path(handle.name)
+            np.savez_compressed(handle, **arrays)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(temporary, target)
+    except OSError as exc:
+        raise DataError(f"cannot write gaze sequences: {exc.strerror or exc}",
+                        path=str(target)) from None
+    finally:
+        if temporary is not None and temporary.exists():
+            temporary.unlink()
+    return target
 
 
-def load_sequences(path) -> tuple[list[GazeSequence], dict[str, Any]]:
+def load_sequences(path: str | Path) -> tuple[list[GazeSequence], dict[str, Any]]:
     """Read what :func:`save_sequences` wrote: the sequences and the metadata.
+
+    ``path`` may be given as to :func:`save_sequences` (without ``.npz``).
 
     Raises
     ------
@@ -548,7 +619,11 @@ def load_sequences(path) -> tuple[list[GazeSequence], dict[str, Any]]:
         When the file is missing or not such a file.
     """
     import json
+    import zipfile
 
+    path = Path(path)
+    if not path.exists() and sequence_path(path).exists():
+        path = sequence_path(path)
     try:
         with np.load(path, allow_pickle=False) as data:
             index = json.loads(str(data["index"]))
@@ -559,7 +634,7 @@ def load_sequences(path) -> tuple[list[GazeSequence], dict[str, Any]]:
                          for n, item in enumerate(index["sequences"])]
     except FileNotFoundError:
         raise DataError("file not found", path=str(path)) from None
-    except (KeyError, ValueError, OSError) as exc:
+    except (KeyError, ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
         raise DataError(f"not a gaze-sequence file written by save_sequences: {exc}",
                         path=str(path)) from None
     return sequences, dict(index.get("metadata", {}))

@@ -18,8 +18,10 @@
     as ``OUT/sequences.npz`` for refits) -- or a gaze-sequence ``.npz`` file
     (:func:`analysis.gaze.save_sequences`). ``--simulate PRESET`` first writes SOURCE with
     fixations drawn from a Fig. 5.7 / sec. 5.4 preset on random maps, a check that the fit
-    recovers known parameters. ``--compare`` also fits pi_A, pi_B, pi_C and the switching model
-    and ranks them by PSIS-LOO.
+    recovers known parameters; SOURCE must then be a file (``.npz`` is appended when missing), and
+    an existing one is replaced only with ``--force`` (as is ``OUT/sequences.npz`` of an earlier
+    replay). ``--compare`` also fits pi_A, pi_B, pi_C and the switching model and ranks them by
+    PSIS-LOO.
 
 Both show a progress bar, print a summary table (means, 90 % intervals, R-hat, ESS,
 autocorrelation time) and write CSV tables, ``fit.json`` (settings, seeds, warnings), a trace
@@ -241,19 +243,34 @@ def _hierarchy(args: argparse.Namespace) -> int:
         load_sequences,
         random_maps,
         save_sequences,
+        sequence_path,
         simulate_gaze_sequence,
     )
     from models.bvm import BVMConfig
-    from models.errors import ConfigError
+    from models.errors import ConfigError, DataError
     from models.hierarchy import PRESETS, HierarchyParams
 
     console = Console()
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     source = Path(args.source) if args.source else out / "sequences.npz"
     if args.simulate:
         if args.simulate not in PRESETS:
             raise ConfigError(f"--simulate must be one of {list(PRESETS)}, got {args.simulate}")
+        if source.is_dir():
+            raise ConfigError(f"--simulate writes SOURCE as a .npz file, but {source} is a "
+                              "folder (a dataset?): name a file, or leave SOURCE out to write "
+                              "OUT/sequences.npz")
+        if sequence_path(source).exists() and not args.force:
+            raise DataError("exists: --simulate refuses to overwrite it (pass --force to "
+                            "replace it, or name another SOURCE)",
+                            path=str(sequence_path(source)))
+    elif source.is_dir() and (out / "sequences.npz").exists() and not args.force:
+        raise DataError(f"exists: the sequences of an earlier replay. Fit them without "
+                        f"replaying again (impep fit hierarchy {out / 'sequences.npz'} --out "
+                        f"{out}), or pass --force to replay and replace them",
+                        path=str(out / "sequences.npz"))
+    out.mkdir(parents=True, exist_ok=True)
+    if args.simulate:
         cfg = BVMConfig(n_distance=2, rho_min=0.5, rho_max=5.0, d_theta_deg=30.0,
                         d_phi_deg=30.0)
         params = HierarchyParams.preset(args.simulate)
@@ -262,8 +279,8 @@ def _hierarchy(args: argparse.Namespace) -> int:
             U, Q = random_maps(cfg, args.fixations, [args.seed, n])
             sequences.append(simulate_gaze_sequence(params, cfg, U, Q, [args.seed, n, 1],
                                                     subject=f"{n + 1:02d}", trial="1"))
-        save_sequences(source, sequences, preset=args.simulate, seed=args.seed,
-                       grid=list(cfg.shape))
+        source = save_sequences(source, sequences, overwrite=args.force,
+                                preset=args.simulate, seed=args.seed, grid=list(cfg.shape))
         console.print(f"simulated {args.subjects} x {args.fixations} fixations from preset "
                       f"{args.simulate!r} into {source}")
     elif source.is_dir():
@@ -355,10 +372,9 @@ def _replay_dataset(console, args: argparse.Namespace, root: Path, out: Path) ->
     import pandas as pd
 
     _print_table(console, pd.DataFrame(info), "replayed runs (fixations used / left out)")
-    path = out / "sequences.npz"
-    save_sequences(path, sequences, dataset=str(root), replay=options.describe(), runs=info,
-                   grid=list(options.bvm.shape))
-    return path
+    return save_sequences(out / "sequences.npz", sequences, overwrite=args.force,
+                          dataset=str(root), replay=options.describe(), runs=info,
+                          grid=list(options.bvm.shape))
 
 
 def _positive(text: str) -> int:
@@ -403,6 +419,9 @@ def register(subparsers) -> None:
     hierarchy.add_argument("--out", metavar="DIR", required=True)
     hierarchy.add_argument("--simulate", metavar="PRESET",
                            help="first simulate fixations from a preset (baseline, swapped, ...)")
+    hierarchy.add_argument("--force", action="store_true",
+                           help="replace an existing sequence file (--simulate's SOURCE, or "
+                                "OUT/sequences.npz of a replay)")
     hierarchy.add_argument("--subjects", type=_positive, default=1)
     hierarchy.add_argument("--fixations", type=_positive, default=300)
     hierarchy.add_argument("--levels", metavar="A,B,...", help="levels to fit (default all)")

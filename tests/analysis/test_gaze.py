@@ -182,6 +182,40 @@ def test_sequence_files_round_trip(tmp_path):
     assert back.subject == "03" and meta == {"preset": "baseline"}
 
 
+def test_saving_sequences_normalises_the_name_refuses_overwrites_and_is_atomic(tmp_path,
+                                                                            monkeypatch):
+    """Review finding 13: savez_compressed appended .npz but save_sequences returned None, so
+    callers loaded the name they passed (not found); an existing file was overwritten."""
+    U, Q = random_maps(CFG, 5, 1, saliency=("face",))
+    seq = simulate_gaze_sequence(HierarchyParams(), CFG, U, Q, rng=2, subject="03")
+    written = save_sequences(tmp_path / "sub" / "seqs", [seq], preset="baseline")
+    assert written == tmp_path / "sub" / "seqs.npz" and written.is_file()
+    for name in (written, tmp_path / "sub" / "seqs"):  # either name loads it
+        (back,), meta = load_sequences(name)
+        assert back.subject == "03" and meta == {"preset": "baseline"}
+    with pytest.raises(DataError, match="refusing to overwrite"):
+        save_sequences(tmp_path / "sub" / "seqs", [seq], preset="other")
+    assert load_sequences(written)[1] == {"preset": "baseline"}
+    (tmp_path / "folder.npz").mkdir()
+    with pytest.raises(DataError, match="is a folder"):
+        save_sequences(tmp_path / "folder.npz", [seq])
+    # a write that fails half-way leaves the earlier file whole and no temporary behind
+    import numpy
+
+    def broken(handle, **arrays):
+        handle.write(b"PK half a zip")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(numpy, "savez_compressed", broken)
+    with pytest.raises(DataError, match="No space left"):
+        save_sequences(written, [seq], overwrite=True, preset="new")
+    monkeypatch.undo()
+    assert load_sequences(written)[1] == {"preset": "baseline"}
+    assert sorted(p.name for p in written.parent.iterdir()) == ["seqs.npz"]
+    assert save_sequences(written, [seq], overwrite=True, preset="new") == written
+    assert load_sequences(written)[1] == {"preset": "new"}
+
+
 def test_switching_likelihood_reduces_to_one_level():
     U, Q = random_maps(CFG, 30, 4, saliency=("auditory",))
     params = HierarchyParams().only("exploration", "auditory", "ior")
