@@ -53,12 +53,16 @@ def _progress_bar(console):
 
 
 def _print_table(console, frame, title: str, columns=None) -> None:
+    """Print ``frame`` as a rich table. Every cell, header and the title are escaped: rich
+    would read ``[exploration]`` in ``alpha[exploration]`` as a markup tag and drop it."""
+    from rich.markup import escape
     from rich.table import Table
 
     frame = frame if columns is None else frame[[c for c in columns if c in frame.columns]]
-    table = Table(*map(str, frame.columns), title=title, title_justify="left")
+    table = Table(*(escape(str(c)) for c in frame.columns), title=escape(title),
+                  title_justify="left")
     for row in frame.itertuples(index=False):
-        table.add_row(*(f"{v:.4g}" if isinstance(v, float) else str(v) for v in row))
+        table.add_row(*(escape(f"{v:.4g}" if isinstance(v, float) else str(v)) for v in row))
     console.print(table)
 
 

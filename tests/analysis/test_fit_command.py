@@ -8,7 +8,6 @@ import io
 import json
 
 import pandas as pd
-import pytest
 
 from experiments.cli import main
 
@@ -43,3 +42,18 @@ def test_simulate_writes_the_npz_it_names_and_replaces_it_only_with_force(tmp_pa
     assert json.loads((tmp_path / "fit" / "fit.json").read_text())["metadata"]["preset"] == (
         "swapped")
 
+
+def test_terminal_tables_keep_bracketed_level_names():
+    """Outside-my-packages item: rich read '[exploration]' in 'alpha[exploration]' as markup
+    and printed ten rows labelled only alpha / beta."""
+    from rich.console import Console
+
+    from experiments.commands.fit import _print_table
+
+    console = Console(file=io.StringIO(), width=160, color_system=None)
+    frame = pd.DataFrame({"parameter": ["alpha[exploration]", "beta[auditory]"],
+                          "mean": [1.5, 0.25], "note": ["[bold]x[/bold]", "y"]})
+    _print_table(console, frame, "hierarchy [90 %]")
+    text = console.file.getvalue()
+    for shown in ("alpha[exploration]", "beta[auditory]", "[bold]x[/bold]", "hierarchy [90 %]"):
+        assert shown in text, text
