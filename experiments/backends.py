@@ -392,7 +392,24 @@ def _simulated_factory(context: SessionContext, options: Mapping[str, Any]) -> B
         raise ConfigError(f"the simulated backend takes no option(s) {sorted(unknown)}")
     spec = context.observer or {"kind": context.protocol.simulation.observer, "parameters": {}}
     observer = make_observer(spec["kind"], spec.get("parameters"))
-    return SimulatedBackend(observer, time_scale=float(options.get("time_scale", 0.0)))
+    return SimulatedBackend(observer, time_scale=_number_option(
+        "time_scale", options.get("time_scale", 0.0)))
+
+
+def _number_option(name: str, value: Any) -> float:
+    """A numeric backend option given as a number or as ``--backend-option NAME=TEXT``.
+
+    Raises
+    ------
+    ConfigError
+        Naming the option and the value, when it is not a number.
+    """
+    if isinstance(value, bool):
+        raise ConfigError(f"backend option {name} must be a number, got {value!r}")
+    try:
+        return float(value.strip() if isinstance(value, str) else value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"backend option {name} must be a number, got {value!r}") from None
 
 
 def _replay_factory(context: SessionContext, options: Mapping[str, Any]) -> Backend:

@@ -7,15 +7,28 @@ Every finished trial survives Ctrl-C, a crash, ``kill -9`` or a power cut:
   temporary file, fsync'ed, renamed, the folder fsync'ed);
 * each trial appends its rows to the run's ``_events.tsv`` and ``_beh.tsv`` in one write per
   file, flushed and fsync'ed, and only then commits itself with a ``done`` line in the journal
-  ``..._journal.jsonl`` (fsync'ed) that records the files' sizes;
-* a ``start`` line opens each attempt, so a later :meth:`SessionRecorder.recover` finds the
-  trial that was running when the process died, marks it ``interrupted`` in the journal (never
-  silently merged), and truncates whatever that attempt had half-written past the committed
-  sizes -- keeping the discarded bytes in the journal entry. The trial is then run again as
-  attempt 2, which the ``attempt`` column of ``_beh.tsv`` shows.
+  ``..._journal.jsonl`` (fsync'ed) that records each file's size and the SHA-256 digest of its
+  content up to that size;
+* a ``start`` line (trial, attempt, run) opens each attempt, so a later
+  :meth:`SessionRecorder.recover` finds the trial that was running when the process died,
+  marks it ``interrupted`` in the journal (never silently merged), and removes what that
+  attempt had half-written past the committed sizes -- keeping the discarded bytes in a
+  ``recovered`` journal entry. The trial is then run again as attempt 2, which the ``attempt``
+  column of ``_beh.tsv`` shows.
+
+Recovery only ever removes bytes it can prove are impep's own uncommitted tail: the committed
+prefix of every file must still have its journalled digest, and the bytes past it (or a run
+file no trial committed) must belong to an attempt that started after the last commit. Anything
+else -- a file edited or re-saved outside impep (a CRLF conversion), a missing or damaged
+journal, a missing plan beside recorded trials -- stops with a :class:`~models.errors.DataError`
+that names the file and says what to do, and nothing is changed. Journals written before the
+digests existed stay readable (their prefixes are checked for ending at a line end).
 
 A session is locked while it records (``fcntl.flock`` on ``..._trials.lock``, released by the
-kernel when the process dies), so two processes never write it at once.
+kernel when the process dies), so two processes never write it at once; the dataset-level files
+(``participants.tsv``, ``.bidsignore``) are read, merged and rewritten under a lock of their own
+(``participants.tsv.lock``), so two booths writing into one dataset never lose each other's
+rows.
 
 Examples
 --------
@@ -35,8 +48,10 @@ import contextlib
 import datetime as _dt
 import errno
 import fcntl
+import hashlib
 import json
 import os
+import re
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,6 +62,7 @@ from analysis.schema import (
     BIDS_VERSION,
     BIDSIGNORE,
     EVENTS_COLUMNS,
+    NA,
     PARTICIPANTS_COLUMNS,
     beh_dir,
     check_label,
@@ -60,7 +76,7 @@ from analysis.schema import (
     sidecar,
     task_sidecar,
 )
-from models.errors import DataError
+from models.errors import ConfigError, DataError, check_range
 
 __all__ = [
     "Dataset",
@@ -69,7 +85,14 @@ __all__ = [
     "atomic_write_text",
     "append_durable",
     "read_journal",
+    "journal_state",
+    "run_number",
+    "sha256_prefix",
+    "MAX_AGE_YEARS",
 ]
+
+#: The oldest age ``participants.tsv`` accepts, years (a typo such as 300 is refused).
+MAX_AGE_YEARS = 120
 
 
 def _fsync_dir(path: Path) -> None:
@@ -96,16 +119,10 @@ def atomic_write_text(path: str | Path, text: str) -> None:
     _fsync_dir(path.parent)
 
 
-def append_durable(path: str | Path, text: str, *, sync: bool = True) -> int:
-    """Append ``text`` to ``path`` (created if needed), flush and fsync; return the new size, B.
-
-    With ``sync=False`` the data reach the kernel (they survive the process being killed) but
-    are not forced to the disk (a power cut may lose them).
-    """
-    path = Path(path)
+def _append_bytes(path: Path, data: bytes, *, sync: bool) -> int:
     created = not path.exists()
-    with open(path, "a", encoding="utf-8", newline="\n") as handle:
-        handle.write(text)
+    with open(path, "ab") as handle:
+        handle.write(data)
         handle.flush()
         if sync:
             os.fsync(handle.fileno())
@@ -115,28 +132,89 @@ def append_durable(path: str | Path, text: str, *, sync: bool = True) -> int:
     return size
 
 
+def append_durable(path: str | Path, text: str, *, sync: bool = True) -> int:
+    """Append ``text`` to ``path`` (created if needed), flush and fsync; return the new size, B.
+
+    The text is written as UTF-8 with its newlines unchanged. With ``sync=False`` the data
+    reach the kernel (they survive the process being killed) but are not forced to the disk (a
+    power cut may lose them).
+    """
+    return _append_bytes(Path(path), text.encode("utf-8"), sync=sync)
+
+
+def sha256_prefix(path: str | Path, size: int) -> str:
+    """Hex SHA-256 of the first ``size`` bytes of ``path`` (what a ``done`` record commits).
+
+    Examples
+    --------
+    >>> import hashlib, tempfile
+    >>> path = Path(tempfile.mkdtemp()) / "x.tsv"
+    >>> _ = path.write_bytes(b"a\\tb\\n1\\t2\\n")
+    >>> sha256_prefix(path, 4) == hashlib.sha256(b"a\\tb\\n").hexdigest()
+    True
+    """
+    digest = hashlib.sha256()
+    left = int(size)
+    with open(path, "rb") as handle:
+        while left > 0:
+            chunk = handle.read(min(left, 1 << 20))
+            if not chunk:
+                break
+            digest.update(chunk)
+            left -= len(chunk)
+    return digest.hexdigest()
+
+
 def read_journal(path: str | Path) -> tuple[list[dict[str, Any]], int]:
     """The journal's complete records and the byte length they occupy.
 
-    A last line cut short by a crash (no newline, or not valid JSON) is not a record; its
-    bytes are past the returned length.
+    Only a last line without its newline is a write cut short by a crash: it is not a record,
+    and its bytes are past the returned length. Every newline-terminated line must be a JSON
+    object.
+
+    Raises
+    ------
+    DataError
+        Naming the journal and the line, for a terminated line that is not a JSON object (the
+        journal was damaged: impep writes each record with its newline in one write, so a crash
+        cannot leave one). Nothing is repaired then; the later records stay where they are.
     """
     path = Path(path)
     if not path.exists():
         return [], 0
     data = path.read_bytes()
+    lines = data.split(b"\n")[:-1]  # the remainder after the last newline is a torn write
     records, good = [], 0
-    for line in data.split(b"\n")[:-1]:
+    for number, line in enumerate(lines, start=1):
         try:
-            records.append(json.loads(line))
-        except json.JSONDecodeError:
-            break
+            record = json.loads(line)
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            record = None
+        if not isinstance(record, dict):
+            later = len(lines) - number
+            raise DataError(
+                f"the session journal is damaged: this line is not a journal record "
+                f"({later} record(s) follow it); impep will not guess which trials were "
+                "committed. Restore the journal from a backup, or repair the line by hand",
+                path=str(path), line=number)
+        records.append(record)
         good += len(line) + 1
     return records, good
 
 
 def _now() -> str:
     return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds")
+
+
+@contextlib.contextmanager
+def _file_lock(path: Path) -> Iterator[None]:
+    """Hold an exclusive ``flock`` on ``path`` (waits for the holder; released at exit)."""
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
 
 
 _README = """impep dataset
@@ -177,16 +255,31 @@ class Dataset:
         """``participants.tsv``."""
         return self.root / "participants.tsv"
 
+    @property
+    def lock_path(self) -> Path:
+        """``participants.tsv.lock``: held while the dataset-level files are merged."""
+        return self.root / "participants.tsv.lock"
+
+    @contextlib.contextmanager
+    def lock(self) -> Iterator[None]:
+        """Hold the dataset's lock (other processes wait; released when this one ends)."""
+        self.root.mkdir(parents=True, exist_ok=True)
+        with _file_lock(self.lock_path):
+            yield
+
     def ensure(self) -> None:
         """Create the dataset-level files that are missing (never overwrites user edits).
 
         ``dataset_description.json`` (Name, BIDSVersion, DatasetType, GeneratedBy), ``README``,
         ``.bidsignore`` (impep's own patterns added to any existing ones), ``participants.json``
-        and an empty ``participants.tsv``.
+        and an empty ``participants.tsv``; under the dataset's lock.
         """
+        with self.lock():
+            self._ensure_locked()
+
+    def _ensure_locked(self) -> None:
         from experiments.cli import version
 
-        self.root.mkdir(parents=True, exist_ok=True)
         description = self.root / "dataset_description.json"
         if not description.exists():
             atomic_write_text(description, json.dumps({
@@ -203,7 +296,7 @@ class Dataset:
         if not readme.exists():
             atomic_write_text(readme, _README.format(version=BIDS_VERSION))
         ignore = self.root / ".bidsignore"
-        present = ignore.read_text().splitlines() if ignore.exists() else []
+        present = ignore.read_text(encoding="utf-8").splitlines() if ignore.exists() else []
         missing = [p for p in BIDSIGNORE if p not in present]
         if missing:
             atomic_write_text(ignore, "\n".join(present + missing) + "\n")
@@ -217,16 +310,21 @@ class Dataset:
     def participants(self) -> list[dict[str, Any]]:
         """Rows of ``participants.tsv`` (typed), in file order.
 
+        Columns that impep does not write (``handedness``, ``group``, ...) are kept as text.
+
         Raises
         ------
         DataError
             Naming the file and line of a malformed row.
         """
+        return self._read_participants()[1]
+
+    def _read_participants(self) -> tuple[list[str], list[dict[str, Any]]]:
         if not self.participants_tsv.exists():
-            return []
+            return list(names(PARTICIPANTS_COLUMNS)), []
         lines = self.participants_tsv.read_text(encoding="utf-8").splitlines()
         if not lines:
-            return []
+            return list(names(PARTICIPANTS_COLUMNS)), []
         header_names = lines[0].split("\t")
         out = []
         for number, line in enumerate(lines[1:], start=2):
@@ -234,12 +332,24 @@ class Dataset:
                 out.append(parse_row(PARTICIPANTS_COLUMNS, line.split("\t"), header_names))
             except ValueError as exc:
                 raise DataError(str(exc), path=str(self.participants_tsv), line=number) from None
-        return out
+        return header_names, out
 
     def participant(self, label: str) -> dict[str, Any] | None:
         """The row of ``sub-<label>``, or None."""
         return next((r for r in self.participants() if r["participant_id"] == f"sub-{label}"),
                     None)
+
+    def check_participant(self, label: str, *, observer: str = "human",
+                          observer_seed: int | None = None,
+                          observer_parameters: Mapping[str, float] | None = None,
+                          age: int | None = None, sex: str | None = None) -> None:
+        """Raise what :meth:`add_participant` would raise, without writing anything.
+
+        Lets a session refuse a conflicting participant before its backend starts.
+        """
+        check_label("participant", label)
+        new = _participant_row(label, observer, observer_seed, observer_parameters, age, sex)
+        _merge_participant(self.participants(), new, self.participants_tsv)
 
     def add_participant(self, label: str, *, observer: str = "human",
                         observer_seed: int | None = None,
@@ -247,43 +357,74 @@ class Dataset:
                         age: int | None = None, sex: str | None = None) -> None:
         """Add ``sub-<label>`` to ``participants.tsv`` or fill in its missing values.
 
-        The file is rewritten atomically.
+        The file is read, merged and rewritten atomically under the dataset's lock, so
+        sessions recording into one dataset at the same time keep each other's rows. Every
+        column of the file is kept, those impep does not write included.
 
         Raises
         ------
         ConfigError
-            For a label that is not letters and digits.
+            For a label that is not letters and digits, or an age outside 0..120 years.
         DataError
-            When the participant is already recorded with a different observer or different
-            observer parameters (a pseudonym must not be reused for someone else).
+            When the participant is already recorded with a different observer, observer
+            parameters, age or sex (a pseudonym must not be reused for someone else).
         """
         check_label("participant", label)
-        self.ensure()
-        rows = self.participants()
-        parameters = (json.dumps(dict(observer_parameters), sort_keys=True)
-                      if observer_parameters is not None else None)
-        new = {"participant_id": f"sub-{label}", "age": age, "sex": sex, "observer": observer,
-               "observer_seed": observer_seed, "observer_parameters": parameters}
-        for row in rows:
-            if row["participant_id"] != new["participant_id"]:
-                continue
-            for key in ("observer", "observer_seed", "observer_parameters", "age", "sex"):
-                old, value = row.get(key), new[key]
-                if key == "observer_parameters" and old is not None and value is not None:
-                    old, value = json.loads(old), json.loads(value)
-                if value is not None and old is not None and old != value:
-                    raise DataError(f"sub-{label} is already recorded with {key}={row.get(key)}, "
-                                    f"not {new[key]}; use another participant label",
-                                    path=str(self.participants_tsv))
-                if old is None and value is not None:
-                    row[key] = new[key]
-            break
-        else:
-            rows.append(new)
-        text = header(PARTICIPANTS_COLUMNS) + "".join(
-            format_row(PARTICIPANTS_COLUMNS, {k: r.get(k) for k in names(PARTICIPANTS_COLUMNS)})
-            for r in rows)
-        atomic_write_text(self.participants_tsv, text)
+        new = _participant_row(label, observer, observer_seed, observer_parameters, age, sex)
+        with self.lock():
+            self._ensure_locked()
+            header_names, rows = self._read_participants()
+            text = self.participants_tsv.read_text(encoding="utf-8")
+            raw = [dict(zip(header_names, line.split("\t"), strict=True))
+                   for line in text.splitlines()[1:]]
+            rows = _merge_participant(rows, new, self.participants_tsv)
+            columns = header_names + [n for n in names(PARTICIPANTS_COLUMNS)
+                                      if n not in header_names]
+            known = {c.name: c for c in PARTICIPANTS_COLUMNS}
+            lines = []
+            for index, row in enumerate(rows):
+                if row["participant_id"] == new["participant_id"]:  # the row written now
+                    old = raw[index] if index < len(raw) else {}
+                    fields = [known[n].format(row.get(n)) if n in known else old.get(n, NA)
+                              for n in columns]
+                else:  # everyone else's row: as it was, n/a in the columns impep adds
+                    fields = [raw[index].get(n, NA) for n in columns]
+                lines.append("\t".join(fields) + "\n")
+            atomic_write_text(self.participants_tsv, "\t".join(columns) + "\n" + "".join(lines))
+
+
+def _participant_row(label: str, observer: str, observer_seed: int | None,
+                     observer_parameters: Mapping[str, float] | None, age: int | None,
+                     sex: str | None) -> dict[str, Any]:
+    if age is not None:
+        check_range("age", age, low=0, high=MAX_AGE_YEARS)
+        if int(age) != age:
+            raise ConfigError(f"age must be a whole number of years, got {age!r}")
+        age = int(age)
+    parameters = (json.dumps(dict(observer_parameters), sort_keys=True)
+                  if observer_parameters is not None else None)
+    return {"participant_id": f"sub-{label}", "age": age, "sex": sex, "observer": observer,
+            "observer_seed": observer_seed, "observer_parameters": parameters}
+
+
+def _merge_participant(rows: list[dict[str, Any]], new: Mapping[str, Any],
+                       path: Path) -> list[dict[str, Any]]:
+    """``rows`` with ``new`` added or its missing values filled in (conflicts raise)."""
+    for row in rows:
+        if row["participant_id"] != new["participant_id"]:
+            continue
+        for key in ("observer", "observer_seed", "observer_parameters", "age", "sex"):
+            old, value = row.get(key), new[key]
+            if key == "observer_parameters" and old is not None and value is not None:
+                old, value = json.loads(old), json.loads(value)
+            if value is not None and old is not None and old != value:
+                raise DataError(f"{new['participant_id']} is already recorded with "
+                                f"{key}={row.get(key)}, not {new[key]}; use another "
+                                "participant label", path=str(path))
+            if old is None and value is not None:
+                row[key] = new[key]
+        return rows
+    return [*rows, dict(new)]
 
 
 @dataclass
@@ -302,6 +443,11 @@ class RecoveryState:
         Whether the session wrote its ``finished`` record.
     discarded_bytes : int
         Bytes past the committed sizes removed by this recovery (kept in the journal).
+    begun : bool
+        Whether the journal holds the session's ``begin`` record.
+    sizes, sha256 : dict
+        Per run file (relative to the dataset root): its committed size, B, and the hex
+        SHA-256 of its content up to that size (absent in journals written before digests).
     """
 
     done: dict[int, int] = field(default_factory=dict)
@@ -309,10 +455,61 @@ class RecoveryState:
     interrupted: list[dict[str, Any]] = field(default_factory=list)
     finished: bool = False
     discarded_bytes: int = 0
+    begun: bool = False
+    sizes: dict[str, int] = field(default_factory=dict)
+    sha256: dict[str, str] = field(default_factory=dict)
+    # attempts started after the last commit: their runs (None: not journalled), and the
+    # attempts still open (no done or interrupted record)
+    _pending_runs: set = field(default_factory=set, repr=False)
+    _open: dict = field(default_factory=dict, repr=False)
 
     def next_attempt(self, trial: int) -> int:
         """The attempt number the next try of ``trial`` gets."""
         return self.attempts.get(trial, 0) + 1
+
+    def written_by_pending_attempt(self, run: int) -> bool:
+        """Whether an attempt started after the last commit may have written run ``run``."""
+        return None in self._pending_runs or int(run) in self._pending_runs
+
+
+def journal_state(records: Sequence[Mapping[str, Any]]) -> RecoveryState:
+    """The :class:`RecoveryState` that journal ``records`` describe (nothing is changed)."""
+    state = RecoveryState()
+    for record in records:
+        event = record.get("event")
+        if event == "begin":
+            state.begun = True
+        elif event == "start":
+            key = (int(record["trial"]), int(record["attempt"]))
+            state.attempts[key[0]] = max(state.attempts.get(key[0], 0), key[1])
+            state._open[key] = True
+            run = record.get("run")
+            state._pending_runs.add(None if run is None else int(run))
+        elif event == "done":
+            state.done[int(record["trial"])] = int(record["attempt"])
+            state._open.pop((int(record["trial"]), int(record["attempt"])), None)
+            state.sizes.update(record.get("sizes", {}))
+            for name in record.get("sizes", {}):
+                state.sha256.pop(name, None)
+            state.sha256.update(record.get("sha256", {}))
+            state._pending_runs = set()
+        elif event == "interrupted":
+            state._open.pop((int(record["trial"]), int(record["attempt"])), None)
+            state.interrupted.append({k: record[k] for k in ("trial", "attempt", "reason")})
+        elif event == "finished":
+            state.finished = True
+    return state
+
+
+_RUN_NUMBER = re.compile(r"_run-(\d+)_")
+
+
+def run_number(path: str | Path) -> int:
+    """The ``run-<n>`` entity of a run file's name."""
+    match = _RUN_NUMBER.search(Path(path).name)
+    if match is None:
+        raise ValueError(f"not a run file: {path}")
+    return int(match.group(1))
 
 
 class SessionRecorder:
@@ -351,6 +548,8 @@ class SessionRecorder:
         self.journal_path = session_file(root, participant, session, task, "journal.jsonl")
         self.summary_path = session_file(root, participant, session, task, "summary.json")
         self.lock_path = self.plan_path.with_name(self.plan_path.name[:-5] + ".lock")
+        # per run file: (running SHA-256, bytes hashed) of what this process wrote
+        self._digests: dict[str, tuple[Any, int]] = {}
 
     def run_path(self, run: int, suffix: str) -> Path:
         """A run's TSV file (``suffix`` ``"events"`` or ``"beh"``)."""
@@ -361,11 +560,21 @@ class SessionRecorder:
         """``path`` relative to the dataset root (as written in the journal)."""
         return path.relative_to(self.dataset.root).as_posix()
 
+    def run_files(self, pattern: str = "*.tsv") -> list[Path]:
+        """The session's run files whose name ends as ``pattern`` (``*.tsv``, ``*.tsv.gz``)."""
+        return sorted(self.beh_folder.glob(f"sub-{self.participant}_ses-{self.session}_"
+                                           f"task-{self.task}_run-*_{pattern}"))
+
     # -- state -------------------------------------------------------------------------------
 
     def exists(self) -> bool:
-        """Whether the session has begun (its plan is saved)."""
-        return self.plan_path.exists()
+        """Whether anything of the session is on disk: its plan, its journal or a run file.
+
+        A session whose plan is missing but whose journal or trials are there is not new: it
+        must be resumed (and then refuses, saying so) or moved away, never written over.
+        """
+        return (self.plan_path.exists() or self.journal_path.exists()
+                or bool(self.run_files("*.tsv") or self.run_files("*.tsv.gz")))
 
     def load_plan(self) -> dict[str, Any]:
         """The saved plan (seed, protocol hash, trial list, ...).
@@ -378,122 +587,224 @@ class SessionRecorder:
         try:
             return json.loads(self.plan_path.read_text(encoding="utf-8"))
         except FileNotFoundError:
+            if self.journal_path.exists() or self.run_files("*.tsv"):
+                raise DataError(
+                    "the session plan (its seed and trial list) is missing, but the session's "
+                    "journal or recorded trials are there; impep cannot continue it without "
+                    "the plan. Restore the file from a backup, or move the session's files "
+                    "away and start again", path=str(self.plan_path)) from None
             raise DataError("no session plan (the session never started)",
                             path=str(self.plan_path)) from None
-        except json.JSONDecodeError as exc:
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise DataError(f"unreadable session plan: {exc}", path=str(self.plan_path)) from None
+
+    def read_state(self) -> RecoveryState:
+        """What the journal says, without repairing or changing anything.
+
+        Raises
+        ------
+        DataError
+            When the journal is damaged (:func:`read_journal`).
+        """
+        return journal_state(read_journal(self.journal_path)[0])
 
     @contextlib.contextmanager
     def lock(self) -> Iterator[None]:
         """Hold the session's exclusive lock (released when the process ends, even by kill -9).
+
+        When nothing of the session was written while it was held (a start that failed its
+        checks), the lock file and the session folders it created are removed again, so a
+        failed start leaves no trace in the dataset.
 
         Raises
         ------
         DataError
             When another process is recording this session.
         """
+        created = [p for p in (self.folder.parent, self.folder) if not p.exists()]
         self.folder.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
+        while True:
+            fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o644)
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError as exc:
+                os.close(fd)
                 if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
                     raise DataError("another impep process is recording this session right now",
                                     path=str(self.folder)) from None
                 raise
+            try:
+                same = os.stat(self.lock_path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)  # its last holder removed the file after a failed start: lock anew
+        try:
             os.ftruncate(fd, 0)
             os.write(fd, f"{os.getpid()}\n".encode())
             yield
         finally:
-            os.close(fd)
+            try:
+                if not self.exists():
+                    self.lock_path.unlink(missing_ok=True)
+                    for folder in reversed(created):
+                        with contextlib.suppress(OSError):  # not empty: someone else's
+                            folder.rmdir()
+            finally:
+                os.close(fd)
 
     def begin(self, plan: Mapping[str, Any], protocol_text: str, *,
               events_sidecar: Mapping[str, Any], beh_sidecar: Mapping[str, Any]) -> None:
         """Save the plan, the protocol copy and the task sidecars, then open the journal.
 
-        Everything is written atomically before the first trial; the plan last, since its
-        presence is what :meth:`exists` tests.
+        Everything is written atomically before the first trial; the plan before the journal,
+        so a journal never exists without its plan.
+
+        Raises
+        ------
+        DataError
+            When anything of the session already exists (:meth:`exists`): an existing
+            session is resumed, never begun again over its journal or trials.
         """
+        if self.exists():
+            raise DataError("the session already has a plan, a journal or recorded trials; "
+                            "resume it (--resume) or choose another --session",
+                            path=str(self.folder))
         self.beh_folder.mkdir(parents=True, exist_ok=True)
         atomic_write_text(self.protocol_path, protocol_text)
         for suffix, content in (("events", events_sidecar), ("beh", beh_sidecar)):
             atomic_write_text(task_sidecar(self.dataset.root, self.participant, self.session,
                                            self.task, suffix),  # type: ignore[arg-type]
                               json.dumps(content, indent=2) + "\n")
-        if self.journal_path.exists():  # left by a start that died before its plan was saved
-            self.journal_path.unlink()
         atomic_write_text(self.plan_path, json.dumps(plan, indent=1) + "\n")
-        self._journal({"event": "begin", "time": _now(), "n_trials": len(plan["trials"]),
-                       "seed": plan["seed"], "protocol_hash": plan["protocol"]["hash"],
-                       "fsync_per_trial": self.durable})
+        self._journal(self._begin_record(plan))
+
+    def _begin_record(self, plan: Mapping[str, Any]) -> dict[str, Any]:
+        return {"event": "begin", "time": _now(), "n_trials": len(plan.get("trials", [])),
+                "seed": plan.get("seed"),
+                "protocol_hash": (plan.get("protocol") or {}).get("hash"),
+                "fsync_per_trial": self.durable}
 
     def recover(self) -> RecoveryState:
         """Read the journal, repair what a crash left, and return the session's state.
 
-        Truncates a half-written journal line, removes bytes of the run files past their last
-        committed size (saving them in a ``recovered`` journal record), deletes run files no
-        trial was committed to, and marks each attempt that started but never finished as
-        ``interrupted``.
+        Removes the journal's last line when a crash cut it short, removes the bytes of the run
+        files past their last committed size and the run files no trial was committed to --
+        both only when an attempt started after the last commit wrote them, and saving them in
+        a ``recovered`` journal record first -- and marks each attempt that started but never
+        finished as ``interrupted``. A session whose plan was saved but whose ``begin`` record
+        never reached the journal gets it now.
 
         Raises
         ------
         DataError
-            When a run file is shorter than the journal says (data lost outside impep).
+            Naming the file, with nothing changed: a run file shorter than the journal says,
+            or whose committed part is no longer what was committed (edited or re-saved outside
+            impep); bytes or run files that no unfinished attempt wrote; run files beside a
+            missing journal or one without its ``begin`` record; a damaged journal.
         """
         records, good = read_journal(self.journal_path)
-        if self.journal_path.exists() and self.journal_path.stat().st_size > good:
-            with open(self.journal_path, "r+b") as handle:
-                handle.truncate(good)
-                handle.flush()
-                os.fsync(handle.fileno())
-        state = RecoveryState()
-        sizes: dict[str, int] = {}
-        open_attempts: dict[tuple[int, int], bool] = {}
-        for record in records:
-            event = record.get("event")
-            if event == "start":
-                key = (record["trial"], record["attempt"])
-                state.attempts[key[0]] = max(state.attempts.get(key[0], 0), key[1])
-                open_attempts[key] = True
-            elif event == "done":
-                state.done[record["trial"]] = record["attempt"]
-                open_attempts.pop((record["trial"], record["attempt"]), None)
-                sizes.update(record["sizes"])
-            elif event == "interrupted":
-                open_attempts.pop((record["trial"], record["attempt"]), None)
-                state.interrupted.append({k: record[k] for k in ("trial", "attempt", "reason")})
-            elif event == "finished":
-                state.finished = True
-        discarded: dict[str, str] = {}
-        for path in sorted(self.beh_folder.glob(f"sub-{self.participant}_ses-{self.session}_"
-                                                f"task-{self.task}_run-*_*.tsv")):
+        state = journal_state(records)
+        files = self.run_files("*.tsv")
+        if not state.begun:
+            if records or files or self.run_files("*.tsv.gz"):
+                what = ("has no begin record" if records else "is missing")
+                raise DataError(
+                    f"the session journal {self.journal_path.name} {what}, but the session "
+                    "has recorded files; impep cannot tell which trials were committed and "
+                    "changes nothing. Restore the journal from a backup, or move the session's "
+                    "files away and start again", path=str(self.journal_path))
+        plans: list[tuple[Path, int, str]] = []  # (file, keep bytes, discarded text)
+        for path in files:
             name = self.relative(path)
-            committed = sizes.get(name, 0)
             actual = path.stat().st_size
+            committed = state.sizes.get(name)
+            run = run_number(path)
+            if committed is None:
+                if not state.written_by_pending_attempt(run):
+                    raise DataError(
+                        "no committed trial of this session wrote this file, and no unfinished "
+                        "attempt of its run was journalled: impep did not write it (or its "
+                        "journal is incomplete) and leaves it alone. Move it out of the session "
+                        "folder, or restore the journal from a backup", path=str(path))
+                plans.append((path, -1, path.read_bytes().decode("utf-8", errors="replace")))
+                continue
             if actual < committed:
                 raise DataError(f"file is {actual} bytes but the journal committed {committed}: "
                                 "data were lost outside impep; restore it from a backup",
                                 path=str(path))
+            self._check_prefix(path, name, committed, state)
             if actual > committed:
-                with open(path, "r+b") as handle:
+                if not state.written_by_pending_attempt(run):
+                    raise DataError(
+                        f"{actual - committed} bytes follow the last committed trial of this "
+                        "file, and no unfinished attempt of its run was journalled: they were "
+                        "added outside impep. Move them to another file (impep keeps only "
+                        "what it recorded), then resume", path=str(path))
+                with open(path, "rb") as handle:
                     handle.seek(committed)
-                    discarded[name] = handle.read().decode("utf-8", errors="replace")
-                    handle.truncate(committed)
-                    handle.flush()
-                    os.fsync(handle.fileno())
-                state.discarded_bytes += actual - committed
-            if committed == 0:
-                path.unlink()
-                _fsync_dir(path.parent)
-        if discarded:
-            self._journal({"event": "recovered", "time": _now(), "discarded": discarded})
-        for trial, attempt in open_attempts:
+                    tail = handle.read().decode("utf-8", errors="replace")
+                plans.append((path, committed, tail))
+        torn = b""
+        if self.journal_path.exists() and self.journal_path.stat().st_size > good:
+            with open(self.journal_path, "rb") as handle:  # a record cut short by a crash
+                handle.seek(good)
+                torn = handle.read()
+            self._truncate(self.journal_path, good)
+        if not state.begun and self.plan_path.exists():
+            self._journal({**self._begin_record(self.load_plan()), "recreated":
+                           "the process ended between saving the plan and journalling it"})
+            state.begun = True
+        if plans or torn:
+            self._journal({"event": "recovered", "time": _now(),
+                           "discarded": {self.relative(p): text for p, _, text in plans},
+                           **({"journal_tail": torn.decode("utf-8", errors="replace")}
+                              if torn else {})})
+            for path, keep, _ in plans:
+                actual = path.stat().st_size
+                if keep < 0:
+                    path.unlink()
+                    _fsync_dir(path.parent)
+                    state.discarded_bytes += actual
+                else:
+                    self._truncate(path, keep)
+                    state.discarded_bytes += actual - keep
+        self._digests.clear()
+        for key in list(state._open):
+            trial, attempt = key
             reason = "the process ended during the trial (crash, kill or power loss)"
             self._journal({"event": "interrupted", "time": _now(), "trial": trial,
                            "attempt": attempt, "reason": reason})
             state.interrupted.append({"trial": trial, "attempt": attempt, "reason": reason})
+            del state._open[key]
         return state
+
+    def _check_prefix(self, path: Path, name: str, committed: int,
+                      state: RecoveryState) -> None:
+        digest = state.sha256.get(name)
+        if digest is not None:
+            if sha256_prefix(path, committed) != digest:
+                raise DataError(
+                    "the recorded trials in this file are no longer what impep committed (was "
+                    "it edited or re-saved outside impep, e.g. with Windows line endings?); "
+                    "impep changes nothing. Restore the file from a backup, then resume",
+                    path=str(path))
+            return
+        if committed > 0:  # a journal from before the digests: the prefix must end a line
+            with open(path, "rb") as handle:
+                handle.seek(committed - 1)
+                if handle.read(1) != b"\n":
+                    raise DataError(
+                        f"the committed {committed} bytes of this file do not end at a line "
+                        "end: it was changed outside impep; restore it from a backup, then "
+                        "resume", path=str(path))
+
+    def _truncate(self, path: Path, size: int) -> None:
+        with open(path, "r+b") as handle:
+            handle.truncate(size)
+            handle.flush()
+            os.fsync(handle.fileno())
 
     # -- trials ------------------------------------------------------------------------------
 
@@ -501,9 +812,12 @@ class SessionRecorder:
         """Append a free record (resume, calibration, rest) to the journal."""
         self._journal({"time": _now(), **record})
 
-    def start_trial(self, trial: int, attempt: int) -> None:
-        """Journal that an attempt of ``trial`` (1-based) starts."""
-        self._journal({"event": "start", "time": _now(), "trial": trial, "attempt": attempt})
+    def start_trial(self, trial: int, attempt: int, run: int | None = None) -> None:
+        """Journal that an attempt of ``trial`` (1-based) of ``run`` starts."""
+        record = {"event": "start", "time": _now(), "trial": trial, "attempt": attempt}
+        if run is not None:
+            record["run"] = int(run)
+        self._journal(record)
 
     def mark_interrupted(self, trial: int, attempt: int, reason: str) -> None:
         """Journal that an attempt ended without being written (Ctrl-C, an error)."""
@@ -513,24 +827,51 @@ class SessionRecorder:
     def write_trial(self, trial: int, attempt: int, run: int,
                     events_rows: Sequence[Mapping[str, Any]],
                     beh_row: Mapping[str, Any]) -> None:
-        """Append a trial's rows (fsync'ed), then commit it in the journal.
+        """Append a trial's rows (fsync'ed), then commit them in the journal.
+
+        The ``done`` record holds each file's new size and the SHA-256 of its whole content.
 
         Raises
         ------
         ConfigError
             When a row does not fit the schema (nothing is written then).
+        DataError
+            When a file was changed by someone else since this process last wrote it.
         """
         events_text = "".join(format_row(EVENTS_COLUMNS, row) for row in events_rows)
         beh_text = format_row(BEH_COLUMNS, beh_row)
-        sizes = {}
+        sizes, digests = {}, {}
         for suffix, columns, text in (("events", EVENTS_COLUMNS, events_text),
                                       ("beh", BEH_COLUMNS, beh_text)):
             path = self.run_path(run, suffix)
+            name = self.relative(path)
             if not path.exists():
                 text = header(columns) + text
-            sizes[self.relative(path)] = append_durable(path, text, sync=self.durable)
+            data = text.encode("utf-8")
+            hasher, hashed = self._running_digest(path, name)
+            size = _append_bytes(path, data, sync=self.durable)
+            if size != hashed + len(data):
+                raise DataError(f"file is {size} bytes after appending {len(data)} to "
+                                f"{hashed}: someone else writes it", path=str(path))
+            hasher.update(data)
+            self._digests[name] = (hasher, size)
+            sizes[name], digests[name] = size, hasher.hexdigest()
         self._journal({"event": "done", "time": _now(), "trial": trial, "attempt": attempt,
-                       "run": run, "sizes": sizes})
+                       "run": run, "sizes": sizes, "sha256": digests})
+
+    def _running_digest(self, path: Path, name: str) -> tuple[Any, int]:
+        actual = path.stat().st_size if path.exists() else 0
+        if name in self._digests:
+            hasher, hashed = self._digests[name]
+            if hashed == actual:
+                return hasher.copy(), hashed
+            raise DataError(f"file is {actual} bytes but this session wrote {hashed}: it was "
+                            "changed outside impep while recording", path=str(path))
+        hasher = hashlib.sha256()
+        if actual:
+            with open(path, "rb") as handle:
+                hasher.update(handle.read())
+        return hasher, actual
 
     def finish(self, summary: Mapping[str, Any]) -> None:
         """Write the experiment summary and the journal's ``finished`` record."""
@@ -540,22 +881,36 @@ class SessionRecorder:
     def beh_rows(self) -> list[dict[str, Any]]:
         """Every committed ``_beh.tsv`` row of the session, runs in order (typed).
 
+        With a journal, only the committed part of each file is read (bytes past it are not
+        data); without one (a dataset shared without impep's own files), the whole files.
+
         Raises
         ------
         DataError
-            Naming the file and line of a malformed row.
+            Naming the file and line of a malformed row, or a damaged journal.
         """
+        committed = self._committed_sizes()
         rows = []
-        for path in sorted(self.beh_folder.glob(f"sub-{self.participant}_ses-{self.session}_"
-                                                f"task-{self.task}_run-*_beh.tsv"),
-                           key=lambda p: int(p.name.split("_run-")[1].split("_")[0])):
-            rows += _read_rows(path, BEH_COLUMNS)
+        for path in sorted(self.run_files("beh.tsv"), key=run_number):
+            rows += _read_rows(path, BEH_COLUMNS, self._limit(path, committed))
         return rows
 
     def events_rows(self, run: int) -> list[dict[str, Any]]:
         """The committed ``_events.tsv`` rows of one run (typed)."""
         path = self.run_path(run, "events")
-        return _read_rows(path, EVENTS_COLUMNS) if path.exists() else []
+        if not path.exists():
+            return []
+        return _read_rows(path, EVENTS_COLUMNS, self._limit(path, self._committed_sizes()))
+
+    def _committed_sizes(self) -> dict[str, int] | None:
+        if not self.journal_path.exists():
+            return None
+        return self.read_state().sizes
+
+    def _limit(self, path: Path, committed: dict[str, int] | None) -> int | None:
+        if committed is None:
+            return None
+        return committed.get(self.relative(path), 0)
 
     def _journal(self, record: Mapping[str, Any]) -> None:
         self.folder.mkdir(parents=True, exist_ok=True)
@@ -563,8 +918,13 @@ class SessionRecorder:
                        sync=self.durable)
 
 
-def _read_rows(path: Path, columns) -> list[dict[str, Any]]:
-    text = path.read_text(encoding="utf-8")
+def _read_rows(path: Path, columns, limit: int | None = None) -> list[dict[str, Any]]:
+    with open(path, "rb") as handle:
+        data = handle.read() if limit is None else handle.read(limit)
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise DataError(f"not UTF-8 text ({exc})", path=str(path)) from None
     lines = text.split("\n")
     if lines and lines[-1] == "":
         lines.pop()

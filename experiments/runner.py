@@ -51,7 +51,7 @@ from analysis.schema import (
     sidecar,
 )
 from experiments.backends import SessionContext, backend_observer, create_backend
-from experiments.data import Dataset, SessionRecorder, read_journal
+from experiments.data import MAX_AGE_YEARS, Dataset, SessionRecorder, read_journal
 from experiments.protocol import (
     Protocol,
     format_orientation,
@@ -61,7 +61,7 @@ from experiments.protocol import (
     visual_params_class,
 )
 from experiments.responses import ExperimentSummary, ResponseTimeline, summarise
-from models.errors import ConfigError, DataError, ProtocolError
+from models.errors import ConfigError, DataError, ProtocolError, check_range
 from models.observers import ObserverTrial
 
 __all__ = [
@@ -471,31 +471,44 @@ def resolve_dependency(protocol: Protocol, dataset_root: str | Path, participant
                        session: str) -> DependencyChoice:
     """Choose the dependent level from the participant's finished earlier session.
 
-    The session with the same label is used first, then the participant's other sessions in
-    label order (the last finished one wins).
+    The earlier protocol's session with the same label is used when it is finished; otherwise
+    the participant's other finished session of that protocol that finished last (by the time
+    of its journal's ``finished`` record; equal times go to the higher session label, compared
+    as numbers when both are numbers). Unfinished sessions are never used.
 
     Raises
     ------
     DataError
         When the earlier protocol was not run, or not finished, for this participant (the
-        message says which command to run).
+        message says which command to run), or when a journal is damaged.
     """
     if protocol.depends_on is None:
         raise ConfigError(f"{protocol.name} has no depends_on")
     dependency = _dependency_protocol(protocol)
     dataset = Dataset(dataset_root)
     subject = Path(dataset_root) / f"sub-{participant}"
-    labels = [session] + sorted(p.name[4:] for p in subject.glob("ses-*")
-                                if p.name[4:] != session)
+    labels = [session] + sorted((p.name[4:] for p in subject.glob("ses-*")
+                                 if p.name[4:] != session), key=_label_order)
     incomplete = None
+    finished: list[tuple[str, str, SessionRecorder]] = []  # (finished time, label, recorder)
     for label in labels:
-        recorder = SessionRecorder(dataset, participant, label, dependency.task)
+        try:
+            recorder = SessionRecorder(dataset, participant, label, dependency.task)
+        except ConfigError:  # a folder whose name is not a BIDS label: not impep's
+            continue
         if not recorder.exists():
             continue
         records, _ = read_journal(recorder.journal_path)
-        if not any(r.get("event") == "finished" for r in records):
-            incomplete = label
+        times = [str(r.get("time", "")) for r in records if r.get("event") == "finished"]
+        if not times:
+            incomplete = incomplete or label
             continue
+        if label == session:
+            finished = [(times[-1], label, recorder)]
+            break
+        finished.append((times[-1], label, recorder))
+    if finished:
+        _, _, recorder = max(finished, key=lambda f: (f[0], _label_order(f[1])))
         level, table = select_most_balanced(recorder.beh_rows(), protocol.depends_on.factor)
         return DependencyChoice(dependency.name, protocol.depends_on.factor, level,
                                 recorder.folder.relative_to(dataset.root).as_posix(), table)
@@ -509,6 +522,11 @@ def resolve_dependency(protocol: Protocol, dataset_root: str | Path, participant
                     f"{dependency.name} for sub-{participant}: run `impep run "
                     f"{dependency.name} --participant {participant} --session {session}` first",
                     path=str(Path(dataset_root)))
+
+
+def _label_order(label: str) -> tuple[int, int, str]:
+    """Session labels in natural order: numbers by value (``2`` before ``10``), then text."""
+    return (0, int(label), label) if label.isdigit() else (1, 0, label)
 
 
 def _dependency_protocol(protocol: Protocol) -> Protocol:
@@ -756,6 +774,14 @@ def run_session(protocol: Protocol | str | Path, *, dataset_root: str | Path, pa
     dataset.ensure()
     durable = backend != "simulated" if durable is None else bool(durable)
     recorder = SessionRecorder(dataset, participant, session, protocol.task, durable=durable)
+    info = dict(participant_info or {})
+    if backend_observer(backend) is None and any(info.get(k) is not None
+                                                 for k in ("age", "sex")):
+        raise ConfigError(f"--age/--sex describe a person; with the {backend} backend the "
+                          "participant is a simulated observer or a replayed recording, whose "
+                          "row in participants.tsv comes from the model or the recording")
+    if info.get("age") is not None:
+        check_range("age", info["age"], low=0, high=MAX_AGE_YEARS)
     if backend == "simulated":
         if observer is None:
             observer = (_existing_observer(dataset, participant)
@@ -782,11 +808,17 @@ def run_session(protocol: Protocol | str | Path, *, dataset_root: str | Path, pa
     with recorder.lock():
         return _run_locked(protocol, dataset, recorder, participant, session, backend,
                            dict(backend_options or {}), seed, seed_base, resume, observer,
-                           dependency, participant_info or {}, emit)
+                           dependency, info, emit)
 
 
-def _check_resume(protocol: Protocol, plan: Mapping[str, Any], seed: int, seed_given: bool,
+def _check_resume(protocol: Protocol, plan: Mapping[str, Any], seed: int | None,
+                  seed_base: int | None, participant: str, session: str,
                   observer: Mapping[str, Any] | None, recorder: SessionRecorder) -> None:
+    """Refuse to resume with another protocol, seed or observer than the session's.
+
+    Without ``seed`` and ``seed_base`` the saved seed is used: only a seed that was asked for
+    and differs is refused.
+    """
     saved = plan["protocol"]
     if saved["hash"] != protocol.canonical_hash():
         try:
@@ -795,16 +827,22 @@ def _check_resume(protocol: Protocol, plan: Mapping[str, Any], seed: int, seed_g
             old = parse_protocol(recorder.protocol_path.read_text(encoding="utf-8"),
                                  source=recorder.protocol_path)
             changed = ", ".join(protocol.differences(old)) or "content"
-        except (OSError, ProtocolError):
+        except (OSError, ValueError, ProtocolError):
             changed = "content"
         raise DataError(f"refusing to resume: the protocol differs from the one this session "
                         f"was started with ({saved['name']}; changed: {changed}); the saved "
                         f"copy is {recorder.protocol_path.name}", path=str(recorder.folder))
-    if int(plan["seed"]) != int(seed):
-        how = "--seed" if seed_given else "the derived seed"
-        raise DataError(f"refusing to resume: {how} {seed} differs from the seed {plan['seed']} "
-                        "this session was started with (omit --seed, or pass the saved one)",
-                        path=str(recorder.plan_path))
+    if seed is not None and int(plan["seed"]) != int(seed):
+        raise DataError(f"refusing to resume: --seed {seed} differs from the seed "
+                        f"{plan['seed']} this session was started with (pass the saved seed, "
+                        "or omit --seed to use it)", path=str(recorder.plan_path))
+    if seed is None and seed_base is not None:
+        derived = derive_seed(seed_base, protocol.task, participant, session)
+        if derived != int(plan["seed"]):
+            raise DataError(f"refusing to resume: the study seed {seed_base} gives this session "
+                            f"the seed {derived}, not the seed {plan['seed']} it was started "
+                            "with (pass the study's original --seed, or omit --seed to use the "
+                            "saved one)", path=str(recorder.plan_path))
     saved_observer = plan.get("observer")
     if observer is not None and saved_observer is not None and (
             saved_observer.get("kind") != observer.get("kind")
@@ -822,25 +860,25 @@ def _same_parameters(a: Mapping | None, b: Mapping | None) -> bool:
 
 def _register_participant(dataset: Dataset, participant: str, backend: str,
                           observer: Mapping[str, Any] | None, info: Mapping[str, Any],
-                          options: Mapping[str, Any]) -> None:
+                          options: Mapping[str, Any], *, check_only: bool = False) -> None:
+    """Record who answers in ``participants.tsv`` (or, ``check_only``, raise what would
+    conflict without writing)."""
+    write = dataset.check_participant if check_only else dataset.add_participant
     kind = backend_observer(backend)
     if backend == "simulated" and observer is not None:
-        dataset.add_participant(participant, observer=observer["kind"],
-                                observer_seed=observer.get("seed"),
-                                observer_parameters=observer.get("parameters"))
+        write(participant, observer=observer["kind"], observer_seed=observer.get("seed"),
+              observer_parameters=observer.get("parameters"))
         return
     if kind is None:  # a replay: who answered is whoever was recorded
         source = Dataset(options.get("replay_from", dataset.root))
         row = source.participant(options.get("replay_participant") or participant) or {}
         parameters = row.get("observer_parameters")
-        dataset.add_participant(participant, observer=row.get("observer") or "human",
-                                observer_seed=row.get("observer_seed"),
-                                observer_parameters=None if parameters is None
-                                else json.loads(parameters),
-                                age=row.get("age"), sex=row.get("sex"))
+        write(participant, observer=row.get("observer") or "human",
+              observer_seed=row.get("observer_seed"),
+              observer_parameters=None if parameters is None else json.loads(parameters),
+              age=row.get("age"), sex=row.get("sex"))
         return
-    dataset.add_participant(participant, observer=kind, age=info.get("age"),
-                            sex=info.get("sex"))
+    write(participant, observer=kind, age=info.get("age"), sex=info.get("sex"))
 
 
 def _run_locked(protocol: Protocol, dataset: Dataset, recorder: SessionRecorder,
@@ -848,14 +886,10 @@ def _run_locked(protocol: Protocol, dataset: Dataset, recorder: SessionRecorder,
                 seed: int | None, seed_base: int | None, resume: bool,
                 observer: Mapping[str, Any] | None, dependency: DependencyChoice | None,
                 participant_info: Mapping[str, Any], emit: Callable) -> SessionResult:
-    seed_given = seed is not None
-    if seed is None:
-        base = protocol.seed if seed_base is None else seed_base
-        seed = derive_seed(base, protocol.task, participant, session)
-        seed_source = (f"derived from base seed {base}, task {protocol.task}, participant "
-                       f"{participant}, session {session}")
-    else:
-        seed_source = "given"
+    # Order (DESIGN sec. 3: nothing recorded is lost because of an error): everything is
+    # checked -- the saved session, the backend and its options, the participant row -- and
+    # the backend started before the first byte of a new session is written; a finished
+    # session is reported from its journal without touching a file.
     resumed = recorder.exists()
     if resumed:
         if not resume:
@@ -863,49 +897,59 @@ def _run_locked(protocol: Protocol, dataset: Dataset, recorder: SessionRecorder,
                             "exists: pass --resume to continue it, or choose another --session",
                             path=str(recorder.folder))
         plan = recorder.load_plan()
-        _check_resume(protocol, plan, seed, seed_given, observer, recorder)
-        state = recorder.recover()
+        _check_resume(protocol, plan, seed, seed_base, participant, session, observer,
+                      recorder)
         trials = [Trial.from_dict(t) for t in plan["trials"]]
         observer = plan.get("observer") or observer
         dependency = (DependencyChoice(**plan["dependency"]) if plan.get("dependency")
                       else dependency)
-        if state.finished or len(state.done) == len(trials):
-            if not state.finished:
-                recorder.finish(_summary_record(protocol, recorder, plan, state, dependency))
-            summary = _summarise(protocol, recorder)
-            emit("finished", {"already": True, "summary": summary})
-            return SessionResult(participant, session, protocol.task, protocol.name,
-                                 recorder.folder, int(plan["seed"]), len(trials), 0, True, True,
-                                 state.interrupted, summary, dependency, observer)
-        recorder.note({"event": "resume", "completed": len(state.done),
-                       "backend": backend_name})
+        state = recorder.read_state()
+        if state.finished:  # reported and left alone
+            return _already_finished(protocol, recorder, plan, state, trials, dependency,
+                                     observer, emit)
     else:
+        if seed is None:
+            base = protocol.seed if seed_base is None else seed_base
+            seed = derive_seed(base, protocol.task, participant, session)
+            seed_source = (f"derived from base seed {base}, task {protocol.task}, participant "
+                           f"{participant}, session {session}")
+        else:
+            seed_source = "given"
         trials = make_trial_list(protocol, seed, dependency={dependency.factor: dependency.level}
                                  if dependency else None)
         plan = _plan(protocol, participant, session, seed, seed_source, trials, backend_name,
                      observer, dependency, recorder)
-        events_sidecar, beh_sidecar = _sidecars(protocol, backend_name)
         from experiments.data import RecoveryState
 
         state = RecoveryState()
-        _register_participant(dataset, participant, backend_name, observer, participant_info,
-                              options)
-        recorder.begin(plan, protocol.source_text, events_sidecar=events_sidecar,
-                       beh_sidecar=beh_sidecar)
-    if resumed:
-        _register_participant(dataset, participant, backend_name, observer, participant_info,
-                              options)
-    remaining = [t for t in trials if t.number not in state.done]
     context = SessionContext(protocol, participant, session, dataset.root, int(plan["seed"]),
                              observer)
-    backend = create_backend(backend_name, context, options)
-    emit("session", {"protocol": protocol, "participant": participant, "session": session,
-                     "n_trials": len(trials), "remaining": len(remaining), "resumed": resumed,
-                     "interrupted": list(state.interrupted), "seed": plan["seed"],
-                     "folder": recorder.folder})
-    recorded = 0
+    backend = create_backend(backend_name, context, options)  # unknown names, bad options
+    _register_participant(dataset, participant, backend_name, observer, participant_info,
+                          options, check_only=True)
+    if resumed:
+        state = recorder.recover()
+        if len(state.done) == len(trials):  # the last trial was committed, not the finish
+            recorder.finish(_summary_record(protocol, recorder, plan, state, dependency))
+            return _already_finished(protocol, recorder, plan, state, trials, dependency,
+                                     observer, emit)
+    remaining = [t for t in trials if t.number not in state.done]
     backend.start(context)
     try:
+        _register_participant(dataset, participant, backend_name, observer, participant_info,
+                              options)
+        if resumed:
+            recorder.note({"event": "resume", "completed": len(state.done),
+                           "backend": backend_name})
+        else:
+            events_sidecar, beh_sidecar = _sidecars(protocol, backend_name)
+            recorder.begin(plan, protocol.source_text, events_sidecar=events_sidecar,
+                           beh_sidecar=beh_sidecar)
+        emit("session", {"protocol": protocol, "participant": participant, "session": session,
+                         "n_trials": len(trials), "remaining": len(remaining),
+                         "resumed": resumed, "interrupted": list(state.interrupted),
+                         "seed": plan["seed"], "folder": recorder.folder})
+        recorded = 0
         recorder.note({"event": "calibration", "result": dict(backend.calibrate())})
         backend.instruct(protocol.instructions.text)
         previous: Trial | None = None
@@ -919,7 +963,7 @@ def _run_locked(protocol: Protocol, dataset: Dataset, recorder: SessionRecorder,
                 emit("rest", {"after_block": previous.block})
             attempt = state.next_attempt(trial.number)
             state.attempts[trial.number] = attempt
-            recorder.start_trial(trial.number, attempt)
+            recorder.start_trial(trial.number, attempt, trial.run)
             try:
                 stimulus = build_stimulus(protocol, trial)
                 timeline = backend.present(trial, stimulus)
@@ -952,6 +996,16 @@ def _run_locked(protocol: Protocol, dataset: Dataset, recorder: SessionRecorder,
     return SessionResult(participant, session, protocol.task, protocol.name, recorder.folder,
                          int(plan["seed"]), len(trials), recorded, resumed, False,
                          list(state.interrupted), summary, dependency, observer)
+
+
+def _already_finished(protocol: Protocol, recorder: SessionRecorder, plan: Mapping[str, Any],
+                      state, trials: list[Trial], dependency: DependencyChoice | None,
+                      observer: Mapping[str, Any] | None, emit: Callable) -> SessionResult:
+    summary = _summarise(protocol, recorder)
+    emit("finished", {"already": True, "summary": summary})
+    return SessionResult(recorder.participant, recorder.session, protocol.task, protocol.name,
+                         recorder.folder, int(plan["seed"]), len(trials), 0, True, True,
+                         state.interrupted, summary, dependency, observer)
 
 
 def _summarise(protocol: Protocol, recorder: SessionRecorder) -> ExperimentSummary:
@@ -1032,7 +1086,8 @@ def run_study(protocol: Protocol | str | Path, *, dataset_root: str | Path,
                                      "n_participants": n_participants})
         results.append(run_session(protocol, dataset_root=dataset_root, participant=label,
                                    session=session, backend="simulated",
-                                   backend_options=backend_options, seed_base=study_seed,
+                                   backend_options=backend_options,
+                                   seed_base=None if seed is None else study_seed,
                                    resume=resume, observer=observer, run_dependencies=True,
                                    durable=durable, on_event=on_event))
     return results

@@ -30,6 +30,19 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _age(text: str) -> int:
+    from experiments.data import MAX_AGE_YEARS
+
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number of years, got {text!r}") \
+            from None
+    if not 0 <= value <= MAX_AGE_YEARS:
+        raise argparse.ArgumentTypeError(f"must be in [0, {MAX_AGE_YEARS}] years, got {value}")
+    return value
+
+
 def _seed(text: str) -> int:
     value = int(text)
     if not 0 <= value < 2**63:
@@ -117,13 +130,30 @@ class _Progress:
                                f"{choice.level} (most balanced coherent/incoherent time)")
 
 
-def _condition_table(title: str, rows, factors, count: str = "n"):
+def _norm_caption(report: str) -> str:
+    """What the ``norm`` column is for a protocol's report.
+
+    Thesis Fig. 3.4 defines ``(%Left Audio - %Right Audio) / (%Left + %Right)`` for the
+    auditory direction report only (A = key Q = right-to-left, i.e. leftward motion); in the
+    coherence reports A and B mean coherent and incoherent, so the same formula is not
+    Fig. 3.4's index there.
+
+    Examples
+    --------
+    >>> _norm_caption("visual_coherence")
+    'norm = (coherent - incoherent) / (coherent + incoherent) time'
+    """
+    if report == "audio_direction":
+        return "norm = (%Left - %Right) / (%Left + %Right), A = leftward: as Fig. 3.4"
+    return "norm = (coherent - incoherent) / (coherent + incoherent) time"
+
+
+def _condition_table(title: str, rows, factors, count: str = "n", *, norm: str):
     from rich import box
     from rich.table import Table
 
     table = Table(title=title, title_justify="left", box=box.SIMPLE_HEAD, padding=(0, 1),
-                  caption="norm = (%A - %B) / (%A + %B), as Fig. 3.4; sw = A/B switches per "
-                          "trial", caption_justify="left")
+                  caption=f"{norm}; sw = A/B switches per trial", caption_justify="left")
     short = {"orientation": "orientation", "visual_direction": "visual", "audio_motion": "audio"}
     for name in factors:
         table.add_column(short.get(name, name), no_wrap=True)
@@ -158,7 +188,8 @@ def _print_session(console, result, protocol, dataset_root: Path) -> None:
                       + ", ".join(f"trial {i['trial']} attempt {i['attempt']}"
                                   for i in result.interrupted[:6]))
     factors = list(result.summary.factors)
-    console.print(_condition_table("per condition", result.summary.by_condition, factors))
+    console.print(_condition_table("per condition", result.summary.by_condition, factors,
+                                   norm=_norm_caption(response.report)))
     overall = result.summary.overall
     console.print(f"overall: A {overall['percent_a']:.1f}%, B {overall['percent_b']:.1f}%, "
                   f"none {overall['percent_none']:.1f}%, {overall['switches']:.1f} switches "
@@ -190,8 +221,10 @@ def _print_study(console, results, protocol, dataset_root: Path) -> None:
     factors = list(protocol.factors)
     # mean over participants of their per-condition means (the repeated-measures layout)
     group = summarise(rows, factors, levels={n: f.levels for n, f in protocol.factors.items()})
+    response = protocol.response
     console.print(_condition_table("group means per condition (mean of participant means)",
-                                   group.by_condition, factors, count="subj"))
+                                   group.by_condition, factors, count="subj",
+                                   norm=_norm_caption(response.report)))
     console.print(f"data: {dataset_root}")
 
 
@@ -245,17 +278,21 @@ def _run(args: argparse.Namespace) -> int:
     options = _options(args)
     info = {"age": args.age, "sex": args.sex}
     dataset_root = Path(args.data)
+    if backend in ("simulated", "replay") and (args.age is not None or args.sex is not None):
+        raise ConfigError(f"--age/--sex describe a person; with --backend {backend} the "
+                          "answers come from a simulated observer or a recording")
+    if args.first_participant is not None and args.participants is None:
+        raise ConfigError("--first-participant numbers the labels of a simulated study; it "
+                          "needs --participants N")
     with _Progress(console, enabled=not args.no_progress) as progress:
         if args.participants is not None:
             if backend != "simulated":
                 raise ConfigError(f"--participants runs a simulated study; it needs --backend "
                                   f"simulated, got {backend!r}")
-            if args.age is not None or args.sex is not None:
-                raise ConfigError("--age/--sex describe a person; not for simulated studies")
             results = run_study(protocol, dataset_root=dataset_root,
                                 n_participants=args.participants, seed=args.seed,
                                 session=args.session, resume=args.resume,
-                                backend_options=options, first=args.first_participant,
+                                backend_options=options, first=args.first_participant or 1,
                                 durable=args.fsync, on_event=progress)
         else:
             result = run_session(protocol, dataset_root=dataset_root,
@@ -311,9 +348,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="an option of the presentation backend, repeatable (window: "
                              "fullscreen, pacing, allow_refresh_mismatch, require_audio, ...; "
                              "browser: open_browser, port, allow_inexact_timing, ...)")
-    parser.add_argument("--first-participant", type=_positive_int, default=1, metavar="K",
+    parser.add_argument("--first-participant", type=_positive_int, default=None, metavar="K",
                         help="with --participants: number of the first label (default 1)")
-    parser.add_argument("--age", type=int, metavar="YEARS", help="participant's age")
+    parser.add_argument("--age", type=_age, metavar="YEARS",
+                        help="a person's age, 0 to 120 years (not for simulated runs)")
     parser.add_argument("--sex", choices=("M", "F", "O"), help="participant's sex")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--list-protocols", action="store_true",

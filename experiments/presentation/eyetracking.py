@@ -39,11 +39,12 @@ geometry (``ScreenSize`` and ``ScreenDistance`` in metres, ``ScreenResolution``,
 
 Crash safety follows :mod:`experiments.data`: when a trial ends, each of its files is
 written whole and atomically (a temporary file, fsync, rename, fsync of the folder), and only
-then is the trial committed by a ``done`` journal record holding the files' sizes;
-:meth:`FreeViewingRecorder.recover` deletes the files of a trial that was never committed, so
-its next attempt starts clean. (One run per trial also keeps every ``.tsv.gz`` a single gzip
-member: the official validator's gzip reader refuses the multi-member files that appending
-per trial would make.)
+then is the trial committed by a ``done`` journal record holding the files' sizes and SHA-256
+digests; :meth:`FreeViewingRecorder.recover` deletes the files of a trial that was never
+committed, so its next attempt starts clean -- and refuses, deleting nothing, when a committed
+file was changed or when files are there that no journalled attempt wrote (a lost journal).
+(One run per trial also keeps every ``.tsv.gz`` a single gzip member: the official
+validator's gzip reader refuses the multi-member files that appending per trial would make.)
 """
 
 from __future__ import annotations
@@ -385,31 +386,46 @@ class FreeViewingRecorder:
         """Repair what an interrupted trial left and return the session's state.
 
         The ``.tsv`` files go through :meth:`SessionRecorder.recover`; the ``.tsv.gz`` files of
-        a trial that was never committed are deleted here.
+        a trial that was never committed are deleted here -- only when an attempt of their run
+        started after the last commit (so impep wrote them), and after journalling their
+        names. Every check runs before anything is changed.
 
         Raises
         ------
         DataError
-            When a committed file has another size than the journal says.
+            When a committed file has another size or content than the journal says, or a
+            ``.tsv.gz`` file no attempt wrote is there (a missing journal included): nothing
+            is deleted then.
         """
-        from experiments.data import read_journal
+        from experiments.data import run_number, sha256_prefix
 
-        state = self.session.recover()
-        records, _ = read_journal(self.session.journal_path)
-        sizes: dict[str, int] = {}
-        for record in records:
-            if record.get("event") == "done":
-                sizes.update(record.get("sizes", {}))
-        for path in sorted(self.beh_folder.glob(f"{self.stem}_run-*_*.tsv.gz")):
+        state = self.session.read_state()
+        stray = []
+        for path in self.session.run_files("*.tsv.gz"):
             name = self.session.relative(path)
-            if name not in sizes:
-                path.unlink()
-                self.session.note({"event": "recovered", "file": name,
-                                   "reason": "written by a trial that was never committed"})
-            elif path.stat().st_size != sizes[name]:
+            if name not in state.sizes:
+                if not state.begun or not state.written_by_pending_attempt(run_number(path)):
+                    raise DataError(
+                        "no committed trial of this session wrote this file, and no unfinished "
+                        "attempt of its run was journalled: impep did not write it (or the "
+                        "session journal is missing or incomplete) and leaves it alone. Move "
+                        "it out of the session folder, or restore the journal from a backup",
+                        path=str(path))
+                stray.append((path, name))
+            elif path.stat().st_size != state.sizes[name]:
                 raise DataError(f"file is {path.stat().st_size} bytes but the journal committed "
-                                f"{sizes[name]}: data were changed outside impep",
+                                f"{state.sizes[name]}: data were changed outside impep",
                                 path=str(path))
+            elif (name in state.sha256
+                  and sha256_prefix(path, state.sizes[name]) != state.sha256[name]):
+                raise DataError("the file's content is not what impep committed: data were "
+                                "changed outside impep; restore it from a backup",
+                                path=str(path))
+        state = self.session.recover()
+        for path, name in stray:
+            self.session.note({"event": "recovered", "file": name,
+                               "reason": "written by a trial that was never committed"})
+            path.unlink()
         return state
 
     def write_trial(self, record: TrialRecord) -> None:
@@ -461,11 +477,13 @@ class FreeViewingRecorder:
             "head": (None, gzip_rows(HEAD_COLUMNS, head_rows)),
         }
         self.beh_folder.mkdir(parents=True, exist_ok=True)
-        sizes = {}
+        sizes, digests = {}, {}
         for key, (columns, data) in payloads.items():
             path = files[key]
             if columns is not None:
                 data = header(columns).encode() + data
-            sizes[self.session.relative(path)] = _atomic_write_bytes(path, data)
+            name = self.session.relative(path)
+            sizes[name] = _atomic_write_bytes(path, data)
+            digests[name] = hashlib.sha256(data).hexdigest()
         self.session.note({"event": "done", "trial": record.trial, "attempt": record.attempt,
-                           "run": record.run, "sizes": sizes})
+                           "run": record.run, "sizes": sizes, "sha256": digests})

@@ -236,8 +236,8 @@ def is_free_viewing_protocol(name_or_path: str | Path) -> bool:
     try:
         path = _resolve_path(name_or_path)
         return tomllib.loads(path.read_text(encoding="utf-8")).get("kind") == KIND
-    except (ImpepError, OSError, tomllib.TOMLDecodeError):
-        return False
+    except (ImpepError, OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        return False  # the loader that runs next reports what is wrong with the file
 
 
 def load_free_viewing_protocol(name_or_path: str | Path) -> FreeViewingProtocol:
@@ -253,7 +253,13 @@ def load_free_viewing_protocol(name_or_path: str | Path) -> FreeViewingProtocol:
     """
     path = _resolve_path(name_or_path)
     label = str(path)
-    text = path.read_text(encoding="utf-8")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise ProtocolError(f"{label}: not UTF-8 text ({exc.reason} at byte {exc.start}); "
+                            "a protocol file is TOML, saved as UTF-8") from None
+    except OSError as exc:
+        raise ProtocolError(f"{label}: cannot be read ({exc.strerror or exc})") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -707,13 +713,14 @@ def run_free_viewing(protocol: FreeViewingProtocol | str | Path, *, dataset_root
     dataset = Dataset(dataset_root)
     dataset.ensure()
     recorder = FreeViewingRecorder(dataset, participant, session, protocol.task)
-    seed_given = seed is not None
-    if seed is None:
-        seed = derive_seed(protocol.seed, protocol.task, participant, session)
     session_recorder = recorder.session
     options = parse_options(WindowOptions, dict(window_options or {}), "window")
     display = Display.preset(protocol.display.preset)
+    info = dict(participant_info or {})
     with session_recorder.lock():
+        # Order (as in experiments.runner): everything is checked and the window and the eye
+        # tracker opened before the first byte of a new session is written; a finished session
+        # is reported from its journal without touching a file.
         resumed = session_recorder.exists()
         if resumed:
             if not resume:
@@ -724,21 +731,27 @@ def run_free_viewing(protocol: FreeViewingProtocol | str | Path, *, dataset_root
             if plan["protocol"]["hash"] != protocol.canonical_hash():
                 raise DataError("refusing to resume: the protocol differs from the one this "
                                 "session was started with", path=str(session_recorder.folder))
-            if int(plan["seed"]) != int(seed):
-                how = "--seed" if seed_given else "the derived seed"
-                raise DataError(f"refusing to resume: {how} {seed} differs from the session's "
-                                f"seed {plan['seed']}", path=str(session_recorder.plan_path))
-            state = recorder.recover()
+            if seed is not None and int(plan["seed"]) != int(seed):
+                raise DataError(f"refusing to resume: --seed {seed} differs from the session's "
+                                f"seed {plan['seed']} (pass the saved seed, or omit --seed to "
+                                "use it)", path=str(session_recorder.plan_path))
+            seed = int(plan["seed"])
             trials = [VRTrial(**t) for t in plan["trials"]]
+            state = session_recorder.read_state()
+            if not state.finished:
+                dataset.check_participant(participant, observer="human", age=info.get("age"),
+                                          sex=info.get("sex"))
+                state = recorder.recover()
             if state.finished or len(state.done) == len(trials):
                 emit("finished", {"already": True})
                 return FreeViewingResult(participant, session, protocol.task,
                                          session_recorder.folder, int(seed), len(trials), 0,
                                          True, [])
-            session_recorder.note({"event": "resume", "completed": len(state.done)})
         else:
             from experiments.data import RecoveryState
 
+            if seed is None:
+                seed = derive_seed(protocol.seed, protocol.task, participant, session)
             state = RecoveryState()
             trials = make_vr_trials(protocol, seed)
             plan = {"impep_version": version(), "kind": KIND,
@@ -747,20 +760,25 @@ def run_free_viewing(protocol: FreeViewingProtocol | str | Path, *, dataset_root
                     "participant": participant, "session": session, "task": protocol.task,
                     "seed": int(seed), "backend": "window", "n_trials": len(trials),
                     "trials": [t.to_dict() for t in trials]}
-            info = participant_info or {}
+            dataset.check_participant(participant, observer="human", age=info.get("age"),
+                                      sex=info.get("sex"))
+        remaining = [t for t in trials if t.number not in state.done]
+
+        def record_start() -> None:
+            """The participant row and the plan (new) or the resume note, once all is open."""
             dataset.add_participant(participant, observer="human", age=info.get("age"),
                                     sex=info.get("sex"))
-            session_recorder.beh_folder.mkdir(parents=True, exist_ok=True)
+            if resumed:
+                session_recorder.note({"event": "resume", "completed": len(state.done)})
+                return
             from experiments.data import atomic_write_text
 
+            session_recorder.beh_folder.mkdir(parents=True, exist_ok=True)
             atomic_write_text(session_recorder.protocol_path, protocol.source_text)
             atomic_write_text(session_recorder.plan_path, json.dumps(plan, indent=1) + "\n")
             session_recorder.note({"event": "begin", "n_trials": len(trials), "seed": seed,
                                    "protocol_hash": protocol.canonical_hash()})
-        remaining = [t for t in trials if t.number not in state.done]
-        emit("session", {"n_trials": len(trials), "remaining": len(remaining),
-                         "resumed": resumed, "seed": seed,
-                         "folder": session_recorder.folder})
+
         own_tracker = tracker is None
         holder: dict[str, Any] = {}
         # (events before the session object exists -- the window's first focus -- are ignored)
@@ -777,6 +795,10 @@ def run_free_viewing(protocol: FreeViewingProtocol | str | Path, *, dataset_root
             holder["s"] = vr
             tracker.open()
             vr.read_gaze()
+            record_start()
+            emit("session", {"n_trials": len(trials), "remaining": len(remaining),
+                             "resumed": resumed, "seed": seed,
+                             "folder": session_recorder.folder})
             tracker_info = {"rate_hz": getattr(tracker, "rate_hz", protocol.eye_tracker.rate_hz),
                             "recorded_eye": protocol.eye_tracker.recorded_eye,
                             "manufacturer": "impep",
@@ -802,7 +824,7 @@ def run_free_viewing(protocol: FreeViewingProtocol | str | Path, *, dataset_root
                     vr.text(protocol.instructions.rest)
                 attempt = state.next_attempt(trial.number)
                 state.attempts[trial.number] = attempt
-                session_recorder.start_trial(trial.number, attempt)
+                session_recorder.start_trial(trial.number, attempt, trial.number)
                 vr.screen.show_text(trial.task_text)
                 vr._guarded(lambda: vr.wait_key((vr.end_key, "space")))
                 try:
@@ -851,6 +873,19 @@ def run_from_cli(args, console) -> int:
     if args.backend not in (None, "window"):
         raise ConfigError(f"free-viewing VR trials run in the window backend, not "
                           f"{args.backend!r}")
+    ignored = [flag for flag, given in (
+        ("--time-scale", getattr(args, "time_scale", None) is not None),
+        ("--replay-from", getattr(args, "replay_from", None) is not None),
+        ("--replay-participant", getattr(args, "replay_participant", None) is not None),
+        ("--replay-session", getattr(args, "replay_session", None) is not None),
+        ("--fsync", bool(getattr(args, "fsync", False))),
+        ("--first-participant", getattr(args, "first_participant", None) is not None),
+    ) if given]
+    if ignored:
+        raise ConfigError(f"{', '.join(ignored)} do(es) not apply to a free-viewing session: "
+                          "a person explores the rooms in the window (a replayed gaze log is "
+                          "the protocol's eye_tracker.kind = \"replay\"), and every trial is "
+                          "always written and fsync'ed")
     options: dict[str, str] = {}
     for item in getattr(args, "backend_option", None) or []:
         name, sep, value = item.partition("=")

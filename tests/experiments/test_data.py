@@ -7,21 +7,25 @@ import json
 import os
 import shutil
 import subprocess
+import sys
 import time
 from pathlib import Path
 
 import pytest
 
 from analysis.schema import BEH_COLUMNS, EVENTS_COLUMNS, read_table
+from experiments.backends import BackendBase, SimulatedBackend, make_observer, register_backend
 from experiments.data import (
     Dataset,
     SessionRecorder,
     append_durable,
     atomic_write_text,
     read_journal,
+    sha256_prefix,
 )
-from experiments.runner import run_session
-from models.errors import DataError
+from experiments.protocol import load_protocol
+from experiments.runner import run_session, run_study
+from models.errors import ConfigError, DataError
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -41,9 +45,20 @@ def test_journal_ignores_a_line_cut_short(tmp_path):
     path.write_bytes(b'{"event":"start","trial":1}\n{"event":"done","tri')
     records, good = read_journal(path)
     assert records == [{"event": "start", "trial": 1}] and good == 28
-    path.write_bytes(b'{"event":"start"}\nnot json\n{"event":"done"}\n')
-    assert read_journal(path)[0] == [{"event": "start"}]
     assert read_journal(tmp_path / "none.jsonl") == ([], 0)
+
+
+@pytest.mark.parametrize("damaged, line", [
+    (b'{"event":"start"}\nnot json\n{"event":"done"}\n', 2),   # a bad line before good ones
+    (b'{"event":"start"}\n{"event":"do\n', 2),                  # terminated: not a torn write
+    (b'{"event":"start"}\n[1, 2]\n', 2),                        # JSON, but not a record
+])
+def test_a_damaged_journal_line_is_an_error_naming_it(tmp_path, damaged, line):
+    path = tmp_path / "j.jsonl"
+    path.write_bytes(damaged)
+    with pytest.raises(DataError, match=f"j.jsonl:{line}: the session journal is damaged"):
+        read_journal(path)
+    assert path.read_bytes() == damaged
 
 
 def _recorder(tmp_path) -> SessionRecorder:
@@ -119,10 +134,20 @@ def test_recovery_removes_files_of_uncommitted_runs_and_detects_lost_data(tmp_pa
     recorder = _recorder(tmp_path)
     recorder.start_trial(1, 1)
     recorder.write_trial(1, 1, 1, *_rows(1))
+    recorder.start_trial(2, 1, run=2)  # the first trial of run 2 dies in its first write
     stray = recorder.run_path(2, "events")
     append_durable(stray, "onset\tdur")  # run 2's header, cut short
     recorder.recover()
     assert not stray.exists() and recorder.run_path(1, "events").exists()
+    recovered = [r for r in read_journal(recorder.journal_path)[0] if r["event"] == "recovered"]
+    assert recovered[-1]["discarded"] == {recorder.relative(stray): "onset\tdur"}
+    # a file of a run that no journalled attempt wrote is not impep's: refused, kept
+    other = recorder.run_path(3, "beh")
+    other.write_text("trial\n1\n")
+    with pytest.raises(DataError, match="no committed trial of this session wrote this file"):
+        recorder.recover()
+    assert other.read_text() == "trial\n1\n"
+    other.unlink()
     path = recorder.run_path(1, "beh")
     path.write_bytes(path.read_bytes()[:-10])
     with pytest.raises(DataError, match="data were lost outside impep"):
@@ -154,8 +179,6 @@ def test_participants_are_pseudonymous_and_never_reassigned(tmp_path):
     with pytest.raises(DataError, match="observer_parameters"):
         dataset.add_participant("02", observer="bistable-coherence", observer_seed=3,
                                 observer_parameters={"mean_dwell_s": 5.0})
-    from models.errors import ConfigError
-
     with pytest.raises(ConfigError, match="participant label"):
         dataset.add_participant("Jane Doe")
 
@@ -171,6 +194,248 @@ def test_ensure_keeps_user_files_and_merges_bidsignore(tmp_path):
     assert ignore[0] == "notes/" and "*_trials.json" in ignore and len(ignore) == len(set(ignore))
     description = json.loads((tmp_path / "dataset_description.json").read_text())
     assert description["BIDSVersion"] and description["GeneratedBy"][0]["Name"] == "impep"
+
+
+# ------------------------------------------------------------------------------------------
+# files changed outside impep: refused with a DataError that names the file, nothing changed
+
+PRERUN = "prerun-ambiguity"  # 8 trials, one run
+
+
+class _CrashAt(SimulatedBackend):
+    name = "crash-data"
+
+    def __init__(self, trial: int):
+        super().__init__(make_observer("bistable-coherence"))
+        self.crash_trial = trial
+
+    def present(self, trial, stimulus):
+        if trial.number == self.crash_trial:
+            raise RuntimeError("simulated failure")
+        return super().present(trial, stimulus)
+
+
+def _interrupted(root: Path, trial: int = 5) -> SessionRecorder:
+    """A pre-run session whose backend died in trial ``trial`` (trials before it committed)."""
+    register_backend("crash-data", lambda context, options: _CrashAt(trial),
+                     observer="bistable-coherence", replace=True)
+    with pytest.raises(RuntimeError):
+        run_session(PRERUN, dataset_root=root, participant="01", backend="crash-data")
+    return _session(root)
+
+
+def _session(root: Path) -> SessionRecorder:
+    return SessionRecorder(Dataset(root), "01", "1", load_protocol(PRERUN).task)
+
+
+def _resume(root: Path, **kwargs):
+    return run_session(PRERUN, dataset_root=root, participant="01", resume=True, **kwargs)
+
+
+def _files(root: Path) -> dict[str, bytes]:
+    """Every file of the dataset (the lock files hold a pid: not data)."""
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*"))
+            if p.is_file() and p.suffix != ".lock"}
+
+
+def _crlf(data: bytes) -> bytes:
+    return data.replace(b"\n", b"\r\n")
+
+
+def _edit_a_value(data: bytes) -> bytes:  # the same length: only the digest can tell
+    lines = data.split(b"\n")
+    lines[2] = lines[2].replace(b"\t1\t", b"\t2\t", 1)
+    assert lines[2] != data.split(b"\n")[2]
+    return b"\n".join(lines)
+
+
+@pytest.mark.parametrize("change", [_crlf, _edit_a_value], ids=["crlf", "edited"])
+def test_resume_refuses_a_committed_file_changed_outside_impep(tmp_path, change):
+    recorder = _interrupted(tmp_path)
+    beh = recorder.run_path(1, "beh")
+    original = beh.read_bytes()
+    beh.write_bytes(change(original))  # opened and saved in an editor or a spreadsheet
+    before = _files(tmp_path)
+    with pytest.raises(DataError, match="no longer what impep committed") as error:
+        _resume(tmp_path)
+    assert str(beh) in str(error.value)
+    assert _files(tmp_path) == before  # nothing truncated, nothing appended
+    beh.write_bytes(original)  # restored from a backup: the session goes on
+    result = _resume(tmp_path)
+    assert result.recorded_now == 4
+    assert [r["trial"] for r in recorder.beh_rows()] == list(range(1, 9))
+    read_table(beh, BEH_COLUMNS)
+
+
+def test_done_records_carry_the_digest_of_each_committed_prefix(tmp_path):
+    recorder = _interrupted(tmp_path)
+    done = [r for r in read_journal(recorder.journal_path)[0] if r["event"] == "done"]
+    assert len(done) == 4
+    for record in done:
+        assert record["sha256"].keys() == record["sizes"].keys()
+        for name, size in record["sizes"].items():
+            assert sha256_prefix(tmp_path / name, size) == record["sha256"][name]
+
+
+def test_old_journals_without_digests_still_resume(tmp_path):
+    recorder = _interrupted(tmp_path)
+    records, _ = read_journal(recorder.journal_path)
+    old = "".join(json.dumps({k: v for k, v in r.items() if k != "sha256"}) + "\n"
+                  for r in records)
+    recorder.journal_path.write_text(old)
+    assert _resume(tmp_path).recorded_now == 4
+    assert [r["trial"] for r in recorder.beh_rows()] == list(range(1, 9))
+    # without digests a committed size that no longer ends a line is still caught
+    other = _interrupted(tmp_path / "b")
+    records, _ = read_journal(other.journal_path)
+    other.journal_path.write_text("".join(
+        json.dumps({k: v for k, v in r.items() if k != "sha256"}) + "\n" for r in records))
+    beh = other.run_path(1, "beh")
+    beh.write_bytes(b"x" + beh.read_bytes())
+    with pytest.raises(DataError, match="do not end at a line end"):
+        _resume(tmp_path / "b")
+
+
+def test_a_missing_journal_is_refused_and_nothing_is_deleted(tmp_path):
+    run_session(PRERUN, dataset_root=tmp_path, participant="01")
+    recorder = _session(tmp_path)
+    recorder.journal_path.unlink()
+    before = _files(tmp_path)
+    with pytest.raises(DataError, match="already exists: pass --resume"):
+        run_session(PRERUN, dataset_root=tmp_path, participant="01")
+    with pytest.raises(DataError, match="journal .* is missing, but the session has recorded "
+                                        "files"):
+        _resume(tmp_path)
+    assert _files(tmp_path) == before
+    assert len(recorder.beh_rows()) == 8  # no journal: the whole files are the data
+
+
+def test_a_damaged_line_in_the_middle_of_the_journal_stops_resume(tmp_path):
+    run_session(PRERUN, dataset_root=tmp_path, participant="01")
+    recorder = _session(tmp_path)
+    lines = recorder.journal_path.read_bytes().split(b"\n")
+    lines[5] = lines[5][:20]  # line 6 damaged, the later records (done, finished) intact
+    recorder.journal_path.write_bytes(b"\n".join(lines))
+    before = _files(tmp_path)
+    with pytest.raises(DataError, match="journal.jsonl:6: the session journal is damaged"):
+        _resume(tmp_path)
+    assert _files(tmp_path) == before
+
+
+def test_a_missing_plan_beside_recorded_trials_is_refused(tmp_path):
+    recorder = _interrupted(tmp_path)
+    recorder.plan_path.unlink()
+    assert recorder.exists()  # its journal and trials are there: not a new session
+    before = _files(tmp_path)
+    with pytest.raises(DataError, match="already exists: pass --resume"):
+        run_session(PRERUN, dataset_root=tmp_path, participant="01")
+    with pytest.raises(DataError, match="session plan .* is missing, but the session's journal"):
+        _resume(tmp_path)
+    with pytest.raises(DataError, match="already has a plan, a journal or recorded trials"):
+        recorder.begin({"seed": 1, "protocol": {"hash": "h"}, "trials": []}, "",
+                       events_sidecar={}, beh_sidecar={})
+    assert _files(tmp_path) == before
+
+
+def test_resume_leaves_a_finished_session_untouched_even_with_bytes_added(tmp_path):
+    run_session(PRERUN, dataset_root=tmp_path, participant="01")
+    recorder = _session(tmp_path)
+    with open(recorder.run_path(1, "beh"), "ab") as handle:
+        handle.write(b"a note typed by the experimenter\n")
+    before = _files(tmp_path)
+    result = _resume(tmp_path)
+    assert result.already_finished and result.recorded_now == 0
+    assert result.summary.n_trials == 8  # the committed rows only
+    assert _files(tmp_path) == before
+
+
+def test_bytes_after_the_last_commit_that_no_attempt_wrote_are_refused(tmp_path):
+    recorder = _recorder(tmp_path)
+    recorder.start_trial(1, 1, run=1)
+    recorder.write_trial(1, 1, 1, *_rows(1))
+    beh = recorder.run_path(1, "beh")
+    with open(beh, "ab") as handle:  # no trial was running: not impep's bytes
+        handle.write(b"note\n")
+    before = beh.read_bytes()
+    with pytest.raises(DataError, match="5 bytes follow the last committed trial"):
+        recorder.recover()
+    assert beh.read_bytes() == before
+
+
+def test_a_failed_backend_start_records_nothing(tmp_path):
+    class FailsToStart(BackendBase):
+        name = "fails-to-start"
+
+        def start(self, context):
+            raise DataError("no display")
+
+    register_backend("fails-to-start", lambda context, options: FailsToStart(), replace=True)
+    dataset = Dataset(tmp_path)
+    for backend, options, error in [
+            ("nosuch", {}, ConfigError),                            # a typo
+            ("simulated", {"time_scale": "abc"}, ConfigError),      # a bad option
+            ("simulated", {"time_scale": "-1"}, ConfigError),
+            ("simulated", {"colour": "red"}, ConfigError),
+            ("fails-to-start", {}, DataError)]:                     # a window that cannot open
+        with pytest.raises(error):
+            run_session(PRERUN, dataset_root=tmp_path, participant="01", backend=backend,
+                        backend_options=options)
+        assert dataset.participant("01") is None
+        assert not _session(tmp_path).exists()
+    # another backend then starts the session as new, and a study draws sub-01 afresh
+    result = run_study(PRERUN, dataset_root=tmp_path, n_participants=1, seed=11)
+    assert result[0].recorded_now == 8 and not result[0].resumed
+    assert dataset.participant("01")["observer_seed"] is not None
+
+
+def test_participants_tsv_keeps_the_columns_impep_does_not_write(tmp_path):
+    dataset = Dataset(tmp_path)
+    dataset.ensure()
+    dataset.add_participant("01", observer="human")
+    # the lab adds columns BIDS allows (in a spreadsheet), and drops one impep does not need
+    dataset.participants_tsv.write_text(
+        "participant_id\tage\thandedness\tsex\tobserver\tgroup\n"
+        "sub-01\tn/a\tleft\tF\thuman\tA\n")
+    dataset.add_participant("02", observer="human", age=25)
+    dataset.add_participant("01", observer="human", age=31)  # fills in the age
+    lines = [line.split("\t") for line in dataset.participants_tsv.read_text().splitlines()]
+    assert lines[0] == ["participant_id", "age", "handedness", "sex", "observer", "group",
+                        "observer_seed", "observer_parameters"]
+    assert lines[1] == ["sub-01", "31", "left", "F", "human", "A", "n/a", "n/a"]
+    assert lines[2] == ["sub-02", "25", "n/a", "n/a", "human", "n/a", "n/a", "n/a"]
+    assert dataset.participant("01")["handedness"] == "left"
+
+
+@pytest.mark.parametrize("age", [-5, 300, 12.5])
+def test_an_impossible_age_is_refused_before_it_reaches_the_file(tmp_path, age):
+    dataset = Dataset(tmp_path)
+    with pytest.raises(ConfigError, match="age"):
+        dataset.add_participant("01", age=age)
+    assert dataset.participant("01") is None
+    dataset.add_participant("01", age=0)
+    dataset.add_participant("02", age=120)
+
+
+_ADD_MANY = """
+import sys
+from experiments.data import Dataset
+dataset = Dataset(sys.argv[1])
+for i in range(int(sys.argv[3])):
+    dataset.add_participant(f"{sys.argv[2]}{i:02d}", observer="human")
+"""
+
+
+def test_participants_of_concurrent_sessions_are_all_kept(tmp_path):
+    Dataset(tmp_path).ensure()
+    processes = [subprocess.Popen([sys.executable, "-c", _ADD_MANY, str(tmp_path), booth, "40"],
+                                  cwd=ROOT, stderr=subprocess.PIPE, text=True)
+                 for booth in ("a", "b")]
+    for process in processes:
+        assert process.wait(timeout=120) == 0, process.stderr.read()
+    labels = [row["participant_id"] for row in Dataset(tmp_path).participants()]
+    assert sorted(labels) == sorted(f"sub-{b}{i:02d}" for b in "ab" for i in range(40))
+    ignore = (tmp_path / ".bidsignore").read_text().splitlines()
+    assert len(ignore) == len(set(ignore))
 
 
 def _validator() -> str | None:

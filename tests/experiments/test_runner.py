@@ -187,11 +187,12 @@ class _CrashAt(SimulatedBackend):
         return super().present(trial, stimulus)
 
 
-def _crash_at(root, protocol, participant, trial, error=RuntimeError):
+def _crash_at(root, protocol, participant, trial, error=RuntimeError, **kwargs):
     register_backend("crash-at", lambda context, options: _CrashAt(trial, error),
                      observer="audio-visual-direction", replace=True)
     with pytest.raises(error):
-        run_session(protocol, dataset_root=root, participant=participant, backend="crash-at")
+        run_session(protocol, dataset_root=root, participant=participant, backend="crash-at",
+                    **kwargs)
 
 
 def _measures(rows):
@@ -265,19 +266,20 @@ def test_resume_rules(tmp_path):
 
 
 def test_resume_of_a_session_that_never_reached_its_first_trial_starts_it(tmp_path):
-    class FailsToStart(BackendBase):
-        name = "fails-to-start"
+    class FailsToCalibrate(BackendBase):
+        name = "fails-to-calibrate"
 
-        def start(self, context):
-            raise DataError("no display")
+        def calibrate(self):
+            raise DataError("no refresh interval measured")
 
         def present(self, trial, stimulus):
             raise AssertionError("never presented")
 
-    register_backend("fails-to-start", lambda context, options: FailsToStart(), replace=True,
-                     observer="bistable-coherence")
-    with pytest.raises(DataError, match="no display"):
-        run_session(PRERUN, dataset_root=tmp_path, participant="01", backend="fails-to-start")
+    register_backend("fails-to-calibrate", lambda context, options: FailsToCalibrate(),
+                     replace=True, observer="bistable-coherence")
+    with pytest.raises(DataError, match="no refresh interval"):
+        run_session(PRERUN, dataset_root=tmp_path, participant="01",
+                    backend="fails-to-calibrate")
     recorder = SessionRecorder(Dataset(tmp_path), "01", "1", PRERUN.task)
     assert recorder.exists() and recorder.beh_rows() == []
     plan_trials = recorder.load_plan()["trials"]
@@ -288,6 +290,34 @@ def test_resume_of_a_session_that_never_reached_its_first_trial_starts_it(tmp_pa
     # resume also starts a session that does not exist at all
     fresh = run_session(PRERUN, dataset_root=tmp_path, participant="02", resume=True)
     assert fresh.recorded_now == 8 and not fresh.resumed
+
+
+def test_resume_without_seed_uses_the_saved_one(tmp_path):
+    _crash_at(tmp_path, PRERUN, "01", trial=3, seed=5)  # started with --seed 5
+    recorder = SessionRecorder(Dataset(tmp_path), "01", "1", PRERUN.task)
+    resumed = run_session(PRERUN, dataset_root=tmp_path, participant="01", resume=True,
+                          observer={"kind": "audio-visual-direction", "parameters": {}})
+    assert resumed.seed == 5 and resumed.recorded_now == 6
+    assert [r["trial"] for r in recorder.beh_rows()] == list(range(1, 9))
+    with pytest.raises(DataError, match="--seed 6 differs from the seed 5 this session was "
+                                        "started with .*omit --seed to use it"):
+        run_session(PRERUN, dataset_root=tmp_path, participant="01", resume=True, seed=6)
+    with pytest.raises(DataError, match="the study seed 9 gives this session the seed"):
+        run_session(PRERUN, dataset_root=tmp_path, participant="01", resume=True, seed_base=9)
+
+
+def test_the_dependency_comes_from_the_session_that_finished_last(tmp_path):
+    observer = {"kind": "audio-visual-direction", "parameters": {}, "seed": None}
+    for label in ("10", "2"):  # session 2 finishes last; "10" < "2" as text
+        run_session(PRERUN, dataset_root=tmp_path, participant="01", session=label,
+                    observer=observer)
+    assert resolve_dependency(CONTEXT, tmp_path, "01", "3").source == "sub-01/ses-2"
+    assert resolve_dependency(CONTEXT, tmp_path, "01", "10").source == "sub-01/ses-10"
+    run_session(PRERUN, dataset_root=tmp_path, participant="01", session="11",
+                observer=observer)
+    assert resolve_dependency(CONTEXT, tmp_path, "01", "3").source == "sub-01/ses-11"
+    _crash_at(tmp_path, PRERUN, "01", trial=2, session="12")  # unfinished: never used
+    assert resolve_dependency(CONTEXT, tmp_path, "01", "3").source == "sub-01/ses-11"
 
 
 # ------------------------------------------------------------------------------------------

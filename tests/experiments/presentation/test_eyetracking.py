@@ -183,6 +183,7 @@ def _recorder(root: Path) -> FreeViewingRecorder:
     recorder = FreeViewingRecorder(dataset, "01", "1", "freeview")
     recorder.session.folder.mkdir(parents=True, exist_ok=True)
     recorder.session.plan_path.write_text("{}")
+    recorder.session.note({"event": "begin", "n_trials": 2})  # as run_free_viewing journals it
     recorder.write_sidecars(screen=ScreenInfo.from_display(Display.preset("thesis-crt")),
                             tracker={"rate_hz": 100.0, "recorded_eye": "cyclopean"},
                             render_rate_hz=30.0, task={"task": "freeview", "title": "t"})
@@ -208,7 +209,7 @@ def test_trials_round_trip_and_an_interrupted_one_is_removed(tmp_path):
     partial = recorder.run_file(2, "recording-eye1_physio.tsv.gz")
     partial.write_bytes(gzip.compress(b"0.1\t1\t1\tn/a\n"))
     (recorder.run_file(2, "events.tsv")).write_text("onset\tduration\n")
-    recorder.session.start_trial(2, 1)
+    recorder.session.start_trial(2, 1, run=2)
     state = recorder.recover()
     assert state.done == {1: 1} and [r["trial"] for r in state.interrupted] == [2]
     assert not partial.exists() and not recorder.run_file(2, "events.tsv").exists()
@@ -225,11 +226,36 @@ def test_trials_round_trip_and_an_interrupted_one_is_removed(tmp_path):
     assert kinds[0] == "trial" and kinds[-1] == "trial" and "fixation" in kinds
     beh = (recorder.run_file(2, "beh.tsv")).read_text().splitlines()
     assert beh[0].startswith("trial\trun\tattempt") and len(beh) == 2
-    # a committed file changed behind impep's back is refused
+    # a committed file changed behind impep's back is refused: longer, or the same length
+    committed = eye.read_bytes()
     with open(eye, "ab") as handle:
         handle.write(b"x")
     with pytest.raises(DataError, match="changed outside impep"):
         recorder.recover()
+    eye.write_bytes(committed[:-1] + bytes([committed[-1] ^ 1]))
+    with pytest.raises(DataError, match="content is not what impep committed"):
+        recorder.recover()
+    eye.write_bytes(committed)
+    recorder.recover()
+
+
+def test_gaze_files_beside_a_missing_journal_are_never_deleted(tmp_path):
+    recorder = _recorder(tmp_path)
+    recorder.write_trial(_record(1, 1, 0.5, x_right=True))
+    recorder.session.journal_path.unlink()
+    files = {p: p.read_bytes() for p in recorder.beh_folder.glob("*_run-*")}
+    assert any(p.name.endswith(".tsv.gz") for p in files)
+    with pytest.raises(DataError, match="journal"):
+        recorder.recover()
+    assert {p: p.read_bytes() for p in recorder.beh_folder.glob("*_run-*")} == files
+    # a gaze file of a run no journalled attempt wrote is not deleted either
+    other = _recorder(tmp_path / "other")
+    other.write_trial(_record(1, 1, 0.5, x_right=True))
+    stray = other.run_file(3, "recording-eye1_physio.tsv.gz")
+    stray.write_bytes(gzip.compress(b"0.1\t1\t1\tn/a\n"))
+    with pytest.raises(DataError, match="no committed trial of this session wrote this file"):
+        other.recover()
+    assert stray.exists()
 
 
 @pytest.mark.skipif(not (ROOT / ".venv" / "bin" / "bids-validator-deno").exists()
