@@ -879,6 +879,28 @@ def _predictive(cls: type, base: Mapping[str, float], names: tuple[str, ...],
     return pd.DataFrame(rows)
 
 
+def _check_settings(space: ParameterSpace, *, n_walkers: int, n_steps: int, burn: int | None,
+                    population_steps: int, max_samples: int, n_predictive: int,
+                    pointwise_draws: int) -> None:
+    """The sampler settings of :func:`fit_observer`, checked before any subject is fitted (the
+    same rules :func:`analysis.mcmc.sample` applies, which would otherwise fail only in the
+    population stage, after every subject's fit)."""
+    p = space.n_params
+    if int(n_walkers) != n_walkers or n_walkers < 2 * p + 2 or n_walkers % 2:
+        raise ConfigError(f"n_walkers must be even and >= 2 * n_params + 2 = {2 * p + 2} for "
+                          f"{p} free parameters, got {n_walkers}")
+    for name, value in (("n_steps", n_steps), ("population_steps", population_steps)):
+        if int(value) != value or value < 10:
+            raise ConfigError(f"{name} must be an integer >= 10, got {value}")
+    if burn is not None and not 0 <= burn < n_steps - 1:
+        raise ConfigError(f"burn must be in [0, {n_steps - 2}], got {burn}")
+    if int(max_samples) != max_samples or max_samples < 1:
+        raise ConfigError(f"max_samples must be an integer >= 1, got {max_samples}")
+    for name, value in (("n_predictive", n_predictive), ("pointwise_draws", pointwise_draws)):
+        if int(value) != value or value < 0:
+            raise ConfigError(f"{name} must be an integer >= 0, got {value}")
+
+
 def fit_observer(observer: Any, dataset: Any, priors: Mapping[str, Any] | None = None, *,
                  n_walkers: int = 32, n_steps: int = 1500, seed: int = 0,
                  burn: int | None = None, hierarchical: bool = True, fixed: Any = None,
@@ -941,9 +963,11 @@ def fit_observer(observer: Any, dataset: Any, priors: Mapping[str, Any] | None =
     Raises
     ------
     ConfigError
-        On an unknown observer or parameter, or a prior with the wrong support.
+        On an unknown observer or parameter, a prior with the wrong support, or a setting out
+        of range (walkers, steps, population steps, burn-in, predictive draws, scheduler) --
+        all checked before any subject is fitted.
     DataError
-        When a subject has no trials.
+        When a subject has no trials, or a hierarchical fit has fewer than 2 subjects.
     """
     cls = observer_class(observer)
     if fixed is None:
@@ -954,12 +978,20 @@ def fit_observer(observer: Any, dataset: Any, priors: Mapping[str, Any] | None =
                           f"{type(fixed).__name__}")
     priors = default_priors(cls) if priors is None else dict(priors)
     space = _check_priors(cls, priors)
+    _check_settings(space, n_walkers=n_walkers, n_steps=n_steps, burn=burn,
+                    population_steps=population_steps, max_samples=max_samples,
+                    n_predictive=n_predictive, pointwise_draws=pointwise_draws)
     subjects = _as_subject_data(dataset, cls)
     if not subjects:
         raise DataError("the dataset has no subjects with trials for this observer")
     labels = [s.subject for s in subjects]
     if len(set(labels)) != len(labels):
         raise DataError(f"subject labels must be unique, got {labels}")
+    if hierarchical and len(subjects) < 2:
+        raise DataError(f"a hierarchical fit needs at least 2 subjects, got {len(subjects)} "
+                        f"({', '.join(labels)}); fit per subject (hierarchical=False, "
+                        "impep fit observer --no-hierarchical)")
+    how = resolve_scheduler(scheduler, len(subjects))
     if profiled is None:
         profiled = {k: v for k, v in DEFAULT_PROFILED.get(cls.__name__, {}).items()
                     if k not in space.names}
@@ -973,7 +1005,6 @@ def fit_observer(observer: Any, dataset: Any, priors: Mapping[str, Any] | None =
     jobs = [_SubjectJob(cls, fixed, space, data, n_walkers, n_steps, burn,
                         int(child.generate_state(1)[0]), pointwise_draws, profiled)
             for data, child in zip(subjects, children, strict=False)]
-    how = resolve_scheduler(scheduler, len(jobs))
     posteriors = map_jobs(_fit_subject, jobs, scheduler=how, n_workers=n_workers,
                           progress=None if progress is None else
                           (lambda done, total: progress("subjects", done, total)))
@@ -982,8 +1013,6 @@ def fit_observer(observer: Any, dataset: Any, priors: Mapping[str, Any] | None =
                 for m in getattr(p, "warnings", [])]
     population = weights = None
     if hierarchical:
-        if len(subjects) < 2:
-            raise DataError("a hierarchical fit needs at least 2 subjects, got 1")
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", ConvergenceWarning)
             population = population_posterior(

@@ -292,3 +292,37 @@ def test_profiled_rows_of_the_recovery_report_claim_no_coverage(small_audio_visu
     assert back.totals() == report.totals()
     assert back.totals()["mu"][1] == 5  # the five sampled parameters only
     assert any("reaction_s (profiled)" in line for line in back.lines())
+
+
+@pytest.mark.parametrize("change, error, message", [
+    ({"subjects": 1}, "DataError", "at least 2 subjects, got 1"),
+    ({"population_steps": 5}, "ConfigError", "population_steps must be an integer >= 10"),
+    ({"n_predictive": -1}, "ConfigError", "n_predictive must be an integer >= 0"),
+    ({"n_walkers": 7}, "ConfigError", "n_walkers must be even"),
+    ({"n_walkers": 4}, "ConfigError", r">= 2 \* n_params \+ 2 = 6"),
+    ({"n_steps": 5}, "ConfigError", "n_steps must be an integer >= 10"),
+    ({"burn": 50}, "ConfigError", "burn must be in"),
+    ({"scheduler": "locall"}, "ConfigError", "'serial', 'local' or a dask"),
+])
+def test_settings_are_checked_before_any_subject_is_fitted(monkeypatch, change, error,
+                                                           message):
+    """Review finding 14: a 1-subject hierarchical fit, --population-steps 5 and the like
+    failed only after every subject's fit (minutes); --predictive -1 was taken as 0."""
+    import analysis.fit
+    from models import errors
+
+    def must_not_run(job):
+        raise AssertionError(f"subject {job.data.subject} was fitted before the check")
+
+    monkeypatch.setattr(analysis.fit, "_fit_subject", must_not_run)
+    trials = [ObserverTrial(orientation_deg=(-45, 45), visual_direction=d)
+              for d in ("left", "right", "up")]
+    observer = BistableCoherenceObserver()
+    options = {"n_walkers": 6, "n_steps": 40, "population_steps": 40, "n_predictive": 0,
+               "scheduler": "serial", "subjects": 2, **change}
+    data = {f"{k:02d}": (trials, [observer.simulate(t, k) for t in trials])
+            for k in range(1, options.pop("subjects") + 1)}
+    with pytest.raises(getattr(errors, error), match=message):
+        fit_observer(BistableCoherenceObserver, data,
+                     default_priors(BistableCoherenceObserver, ("coherence_bias",
+                                                                "rightward_bias")), **options)
