@@ -28,8 +28,16 @@ the seed, the device gaps and the summary; with ``rerun=`` a rerun recording
 (:class:`reports.rerun_log.RerunLogger`). A simulated run is deterministic, so ``run.json`` is
 also its replay recipe (:func:`replay_run` re-creates the simulated head from the scenario and
 seed, drives it with the logged commands and feeds the measurements through ``perceive``); with
-``record=True`` the measurements themselves are saved (``measurements/*.npz``) and
-:func:`replay_measurements` replays them without any simulator, as for a real-head run.
+``record=True`` the measurements themselves are saved (``measurements/*.npz``, listed in
+``run.json``) and :func:`replay_measurements` replays them without any simulator, as for a
+real-head run.
+
+A run folder holds one run. :func:`run_session` refuses a folder that is not empty
+(:func:`check_run_folder`); with ``overwrite=True`` it replaces an earlier run -- only when the
+folder holds nothing but the files a run writes -- by writing the new run into a fresh sibling
+folder (``<name>.partial-*``) and swapping it in when the run has ended, so the earlier run is
+kept if the new one is interrupted (its partial logs stay in the sibling folder) and the two
+never mix.
 
 Examples
 --------
@@ -46,6 +54,8 @@ import hashlib
 import json
 import math
 import os
+import re
+import tempfile
 import time
 import tomllib
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -92,6 +102,7 @@ __all__ = [
     "FIXATION_COLUMNS",
     "Rig",
     "RunLog",
+    "check_run_folder",
     "SessionProtocol",
     "SessionResult",
     "load_session",
@@ -333,6 +344,9 @@ def load_session(name_or_path: str | Path, **overrides) -> SessionProtocol:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except OSError as exc:
         raise ProtocolError(f"{path}: cannot be read ({exc.strerror or exc})") from None
+    except UnicodeDecodeError as exc:
+        raise ProtocolError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start}); a "
+                            "session protocol is TOML, saved as UTF-8") from None
     except tomllib.TOMLDecodeError as exc:
         raise ProtocolError(f"{path}: not valid TOML ({exc})") from None
     data.update(overrides)
@@ -587,6 +601,80 @@ def read_tsv(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(handle, delimiter="\t"))
 
 
+# ============================================================================ run folders
+#: What an active-perception run writes into its folder (anything else stops an overwrite).
+_RUN_FILE = re.compile(r"run\.json|task-[A-Za-z0-9]+_[a-z]+\.(tsv|json)")
+_RUN_SUBFOLDERS = {"snapshots": re.compile(r"occupancy-\d+\.npz"),
+                   "measurements": re.compile(r"step-\d+\.npz")}
+
+
+def check_run_folder(folder: str | Path, *, overwrite: bool = False) -> list[Path]:
+    """Refuse a run folder that would mix two runs; return the earlier run's files.
+
+    Parameters
+    ----------
+    folder : str or Path
+        The run folder. Missing or empty: fine (``[]``).
+    overwrite : bool
+        Whether an earlier run in it may be replaced.
+
+    Returns
+    -------
+    list of Path
+        The files of the earlier run that an overwrite replaces (``[]`` for a new folder).
+
+    Raises
+    ------
+    DataError
+        When ``folder`` is a file; when it is not empty and ``overwrite`` is False; or when it
+        holds anything a run does not write (nothing of it is touched then).
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> check_run_folder(Path(tempfile.mkdtemp()) / "run")
+    []
+    """
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise DataError("the run folder is a file; give a folder with --out", path=str(folder))
+    if not folder.exists() or not any(folder.iterdir()):
+        return []
+    if not overwrite:
+        raise DataError("the run folder is not empty (it holds an earlier run); pass "
+                        "--overwrite to replace that run, or give another --out",
+                        path=str(folder))
+    files = []
+    for entry in sorted(folder.iterdir()):
+        pattern = _RUN_SUBFOLDERS.get(entry.name)
+        if entry.is_dir() and not entry.is_symlink() and pattern is not None:
+            for inner in sorted(entry.iterdir()):
+                if not (inner.is_file() and pattern.fullmatch(inner.name)):
+                    raise DataError("not a file an active-perception run writes: impep will not "
+                                    "replace a folder that holds it; move it away or give "
+                                    "another --out", path=str(inner))
+                files.append(inner)
+            files.append(entry)
+        elif entry.is_file() and not entry.is_symlink() and _RUN_FILE.fullmatch(entry.name):
+            files.append(entry)
+        else:
+            raise DataError("not a file an active-perception run writes: impep will not "
+                            "replace a folder that holds it; move it away or give another "
+                            "--out", path=str(entry))
+    return files
+
+
+def _replace_run(folder: Path, earlier: list[Path], new: Path) -> None:
+    """Remove the earlier run's (checked) files, then rename the new run into place."""
+    for path in earlier:
+        if path.is_dir():
+            path.rmdir()  # emptied first: its files come before it in the list
+        else:
+            path.unlink()
+    folder.rmdir()
+    os.replace(new, folder)
+
+
 # ===================================================================================== loop
 @dataclass
 class SessionResult:
@@ -620,8 +708,8 @@ def run_session(protocol: SessionProtocol, rig: Rig, config: PerceptionConfig, o
                 seconds: float | None = None, record: bool = False,
                 rerun: Path | None = None, fixation_tolerance_deg: float | None = None,
                 progress: Callable[[float, float], None] | None = None,
-                command_script: Sequence[tuple[float, float, float]] | None = None
-                ) -> SessionResult:
+                command_script: Sequence[tuple[float, float, float]] | None = None,
+                overwrite: bool = False) -> SessionResult:
     """Run the active-perception loop of Fig. 4.5 on a rig (module docstring).
 
     Parameters
@@ -649,10 +737,19 @@ def run_session(protocol: SessionProtocol, rig: Rig, config: PerceptionConfig, o
         Called after every step.
     command_script : sequence of ``(t, pan, tilt)`` or None
         Replay mode: send these commands at these step times instead of the pipeline's.
+    overwrite : bool
+        Replace an earlier run in ``out`` (module docstring); otherwise ``out`` must be missing
+        or empty.
 
     Returns
     -------
     SessionResult
+
+    Raises
+    ------
+    DataError
+        When ``out`` is not empty and ``overwrite`` is False, or holds files a run does not
+        write (:func:`check_run_folder`).
     """
     seconds = protocol.seconds if seconds is None else float(seconds)
     if not seconds > 0:
@@ -661,7 +758,11 @@ def run_session(protocol: SessionProtocol, rig: Rig, config: PerceptionConfig, o
     if period is None:
         period = rig.microphones.buffer_s if rig.microphones is not None else 1.0 / 20.0
     n_steps = max(1, int(round(seconds / period)))
-    out = Path(out)
+    target = Path(out)
+    earlier = check_run_folder(target, overwrite=overwrite)
+    out = target
+    if earlier:  # a fresh folder beside the earlier run, swapped in at the end
+        out = Path(tempfile.mkdtemp(prefix=f"{target.name}.partial-", dir=target.parent))
     log = RunLog(out, protocol.name)
     recorder = _Recorder(out / "measurements") if record else None
     rerun_log = None
@@ -744,9 +845,13 @@ def run_session(protocol: SessionProtocol, rig: Rig, config: PerceptionConfig, o
     summary = _summary(protocol, config, n_steps, period, wall, stage_totals, fixations,
                        people, gaps, rig)
     summary["fixation_tolerance_deg"] = fixation_tolerance_deg
+    steps = [] if recorder is None else recorder.files
     (out / "run.json").write_text(json.dumps(_run_record(protocol, rig, seconds, summary,
-                                                         record), indent=2, default=str) + "\n")
-    return SessionResult(folder=out, summary=summary, state=state, last_maps=maps,
+                                                         record, steps),
+                                             indent=2, default=str) + "\n")
+    if earlier:
+        _replace_run(target, earlier, out)
+    return SessionResult(folder=target, summary=summary, state=state, last_maps=maps,
                          gaze=gaze_rows, fixations=fixations)
 
 
@@ -849,7 +954,7 @@ def _summary(protocol, config, n_steps, period, wall, totals, fixations, people,
 
 
 def _run_record(protocol: SessionProtocol, rig: Rig, seconds: float, summary: dict,
-                record: bool) -> dict:
+                record: bool, steps: Sequence[str]) -> dict:
     sim = rig.simulation
     return {
         "format": "impep.active_perception_run", "version": 1,
@@ -859,6 +964,7 @@ def _run_record(protocol: SessionProtocol, rig: Rig, seconds: float, summary: di
         "scenario": None if sim is None else sim.scene.name,
         "scenario_options": protocol.scenario_options,
         "measurements_recorded": bool(record),
+        "measurement_files": list(steps),
         "replay": ("simulated: re-create the scenario with the seed, drive the head with the "
                    "logged commands, feed the measurements through models.perception.perceive"
                    if sim is not None else "replay the recorded measurements"),
@@ -873,6 +979,7 @@ class _Recorder:
     def __init__(self, folder: Path):
         self.folder = Path(folder)
         self.folder.mkdir(parents=True, exist_ok=True)
+        self.files: list[str] = []  # relative to the run folder, in step order
 
     def save(self, index: int, m: Measurements) -> None:
         arrays: dict[str, Any] = {"t": np.float64(m.t)}
@@ -891,7 +998,9 @@ class _Recorder:
             h = m.head
             arrays["head"] = np.array([h.t, h.pan, h.tilt, h.pan_velocity, h.tilt_velocity,
                                        float(h.moving), h.vergence], np.float64)
-        np.savez_compressed(self.folder / f"step-{index:05d}.npz", **arrays)
+        name = f"step-{index:05d}.npz"
+        np.savez_compressed(self.folder / name, **arrays)
+        self.files.append(f"{self.folder.name}/{name}")
 
     def close(self) -> None:
         """Nothing is held open (each step is its own file)."""
@@ -928,8 +1037,31 @@ def _load_step(path: Path) -> Measurements:
 
 
 def recorded_measurements(folder: Path) -> Iterator[Measurements]:
-    """The measurements a run recorded (``record=True``), step by step."""
-    files = sorted((Path(folder) / "measurements").glob("step-*.npz"))
+    """The measurements a run recorded (``record=True``), step by step.
+
+    The step files are those ``run.json`` lists (runs written before the list existed: every
+    ``measurements/step-*.npz``).
+
+    Raises
+    ------
+    DataError
+        When the run recorded no measurements, or a listed step file is missing.
+    """
+    folder = Path(folder)
+    record = None
+    if (folder / "run.json").is_file():
+        try:
+            record = json.loads((folder / "run.json").read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise DataError(f"unreadable run.json ({exc})", path=str(folder)) from None
+    if record is not None and "measurement_files" in record:
+        files = [folder / name for name in record["measurement_files"]]
+        missing = [p for p in files if not p.is_file()]
+        if missing:
+            raise DataError(f"{len(missing)} recorded step file(s) listed in run.json are "
+                            "missing", path=str(missing[0]))
+    else:
+        files = sorted((folder / "measurements").glob("step-*.npz"))
     if not files:
         raise DataError("this run recorded no measurements (run it with record=True / "
                         "--record)", path=str(folder))

@@ -77,16 +77,39 @@ def _installation(folder: Path, quick: bool, context: dict) -> list[str]:
             f"ends load here (doctor.txt)"]
 
 
+#: The demo study's protocol (its pre-run is run first for each participant).
+STUDY_PROTOCOL = "context-visual-on-auditory"
+
+
+def _finished_sessions(data: Path) -> list[str]:
+    """Labels of the participants whose demo-study session is finished (journal record)."""
+    from experiments.data import Dataset, SessionRecorder
+    from experiments.protocol import load_protocol
+
+    if not (data / "participants.tsv").is_file():
+        return []
+    dataset, task = Dataset(data), load_protocol(STUDY_PROTOCOL).task
+    labels = [row["participant_id"][4:] for row in dataset.participants()]
+    return [label for label in labels
+            if SessionRecorder(dataset, label, "1", task).read_state().finished]
+
+
 def _study(folder: Path, quick: bool, context: dict) -> list[str]:
+    """Stage 1. A second ``make demo`` reuses the finished sessions (``--resume`` reports
+    them and leaves them alone, with the same seed: the same simulated subjects) and runs only
+    what is missing; a study begun with other settings is refused, never mixed."""
     data = folder / "data"
     n = 6 if quick else 12
-    _cli("run", "context-visual-on-auditory", "--backend", "simulated", "--participants",
-         str(n), "--seed", str(DEMO_SEED), "--data", str(data), "--no-progress")
+    reused = _finished_sessions(data)
+    _cli("run", STUDY_PROTOCOL, "--backend", "simulated", "--participants",
+         str(n), "--seed", str(DEMO_SEED), "--data", str(data), "--no-progress", "--resume")
     context["dataset"] = data
     with open(data / "participants.tsv", encoding="utf-8") as handle:
         participants = sum(1 for _ in handle) - 1
+    again = (f"; {len(reused)} finished session(s) of an earlier demo reused"
+             if reused else "")
     return [f"study: {participants} simulated participants ran the pre-run and "
-            f"context-visual-on-auditory (BIDS dataset: {data})"]
+            f"{STUDY_PROTOCOL} (BIDS dataset: {data}){again}"]
 
 
 def _analysis(folder: Path, quick: bool, context: dict) -> list[str]:
@@ -131,7 +154,7 @@ def _simulation(folder: Path, quick: bool, context: dict) -> list[str]:
     recording = folder / "two-speakers.rrd"
     seconds = "8" if quick else "12"
     _cli("simulate", "two-speakers", "--seconds", seconds, "--seed", str(DEMO_SEED),
-         "--out", str(run), "--rerun", str(recording))
+         "--out", str(run), "--rerun", str(recording), "--overwrite")
     summary = json.loads((run / "run.json").read_text())["summary"]
     people = summary["first_fixation_s"]
     seen = ", ".join(f"{name} at {t:.2f} s" if t is not None else f"{name} never"

@@ -6,7 +6,9 @@ front-ends, the sensor models, the BVM, the gaze hierarchy of ch. 5 with the par
 session protocol (``--protocol``, default session 1: baseline priorities) and fixations with
 saccadic suppression. The run folder gets the gaze time line, the fixation list, occupancy
 snapshots at every gaze shift and per-stage timings (BIDS-style TSV + JSON), ``run.json`` (the
-replay recipe and the summary) and, with ``--rerun``, a rerun recording. The summary lists the
+replay recipe, the summary and the list of recorded step files) and, with ``--rerun``, a rerun
+recording. A run folder holds one run: an earlier run in it is replaced only with
+``--overwrite``. The summary lists the
 people of the scene that were fixated, the loop rate and the time per stage.
 """
 
@@ -31,6 +33,7 @@ def _run(args: argparse.Namespace) -> int:
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from experiments.active_perception import (
+        check_run_folder,
         load_session,
         perception_config,
         run_session,
@@ -55,6 +58,7 @@ def _run(args: argparse.Namespace) -> int:
     if not seconds > 0:
         raise ConfigError(f"--seconds must be > 0, got {seconds}")
     out = args.out or Path("simulate-output") / f"{protocol.name}-{args.scenario}"
+    check_run_folder(out, overwrite=args.overwrite)  # before the calibration, not after it
     console = Console(stderr=True)
     interactive = sys.stderr.isatty()
     console.print(f"[bold]{protocol.title}[/bold] in {args.scenario!r}, {seconds:g} simulated "
@@ -72,7 +76,7 @@ def _run(args: argparse.Namespace) -> int:
         rig = simulated_rig(protocol)
         config = perception_config(protocol, calibration=calibration)
         result = run_session(protocol, rig, config, out, seconds=seconds, record=args.record,
-                             rerun=args.rerun,
+                             rerun=args.rerun, overwrite=args.overwrite,
                              progress=lambda done, total: progress.update(task,
                                                                           completed=done))
     s = result.summary
@@ -111,7 +115,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--seconds", type=float, default=None,
                         help=f"simulated seconds (default {DEFAULT_SECONDS:g})")
     parser.add_argument("--out", type=Path, default=None,
-                        help="run folder (default simulate-output/<protocol>-<scenario>)")
+                        help="run folder, missing or empty (default "
+                             "simulate-output/<protocol>-<scenario>)")
+    parser.add_argument("--overwrite", "--force", action="store_true", dest="overwrite",
+                        help="replace the earlier run in the run folder (kept until the new "
+                             "run has ended)")
     parser.add_argument("--rerun", type=Path, default=None, metavar="OUT.rrd",
                         help="also write a rerun recording")
     parser.add_argument("--seed", type=int, default=None,
