@@ -47,6 +47,7 @@ import html
 import io
 import json
 import math
+import os
 import re
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -65,6 +66,9 @@ __all__ = [
     "ReportFiles",
     "Section",
     "TableItem",
+    "check_output_file",
+    "check_output_folder",
+    "fit_folder_files",
     "session_report",
     "simulation_report",
     "study_report",
@@ -149,6 +153,128 @@ class ReportFiles:
     json: Path
     figures: tuple[Path, ...]
     tables: tuple[Path, ...]
+
+
+# ======================================================================= output paths
+def _nearest_existing(path: Path) -> Path:
+    """``path`` or its closest ancestor that exists (a dangling link counts as existing)."""
+    for candidate in (path, *path.parents):
+        if os.path.lexists(candidate):
+            return candidate
+    return Path(".")
+
+
+def _check_creatable(path: Path, field: str, what: str) -> None:
+    """Refuse a missing ``path`` whose nearest existing ancestor is no writable folder."""
+    existing = _nearest_existing(path)
+    if not existing.is_dir():
+        raise DataError(f"{field}: cannot create the {what}: {existing} is a file, not a "
+                        "folder", path=str(path))
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise DataError(f"{field}: cannot create the {what}: no write permission in "
+                        f"{existing}", path=str(path))
+
+
+def check_output_folder(path: str | Path, *, field: str = "--out") -> Path:
+    """Refuse, before any work is done, an output folder that cannot be written.
+
+    Every command that computes for a while and then writes a folder (``impep report``,
+    ``impep analyze``, ``impep bench``) calls this first, so that a mistyped ``--out`` is
+    reported in one line before the work, not as an ``OSError`` after it. Nothing is
+    created: a missing folder is allowed when its nearest existing ancestor is a writable
+    folder (it is made when the results are written).
+
+    Parameters
+    ----------
+    path : str or Path
+        The output folder.
+    field : str
+        The option that named it, for the message.
+
+    Returns
+    -------
+    Path
+
+    Raises
+    ------
+    DataError
+        If ``path`` is a file (or a dangling link), lies under a file, or is (or would be
+        created in) a folder without write permission.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> root = Path(tempfile.mkdtemp())
+    >>> check_output_folder(root / "new" / "report").name
+    'report'
+    >>> _ = (root / "notes.txt").write_text("x")
+    >>> check_output_folder(root / "notes.txt" / "report")
+    Traceback (most recent call last):
+    ...
+    models.errors.DataError: ...: --out: cannot create the folder: ... is a file, not a folder
+    """
+    path = Path(path)
+    if os.path.lexists(path):
+        if not path.exists():
+            raise DataError(f"{field} must be a folder, but this is a dangling link",
+                            path=str(path))
+        if not path.is_dir():
+            raise DataError(f"{field} must be a folder, but this is a file", path=str(path))
+        if not os.access(path, os.W_OK | os.X_OK):
+            raise DataError(f"{field}: no write permission in this folder", path=str(path))
+        return path
+    _check_creatable(path, field, "folder")
+    return path
+
+
+def check_output_file(path: str | Path, *, field: str = "--out",
+                      suffixes: Sequence[str] = ()) -> Path:
+    """Refuse, before any work is done, an output file that cannot be written.
+
+    An existing file may be replaced (previews and renderings can be made again).
+
+    Parameters
+    ----------
+    path : str or Path
+        The file to be written.
+    field : str
+        The option that named it, for the message.
+    suffixes : sequence of str
+        Allowed file name endings, lower case with the dot (``(".png",)``); empty: any.
+
+    Returns
+    -------
+    Path
+
+    Raises
+    ------
+    ConfigError
+        If the name does not end in one of ``suffixes``.
+    DataError
+        If ``path`` is a folder, lies under a file, or its folder is not writable.
+
+    Examples
+    --------
+    >>> check_output_file("frame.png", suffixes=(".png",)).name
+    'frame.png'
+    >>> check_output_file("frame.jpg", suffixes=(".png",))
+    Traceback (most recent call last):
+    ...
+    models.errors.ConfigError: --out must be a .png file, got frame.jpg
+    """
+    path = Path(path)
+    if suffixes and path.suffix.lower() not in suffixes:
+        raise ConfigError(f"{field} must be a {' or '.join(suffixes)} file, got {path}")
+    if path.is_dir():
+        raise DataError(f"{field} must be a file, but this is a folder", path=str(path))
+    if os.path.lexists(path):
+        if not path.exists():
+            raise DataError(f"{field} is a dangling link", path=str(path))
+        if not os.access(path, os.W_OK):
+            raise DataError(f"{field}: no write permission for this file", path=str(path))
+        return path
+    _check_creatable(path, field, "file")
+    return path
 
 
 # ================================================================================ writer
@@ -372,9 +498,15 @@ def thesis_report(out: str | Path, *, quick: bool = False, seed: int = 0,
     Returns
     -------
     ReportFiles
+
+    Raises
+    ------
+    DataError
+        If ``out`` cannot be written (checked before any figure is computed).
     """
     from reports import figures as F
 
+    out = check_output_folder(out)
     say = progress or (lambda text: None)
     started = time.perf_counter()
     report = Report("impep: the thesis's model figures, reproduced",
@@ -596,11 +728,13 @@ def session_report(dataset: str | Path, participant: str, out: str | Path, *,
     Raises
     ------
     DataError
-        If the dataset cannot be read or holds no trial of the participant.
+        If ``out`` cannot be written (checked first), or the dataset cannot be read or
+        holds no trial of the participant.
     """
     from analysis.load import load_dataset
     from reports import figures as F
 
+    out = check_output_folder(out)
     data = load_dataset(dataset)
     label = _participant_label(participant)
     trials = data.trials[data.trials["participant_id"] == label]
@@ -708,20 +842,24 @@ def study_report(dataset: str | Path, out: str | Path, *,
     out : str or Path
         Output folder.
     fits : sequence of str or Path
-        Output folders of ``impep fit observer`` (``subjects.csv``, ``posterior_predictive.csv``
-        and ``fit.json``; ``population.csv``, ``recovery.csv`` and the trace/corner PNGs when
-        present).
+        Output folders of ``impep fit observer``. Only the files the fit's ``fit.json`` names
+        are shown (:func:`fit_folder_files`): ``subjects.csv``, ``posterior_predictive.csv``,
+        and ``population.csv``, ``recovery.csv`` and the trace/corner PNGs when that fit made
+        them, never what an earlier fit left in the same folder.
 
     Raises
     ------
     DataError
-        If the dataset has no trials or a fit folder lacks its tables.
+        If the output folder cannot be written, the dataset has no trials, or a fit folder
+        lacks ``fit.json`` or a file it lists (all checked before any analysis).
     """
     from analysis.load import load_dataset
     from analysis.metrics import add_direction_index
     from analysis.tables import experiment_tables
     from reports import figures as F
 
+    out = check_output_folder(out)
+    fit_files = [(Path(folder), *fit_folder_files(folder)) for folder in fits]
     data = load_dataset(dataset)
     trials = data.trials.copy()
     if trials.empty:
@@ -756,8 +894,8 @@ def study_report(dataset: str | Path, out: str | Path, *,
         for table in by_task.get(task, []):
             section.table(table.name, table.frame, table.title,
                           note=f"Thesis: {table.thesis}" if table.thesis else "")
-    for folder in fits:
-        _fit_section(report, Path(folder), F)
+    for folder, record, files in fit_files:
+        _fit_section(report, folder, record, files, F)
     return write_report(report, out)
 
 
@@ -858,14 +996,99 @@ def _angle_separation(label: str) -> tuple[float, str]:
     return (abs(a - b), str(label))
 
 
-def _fit_section(report: Report, folder: Path, F) -> None:
-    subjects_path = folder / "subjects.csv"
-    if not subjects_path.is_file():
-        raise DataError("not an `impep fit observer` folder (no subjects.csv)",
+#: What ``impep fit observer`` writes besides ``fit.json``, for fit.json files without a
+#: ``files`` list (written before the list existed): ``(name, condition on fit.json)``.
+_LEGACY_FIT_FILES = (
+    ("subjects.csv", lambda r: True),
+    ("posterior_predictive.csv", lambda r: True),
+    ("population.csv", lambda r: bool(r.get("hierarchical"))),
+    ("population_trace.png", lambda r: bool(r.get("hierarchical"))),
+    ("population_corner.png", lambda r: bool(r.get("hierarchical"))),
+    ("recovery.csv", lambda r: bool(r.get("hierarchical")) and "population_covered" in r),
+    ("recovery.json", lambda r: bool(r.get("hierarchical")) and "recovery" in r),
+)
+
+
+def fit_folder_files(folder: str | Path) -> tuple[dict, tuple[str, ...]]:
+    """The ``fit.json`` of an ``impep fit observer`` folder and the files that fit wrote.
+
+    A folder can be reused by several fits; files an earlier fit wrote (a population table
+    after a ``--no-hierarchical`` refit, the plots of another first subject) must not be
+    presented as this fit's. The fit's ``fit.json`` is the authority:
+
+    * with a ``files`` list (names relative to the folder), exactly those files, each of
+      which must exist;
+    * without one (fit.json written before the list existed), the files that fit's options
+      imply: ``subjects.csv`` and ``posterior_predictive.csv``; ``population.csv``, the
+      population trace/corner plots and, for a recovery, ``recovery.csv``/``recovery.json``
+      when it was hierarchical; ``sub-<first subject>_trace.png``/``_corner.png``. Those that
+      are missing are left out.
+
+    Parameters
+    ----------
+    folder : str or Path
+        The ``--out`` folder of ``impep fit observer``.
+
+    Returns
+    -------
+    record : dict
+        The parsed ``fit.json``.
+    files : tuple of str
+        Names of the fit's files (relative to ``folder``), ``fit.json`` excluded.
+
+    Raises
+    ------
+    DataError
+        If ``folder`` is not a folder, has no readable ``fit.json`` (the fit did not finish,
+        or this is not a fit folder), lists a path outside the folder or a missing file, or
+        has no ``subjects.csv``.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise DataError("--fit must be an `impep fit observer` output folder", path=str(folder))
+    record_path = folder / "fit.json"
+    if not record_path.is_file():
+        raise DataError("not a finished `impep fit observer` folder (no fit.json; a fit "
+                        "writes it last)", path=str(folder))
+    try:
+        record = json.loads(record_path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DataError(f"cannot read fit.json: {exc}", path=str(record_path)) from None
+    if not isinstance(record, dict):
+        raise DataError("fit.json must hold a JSON object", path=str(record_path))
+    listed = record.get("files")
+    if listed is None:
+        subjects = record.get("subjects") or []
+        names = [name for name, wrote in _LEGACY_FIT_FILES if wrote(record)]
+        if subjects:
+            names += [f"sub-{subjects[0]}_trace.png", f"sub-{subjects[0]}_corner.png"]
+        files = tuple(n for n in names if (folder / n).is_file())
+    else:
+        if not isinstance(listed, list) or not all(isinstance(n, str) for n in listed):
+            raise DataError(f"fit.json: files must be a list of file names, got {listed!r}",
+                            path=str(record_path))
+        files = []
+        for name in listed:
+            relative = Path(name)
+            if relative.is_absolute() or ".." in relative.parts or not relative.parts:
+                raise DataError(f"fit.json: files: {name!r} is not a name inside the fit "
+                                "folder", path=str(record_path))
+            if relative.as_posix() == "fit.json":
+                continue
+            if not (folder / relative).is_file():
+                raise DataError(f"fit.json lists {name}, which is missing (the folder was "
+                                "changed after the fit)", path=str(folder))
+            files.append(relative.as_posix())
+        files = tuple(files)
+    if "subjects.csv" not in files:
+        raise DataError("not an `impep fit observer` folder (no subjects.csv"
+                        + (" in fit.json's files" if listed is not None else "") + ")",
                         path=str(folder))
-    record = {}
-    if (folder / "fit.json").is_file():
-        record = json.loads((folder / "fit.json").read_text())
+    return record, files
+
+
+def _fit_section(report: Report, folder: Path, record: dict, files: Sequence[str], F) -> None:
+    """The report section of one observer fit, from the files that fit wrote only."""
     name = folder.name
     title = f"Observer fit: {record.get('observer', name)} ({folder})"
     section = report.section(title)
@@ -875,7 +1098,7 @@ def _fit_section(report: Report, folder: Path, F) -> None:
         f"{record.get('n_steps', '?')} steps, seed {record.get('seed', '?')}, "
         f"{'hierarchical' if record.get('hierarchical') else 'per subject'}; "
         f"{len(record.get('warnings', []))} convergence warning(s).")
-    subjects = pd.read_csv(subjects_path)
+    subjects = pd.read_csv(folder / "subjects.csv")
     section.figure(f"fit-{name}_posteriors",
                    F.fig_observer_posteriors(subjects, title=record.get("observer", name)),
                    "Posterior mean and 90 % interval of every parameter per subject"
@@ -885,9 +1108,8 @@ def _fit_section(report: Report, folder: Path, F) -> None:
         covered = subjects["covered"].astype(bool)
         section.text(f"The 90 % intervals cover the simulated truth in {int(covered.sum())} "
                      f"of {len(covered)} subject-parameter pairs.")
-    predictive_path = folder / "posterior_predictive.csv"
-    if predictive_path.is_file():
-        predictive = pd.read_csv(predictive_path)
+    if "posterior_predictive.csv" in files:
+        predictive = pd.read_csv(folder / "posterior_predictive.csv")
         section.figure(f"fit-{name}_predictive",
                        F.fig_posterior_predictive(predictive,
                                                   title=record.get("observer", name)),
@@ -895,12 +1117,13 @@ def _fit_section(report: Report, folder: Path, F) -> None:
                        "mean (90 % interval as vertical lines).")
     for table_name, caption in (("population.csv", "Population posterior"),
                                 ("recovery.csv", "Recovery of the simulating population")):
-        if (folder / table_name).is_file():
+        if table_name in files:
             section.table(f"fit-{name}_{table_name[:-4]}", pd.read_csv(folder / table_name),
                           caption)
-    for png in sorted(folder.glob("*.png")):
-        section.figure(f"fit-{name}_{png.stem}", png.read_bytes(),
-                       f"{png.name} from the fit folder (impep fit observer).")
+    for png in sorted(f for f in files if f.lower().endswith(".png")):
+        stem = Path(png).stem
+        section.figure(f"fit-{name}_{stem}", (folder / png).read_bytes(),
+                       f"{Path(png).name} from the fit folder (impep fit observer).")
 
 
 # ==================================================================== simulation report
@@ -929,11 +1152,12 @@ def simulation_report(run: str | Path, out: str | Path, *, threshold: float = 0.
     Raises
     ------
     DataError
-        If the folder is not a run folder.
+        If ``out`` cannot be written (checked first), or ``run`` is not a run folder.
     """
     from models.bvm import BVMConfig
     from reports import figures as F
 
+    out = check_output_folder(out)
     run = Path(run)
     record_path = run / "run.json"
     if not record_path.is_file():

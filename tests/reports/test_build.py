@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import io
 import json
 import re
 
@@ -16,6 +17,9 @@ from models.bvm import BVMConfig
 from models.errors import ConfigError, DataError
 from reports.build import (
     Report,
+    check_output_file,
+    check_output_folder,
+    fit_folder_files,
     session_report,
     simulation_report,
     study_report,
@@ -175,9 +179,9 @@ def test_session_report_errors(dataset, tmp_path):
 
 
 # ------------------------------------------------------------------------ study report
-def test_study_report_with_tables_bars_and_a_fit(dataset, tmp_path):
-    fit = tmp_path / "fit"
-    fit.mkdir()
+def make_fit_folder(fit, **record):
+    """A small ``impep fit observer`` output folder: subjects, posterior predictive, fit.json."""
+    fit.mkdir(parents=True, exist_ok=True)
     pd.DataFrame({"subject": ["01", "02"] * 2, "parameter": ["w", "w", "b", "b"],
                   "mean": [1.0, 1.2, 0.0, 0.1], "lower": [0.5, 0.7, -0.2, -0.1],
                   "upper": [1.5, 1.7, 0.2, 0.3], "true": [1.1, 2.0, 0.05, 0.0],
@@ -188,10 +192,21 @@ def test_study_report_with_tables_bars_and_a_fit(dataset, tmp_path):
                   "predicted_percent_a_lower": np.arange(6.0) - 2,
                   "predicted_percent_a_upper": np.arange(6.0) + 2}).to_csv(
         fit / "posterior_predictive.csv", index=False)
-    (fit / "fit.json").write_text(json.dumps({"observer": "AudioVisualDirectionObserver",
-                                              "model": "audiovisual", "free": ["w", "b"],
-                                              "seed": 3, "n_walkers": 8, "n_steps": 10,
-                                              "hierarchical": True, "warnings": []}))
+    (fit / "fit.json").write_text(json.dumps(
+        {"observer": "AudioVisualDirectionObserver", "model": "audiovisual", "free": ["w", "b"],
+         "seed": 3, "n_walkers": 8, "n_steps": 10, "hierarchical": True, "warnings": [],
+         **record}))
+    return fit
+
+
+def _png(path):
+    buffer = io.BytesIO()
+    _figure().savefig(buffer, format="png")
+    path.write_bytes(buffer.getvalue())
+
+
+def test_study_report_with_tables_bars_and_a_fit(dataset, tmp_path):
+    fit = make_fit_folder(tmp_path / "fit")
     files = study_report(dataset, tmp_path / "study", fits=[fit])
     page = files.html.read_text()
     names = {p.stem for p in files.figures}
@@ -204,8 +219,112 @@ def test_study_report_with_tables_bars_and_a_fit(dataset, tmp_path):
     assert "Thesis: F = 22.4, p &lt;&lt; 0.001, n = 15 (Exp. 3)" in page
     assert "cover the simulated truth in 3 of 4" in page
     assert "seed 3" in page
-    with pytest.raises(DataError, match="subjects.csv"):
+    with pytest.raises(DataError, match="no fit.json"):
         study_report(dataset, tmp_path / "bad", fits=[tmp_path])
+
+
+def _stale_population(fit):
+    """What a hierarchical fit of two parameters leaves behind (review finding 11)."""
+    pd.DataFrame({"parameter": ["coherence_bias", "separation_slope"], "mu_mean": [0.1, 0.2]}
+                 ).to_csv(fit / "population.csv", index=False)
+    pd.DataFrame({"parameter": ["separation_slope"], "true_mu": [0.3]}).to_csv(
+        fit / "recovery.csv", index=False)
+    _png(fit / "population_trace.png")
+    _png(fit / "sub-07_trace.png")
+
+
+def test_a_refit_into_the_same_folder_shows_only_its_own_files(dataset, tmp_path):
+    """A --no-hierarchical refit over a hierarchical fit: fit.json without a files list (as
+    written before the list existed) says what that fit made; the stale population table,
+    recovery table and plots of the earlier fit are not presented as current."""
+    fit = make_fit_folder(tmp_path / "fit", hierarchical=False, free=["coherence_bias"],
+                          subjects=["01", "02"])
+    _stale_population(fit)
+    _png(fit / "sub-01_trace.png")
+    _, listed = fit_folder_files(fit)
+    assert listed == ("subjects.csv", "posterior_predictive.csv", "sub-01_trace.png")
+    files = study_report(dataset, tmp_path / "study", fits=[fit])
+    page = files.html.read_text()
+    assert "free parameters coherence_bias" in page and "per subject" in page
+    assert "Population posterior" not in page and "Recovery of the simulating" not in page
+    assert "separation_slope" not in page
+    assert {p.stem for p in files.figures if p.stem.startswith("fit-")} == {
+        "fit-fit_posteriors", "fit-fit_predictive", "fit-fit_sub-01_trace"}
+    assert not [p for p in files.tables if p.stem.startswith("fit-")]
+
+
+def test_a_fit_json_files_list_is_followed_exactly(tmp_path):
+    fit = make_fit_folder(tmp_path / "fit", subjects=["07"], population_covered={"mu": 1})
+    _stale_population(fit)
+    files = ["subjects.csv", "posterior_predictive.csv", "population.csv",
+             "population_trace.png", "fit.json"]
+    record = json.loads((fit / "fit.json").read_text())
+    (fit / "fit.json").write_text(json.dumps({**record, "files": files}))
+    _, listed = fit_folder_files(fit)
+    # recovery.csv and sub-07_trace.png exist and fit.json's options would imply them, but
+    # the list does not name them: an earlier fit wrote them
+    assert listed == ("subjects.csv", "posterior_predictive.csv", "population.csv",
+                      "population_trace.png")
+    (fit / "population.csv").unlink()
+    with pytest.raises(DataError, match="lists population.csv, which is missing"):
+        fit_folder_files(fit)
+    for bad in ("../subjects.csv", "/etc/passwd"):
+        (fit / "fit.json").write_text(json.dumps({**record, "files": ["subjects.csv", bad]}))
+        with pytest.raises(DataError, match="not a name inside the fit folder"):
+            fit_folder_files(fit)
+    (fit / "fit.json").write_text(json.dumps({**record, "files": ["posterior_predictive.csv"]}))
+    with pytest.raises(DataError, match="no subjects.csv in fit.json's files"):
+        fit_folder_files(fit)
+    (fit / "fit.json").write_text("{not json")
+    with pytest.raises(DataError, match="cannot read fit.json"):
+        fit_folder_files(fit)
+
+
+def test_bad_fit_folders_are_refused_before_the_analysis(dataset, tmp_path, monkeypatch):
+    import analysis.load
+
+    def no_loading(*args, **kwargs):
+        raise AssertionError("the dataset was loaded before the fit folders were checked")
+
+    monkeypatch.setattr(analysis.load, "load_dataset", no_loading)
+    unfinished = tmp_path / "unfinished"
+    unfinished.mkdir()
+    (unfinished / "subjects.csv").write_text("subject,parameter\n")
+    for folder, message in ((unfinished, "no fit.json"),
+                            (tmp_path / "missing", "must be an `impep fit observer` output")):
+        with pytest.raises(DataError, match=message):
+            study_report(dataset, tmp_path / "study", fits=[folder])
+    assert not (tmp_path / "study").exists()
+
+
+# ------------------------------------------------------------------------ output paths
+def test_output_folder_checks(tmp_path):
+    assert check_output_folder(tmp_path / "a" / "b") == tmp_path / "a" / "b"
+    assert not (tmp_path / "a").exists()                     # nothing is created
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(DataError, match="--out must be a folder, but this is a file"):
+        check_output_folder(tmp_path / "file")
+    with pytest.raises(DataError, match=r"cannot create the folder: .*file is a file"):
+        check_output_folder(tmp_path / "file" / "x" / "y")
+    (tmp_path / "link").symlink_to(tmp_path / "nowhere")
+    with pytest.raises(DataError, match="--bench-out must be a folder, but this is a dangling"):
+        check_output_folder(tmp_path / "link", field="--bench-out")
+
+
+def test_output_file_checks(tmp_path):
+    assert check_output_file(tmp_path / "x" / "f.PNG", suffixes=(".png",)).name == "f.PNG"
+    (tmp_path / "old.png").write_bytes(b"old")
+    assert check_output_file(tmp_path / "old.png").name == "old.png"   # may be replaced
+    with pytest.raises(ConfigError, match=r"--out must be a \.gif or \.mp4 file, got"):
+        check_output_file(tmp_path / "f.avi", suffixes=(".gif", ".mp4"))
+    (tmp_path / "dir.png").mkdir()
+    with pytest.raises(DataError, match="must be a file, but this is a folder"):
+        check_output_file(tmp_path / "dir.png")
+    with pytest.raises(DataError, match=r"cannot create the file: .*old.png is a file"):
+        check_output_file(tmp_path / "old.png" / "f.png")
+    (tmp_path / "link.png").symlink_to(tmp_path / "nowhere" / "f.png")
+    with pytest.raises(DataError, match="dangling link"):
+        check_output_file(tmp_path / "link.png")
 
 
 # ------------------------------------------------------------------- simulation report
