@@ -223,7 +223,17 @@ def run_benchmarks(
     -------
     dict
         ``{"machine": ..., "quick": ..., "results": [row, ...]}``.
+
+    Raises
+    ------
+    DataError
+        If ``out`` cannot be written: checked before the first case runs
+        (:func:`reports.build.check_output_folder`).
     """
+    if out is not None:
+        from reports.build import check_output_folder
+
+        out = check_output_folder(out)
     repeats, min_time = (3, 0.2) if quick else (10, 1.0)
     results = []
     for case in load_cases(groups, quick=quick):
@@ -233,7 +243,6 @@ def run_benchmarks(
             progress(case, row)
     report = {"machine": machine_info(), "quick": quick, "results": results}
     if out is not None:
-        out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         (out / "bench.json").write_text(json.dumps(report, indent=2, default=str) + "\n")
         (out / "bench.md").write_text(to_markdown(report))

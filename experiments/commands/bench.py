@@ -2,7 +2,8 @@
 
 ``impep bench`` runs every group, ``impep bench bvm sensors`` the named ones, ``--quick`` a
 smaller, roughly one-minute run. Results are printed as they are measured and written as
-``bench.json`` and ``bench.md`` under ``--out``.
+``bench.json`` and ``bench.md`` under ``--out``; an ``--out`` that is a file or lies under one
+is refused before any benchmark runs (one line, exit status 2).
 """
 
 from __future__ import annotations
@@ -18,12 +19,14 @@ def _run(args: argparse.Namespace) -> int:
     from rich.table import Table
 
     from reports.bench import available_groups, machine_info, run_benchmarks
+    from reports.build import check_output_folder
 
     console = Console()
     if args.list:
         for group in available_groups():
             console.print(group)
         return 0
+    check_output_folder(args.out)
     info = machine_info()
     console.print(
         f"[bold]impep bench[/bold] on {info.get('cpu_model', info['processor'])}, "
