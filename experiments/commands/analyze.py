@@ -6,7 +6,9 @@ main effects of grating angle and of direction, right vs left and horizontal vs 
 contrasts, visual context on auditory direction with the Fig. 3.4 index, auditory context on
 visual coherence), prints each table with what the thesis reported beside it, and writes them
 as CSV files and one ``analysis.md`` under ``--out`` (default ``DATASET/derivatives/impep``).
-``--lenient`` loads what it can when some files are damaged and lists the problems.
+``--lenient`` loads what it can when some files are damaged and lists the problems. DATASET
+and ``--out`` are checked before anything is loaded: a DATASET that is not a folder, or an
+``--out`` that is a file or lies under one, is a one-line error (exit status 2).
 """
 
 from __future__ import annotations
@@ -26,9 +28,17 @@ def _run(args: argparse.Namespace) -> int:
 
     from analysis.load import load_dataset
     from analysis.tables import experiment_tables, write_tables
+    from models.errors import DataError
+    from reports.build import check_output_folder
 
+    root = Path(args.dataset)
+    if not root.is_dir():
+        raise DataError("DATASET must be a BIDS dataset folder (impep run --data), but "
+                        + ("this is a file" if root.exists() else "it does not exist"),
+                        path=str(root))
+    out = check_output_folder(Path(args.out) if args.out else root / "derivatives" / "impep")
     console = Console()
-    dataset = load_dataset(args.dataset, strict=not args.lenient)
+    dataset = load_dataset(root, strict=not args.lenient)
     for error in dataset.errors:
         console.print(f"[yellow]skipped:[/yellow] {error}")
     n_subjects = dataset.trials["participant_id"].nunique()
@@ -44,8 +54,7 @@ def _run(args: argparse.Namespace) -> int:
         console.print(table)
         if item.thesis:
             console.print(f"  thesis: {item.thesis}")
-    out = Path(args.out) if args.out else Path(args.dataset) / "derivatives" / "impep"
-    written = write_tables(tables, out, title=f"impep analyze {Path(args.dataset).name}")
+    written = write_tables(tables, out, title=f"impep analyze {root.name}")
     console.print(f"wrote {len(written) - 1} tables (CSV) and {written[-1]}")
     return 0
 

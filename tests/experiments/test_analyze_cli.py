@@ -38,7 +38,29 @@ def test_analyze_writes_the_thesis_tables(study, tmp_path, capsys):
 
 def test_analyze_reports_a_missing_dataset(tmp_path, capsys):
     assert main(["analyze", str(tmp_path / "none")]) == 2
-    assert "not a directory" in capsys.readouterr().err
+    assert "DATASET must be a BIDS dataset folder" in capsys.readouterr().err
+    assert not (tmp_path / "none").exists()          # the default --out was not created
+    (tmp_path / "file").write_text("x")
+    assert main(["analyze", str(tmp_path / "file")]) == 2
+    assert "but this is a file" in capsys.readouterr().err
+
+
+def test_analyze_checks_out_before_loading(study, tmp_path, capsys, monkeypatch):
+    """Review finding 14: an --out that is a file, or lies under one, is one line and exit
+    status 2 before the dataset is loaded (it was a traceback after the analysis)."""
+    import analysis.load
+
+    def not_now(*args, **kwargs):
+        raise AssertionError("the dataset was loaded before --out was checked")
+
+    monkeypatch.setattr(analysis.load, "load_dataset", not_now)
+    (tmp_path / "file").write_text("x")
+    for out, message in ((tmp_path / "file", "--out must be a folder, but this is a file"),
+                         (tmp_path / "file" / "t", "file is a file, not a folder")):
+        assert main(["analyze", str(study), "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("impep analyze: error:") and message in err
+        assert len(err.strip().splitlines()) == 1
 
 
 def test_analyze_lenient_skips_a_damaged_file(study, tmp_path, capsys):
