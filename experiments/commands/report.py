@@ -15,7 +15,8 @@
 
 Each writes ``DIR/report.html`` (figures embedded; open it in any browser), ``report.md``,
 ``report.json`` and every figure and table under ``DIR/figures`` and ``DIR/tables``. Bad
-input (a missing dataset, participant or run folder) is reported in one line, exit status 2.
+input (a missing dataset, participant, fit or run folder, an ``--out`` that is a file or lies
+under one) is reported in one line, exit status 2, before any figure is computed.
 """
 
 from __future__ import annotations
@@ -91,6 +92,14 @@ def _positive(text: str) -> int:
     return value
 
 
+def _seed(text: str) -> int:
+    """A seed for ``numpy.random.default_rng`` and JAX keys: an integer in [0, 2**63)."""
+    value = int(text)
+    if not 0 <= value < 2**63:
+        raise argparse.ArgumentTypeError(f"must be in [0, 2**63), got {value}")
+    return value
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``impep report`` and its four kinds."""
     parser = subparsers.add_parser("report", help="write an HTML/Markdown report",
@@ -102,7 +111,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     thesis.add_argument("--out", type=Path, required=True, metavar="DIR")
     thesis.add_argument("--quick", action="store_true",
                         help="fewer map sizes and repeats for Fig. 4.12")
-    thesis.add_argument("--seed", type=int, default=0, help="seed of every random draw")
+    thesis.add_argument("--seed", type=_seed, default=0, metavar="N",
+                        help="seed of every random draw, in [0, 2**63) (default 0)")
     thesis.set_defaults(func=_thesis)
 
     session = kinds.add_parser("session", help="one participant of a BIDS dataset")

@@ -108,3 +108,39 @@ def test_unknown_participant_and_usage_errors(dataset, tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_info:
         cli.main(["report"])
     assert exit_info.value.code == 2
+
+
+def test_thesis_seed_is_range_checked(capsys):
+    """Review finding 15: a negative seed was a numpy traceback after minutes of work."""
+    for bad in ("-1", str(2**63), "abc"):
+        with pytest.raises(SystemExit) as exit_info:
+            cli.main(["report", "thesis", "--out", "x", "--seed", bad])
+        assert exit_info.value.code == 2
+        assert "argument --seed" in capsys.readouterr().err
+    args = cli.build_parser().parse_args(["report", "thesis", "--out", "x",
+                                          "--seed", str(2**63 - 1)])
+    assert args.seed == 2**63 - 1
+
+
+@pytest.mark.parametrize("kind", ["thesis", "session", "study", "simulation"])
+def test_out_is_checked_before_any_work(kind, dataset, tmp_path, capsys, monkeypatch):
+    """Review finding 14: an --out that is a file, or lies under one, is refused in one line
+    with exit status 2 before a figure is computed or a dataset loaded."""
+    import analysis.load
+
+    def not_now(*args, **kwargs):
+        raise AssertionError("work started before --out was checked")
+
+    monkeypatch.setattr(F, "compute_direct_vision", not_now)
+    monkeypatch.setattr(analysis.load, "load_dataset", not_now)
+    run = make_run_folder(tmp_path / "run")
+    inputs = {"thesis": [], "session": [str(dataset), "--participant", "01"],
+              "study": [str(dataset)], "simulation": [str(run)]}[kind]
+    (tmp_path / "file").write_text("x")
+    for out, message in ((tmp_path / "file", "--out must be a folder, but this is a file"),
+                         (tmp_path / "file" / "report", "file is a file, not a folder")):
+        assert cli.main(["report", kind, *inputs, "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("impep report: error:") and message in err, err
+        assert len(err.strip().splitlines()) == 1
+    assert (tmp_path / "file").read_text() == "x"
