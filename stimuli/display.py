@@ -261,6 +261,24 @@ class Display:
         result = self.distance_cm / np.cos(e) ** 2 * np.pi / 180 / pixel
         return float(result) if np.ndim(result) == 0 else result
 
+    def min_period_deg(self) -> float:
+        """The shortest grating period the display can draw, deg: two pixels at fixation.
+
+        A period needs at least two pixels, one for the light and one for the dark half (the
+        Nyquist limit of the pixel grid); a shorter one is drawn as aliased noise. A pixel
+        subtends the most visual angle at the screen centre (:meth:`pixels_per_degree` grows
+        as ``sec^2`` of the eccentricity), and the coarser of the two pixel axes counts, so
+        this limit holds everywhere on the screen and for every bar orientation.
+
+        Examples
+        --------
+        >>> round(Display.preset("thesis-crt").min_period_deg(), 4)
+        0.1263
+        """
+        finest = min(self.pixels_per_degree(0.0, "horizontal"),
+                     self.pixels_per_degree(0.0, "vertical"))
+        return 2.0 / finest
+
     def pixel_centres_cm(self, columns, rows) -> tuple[np.ndarray, np.ndarray]:
         """Screen position (x right, y up, cm from the centre) of pixel centres.
 

@@ -58,6 +58,7 @@ __all__ = [
     "PlaidParams",
     "GratingFrames",
     "aperture_array",
+    "check_displayable",
     "plaid",
     "michelson_contrast",
     "visual_preset",
@@ -123,6 +124,12 @@ def _check_common(params) -> None:
     check_range("period_deg", params.period_deg, low=0, low_inclusive=False)
     check_range("aperture_diameter_deg", params.aperture_diameter_deg, low=0,
                 low_inclusive=False, high=90)
+    # an aperture narrower than one period shows part of a bar, not a grating whose motion
+    # can be judged (thesis: 2.6 deg apertures, 1.1 deg period; the plaid region is 5 deg)
+    if params.aperture_diameter_deg < params.period_deg:
+        raise ConfigError(f"aperture_diameter_deg must be >= period_deg ({params.period_deg:g}"
+                          f" deg): an aperture must show at least one whole period, got "
+                          f"{params.aperture_diameter_deg:g}")
     check_range("low_cd_m2", params.low_cd_m2, low=0)
     check_range("high_cd_m2", params.high_cd_m2, low=params.low_cd_m2, low_inclusive=False)
     if params.background_cd_m2 is not None:
@@ -517,6 +524,37 @@ def _disc_patch(display: Display, centre_deg: tuple[float, float], diameter_deg:
                   components, 1.0 / local_ppd)
 
 
+def check_displayable(display: Display, params: ApertureArrayParams | PlaidParams) -> None:
+    """Refuse a grating the display cannot draw: a period shorter than two pixels.
+
+    :func:`aperture_array` and :func:`plaid` call this; a protocol checker can call it to
+    refuse such a stimulus when the protocol is loaded, before a session starts.
+
+    Parameters
+    ----------
+    display : Display
+    params : ApertureArrayParams or PlaidParams
+
+    Raises
+    ------
+    ConfigError
+        If ``params.period_deg`` is below :meth:`Display.min_period_deg` (0.126 deg on the
+        thesis CRT: the period of 1.1 deg spans 17 pixels there).
+
+    Examples
+    --------
+    >>> check_displayable(Display.preset("thesis-crt"), PlaidParams(period_deg=0.0001))
+    Traceback (most recent call last):
+    ...
+    models.errors.ConfigError: period_deg must be >= 0.1263 deg on display thesis-crt ...
+    """
+    limit = display.min_period_deg()
+    if params.period_deg < limit:
+        raise ConfigError(f"period_deg must be >= {limit:.4g} deg on display "
+                          f"{display.name or 'of this size'} (two pixels at fixation, the "
+                          f"Nyquist limit of its pixel grid), got {params.period_deg:g}")
+
+
 def _resolve_display(display: Display | str) -> Display:
     if isinstance(display, str):
         return Display.preset(display)
@@ -566,8 +604,9 @@ def aperture_array(display: Display | str, params: ApertureArrayParams | None = 
     Raises
     ------
     ConfigError
-        On invalid parameters, luminances the display cannot show, or an array that does not
-        fit on the display.
+        On invalid parameters, luminances the display cannot show, a period shorter than two
+        of its pixels (:func:`check_displayable`), or an array that does not fit on the
+        display.
 
     References
     ----------
@@ -581,6 +620,7 @@ def aperture_array(display: Display | str, params: ApertureArrayParams | None = 
     params = params if params is not None else ApertureArrayParams()
     if overrides:
         params = params.replace(**overrides)
+    check_displayable(display, params)
     centres = params.aperture_centres_deg()
     patches = [
         _disc_patch(display, tuple(centres[r, c]), params.aperture_diameter_deg,
@@ -625,6 +665,7 @@ def plaid(display: Display | str, params: PlaidParams | None = None, **overrides
     params = params if params is not None else PlaidParams()
     if overrides:
         params = params.replace(**overrides)
+    check_displayable(display, params)
     patch = _disc_patch(display, (0.0, 0.0), params.aperture_diameter_deg, (0, 1))
     amplitude = (params.high_cd_m2 - params.low_cd_m2) / 4
     return _assemble(display, params, [patch], (amplitude, amplitude))

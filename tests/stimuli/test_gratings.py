@@ -19,6 +19,7 @@ from stimuli.gratings import (
     ApertureArrayParams,
     PlaidParams,
     aperture_array,
+    check_displayable,
     michelson_contrast,
     plaid,
     visual_preset,
@@ -372,6 +373,7 @@ def test_presets_cover_the_thesis_conditions():
     ({"period_deg": 0.0}, "period_deg"),
     ({"cycle_frames": 2.5}, "cycle_frames"),
     ({"waveform": "triangle"}, "waveform"),
+    ({"aperture_diameter_deg": 1.0}, "at least one whole period"),
 ])
 def test_parameter_validation(change, match):
     with pytest.raises(ConfigError, match=match):
@@ -387,6 +389,27 @@ def test_display_limits_are_enforced():
     with pytest.raises(ConfigError, match="display"):
         aperture_array(42)
     assert aperture_array("thesis-crt").display == CRT
+
+
+def test_periods_below_two_pixels_are_refused():
+    """Review finding 26: a period under the pixel grid's Nyquist limit (two pixels at
+    fixation, 2 / 15.832 = 0.1263 deg on the thesis CRT) would be drawn as aliased noise."""
+    limit = CRT.min_period_deg()
+    assert limit == pytest.approx(2 / (36.0 * math.pi / 180 / (40.64 / 1024)), rel=1e-12)
+    for build, params in ((aperture_array, ApertureArrayParams(period_deg=0.0001)),
+                          (plaid, PlaidParams(period_deg=0.0001)),
+                          (plaid, PlaidParams(period_deg=0.999 * limit))):
+        with pytest.raises(ConfigError, match=r"period_deg must be >= 0\.1263 deg on display "
+                                              r"thesis-crt .*got"):
+            build(CRT, params)
+    movie = plaid(CRT, period_deg=1.001 * limit, fixation_diameter_deg=0.0, duration_s=0.1)
+    assert movie.frame(0).std() > 0                           # just above it: drawn
+    # non-square pixels: the coarser (horizontal, 0.05 cm) axis sets the limit
+    wide = Display(800, 600, 40.0, 20.0, 57.0, 60.0, name="wide-pixels")
+    assert wide.min_period_deg() == pytest.approx(2 * 0.05 / (57.0 * math.pi / 180))
+    check_displayable(wide, PlaidParams(period_deg=0.101))
+    with pytest.raises(ConfigError, match="wide-pixels"):
+        check_displayable(wide, PlaidParams(period_deg=0.1))
 
 
 def test_benchmark_references_compute_the_same_frame():
