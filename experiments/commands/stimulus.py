@@ -4,7 +4,8 @@
 ``exp3-plaid-up``, ``alternating-left-to-right``) or a protocol (a shipped name such as
 ``exp1-aperture-coherence`` or a ``.toml`` path) with ``--trial N`` (1-based, in the order the
 session would present them for ``--participant`` / ``--session``, or ``--seed``; protocols
-that depend on the pre-run need ``--orientation a/b``).
+that depend on the pre-run need the subject's orientation, written with ``=`` because it
+starts with a minus sign: ``--orientation=-45/+45``).
 
 * ``impep stimulus preview SOURCE --trial N --frame K --out frame.png``: one frame as the
   display would be driven (grey levels through its calibration; ``--stretch`` maps the
@@ -17,7 +18,8 @@ that depend on the pre-run need ``--orientation a/b``).
 * ``impep stimulus list``: the presets and the shipped protocols.
 
 Every output records what made it (source, trial, parameters, seed): PNG text chunks, and a
-``<file>.json`` beside WAV, GIF and MP4 files.
+``<file>.json`` beside WAV, GIF and MP4 files. ``--out`` is checked before anything is
+rendered: a wrong file ending, a folder, or a path under a file is a one-line error.
 """
 
 from __future__ import annotations
@@ -92,8 +94,9 @@ def resolve_source(source: str, *, trial: int | None = None, display: str | None
         meta = {"source": source, "kind": "audio preset", "seed": audio_seed,
                 "params": dataclasses.asdict(params)}
         return ResolvedStimulus(source, None, params, audio_seed, 0.0, meta)
-    return _resolve_protocol(source, trial or 1, display, participant, session, seed,
-                             orientation)
+    # 0 is an out-of-range trial number, not "the default": only None means trial 1
+    return _resolve_protocol(source, 1 if trial is None else trial, display, participant,
+                             session, seed, orientation)
 
 
 def _resolve_protocol(source, number, display, participant, session, seed, orientation):
@@ -115,9 +118,10 @@ def _resolve_protocol(source, number, display, participant, session, seed, orien
     dependency = None
     if protocol.depends_on is not None:
         if orientation is None:
+            # with '=': argparse takes a separate value starting with '-' for an option
             raise ConfigError(f"{protocol.name} takes each subject's orientation from "
-                              f"{protocol.depends_on.protocol}: pass --orientation a/b "
-                              "(e.g. -45/+45)")
+                              f"{protocol.depends_on.protocol}: pass --orientation=A/B "
+                              "(e.g. --orientation=-45/+45)")
         dependency = {protocol.depends_on.factor: orientation}
     trials = make_trial_list(protocol, session_seed, dependency=dependency)
     if not 1 <= number <= len(trials):
@@ -166,6 +170,14 @@ def _need_frames(resolved: ResolvedStimulus):
     return resolved.frames
 
 
+def _check_out(path: Path, suffixes: tuple[str, ...]) -> Path:
+    """Refuse a bad ``--out`` before anything is rendered (imported here: reports.build
+    pulls in pandas, which every ``impep`` start-up would otherwise pay for)."""
+    from reports.build import check_output_file
+
+    return check_output_file(path, suffixes=suffixes)
+
+
 def _to_image(frames, frame: np.ndarray | None, *, stretch: bool, k: int | None = None,
               fixation: bool = False) -> np.ndarray:
     """uint8 image of frame ``k`` (or the cue screen): driven grey levels, or stretched."""
@@ -188,6 +200,7 @@ def _preview(args: argparse.Namespace) -> int:
     from PIL import Image
     from PIL.PngImagePlugin import PngInfo
 
+    out = _check_out(args.out, (".png",))
     resolved = _resolve_from_args(args)
     frames = _need_frames(resolved)
     if args.time is not None:
@@ -201,9 +214,6 @@ def _preview(args: argparse.Namespace) -> int:
         frames.time_of(k)  # validates the index
         image = _to_image(frames, None, stretch=args.stretch, k=k)
         what = f"frame {k} (t = {frames.time_of(k):.4f} s)"
-    out = Path(args.out)
-    if out.suffix.lower() != ".png":
-        raise ConfigError(f"--out must be a .png file, got {out}")
     info = PngInfo()
     meta = {**resolved.metadata, "frame": None if args.fixation else k, "stretch": args.stretch}
     info.add_text("impep", json.dumps(meta, default=str))
@@ -221,6 +231,8 @@ def _preview(args: argparse.Namespace) -> int:
 
 
 def _movie(args: argparse.Namespace) -> int:
+    out = _check_out(args.out, (".gif", ".mp4"))
+    _check_out(Path(f"{out}.json"), ())
     resolved = _resolve_from_args(args)
     frames = _need_frames(resolved)
     fixation_s = resolved.fixation_s if args.fixation_s is None else args.fixation_s
@@ -236,10 +248,7 @@ def _movie(args: argparse.Namespace) -> int:
         last = min(frames.n_frames, first + max(1, math.ceil(args.duration_s * frames.fps)))
     if not 0 < args.scale <= 4:
         raise ConfigError(f"--scale must be within ]0, 4], got {args.scale}")
-    out = Path(args.out)
     suffix = out.suffix.lower()
-    if suffix not in (".gif", ".mp4"):
-        raise ConfigError(f"--out must end in .gif or .mp4, got {out}")
     out.parent.mkdir(parents=True, exist_ok=True)
 
     def images():
@@ -312,6 +321,8 @@ def _audio(args: argparse.Namespace) -> int:
     from stimuli.audio import level_db_spl, panned_noise, write_wav
     from stimuli.spatial import HRIRSet
 
+    out = _check_out(args.out, (".wav",))
+    _check_out(Path(f"{out}.json"), ())
     resolved = _resolve_from_args(args)
     if resolved.audio is None:
         raise ConfigError(f"{resolved.label} has no sound (try impep stimulus preview)")
@@ -329,9 +340,6 @@ def _audio(args: argparse.Namespace) -> int:
     if hrirs is not None and args.sample_rate_hz is None:
         params = params.replace(sample_rate_hz=int(round(hrirs.fs)))
     trial = panned_noise(params, resolved.audio_seed, binaural=args.binaural, hrirs=hrirs)
-    out = Path(args.out)
-    if out.suffix.lower() != ".wav":
-        raise ConfigError(f"--out must be a .wav file, got {out}")
     out.parent.mkdir(parents=True, exist_ok=True)
     meta = {**resolved.metadata, "audio": trial.metadata(),
             "hrir": str(args.hrir) if args.hrir else None}
@@ -397,7 +405,8 @@ def _add_source(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=_seed, metavar="N",
                         help="session seed (protocols) or noise seed (audio presets)")
     parser.add_argument("--orientation", metavar="A/B",
-                        help="the pre-run orientation for protocols that depend on it")
+                        help="the pre-run orientation for protocols that depend on it; write "
+                             "it with '=' when it starts with '-': --orientation=-45/+45")
     parser.add_argument("--display", metavar="PRESET",
                         help="display preset (default: the protocol's, or thesis-crt)")
 

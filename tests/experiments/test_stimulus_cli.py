@@ -3,15 +3,18 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
 from PIL import Image
 
 from experiments import cli
+from experiments.commands import stimulus as stimulus_command
 from experiments.commands.stimulus import resolve_source
 from experiments.protocol import load_protocol
 from experiments.runner import build_stimulus, derive_seed, make_trial_list
+from models.errors import ConfigError
 from stimuli.audio import audio_preset, level_db_spl, panned_noise, read_wav
 from stimuli.gratings import aperture_array, visual_preset
 
@@ -150,6 +153,67 @@ def test_bad_requests_are_one_line_errors(tmp_path, capsys, monkeypatch, args, m
     monkeypatch.chdir(tmp_path)
     status, _, err = _run(capsys, *args)
     assert status == 2 and message in err and err.count("\n") == 1
+
+
+def test_the_orientation_advice_can_be_typed(tmp_path, capsys):
+    """Review finding 19: the example the error gives is a command line argparse accepts
+    (``--orientation -45/+45`` is refused: the value starts with '-')."""
+    out = str(tmp_path / "x.png")
+    status, _, err = _run(capsys, "preview", "context-visual-on-auditory", "--out", out)
+    assert status == 2
+    advice = re.search(r"e\.g\. (--orientation=\S+)\)", err)
+    assert advice, err
+    status, text, err = _run(capsys, "preview", "context-visual-on-auditory", advice.group(1),
+                             "--out", out)
+    assert status == 0, err
+    with Image.open(out) as image:
+        assert json.loads(image.text["impep"])["trial"]["orientation"] == "-45/+45"
+    with pytest.raises(SystemExit):
+        cli.main(["stimulus", "preview", "--help"])
+    assert "--orientation=-45/+45" in " ".join(capsys.readouterr().out.split())
+
+
+def test_trial_zero_is_out_of_range_not_trial_one(tmp_path, capsys):
+    """Review finding 20: ``--trial 0`` used to show trial 1 (``trial or 1``)."""
+    out = tmp_path / "x.png"
+    status, _, err = _run(capsys, "preview", "exp1-aperture-coherence", "--trial", "0",
+                          "--out", str(out))
+    assert status == 2 and "--trial must be within [1, 48]" in err and "got 0" in err
+    assert not out.exists()
+    with pytest.raises(ConfigError, match="got 0"):
+        resolve_source("exp1-aperture-coherence", trial=0)
+    assert resolve_source("exp1-aperture-coherence").metadata["trial"]["number"] == 1
+
+
+@pytest.mark.parametrize("action, source, name", [
+    ("preview", "exp3-plaid-up", "f.png"),
+    ("movie", "exp3-plaid-up", "f.gif"),
+    ("audio", "alternating-left-to-right", "f.wav"),
+])
+def test_out_is_checked_before_anything_is_rendered(tmp_path, capsys, monkeypatch, action,
+                                                    source, name):
+    """Review finding 14: ``--out`` under a file, or naming a folder, is one line, exit 2,
+    before the stimulus is resolved or rendered."""
+    def not_now(*args, **kwargs):
+        raise AssertionError("the stimulus was resolved before --out was checked")
+
+    monkeypatch.setattr(stimulus_command, "resolve_source", not_now)
+    (tmp_path / "file").write_text("x")
+    (tmp_path / name).mkdir()
+    for out, message in ((tmp_path / "file" / name, "file is a file, not a folder"),
+                         (tmp_path / name, "must be a file, but this is a folder")):
+        status, _, err = _run(capsys, action, source, "--out", str(out))
+        assert status == 2 and message in err and err.count("\n") == 1, err
+
+
+def test_a_period_below_two_pixels_is_refused(tmp_path, capsys):
+    """Review finding 26: a protocol grating of 0.0001 deg is not previewed as noise."""
+    text = load_protocol("exp1-aperture-coherence").source_path.read_text()
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace("period_deg = 1.1", "period_deg = 0.0001"))
+    status, _, err = _run(capsys, "preview", str(bad), "--out", str(tmp_path / "x.png"))
+    assert status == 2 and "period_deg must be >= 0.1263 deg" in err and err.count("\n") == 1
+    assert not (tmp_path / "x.png").exists()
 
 
 def test_list_and_bare_command(capsys):
