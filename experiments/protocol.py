@@ -644,6 +644,7 @@ def _check_stimulus_api(p: Protocol, label: str) -> None:
     import dataclasses
 
     from stimuli.display import DISPLAY_PRESETS, frame_schedule
+    from stimuli.gratings import check_displayable
 
     if p.stimulus.display not in DISPLAY_PRESETS:
         _fail(label, "stimulus.display", f"unknown display preset {p.stimulus.display!r} "
@@ -666,6 +667,10 @@ def _check_stimulus_api(p: Protocol, label: str) -> None:
     except (ConfigError, TypeError, ValueError) as exc:
         _fail(label, "stimulus.visual.params", str(exc))
     display = DISPLAY_PRESETS[p.stimulus.display]
+    try:
+        check_displayable(display, params)
+    except ConfigError as exc:
+        _fail(label, "stimulus.visual.params.period_deg", str(exc))
     try:
         frame_schedule(display, params.fps, exact=visual.exact_timing)
     except ConfigError as exc:

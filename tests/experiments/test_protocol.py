@@ -138,6 +138,8 @@ BAD = [
      "stimulus.visual.params.direction", "set per trial"),
     ("invalid-grating-value", PRERUN, "spacing_deg = 6.5", "spacing_deg = 2.0",
      "stimulus.visual.params", "spacing_deg"),
+    ("undrawable-grating", PRERUN, "period_deg = 1.1", "period_deg = 0.0001",
+     "stimulus.visual.params.period_deg", "two pixels at fixation"),
     ("same-keys", PRERUN, 'key_b = "p"', 'key_b = "q"', "response.key_b", "must differ"),
     ("unknown-key", PRERUN, 'key_a = "q"', 'key_a = "Esc"', "response.key_a", "unknown key"),
     ("report-without-visual", PRERUN, 'levels = ["left", "right"]', 'levels = ["left", "none"]',
