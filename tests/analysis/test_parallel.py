@@ -27,12 +27,12 @@ def test_a_mistyped_scheduler_is_a_config_error_naming_the_choices(scheduler):
 
 
 def test_dask_refusing_an_address_is_a_config_error(monkeypatch):
-    import distributed
+    import dask.distributed  # map_jobs imports Client from here
 
     def refuse(address, **_):
         raise ValueError(f"missing port number in address {address!r}")
 
-    monkeypatch.setattr(distributed, "Client", refuse)
+    monkeypatch.setattr(dask.distributed, "Client", refuse)
     with pytest.raises(ConfigError, match="cannot reach the dask scheduler.*missing port"):
         map_jobs(abs, [-1, 2], scheduler="tcp://127.0.0.1:8786")
     assert map_jobs(abs, [-1, 2], scheduler="serial") == [1, 2]
