@@ -50,7 +50,7 @@ import json
 import math
 import warnings
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
@@ -75,12 +75,15 @@ __all__ = [
     "DEFAULT_FREE",
     "DEFAULT_PROFILED",
     "EXACT_HELD",
+    "FLAT_RANGE",
+    "FLAT_TOLERANCE",
     "OBSERVERS",
     "ObserverFit",
     "RecoveryReport",
     "SubjectData",
     "default_priors",
     "fit_observer",
+    "informed_parameters",
     "observer_class",
     "population_posterior",
     "read_recovery",
@@ -307,6 +310,8 @@ def _subject_loglik(job: _SubjectJob) -> tuple[Callable, Callable, dict[str, flo
 
 def _fit_subject(job: _SubjectJob) -> Posterior:
     loglik, pointwise, profiled = _subject_loglik(job)
+    start = [{**job.fixed.flat(), **profiled}[n] for n in job.space.names]
+    flat = _flat_parameters(loglik, job.space, start)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", ConvergenceWarning)
         posterior = sample(loglik, job.space, n_walkers=job.n_walkers, n_steps=job.n_steps,
@@ -317,6 +322,7 @@ def _fit_subject(job: _SubjectJob) -> Posterior:
                            log_likelihood_one=lambda row: float(loglik(row[None, :])[0]))
     del caught  # recorded in posterior.warnings; not re-emitted from worker processes
     posterior.info["profiled"] = profiled
+    posterior.info["flat"] = flat  # reported by fit_observer, for all subjects at once
     return posterior
 
 
@@ -474,7 +480,12 @@ class ObserverFit:
     scheduler : str
         How stage 1 ran (``"serial"``, ``"local"`` or the scheduler address).
     warnings : list of str
-        Convergence warnings of the runs (subject-prefixed).
+        Warnings of the runs (subject-prefixed): a flat log-likelihood in a free parameter
+        (first), then convergence.
+    flat : dict of str to tuple of str
+        Free parameters in which a subject's log-likelihood did not change across the prior's
+        5-95 % range (:data:`FLAT_TOLERANCE`), with those subjects: their posteriors are their
+        priors.
     """
 
     observer: str
@@ -490,6 +501,7 @@ class ObserverFit:
     scheduler: str
     max_samples: int
     warnings: list[str]
+    flat: dict[str, tuple[str, ...]] = field(default_factory=dict)
 
     def _subject_samples(self, subject: str) -> tuple[np.ndarray, np.ndarray]:
         flat = _thinned(self.per_subject[subject].flat(), self.max_samples)
@@ -879,6 +891,118 @@ def _predictive(cls: type, base: Mapping[str, float], names: tuple[str, ...],
     return pd.DataFrame(rows)
 
 
+def informed_parameters(observer: Any, dataset: Any) -> tuple[str, ...]:
+    """The observer parameters that every subject's trials inform (what can be fitted).
+
+    The observer's ``uninformed_parameters`` rules (:mod:`models.observers`) applied to all
+    its parameters -- the usual free ones (:data:`DEFAULT_FREE`) first, then the others, the
+    grid-profiled ones (:data:`DEFAULT_PROFILED`) left out -- for each subject; a parameter is
+    kept when no subject lacks what it needs. The coherence log-odds terms kept are ones the
+    trials tell apart together, so the whole tuple can be fitted at once.
+
+    Parameters
+    ----------
+    observer : observer class, instance or name in :data:`OBSERVERS`
+    dataset
+        As for :func:`fit_observer`.
+
+    Returns
+    -------
+    tuple of str
+        Flat parameter names (all of them for an observer without such rules).
+
+    Examples
+    --------
+    >>> from models.observers import ObserverTrial
+    >>> trials = [ObserverTrial(orientation_deg=(-45, 45), visual_direction=d)
+    ...           for d in ("left", "right")]
+    >>> observer = BistableCoherenceObserver(seed=2)
+    >>> names = informed_parameters(observer, {"01": (trials, [observer.simulate(t)
+    ...                                                      for t in trials])})
+    >>> names[:3], "separation_slope" in names, "horizontal_bias" in names
+    (('coherence_bias', 'rightward_bias', 'mean_dwell_s'), False, False)
+    """
+    cls = observer_class(observer)
+    return _informed(cls, _as_subject_data(dataset, cls))
+
+
+def _candidates(cls: type) -> list[str]:
+    usual = list(DEFAULT_FREE.get(cls.__name__, ()))
+    profiled = set(DEFAULT_PROFILED.get(cls.__name__, {}))
+    return usual + [n for n in cls.params_type.names() if n not in usual and n not in profiled]
+
+
+def _informed(cls: type, subjects: Sequence[SubjectData]) -> tuple[str, ...]:
+    rules = getattr(cls, "uninformed_parameters", None)
+    candidates = _candidates(cls)
+    if rules is None:
+        return tuple(candidates)
+    lacking: set[str] = set()
+    for data in subjects:
+        lacking |= set(rules(data.trials, data.responses, candidates))
+    return tuple(n for n in candidates if n not in lacking)
+
+
+def _check_design(cls: type, subjects: Sequence[SubjectData], names: Sequence[str]) -> None:
+    """Refuse free parameters that some subject's trials cannot inform (their posterior would
+    be the prior): :class:`DataError` naming each, what it needs, the subjects, and what the
+    data do inform."""
+    rules = getattr(cls, "uninformed_parameters", None)
+    if rules is None:  # an observer without design rules: the likelihood check still runs
+        return
+    gaps: dict[str, dict[str, str]] = {}
+    for data in subjects:
+        for name, reason in rules(data.trials, data.responses, list(names)).items():
+            gaps.setdefault(name, {})[data.subject] = reason
+    if not gaps:
+        return
+    parts = []
+    for name in [n for n in names if n in gaps]:
+        by_subject = gaps[name]
+        who = ("every subject" if len(by_subject) == len(subjects) else
+               "subject" + ("s " if len(by_subject) > 1 else " ") + ", ".join(by_subject))
+        parts.append(f"{name} {next(iter(by_subject.values()))} [{who}]")
+    informed = list(_informed(cls, subjects))
+    # the free parameters not refused pass the same rules on their own (the log-odds terms
+    # are accepted in a fixed order, each against those accepted before it)
+    kept = [n for n in names if n not in gaps]
+    raise DataError(
+        f"these data cannot inform {len(gaps)} of the {len(names)} free parameters of "
+        f"{cls.__name__} (fitted, their posteriors would be their priors): "
+        + "; ".join(parts)
+        + f". Parameters these data inform: {', '.join(informed) or 'none'}. Fit only those "
+          "(priors for them alone, or impep fit observer --params "
+        + (",".join(kept) if kept else "NAME,NAME") + ")")
+
+
+#: Width of a free parameter's move in the flat-likelihood check: its prior's 5-95 % range.
+FLAT_RANGE = (0.05, 0.95)
+
+#: The log-likelihood counts as flat in a parameter when it changes by less than this across
+#: :data:`FLAT_RANGE` (the others at their starting values).
+FLAT_TOLERANCE = 1e-9
+
+
+def _flat_parameters(loglik: Callable, space: ParameterSpace, start: Sequence[float],
+                     ) -> list[str]:
+    """Free parameters in which ``loglik`` does not change (by :data:`FLAT_TOLERANCE`) at the
+    5 %, 50 % and 95 % points of the prior, the others held at ``start``: the data carry no
+    information on them, whatever the design rules said."""
+    start = np.asarray(start, dtype=float)
+    rows = []
+    for j, prior in enumerate(space.priors):
+        for q in (FLAT_RANGE[0], 0.5, FLAT_RANGE[1]):
+            row = start.copy()
+            row[j] = float(prior.ppf(q))
+            rows.append(row)
+    values = np.asarray(loglik(np.array(rows)), dtype=float).reshape(space.n_params, 3)
+    flat = []
+    for name, row in zip(space.names, values, strict=True):
+        if np.all(np.isfinite(row)) and np.ptp(row) < FLAT_TOLERANCE:
+            flat.append(name)
+    return flat
+
+
 def _check_settings(space: ParameterSpace, *, n_walkers: int, n_steps: int, burn: int | None,
                     population_steps: int, max_samples: int, n_predictive: int,
                     pointwise_draws: int) -> None:
@@ -967,7 +1091,19 @@ def fit_observer(observer: Any, dataset: Any, priors: Mapping[str, Any] | None =
         of range (walkers, steps, population steps, burn-in, predictive draws, scheduler) --
         all checked before any subject is fitted.
     DataError
-        When a subject has no trials, or a hierarchical fit has fewer than 2 subjects.
+        When a subject has no trials, a hierarchical fit has fewer than 2 subjects, or some
+        subject's trials cannot inform a free parameter (the observer's
+        ``uninformed_parameters`` rules: auditory parameters without audio_direction trials,
+        slopes with one grating orientation, direction biases without both directions, ...);
+        the message names each, what it needs, and the parameters the data do inform
+        (:func:`informed_parameters`).
+
+    Notes
+    -----
+    Besides those design rules, each subject's log-likelihood is evaluated at the 5 %, 50 %
+    and 95 % points of each free parameter's prior (the others at their starting values);
+    where it changes by less than :data:`FLAT_TOLERANCE`, the fit warns (first in
+    ``warnings``; ``flat``): the data do not inform that parameter.
     """
     cls = observer_class(observer)
     if fixed is None:
@@ -978,15 +1114,16 @@ def fit_observer(observer: Any, dataset: Any, priors: Mapping[str, Any] | None =
                           f"{type(fixed).__name__}")
     priors = default_priors(cls) if priors is None else dict(priors)
     space = _check_priors(cls, priors)
-    _check_settings(space, n_walkers=n_walkers, n_steps=n_steps, burn=burn,
-                    population_steps=population_steps, max_samples=max_samples,
-                    n_predictive=n_predictive, pointwise_draws=pointwise_draws)
     subjects = _as_subject_data(dataset, cls)
     if not subjects:
         raise DataError("the dataset has no subjects with trials for this observer")
     labels = [s.subject for s in subjects]
     if len(set(labels)) != len(labels):
         raise DataError(f"subject labels must be unique, got {labels}")
+    _check_design(cls, subjects, space.names)
+    _check_settings(space, n_walkers=n_walkers, n_steps=n_steps, burn=burn,
+                    population_steps=population_steps, max_samples=max_samples,
+                    n_predictive=n_predictive, pointwise_draws=pointwise_draws)
     if hierarchical and len(subjects) < 2:
         raise DataError(f"a hierarchical fit needs at least 2 subjects, got {len(subjects)} "
                         f"({', '.join(labels)}); fit per subject (hierarchical=False, "
@@ -1024,9 +1161,22 @@ def fit_observer(observer: Any, dataset: Any, priors: Mapping[str, Any] | None =
         messages += [f"population: {w.message}" for w in caught]
         weights = dict(zip(labels, _shrinkage_weights(posteriors, space, population,
                                                       max_samples), strict=True))
+    flat: dict[str, tuple[str, ...]] = {}
+    for label, posterior in per_subject.items():
+        for name in posterior.info.get("flat", ()):
+            flat[name] = (*flat.get(name, ()), label)
+    flat = {n: flat[n] for n in space.names if n in flat}
+    lo, hi = (f"{100 * q:g} %" for q in FLAT_RANGE)
+    messages[:0] = [
+        f"subject{'s' if len(who) > 1 else ''} {', '.join(who)}: the log-likelihood does not "
+        f"change when {name} moves across its prior's {lo} - {hi} range "
+        f"({prior.ppf(FLAT_RANGE[0]):.4g} to {prior.ppf(FLAT_RANGE[1]):.4g}): the data do not "
+        f"inform {name}, its posterior is its prior"
+        for name, prior in zip(space.names, space.priors, strict=True)
+        if (who := flat.get(name))]
     fit = ObserverFit(cls.__name__, space.names, fixed, space, tuple(labels), per_subject,
                       population, weights, pd.DataFrame(), int(seed), how, max_samples,
-                      messages)
+                      messages, flat)
     if n_predictive > 0:
         rng = np.random.default_rng(children[-1])
         tables = []

@@ -869,6 +869,102 @@ def _bistable_loglik(p: BistableCoherenceParams, data: _BistableData) -> np.ndar
     return np.bincount(data.trial, weights=trans + dwell, minlength=data.n_trials)
 
 
+# --------------------------------------------------------------------------------------------
+# Which parameters a design informs (checked before a fit: analysis.fit.fit_observer)
+
+#: The terms of the coherence log-odds ``eta`` (:class:`BistableCoherenceParams`), in the order
+#: in which :func:`_eta_gaps` accepts them: each is linear in one trial feature.
+_ETA_TERMS = ("coherence_bias", "separation_slope", "asymmetry_slope", "horizontal_bias",
+              "rightward_bias", "audio_weight")
+
+
+def _values(values, unit: str = "") -> str:
+    shown = sorted({round(float(v), 3) for v in values})
+    text = ", ".join(f"{v:g}" for v in shown[:6]) + (", ..." if len(shown) > 6 else "")
+    return f"{text}{unit}" if shown else "none"
+
+
+def _eta_gaps(trials: Sequence[ObserverTrial], free: Sequence[str], prefix: str = "",
+              ) -> dict[str, str]:
+    """Free ``eta`` terms that ``trials`` (with a visual stimulus) cannot tell apart.
+
+    ``eta`` is linear in its terms, so a set of them is identified by these trials exactly
+    when their feature columns (1, -sep/90, -asym/90, horizontal, rightward, congruence) are
+    linearly independent over the trials. The free terms are taken in :data:`_ETA_TERMS`
+    order and a term whose column is zero or a combination of the columns already accepted
+    is reported (with the terms it moves with), so that the accepted ones are a set these
+    trials identify whatever order the caller lists them in.
+    """
+    names = [n for n in _ETA_TERMS if f"{prefix}{n}" in set(free)]
+    if not names:
+        return {}
+    features = np.array([_trial_features(t) for t in trials], dtype=float).reshape(-1, 5)
+    separation, asymmetry, horizontal, rightward, congruence = features.T
+    columns = {"coherence_bias": np.ones(len(trials)), "separation_slope": -separation / 90.0,
+               "asymmetry_slope": -asymmetry / 90.0, "horizontal_bias": horizontal,
+               "rightward_bias": rightward, "audio_weight": congruence}
+    directions = _values([]) if not trials else ", ".join(sorted(
+        {f"{t.visual_direction}{' (plaid)' if t.stimulus_kind == 'plaid' else ''}"
+         for t in trials}))
+    need = {
+        "coherence_bias": "needs trials with a visual stimulus (these data have none)",
+        "separation_slope": "needs trials at two or more angular separations of the gratings "
+                            f"(these have {_values(separation, ' deg')})",
+        "asymmetry_slope": "needs two or more asymmetries of the grating pair about the motion "
+                           f"axis (these have {_values(asymmetry, ' deg')})",
+        "horizontal_bias": "needs both horizontal (left, right) and vertical (up, down) global "
+                           f"motion (these have {directions})",
+        "rightward_bias": "needs both leftward and rightward aperture trials (these have "
+                          f"{directions})",
+        "audio_weight": "needs trials whose sound moves with and against the visual motion "
+                        f"(audio-visual congruence {_values(congruence)})",
+    }
+    accepted: list[str] = []
+    out = {}
+    for name in names:
+        column = columns[name]
+        if not len(trials) or np.max(np.abs(column)) < 1e-12:
+            out[f"{prefix}{name}"] = f"{need[name]}: its term is 0 in every trial"
+            continue
+        if accepted:
+            basis = np.column_stack([columns[a] for a in accepted])
+            coefficients, *_ = np.linalg.lstsq(basis, column, rcond=None)
+            residual = np.linalg.norm(basis @ coefficients - column)
+            if residual <= 1e-9 * np.linalg.norm(column):
+                partners = [f"{prefix}{a}" for a, c in zip(accepted, coefficients, strict=True)
+                            if abs(c) > 1e-9]
+                out[f"{prefix}{name}"] = (f"{need[name]}: here its term moves with that of "
+                                          f"{', '.join(partners)}")
+                continue
+        accepted.append(name)
+    return out
+
+
+def _bistable_gaps(data: _BistableData, free: Sequence[str], prefix: str = "",
+                   dwell_elsewhere: bool = False) -> dict[str, str]:
+    """Free dwell and pause parameters of the bistable process that the recorded intervals of
+    ``data`` cannot inform (their likelihood terms are absent)."""
+    percepts = int(np.sum(data.state != _N))
+    after_percept = int(np.sum((data.previous == _A) | (data.previous == _B)))
+    pauses = int(np.sum(data.state == _N))
+    rules = {
+        "mean_dwell_s": (percepts > 0 or dwell_elsewhere,
+                         "needs reported percepts (A or B intervals) in visual-coherence trials"
+                         + (" or audio_direction trials with leftward or rightward visual "
+                            "motion" if prefix else "")),
+        "dwell_shape": (percepts > 0, "needs reported percepts (A or B intervals) in "
+                                      "visual-coherence trials"),
+        "uncertain_max": (after_percept > 0, "needs a reported percept followed by another "
+                                             "interval in visual-coherence trials"),
+        "none_dwell_s": (pauses > 0, "needs no-answer intervals (the reaction latency, pauses) "
+                                     "in visual-coherence trials"),
+        "none_shape": (pauses > 0, "needs no-answer intervals (the reaction latency, pauses) "
+                                   "in visual-coherence trials"),
+    }
+    return {f"{prefix}{name}": f"{text} (these data have {data.n_trials} such trials)"
+            for name, (ok, text) in rules.items() if f"{prefix}{name}" in set(free) and not ok}
+
+
 class BistableCoherenceObserver:
     """Bistable coherent/incoherent motion percepts with gamma dwell times (sec. 3.2.1, 3.3).
 
@@ -1013,6 +1109,51 @@ class BistableCoherenceObserver:
     def population() -> PopulationDistribution:
         """The default population of subjects (means: the typical subject)."""
         return PopulationDistribution(BistableCoherenceParams(), _BISTABLE_POPULATION_SD)
+
+    @classmethod
+    def uninformed_parameters(cls, trials: Sequence[ObserverTrial], responses: Sequence[Any],
+                              free: Sequence[str]) -> dict[str, str]:
+        """Parameters among ``free`` that these trials cannot inform, with what is lacking.
+
+        Fitted anyway, their posteriors would be their priors (or, for terms that move
+        together, only their sum would be learnt). The coherence log-odds terms are checked
+        by the rank of their feature columns (:func:`_eta_gaps`: the slopes need two or more
+        separations / asymmetries when ``coherence_bias`` is free, ``horizontal_bias``
+        horizontal and vertical motion, ``rightward_bias`` leftward and rightward aperture
+        trials, ``audio_weight`` varying audio-visual congruence); the dwell parameters need
+        reported percepts, ``uncertain_max`` a percept followed by another interval, and
+        ``none_*`` no-answer intervals.
+
+        Parameters
+        ----------
+        trials, responses
+            As for :meth:`loglik` (visual-coherence trials).
+        free : sequence of str
+            Parameter names (flat).
+
+        Returns
+        -------
+        dict of str to str
+            ``{name: reason}``; empty when every free parameter is informed.
+
+        Examples
+        --------
+        >>> trials = [ObserverTrial(orientation_deg=(-45, 45), visual_direction=d)
+        ...           for d in ("left", "right")]
+        >>> observer = BistableCoherenceObserver(seed=1)
+        >>> gaps = BistableCoherenceObserver.uninformed_parameters(
+        ...     trials, [observer.simulate(t) for t in trials],
+        ...     ["coherence_bias", "separation_slope", "rightward_bias"])
+        >>> list(gaps)
+        ['separation_slope']
+        >>> need, why = gaps["separation_slope"].split(": ")
+        >>> need
+        'needs trials at two or more angular separations of the gratings (these have 90 deg)'
+        >>> why
+        'here its term moves with that of coherence_bias'
+        """
+        data = cls.prepare(trials, responses)
+        return {**_eta_gaps(list(trials), free), **_bistable_gaps(data, free)}
 
 
 # --------------------------------------------------------------------------------------------
@@ -1659,6 +1800,74 @@ class AudioVisualDirectionObserver:
         sd = {f"visual.{k}": v for k, v in _BISTABLE_POPULATION_SD.items()}
         sd.update(_DIRECTION_POPULATION_SD)
         return PopulationDistribution(AudioVisualDirectionParams(), sd)
+
+    @classmethod
+    def uninformed_parameters(cls, trials: Sequence[ObserverTrial], responses: Sequence[Any],
+                              free: Sequence[str]) -> dict[str, str]:
+        """Parameters among ``free`` that these trials cannot inform, with what is lacking.
+
+        The auditory parameters enter the likelihood of audio_direction trials only:
+        ``visual_weight`` needs some with leftward or rightward visual motion,
+        ``ild_rate_sensitivity_s_per_db`` and ``reaction_s`` some with moving sound,
+        ``leftward_bias``, ``uncertain_max`` and ``redecision_rate_hz`` any, and
+        ``leftward_bias`` with a free sensitivity sound moving both ways (with one ILD rate
+        ``r`` only ``sensitivity * r + bias`` is learnt). The ``visual.*`` parameters follow
+        :meth:`BistableCoherenceObserver.uninformed_parameters` on the visual-coherence trials,
+        where the coherence log-odds terms and ``visual.mean_dwell_s`` are also informed by
+        audio_direction trials with leftward or rightward visual motion (the hidden percept).
+
+        Parameters and returns as :meth:`BistableCoherenceObserver.uninformed_parameters`.
+
+        Examples
+        --------
+        A pre-run alone (visual-coherence trials) informs none of the auditory parameters:
+
+        >>> trials = [ObserverTrial(orientation_deg=(-45, 45), visual_direction="left")]
+        >>> observer = AudioVisualDirectionObserver(seed=1)
+        >>> gaps = AudioVisualDirectionObserver.uninformed_parameters(
+        ...     trials, [observer.simulate(t) for t in trials],
+        ...     ["visual_weight", "leftward_bias", "visual.coherence_bias"])
+        >>> sorted(gaps)
+        ['leftward_bias', 'visual_weight']
+        """
+        trials, responses = list(trials), list(responses)
+        cls.prepare(trials, responses)  # checks the time lines
+        free = list(free)
+        visual = [n for n, t in enumerate(trials) if t.report == "visual_coherence"]
+        audio = [trials[n] for n, t in enumerate(trials) if t.report == "audio_direction"]
+        contextual = [t for t in audio if t.has_visual and _direction_sign(t.visual_direction)]
+        moving = [t for t in audio if t.has_audio and np.any(_segment_rates(t) != 0)]
+        rates = set()
+        for trial in audio:
+            rates |= ({round(float(r), 6) for r in _segment_rates(trial)} if trial.has_audio
+                      else {0.0})
+        count = f"(these data have {len(audio)} audio_direction trials"
+        rules = {
+            "visual_weight": (bool(contextual), "needs audio_direction trials with leftward or "
+                                                f"rightward visual motion {count}, "
+                                                f"{len(contextual)} of them with such motion)"),
+            "ild_rate_sensitivity_s_per_db": (bool(moving), "needs audio_direction trials with "
+                                                            f"moving sound {count})"),
+            "reaction_s": (bool(moving), "needs audio_direction trials with moving sound "
+                                         f"{count})"),
+            "leftward_bias": (bool(audio), f"needs audio_direction trials {count})"),
+            "uncertain_max": (bool(audio), f"needs audio_direction trials {count})"),
+            "redecision_rate_hz": (bool(audio), f"needs audio_direction trials {count})"),
+        }
+        out = {name: text for name, (ok, text) in rules.items() if name in free and not ok}
+        if ("leftward_bias" in free and "leftward_bias" not in out and len(rates) < 2
+                and "ild_rate_sensitivity_s_per_db" in free
+                and "ild_rate_sensitivity_s_per_db" not in out):
+            out["leftward_bias"] = (
+                "needs sound moving both leftward and rightward (or still) while "
+                "ild_rate_sensitivity_s_per_db is free: with one ILD rate "
+                f"({_values(rates, ' dB/s')}) the bias moves with the sensitivity")
+        visual_data = _prepare_bistable([trials[n] for n in visual],
+                                        [responses[n] for n in visual])
+        out.update(_eta_gaps([trials[n] for n in visual] + contextual, free, "visual."))
+        out.update(_bistable_gaps(visual_data, free, "visual.",
+                                  dwell_elsewhere=bool(contextual)))
+        return out
 
 
 # --------------------------------------------------------------------------------------------

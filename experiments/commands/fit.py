@@ -8,6 +8,11 @@
     use a running cluster, ``--scheduler serial`` for none; the results do not depend on it).
     When the participants are simulated observers of the same model, their true parameters
     (``participants.tsv``) and the default population are compared with the fit (recovery).
+    Free parameters the design cannot inform (auditory ones without audio_direction trials,
+    slopes with one grating orientation, a direction bias without both directions, ...) are
+    refused before fitting, with the list of those the data do inform (``--params``); a
+    parameter in which a subject's log-likelihood is flat across its prior's 5-95 % range is
+    reported as a warning (and under ``flat_likelihood`` in ``fit.json``).
 
 ``impep fit hierarchy SOURCE --out DIR``
     Fits the Beta parameters of the gaze hierarchy (ch. 5, eq. 5.5) to fixation sequences
@@ -126,6 +131,7 @@ def _trace_and_corner(posterior, names, out: Path, stem: str, title: str) -> lis
 
 def _observer(args: argparse.Namespace) -> int:
     from rich.console import Console
+    from rich.markup import escape
 
     from analysis.fit import (
         DEFAULT_FREE,
@@ -175,6 +181,7 @@ def _observer(args: argparse.Namespace) -> int:
               "observer": cls.__name__, "free": list(names), "seed": args.seed,
               "n_walkers": args.walkers, "n_steps": args.steps, "scheduler": fit.scheduler,
               "hierarchical": not args.no_hierarchical, "warnings": fit.warnings,
+              "flat_likelihood": {name: list(who) for name, who in fit.flat.items()},
               "subjects": list(fit.subjects)}
     kind = {"bistable": "bistable-coherence", "audiovisual": "audio-visual-direction"}[
         args.model]
@@ -226,10 +233,12 @@ def _observer(args: argparse.Namespace) -> int:
                                f"sub-{first}")
     (out / "fit.json").write_text(json.dumps(record, indent=2, default=str) + "\n")
     files.append(out / "fit.json")
-    for message in fit.warnings[:5]:
-        console.print(f"[yellow]warning:[/yellow] {message}")
-    if len(fit.warnings) > 5:
-        console.print(f"[yellow]... {len(fit.warnings) - 5} more warnings in fit.json[/yellow]")
+    shown = len(fit.flat) + 5  # every flat-likelihood warning (they come first), 5 others
+    for message in fit.warnings[:shown]:
+        console.print(f"[yellow]warning:[/yellow] {escape(message)}")
+    if len(fit.warnings) > shown:
+        console.print(f"[yellow]... {len(fit.warnings) - shown} more warnings in "
+                      "fit.json[/yellow]")
     if report is not None:
         console.print("[bold]recovery[/bold] " + "\n".join(report.lines()))
     console.print(f"wrote {len(files)} files under {out}")
@@ -399,7 +408,8 @@ def register(subparsers) -> None:
     observer.add_argument("--model", choices=("bistable", "audiovisual"), required=True)
     observer.add_argument("--out", metavar="DIR", required=True)
     observer.add_argument("--params", metavar="A,B,...",
-                          help="parameters to fit (default: the observer's usual free set)")
+                          help="parameters to fit (default: the observer's usual free set); "
+                               "ones the data cannot inform are refused, naming those they do")
     observer.add_argument("--task", action="append", metavar="TASK",
                           help="only these task labels (repeatable)")
     observer.add_argument("--walkers", type=_positive, default=16)

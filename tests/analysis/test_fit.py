@@ -326,3 +326,94 @@ def test_settings_are_checked_before_any_subject_is_fitted(monkeypatch, change, 
         fit_observer(BistableCoherenceObserver, data,
                      default_priors(BistableCoherenceObserver, ("coherence_bias",
                                                                 "rightward_bias")), **options)
+
+
+# ------------------------------------------------------- parameters the data cannot inform
+def _prerun_data(n_subjects=2, seed=0):
+    """Visual-coherence trials only (a pre-run): 3 orientations x left/right."""
+    observer = BistableCoherenceObserver()
+    rng = np.random.default_rng(seed)
+    trials = [ObserverTrial(orientation_deg=o, visual_direction=d)
+              for o in [(-23, 23), (-45, 45), (-68, 68)] for d in ("left", "right")]
+    return {f"{k + 1:02d}": (trials, [observer.simulate(t, rng) for t in trials])
+            for k in range(n_subjects)}
+
+
+def test_free_parameters_the_design_cannot_inform_are_refused_before_fitting(monkeypatch):
+    """Review finding 1: fitting the audio-visual observer to a pre-run wrote its priors as
+    estimates of the auditory parameters."""
+    import analysis.fit
+    from analysis.fit import DEFAULT_FREE, informed_parameters
+    from models.errors import DataError
+    from models.observers import AudioVisualDirectionObserver
+
+    def must_not_run(job):
+        raise AssertionError("a subject was fitted")
+
+    monkeypatch.setattr(analysis.fit, "_fit_subject", must_not_run)
+    data = _prerun_data()
+    with pytest.raises(DataError) as info:
+        fit_observer(AudioVisualDirectionObserver, data, scheduler="serial")
+    message = str(info.value)
+    assert message.startswith("these data cannot inform 5 of the 5 free parameters")
+    for name in DEFAULT_FREE["AudioVisualDirectionObserver"]:
+        assert f"{name} needs audio_direction trials" in message
+    assert "[every subject]" in message
+    informed = informed_parameters(AudioVisualDirectionObserver, data)
+    assert informed == ("visual.coherence_bias", "visual.separation_slope",
+                        "visual.rightward_bias", "visual.mean_dwell_s", "visual.dwell_shape",
+                        "visual.uncertain_max", "visual.none_dwell_s", "visual.none_shape")
+    assert f"Parameters these data inform: {', '.join(informed)}" in message
+    # the bistable defaults on the same design: only horizontal motion -> no horizontal_bias
+    with pytest.raises(DataError, match=r"1 of the 7 free parameters.*horizontal_bias needs "
+                                        r"both horizontal.*--params coherence_bias,"
+                                        r"separation_slope,rightward_bias,mean_dwell_s") as info:
+        fit_observer(BistableCoherenceObserver, data, scheduler="serial")
+    # the suggested set passes the check: the fit goes on to the subjects
+    suggested = str(info.value).split("--params ")[1].rstrip(")").split(",")
+    assert "horizontal_bias" not in suggested and len(suggested) == 6
+    with pytest.raises(AssertionError, match="a subject was fitted"):
+        fit_observer(BistableCoherenceObserver, data,
+                     default_priors(BistableCoherenceObserver, suggested), scheduler="serial",
+                     n_walkers=14)
+    # one subject without what a parameter needs is named
+    data["02"] = ([t for t in data["02"][0] if t.visual_direction == "left"],
+                  [r for t, r in zip(*data["02"], strict=True) if t.visual_direction == "left"])
+    with pytest.raises(DataError, match=r"rightward_bias needs both leftward and rightward "
+                                        r"aperture trials \(these have left\).*\[subject 02\]"):
+        fit_observer(BistableCoherenceObserver, data,
+                     default_priors(BistableCoherenceObserver, ("coherence_bias",
+                                                                "rightward_bias")),
+                     scheduler="serial")
+
+
+class _DeafToRightward(BistableCoherenceObserver):
+    """A likelihood that ignores rightward_bias, and no design rules: only the numerical
+    check can notice."""
+
+    uninformed_parameters = None
+
+    @staticmethod
+    def loglik_batch(params, data, *, pointwise=False):
+        rows = np.array(params, dtype=float)
+        rows[:, BistableCoherenceParams.names().index("rightward_bias")] = 0.4
+        return BistableCoherenceObserver.loglik_batch(rows, data, pointwise=pointwise)
+
+
+def test_a_flat_log_likelihood_is_reported_as_a_warning():
+    """Review finding 1, numerical safeguard: the log-likelihood does not move across the
+    prior's 5-95 % range of a free parameter."""
+    data = _prerun_data()
+    priors = default_priors(BistableCoherenceObserver, ("coherence_bias", "rightward_bias"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        fit = fit_observer(_DeafToRightward, data, priors, n_walkers=6, n_steps=20, seed=1,
+                           hierarchical=False, scheduler="serial", n_predictive=0)
+        honest = fit_observer(BistableCoherenceObserver, data, priors, n_walkers=6,
+                              n_steps=20, seed=1, hierarchical=False, scheduler="serial",
+                              n_predictive=0)
+    assert fit.flat == {"rightward_bias": ("01", "02")}
+    assert fit.warnings[0].startswith("subjects 01, 02: the log-likelihood does not change "
+                                      "when rightward_bias moves across its prior's 5 % - 95 %")
+    assert "its posterior is its prior" in fit.warnings[0]
+    assert honest.flat == {} and not any("does not change" in w for w in honest.warnings)

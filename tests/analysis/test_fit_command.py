@@ -6,10 +6,14 @@ from __future__ import annotations
 
 import io
 import json
+import shutil
 
+import numpy as np
 import pandas as pd
+import pytest
 
 from experiments.cli import main
+from models.observers import BistableCoherenceObserver, BistableCoherenceParams
 
 HIERARCHY = ["--levels", "auditory", "--fixations", "30", "--steps", "20", "--walkers", "6"]
 
@@ -57,3 +61,92 @@ def test_terminal_tables_keep_bracketed_level_names():
     text = console.file.getvalue()
     for shown in ("alpha[exploration]", "beta[auditory]", "[bold]x[/bold]", "hierarchy [90 %]"):
         assert shown in text, text
+
+
+# ------------------------------------------------------------------ impep fit observer
+@pytest.fixture(scope="module")
+def prerun(tmp_path_factory):
+    """Two simulated bistable observers through the pre-run (visual-coherence trials, four
+    orientations, left and right motion)."""
+    from experiments.runner import run_study
+
+    root = tmp_path_factory.mktemp("prerun")
+    run_study("prerun-ambiguity", dataset_root=root, n_participants=2, seed=3)
+    return root
+
+
+OBSERVER = ["--walkers", "6", "--steps", "20", "--population-steps", "20", "--predictive",
+            "0", "--scheduler", "serial"]
+
+
+def test_uninformed_parameters_exit_2_before_fitting(prerun, tmp_path, capsys):
+    """Review finding 1, verified case: 'impep fit observer PRERUN --model audiovisual' exited
+    0 and wrote prior draws as estimates of the auditory parameters."""
+    out = tmp_path / "fit"
+    assert main(["fit", "observer", str(prerun), "--model", "audiovisual", "--out", str(out),
+                 *OBSERVER]) == 2
+    err = capsys.readouterr().err
+    assert "these data cannot inform 5 of the 5 free parameters" in err
+    assert "visual_weight needs audio_direction trials" in err and "Traceback" not in err
+    assert "--params visual.coherence_bias," not in err  # none of the free ones is informed
+    assert "Parameters these data inform: visual.coherence_bias, visual.separation_slope" in err
+    assert not (out / "subjects.csv").exists()
+
+
+class _DeafToRightward(BistableCoherenceObserver):
+    """Ignores rightward_bias and has no design rules (only the numerical check notices)."""
+
+    uninformed_parameters = None
+
+    @staticmethod
+    def loglik_batch(params, data, *, pointwise=False):
+        rows = np.array(params, dtype=float)
+        rows[:, BistableCoherenceParams.names().index("rightward_bias")] = 0.4
+        return BistableCoherenceObserver.loglik_batch(rows, data, pointwise=pointwise)
+
+
+def test_a_flat_likelihood_is_printed_and_written_to_fit_json(prerun, tmp_path, capsys,
+                                                              monkeypatch):
+    import analysis.fit
+
+    monkeypatch.setitem(analysis.fit.OBSERVERS, "bistable", _DeafToRightward)
+    out = tmp_path / "fit"
+    assert main(["fit", "observer", str(prerun), "--model", "bistable", "--out", str(out),
+                 "--params", "coherence_bias,rightward_bias", "--no-hierarchical",
+                 *OBSERVER]) == 0
+    record = json.loads((out / "fit.json").read_text())
+    assert record["flat_likelihood"] == {"rightward_bias": ["01", "02"]}
+    assert "does not change when rightward_bias moves" in record["warnings"][0]
+    printed = " ".join(capsys.readouterr().out.split())
+    assert "warning: subjects 01, 02: the log-likelihood does not change when rightward_bias" in (
+        printed)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--predictive", "-1"], "n_predictive must be an integer >= 0"),
+    (["--population-steps", "5"], "population_steps must be an integer >= 10"),
+    (["--walkers", "5"], "n_walkers must be even"),
+])
+def test_bad_settings_exit_2_before_fitting(prerun, tmp_path, capsys, argv, message):
+    """Review finding 14 through the command line."""
+    out = tmp_path / "fit"
+    assert main(["fit", "observer", str(prerun), "--model", "bistable", "--out", str(out),
+                 "--params", "coherence_bias,rightward_bias", *OBSERVER, *argv]) == 2
+    assert message in capsys.readouterr().err
+    assert not (out / "subjects.csv").exists()
+
+
+def test_a_broken_observer_parameters_cell_exits_2_before_fitting(prerun, tmp_path, capsys):
+    """Review finding 8 through the command line: the cell was parsed after the whole fit,
+    losing population.csv and fit.json."""
+    root = tmp_path / "data"
+    shutil.copytree(prerun, root)
+    path = root / "participants.tsv"
+    lines = path.read_text().split("\n")
+    lines[1] = lines[1][:lines[1].index("{") + 30]  # sub-01's parameters cut short
+    path.write_text("\n".join(lines))
+    out = tmp_path / "fit"
+    assert main(["fit", "observer", str(root), "--model", "bistable", "--out", str(out),
+                 "--params", "coherence_bias,rightward_bias", *OBSERVER]) == 2
+    assert "observer_parameters of sub-01" in capsys.readouterr().err
+    assert not out.exists()

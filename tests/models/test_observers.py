@@ -568,3 +568,68 @@ def test_bistable_batch_equals_the_scalar_loglik():
                                BistableCoherenceObserver.loglik_prepared(rows[3], data,
                                                                          pointwise=True),
                                rtol=1e-12)
+
+
+# ------------------------------------------------- which parameters a design informs
+def _lines(observer, trials, seed=0):
+    rng = np.random.default_rng(seed)
+    return [observer.simulate(t, rng) for t in trials]
+
+
+def test_one_orientation_cannot_separate_the_slopes_from_the_bias():
+    """Review finding 1: in a context experiment each subject sees one orientation, so
+    separation_slope, asymmetry_slope and coherence_bias cannot be told apart; only
+    horizontal trials cannot inform horizontal_bias."""
+    trials = [ObserverTrial(orientation_deg=(-45, 45), visual_direction=d)
+              for d in ("left", "right")] * 3
+    responses = _lines(BistableCoherenceObserver(), trials)
+    free = ["rightward_bias", "separation_slope", "coherence_bias", "asymmetry_slope",
+            "horizontal_bias", "mean_dwell_s"]
+    gaps = BistableCoherenceObserver.uninformed_parameters(trials, responses, free)
+    assert set(gaps) == {"separation_slope", "asymmetry_slope", "horizontal_bias"}
+    assert "(these have 90 deg)" in gaps["separation_slope"]
+    assert gaps["separation_slope"].endswith("moves with that of coherence_bias")
+    assert gaps["asymmetry_slope"].endswith("its term is 0 in every trial")
+    assert "(these have left, right)" in gaps["horizontal_bias"]
+    # with the bias held, one separation does inform the slope; more orientations and
+    # vertical motion inform everything
+    assert BistableCoherenceObserver.uninformed_parameters(
+        trials, responses, ["separation_slope", "rightward_bias"]) == {}
+    full = [ObserverTrial(orientation_deg=o, visual_direction=d)
+            for o in [(-23, 45), (-45, 45), (-68, -45)] for d in ("left", "right", "up")]
+    assert BistableCoherenceObserver.uninformed_parameters(
+        full, _lines(BistableCoherenceObserver(), full), free) == {}
+
+
+def test_auditory_parameters_need_audio_direction_trials():
+    """Review finding 1, verified case: a pre-run (visual-coherence trials only) fitted with
+    the audio-visual observer gave prior draws as estimates of the auditory parameters."""
+    observer = AudioVisualDirectionObserver()
+    prerun = [ObserverTrial(orientation_deg=o, visual_direction=d)
+              for o in [(-23, 23), (-45, 45), (-68, 68)] for d in ("left", "right")]
+    free = ["visual_weight", "ild_rate_sensitivity_s_per_db", "leftward_bias", "uncertain_max",
+            "redecision_rate_hz", "visual.coherence_bias", "visual.separation_slope"]
+    gaps = AudioVisualDirectionObserver.uninformed_parameters(prerun, _lines(observer, prerun),
+                                                              free)
+    assert set(gaps) == set(free[:5])
+    assert all("audio_direction trials" in reason for reason in gaps.values())
+    # the likelihood is indeed flat in them (the reviewer's three points)
+    data = AudioVisualDirectionObserver.prepare(prerun, _lines(observer, prerun))
+    values = {AudioVisualDirectionObserver.loglik_prepared(
+        AudioVisualDirectionParams(visual_weight=w, ild_rate_sensitivity_s_per_db=k,
+                                   leftward_bias=b), data)
+        for w, k, b in [(2, 4, 0), (-5, 0.1, 3), (9, 30, -2)]}
+    assert len(values) == 1
+    # sound moving one way only: the bias moves with the sensitivity; a still visual context
+    # (vertical motion) informs no visual weight
+    t = np.arange(0.0, 10.05, 0.05)
+    one_way = ObserverTrial(report="audio_direction", duration_s=10, audio_times_s=t,
+                            audio_ild_db=0.8 * t, orientation_deg=(-45, 45),
+                            visual_direction="up")
+    trials = [one_way] * 4
+    gaps = AudioVisualDirectionObserver.uninformed_parameters(trials, _lines(observer, trials),
+                                                              free[:3])
+    assert set(gaps) == {"visual_weight", "leftward_bias"}
+    assert "(0.8 dB/s)" in gaps["leftward_bias"]
+    assert AudioVisualDirectionObserver.uninformed_parameters(
+        trials, _lines(observer, trials), ["leftward_bias", "uncertain_max"]) == {}
