@@ -331,7 +331,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="session seed (a study's base seed with --participants); default:"
                              " derived from the protocol's seed and the labels")
     parser.add_argument("--resume", action="store_true",
-                        help="continue an interrupted session at its first unfinished trial")
+                        help="continue an interrupted session at its first unfinished trial "
+                             "(with its saved seed and trial list; a finished session is "
+                             "reported and left alone)")
     parser.add_argument("--fsync", action="store_true",
                         help="fsync every trial also with the simulated backend (always done "
                              "for people)")
