@@ -204,7 +204,7 @@ def test_escape_pauses_repeats_quits_and_the_session_resumes(tmp_path, xvfb):
                              for r in journal_records(journal)) == 2, 20, "second pause")
         time.sleep(0.3)
         xvfb.xdotool("key", "Escape")                      # ... and confirm quitting
-        assert process.wait(30) == 2
+        assert process.wait(30) == 130  # a stop, like Ctrl-C, not bad input
     finally:
         if process.poll() is None:
             process.kill()
