@@ -1009,6 +1009,17 @@ _LEGACY_FIT_FILES = (
 )
 
 
+def _read_optional_csv(path: Path, files: Sequence[str]) -> pd.DataFrame | None:
+    """A table the fit may have left out (or written empty): None when absent or empty."""
+    if path.name not in files:
+        return None
+    try:
+        table = pd.read_csv(path)
+    except pd.errors.EmptyDataError:
+        return None
+    return None if table.empty else table
+
+
 def fit_folder_files(folder: str | Path) -> tuple[dict, tuple[str, ...]]:
     """The ``fit.json`` of an ``impep fit observer`` folder and the files that fit wrote.
 
@@ -1108,8 +1119,10 @@ def _fit_section(report: Report, folder: Path, record: dict, files: Sequence[str
         covered = subjects["covered"].astype(bool)
         section.text(f"The 90 % intervals cover the simulated truth in {int(covered.sum())} "
                      f"of {len(covered)} subject-parameter pairs.")
-    if "posterior_predictive.csv" in files:
-        predictive = pd.read_csv(folder / "posterior_predictive.csv")
+    predictive = _read_optional_csv(folder / "posterior_predictive.csv", files)
+    if predictive is None:
+        section.text("No posterior predictive draws were made for this fit (--predictive 0).")
+    else:
         section.figure(f"fit-{name}_predictive",
                        F.fig_posterior_predictive(predictive,
                                                   title=record.get("observer", name)),

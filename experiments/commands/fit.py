@@ -175,8 +175,10 @@ def _observer(args: argparse.Namespace) -> int:
                                n_predictive=args.predictive, progress=report)
     subject_table = fit.subject_table()
     subject_table.to_csv(out / "subjects.csv", index=False)
-    fit.posterior_predictive.to_csv(out / "posterior_predictive.csv", index=False)
-    files = [out / "subjects.csv", out / "posterior_predictive.csv"]
+    files = [out / "subjects.csv"]
+    if not fit.posterior_predictive.empty:  # --predictive 0: no draws, no table
+        fit.posterior_predictive.to_csv(out / "posterior_predictive.csv", index=False)
+        files.append(out / "posterior_predictive.csv")
     record = {"command": "fit observer", "dataset": str(dataset.root), "model": args.model,
               "observer": cls.__name__, "free": list(names), "seed": args.seed,
               "n_walkers": args.walkers, "n_steps": args.steps, "scheduler": fit.scheduler,
@@ -231,6 +233,7 @@ def _observer(args: argparse.Namespace) -> int:
     first = fit.subjects[0]
     files += _trace_and_corner(fit.per_subject[first], fit.names, out, f"sub-{first}",
                                f"sub-{first}")
+    record["files"] = [f.relative_to(out).as_posix() for f in files]  # what this fit wrote
     (out / "fit.json").write_text(json.dumps(record, indent=2, default=str) + "\n")
     files.append(out / "fit.json")
     shown = len(fit.flat) + 5  # every flat-likelihood warning (they come first), 5 others

@@ -30,7 +30,7 @@ def study(tmp_path_factory):
 def test_fit_observer_writes_tables_plots_and_recovery(study, tmp_path):
     out = tmp_path / "fit"
     status = main(["fit", "observer", str(study), "--model", "bistable", "--out", str(out),
-                   "--params", "coherence_bias,horizontal_bias", "--walkers", "6", "--steps",
+                   "--params", "coherence_bias,rightward_bias", "--walkers", "6", "--steps",
                    "80", "--population-steps", "200", "--predictive", "2", "--seed", "4",
                    "--scheduler", "serial"])
     assert status == 0
@@ -44,6 +44,22 @@ def test_fit_observer_writes_tables_plots_and_recovery(study, tmp_path):
                  "sub-01_corner.png"):
         assert (out / name).stat().st_size > 1000
     assert len(pd.read_csv(out / "posterior_predictive.csv")) == 3 * 8
+    assert sorted(record["files"]) == sorted(
+        p.name for p in out.iterdir() if p.name != "fit.json")  # what this fit wrote
+
+    # a refit into the same folder, without posterior predictive draws and per subject only:
+    # the report shows this fit's files, not the earlier population table or predictive plot
+    assert main(["fit", "observer", str(study), "--model", "bistable", "--out", str(out),
+                 "--params", "coherence_bias", "--walkers", "6", "--steps", "60",
+                 "--predictive", "0", "--no-hierarchical", "--seed", "4",
+                 "--scheduler", "serial"]) == 0
+    record = json.loads((out / "fit.json").read_text())
+    assert "posterior_predictive.csv" not in record["files"]
+    assert "population.csv" not in record["files"]
+    report = tmp_path / "report"
+    assert main(["report", "study", str(study), "--fit", str(out), "--out", str(report)]) == 0
+    text = (report / "report.md").read_text()
+    assert "No posterior predictive draws" in text and "Population posterior" not in text
 
 
 def test_fit_hierarchy_on_simulated_fixations(tmp_path):
