@@ -77,6 +77,7 @@ from analysis.schema import (
     task_sidecar,
 )
 from models.errors import ConfigError, DataError, check_range
+from models.files import atomic_write_bytes
 
 __all__ = [
     "Dataset",
@@ -106,17 +107,10 @@ def _fsync_dir(path: Path) -> None:
 def atomic_write_text(path: str | Path, text: str) -> None:
     """Replace ``path`` by ``text`` atomically and durably (temp file, fsync, rename, fsync).
 
-    A crash leaves either the old or the new file, never a mixture.
+    A crash leaves either the old or the new file, never a mixture
+    (:func:`models.files.atomic_write_bytes`, UTF-8, ``\n`` line ends as given).
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(temporary, "w", encoding="utf-8", newline="\n") as handle:
-        handle.write(text)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(temporary, path)
-    _fsync_dir(path.parent)
+    atomic_write_bytes(path, text.encode("utf-8"), overwrite=True)
 
 
 def _append_bytes(path: Path, data: bytes, *, sync: bool) -> int:

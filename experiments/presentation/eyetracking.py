@@ -53,7 +53,6 @@ import gzip
 import hashlib
 import json
 import math
-import os
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -64,6 +63,7 @@ import numpy as np
 from analysis.schema import Column, format_row, header, sidecar
 from experiments.data import Dataset, SessionRecorder, atomic_write_text
 from models.errors import DataError
+from models.files import atomic_write_bytes
 
 __all__ = [
     "EVENTS_COLUMNS",
@@ -275,18 +275,7 @@ def detect_trial_fixations(gaze: np.ndarray, pixels_per_degree: float) -> list[d
 
 def _atomic_write_bytes(path: Path, data: bytes) -> int:
     """Replace ``path`` by ``data`` atomically and durably; return its size, B."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(temporary, "wb") as handle:
-        handle.write(data)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(temporary, path)
-    fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+    atomic_write_bytes(path, data, overwrite=True)
     return len(data)
 
 
