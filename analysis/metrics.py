@@ -44,7 +44,6 @@ __all__ = [
 STATES = ("A", "B", "both", "none")
 
 
-
 def timeline_measures(intervals: Iterable[Sequence], duration_s: float) -> dict[str, Any]:
     """Percentages of the trial in each state, A/B switches and first-answer latency.
 

@@ -454,9 +454,7 @@ def simulator_calibration(audio: AudioSpec, *, seed: int = 0, cache: bool = True
                                   min_sd_tau_s=2e-5, min_sd_ild_db=1.0)
     if cache:
         path.parent.mkdir(parents=True, exist_ok=True)
-        partial = path.with_suffix(".part.npz")
-        calibration.save(partial, overwrite=True)  # a crashed earlier save may have left one
-        partial.replace(path)
+        calibration.save(path, overwrite=True)  # atomic: a temporary file renamed into place
     return calibration
 
 

@@ -70,6 +70,7 @@ from analysis.schema import (
     header,
     names,
     parse_row,
+    read_utf8,
     run_file,
     session_dir,
     session_file,
@@ -290,7 +291,7 @@ class Dataset:
         if not readme.exists():
             atomic_write_text(readme, _README.format(version=BIDS_VERSION))
         ignore = self.root / ".bidsignore"
-        present = ignore.read_text(encoding="utf-8").splitlines() if ignore.exists() else []
+        present = read_utf8(ignore).splitlines() if ignore.exists() else []
         missing = [p for p in BIDSIGNORE if p not in present]
         if missing:
             atomic_write_text(ignore, "\n".join(present + missing) + "\n")
@@ -316,7 +317,7 @@ class Dataset:
     def _read_participants(self) -> tuple[list[str], list[dict[str, Any]]]:
         if not self.participants_tsv.exists():
             return list(names(PARTICIPANTS_COLUMNS)), []
-        lines = self.participants_tsv.read_text(encoding="utf-8").splitlines()
+        lines = read_utf8(self.participants_tsv).splitlines()
         if not lines:
             return list(names(PARTICIPANTS_COLUMNS)), []
         header_names = lines[0].split("\t")
@@ -368,7 +369,7 @@ class Dataset:
         with self.lock():
             self._ensure_locked()
             header_names, rows = self._read_participants()
-            text = self.participants_tsv.read_text(encoding="utf-8")
+            text = read_utf8(self.participants_tsv)
             raw = [dict(zip(header_names, line.split("\t"), strict=True))
                    for line in text.splitlines()[1:]]
             rows = _merge_participant(rows, new, self.participants_tsv)
@@ -497,12 +498,24 @@ def journal_state(records: Sequence[Mapping[str, Any]]) -> RecoveryState:
 
 _RUN_NUMBER = re.compile(r"_run-(\d+)_")
 
+#: The ending of every run file impep writes: the events and trial tables, and the BIDS
+#: physio recordings of free viewing. Any other file in the folder (a copy the user made, a
+#: ``..._run-1_beh-backup.tsv``) is not impep's: recovery neither counts nor touches it.
+_RUN_FILE_ENDING = re.compile(r"_run-\d+_(events|beh|recording-[A-Za-z0-9]+_physio(events)?)"
+                              r"\.tsv(\.gz)?$")
+
 
 def run_number(path: str | Path) -> int:
-    """The ``run-<n>`` entity of a run file's name."""
+    """The ``run-<n>`` entity of a run file's name.
+
+    Raises
+    ------
+    DataError
+        If the name has no ``_run-<digits>_`` entity.
+    """
     match = _RUN_NUMBER.search(Path(path).name)
     if match is None:
-        raise ValueError(f"not a run file: {path}")
+        raise DataError("not a run file (no _run-<number>_ in its name)", path=str(path))
     return int(match.group(1))
 
 
@@ -555,9 +568,16 @@ class SessionRecorder:
         return path.relative_to(self.dataset.root).as_posix()
 
     def run_files(self, pattern: str = "*.tsv") -> list[Path]:
-        """The session's run files whose name ends as ``pattern`` (``*.tsv``, ``*.tsv.gz``)."""
-        return sorted(self.beh_folder.glob(f"sub-{self.participant}_ses-{self.session}_"
-                                           f"task-{self.task}_run-*_{pattern}"))
+        """The session's run files whose name ends as ``pattern`` (``*.tsv``, ``*.tsv.gz``).
+
+        Only names impep writes (``_run-<n>_events.tsv``, ``_beh.tsv``,
+        ``_recording-<label>_physio[events].tsv.gz``) are listed; other files beside them are
+        the user's and are left alone.
+        """
+        stem = f"sub-{self.participant}_ses-{self.session}_task-{self.task}"
+        return sorted(path for path in self.beh_folder.glob(f"{stem}_run-*_{pattern}")
+                      if path.name.startswith(stem + "_run-")
+                      and _RUN_FILE_ENDING.search(path.name[len(stem):]))
 
     # -- state -------------------------------------------------------------------------------
 
@@ -709,6 +729,13 @@ class SessionRecorder:
                     "has recorded files; impep cannot tell which trials were committed and "
                     "changes nothing. Restore the journal from a backup, or move the session's "
                     "files away and start again", path=str(self.journal_path))
+        for name, committed in sorted(state.sizes.items()):
+            if committed > 0 and not (self.dataset.root / name).exists():
+                raise DataError(
+                    f"the journal committed {committed} bytes of this file, but it is missing: "
+                    "recorded trials were removed outside impep; impep changes nothing. "
+                    "Restore the file from a backup, then resume",
+                    path=str(self.dataset.root / name))
         plans: list[tuple[Path, int, str]] = []  # (file, keep bytes, discarded text)
         for path in files:
             name = self.relative(path)

@@ -1054,8 +1054,11 @@ def run_study(protocol: Protocol | str | Path, *, dataset_root: str | Path,
     ``i`` (independent of how many are run), and recorded in ``participants.tsv``; a
     participant already recorded there as a simulated observer keeps that observer (the same
     simulated subject goes through several experiments, as the thesis's subjects did). The
-    session seeds derive from ``seed`` (default: the protocol's) and the labels. Earlier
-    protocols the protocol depends on (the pre-run) are run first for each subject.
+    session seeds derive from the labels and ``seed`` when it is given (every session of the
+    study, the pre-runs included, then uses it); without ``seed`` each session uses its own
+    protocol's seed, so a subject's pre-run is the same session whether it is run on its own
+    or as this study's dependency (and ``--resume`` finds it). Earlier protocols the protocol
+    depends on (the pre-run) are run first for each subject.
 
     ``durable`` fsyncs every trial as for people (off by default: a simulated study is
     reproducible from its seed).

@@ -112,6 +112,8 @@ def atomic_write_bytes(path: str | Path, data: bytes, *, overwrite: bool = False
             os.fsync(fd)
         finally:
             os.close(fd)
+    except DataError:
+        raise
     except OSError as exc:
         raise DataError(f"cannot write the file ({exc.strerror or exc})", path=str(path)) from None
     return path

@@ -275,9 +275,9 @@ class Display:
         >>> round(Display.preset("thesis-crt").min_period_deg(), 4)
         0.1263
         """
-        finest = min(self.pixels_per_degree(0.0, "horizontal"),
-                     self.pixels_per_degree(0.0, "vertical"))
-        return 2.0 / finest
+        coarsest = min(self.pixels_per_degree(0.0, "horizontal"),
+                       self.pixels_per_degree(0.0, "vertical"))
+        return 2.0 / coarsest
 
     def pixel_centres_cm(self, columns, rows) -> tuple[np.ndarray, np.ndarray]:
         """Screen position (x right, y up, cm from the centre) of pixel centres.

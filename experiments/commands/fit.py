@@ -154,6 +154,7 @@ def _observer(args: argparse.Namespace) -> int:
     priors = default_priors(cls, names)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    (out / "fit.json").unlink(missing_ok=True)  # written last: an unfinished refit has none
     console.print(f"[bold]impep fit observer[/bold] {cls.__name__} on {len(subjects)} "
                   f"participants ({sum(len(s.trials) for s in subjects)} trials); free: "
                   f"{', '.join(names)}; seed {args.seed}")
@@ -286,6 +287,7 @@ def _hierarchy(args: argparse.Namespace) -> int:
                         f"{out}), or pass --force to replay and replace them",
                         path=str(out / "sequences.npz"))
     out.mkdir(parents=True, exist_ok=True)
+    (out / "fit.json").unlink(missing_ok=True)  # written last: an unfinished refit has none
     if args.simulate:
         cfg = BVMConfig(n_distance=2, rho_min=0.5, rho_max=5.0, d_theta_deg=30.0,
                         d_phi_deg=30.0)

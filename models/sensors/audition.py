@@ -328,6 +328,8 @@ class BinauralCalibration:
             with np.load(path, allow_pickle=False) as data:
                 header = json.loads(str(data["header"]))
                 arrays = {name: np.array(data[name]) for name in names}
+        except DataError:
+            raise
         except FileNotFoundError:
             raise DataError("binaural calibration file not found", path=str(path)) from None
         except (OSError, ValueError, KeyError, UnicodeDecodeError) as exc:

@@ -267,6 +267,33 @@ def test_resume_refuses_a_committed_file_changed_outside_impep(tmp_path, change)
     read_table(beh, BEH_COLUMNS)
 
 
+def test_a_deleted_file_of_committed_trials_is_refused(tmp_path):
+    recorder = _interrupted(tmp_path)
+    events = recorder.run_path(1, "events")
+    kept = events.read_bytes()
+    events.unlink()  # removed outside impep: trials 1-4's events
+    before = _files(tmp_path)
+    with pytest.raises(DataError, match="but it is missing") as error:
+        _resume(tmp_path)
+    assert str(events) in str(error.value)
+    assert _files(tmp_path) == before
+    events.write_bytes(kept)  # restored: the session goes on
+    assert _resume(tmp_path).recorded_now == 4
+
+
+def test_files_impep_does_not_write_are_left_alone_by_recovery(tmp_path):
+    recorder = _interrupted(tmp_path)
+    beh = recorder.run_path(1, "beh")
+    backup = beh.with_name(beh.name.replace("_beh.tsv", "_beh-backup.tsv"))
+    odd = beh.with_name(beh.name.replace("_run-1_", "_run-1-old_"))
+    backup.write_bytes(beh.read_bytes())  # the user's copies beside the run files
+    odd.write_bytes(b"notes\n")
+    assert recorder.run_files("*.tsv") == sorted([beh, recorder.run_path(1, "events")])
+    assert _resume(tmp_path).recorded_now == 4
+    assert backup.exists() and odd.read_bytes() == b"notes\n"
+    assert [r["trial"] for r in recorder.beh_rows()] == list(range(1, 9))
+
+
 def test_done_records_carry_the_digest_of_each_committed_prefix(tmp_path):
     recorder = _interrupted(tmp_path)
     done = [r for r in read_journal(recorder.journal_path)[0] if r["event"] == "done"]
@@ -540,3 +567,13 @@ def test_written_files_read_back_through_the_schema(thesis_dataset):
     participants = Dataset(root).participants()
     assert participants[0]["observer"] == "audio-visual-direction"
     assert os.path.getsize(root / "participants.json") > 0
+
+
+def test_a_participants_tsv_saved_in_latin_1_is_a_data_error(tmp_path):
+    dataset = Dataset(tmp_path)
+    dataset.add_participant("01", observer="human")
+    path = dataset.participants_tsv
+    path.write_bytes(path.read_bytes().rstrip(b"\n") + "\tgar\xe7on\n".encode("latin-1"))
+    with pytest.raises(DataError, match="not UTF-8") as error:
+        dataset.add_participant("02", observer="human")
+    assert str(path) in str(error.value)

@@ -249,3 +249,23 @@ def test_fit_hierarchy_on_a_recorded_free_viewing_session(tmp_path, xvfb_display
     table = pd.read_csv(out / "hierarchy.csv")
     assert {"alpha[exploration]", "beta[exploration]"} <= set(table.parameter)
     assert json.loads((out / "fit.json").read_text())["source"] == str(out / "sequences.npz")
+
+
+def test_an_unfinished_refit_leaves_no_fit_json_behind(study, tmp_path, monkeypatch, capsys):
+    import analysis.fit
+
+    out = tmp_path / "fit"
+    out.mkdir()
+    (out / "fit.json").write_text('{"command": "fit observer", "files": ["subjects.csv"]}\n')
+
+    def crash(*args, **kwargs):
+        raise RuntimeError("power cut")
+
+    monkeypatch.setattr(analysis.fit, "fit_observer", crash)
+    with pytest.raises(RuntimeError):
+        main(["fit", "observer", str(study), "--model", "bistable", "--out", str(out),
+              "--params", "coherence_bias", "--scheduler", "serial"])
+    assert not (out / "fit.json").exists()  # the study report refuses the folder now
+    assert main(["report", "study", str(study), "--fit", str(out), "--out",
+                 str(tmp_path / "r")]) == 2
+    assert "no fit.json" in capsys.readouterr().err

@@ -217,8 +217,9 @@ def test_load_rejects_incomplete_headers_and_text_files(tmp_path, calibration):
         with pytest.raises(DataError, match=match):
             BinauralCalibration.load(tmp_path / "broken.npz")
     (tmp_path / "notes.txt").write_text("tau 0.3 ms\n")
-    with pytest.raises(DataError, match="not an .npz archive"):
+    with pytest.raises(DataError, match="not an .npz archive") as error:
         BinauralCalibration.load(tmp_path / "notes.txt")
+    assert str(error.value).count("not a binaural calibration file") == 1  # said once
 
 
 def test_save_never_replaces_a_calibration_unless_asked(tmp_path, calibration):
