@@ -164,8 +164,10 @@ def _simulation(folder: Path, quick: bool, context: dict) -> list[str]:
     return [
         f"speakers fixated: {len(summary['people_fixated'])} of {len(people)} ({seen}) in "
         f"{summary['simulated_s']:g} simulated s, {summary['fixations']} gaze shifts",
-        f"loop rate: {summary['loop_rate_hz']:.1f} BVM steps per wall second on this machine "
-        f"(thesis: about 5 Hz on its GPU); perceive {summary['stage_ms']['total']:.0f} ms/step",
+        f"loop rate: {summary['loop_rate_hz']:.1f} BVM steps per wall second on this machine, "
+        f"rendering the room, compilation and logging included (thesis: about 5 Hz on its "
+        f"GPU); perceive {summary['stage_ms']['total']:.0f} ms/step (`impep bench loop`: the "
+        f"loop alone)",
         f"rerun recording: {recording} (open with `impep view {recording}`); "
         f"simulation report: {report / 'report.html'}",
     ]
