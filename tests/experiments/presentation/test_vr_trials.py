@@ -111,9 +111,11 @@ def test_the_head_follows_gaze_beyond_the_dead_zone(pan, azimuth, dt):
     assert abs(step) <= speed * dt + 1e-9                    # never faster than the cap
     if abs(azimuth) <= dead:
         assert step == pytest.approx(0.0, abs=1e-12)          # inside the dead zone: still
-    elif abs(pan) < math.radians(140) and dt > 1e-6:
-        expected = min(gain * (abs(azimuth) - dead), speed) * dt   # toward the gaze
-        assert step == pytest.approx(math.copysign(expected, azimuth), abs=1e-12)
+    elif abs(pan) <= math.radians(150) and dt > 1e-6:
+        expected = min(gain * (abs(azimuth) - dead), speed) * dt   # toward the gaze ...
+        limit = math.radians(150)                                  # ... up to the pan limit
+        target = min(max(pan + math.copysign(expected, azimuth), -limit), limit)
+        assert step == pytest.approx(target - pan, abs=1e-12)
 
 
 def test_no_valid_gaze_leaves_the_head_alone():
