@@ -844,14 +844,14 @@ def _gamma_logpdf_or_logsf(x, shape, mean, censored):
     return np.where(censored, logsf, logpdf)
 
 
-def _bistable_loglik(p: BistableCoherenceParams, data: _BistableData) -> np.ndarray:
-    """Per-trial log-likelihood of the semi-Markov response process (exact, see the observer)."""
-    if data.state.size == 0:
-        return np.zeros(data.n_trials)
+def _bistable_terms(p, data: _BistableData) -> np.ndarray:
+    """Log-likelihood of each response interval of the semi-Markov process (exact, see the
+    observer): shape ``(n_intervals,)`` for a parameters dataclass, ``(W, n_intervals)`` for a
+    :class:`_Batch` of ``W`` vectors (the same expressions broadcast over its columns)."""
     eta = _eta(p, data.separation, data.asymmetry, data.horizontal, data.rightward,
-               data.congruence)[data.trial]
+               data.congruence)[..., data.trial]
     log_p, log_q = _log_expit(eta), _log_expit(-eta)
-    log_gap = math.log(p.uncertain_max * 4.0) + log_p + log_q
+    log_gap = np.log(p.uncertain_max * 4.0) + log_p + log_q
     log_no_gap = np.log1p(-np.exp(log_gap))
     state, prev = data.state, data.previous
     perceptual = np.where(state == _A, log_p, log_q)
@@ -865,8 +865,14 @@ def _bistable_loglik(p: BistableCoherenceParams, data: _BistableData) -> np.ndar
                      [p.mean_dwell_s * np.exp(eta / 2.0), p.mean_dwell_s * np.exp(-eta / 2.0)],
                      default=p.none_dwell_s)
     shape = np.where(state == _N, p.none_shape, p.dwell_shape)
-    dwell = _gamma_logpdf_or_logsf(data.dwell, shape, mean, data.censored)
-    return np.bincount(data.trial, weights=trans + dwell, minlength=data.n_trials)
+    return trans + _gamma_logpdf_or_logsf(data.dwell, shape, mean, data.censored)
+
+
+def _bistable_loglik(p: BistableCoherenceParams, data: _BistableData) -> np.ndarray:
+    """Per-trial log-likelihood of the semi-Markov response process (exact, see the observer)."""
+    if data.state.size == 0:
+        return np.zeros(data.n_trials)
+    return np.bincount(data.trial, weights=_bistable_terms(p, data), minlength=data.n_trials)
 
 
 # --------------------------------------------------------------------------------------------
@@ -1470,25 +1476,7 @@ def _bistable_loglik_batch(p: _Batch, data: _BistableData) -> np.ndarray:
     n_rows = p.rows.shape[0]
     if data.state.size == 0:
         return np.zeros((n_rows, data.n_trials))
-    eta = _eta(p, data.separation, data.asymmetry, data.horizontal, data.rightward,
-               data.congruence)[:, data.trial]
-    log_p, log_q = _log_expit(eta), _log_expit(-eta)
-    log_gap = np.log(p.uncertain_max * 4.0) + log_p + log_q
-    log_no_gap = np.log1p(-np.exp(log_gap))
-    state, prev = data.state, data.previous
-    perceptual = np.where(state == _A, log_p, log_q)
-    log_eps = math.log(INITIAL_PERCEPT_PROBABILITY)
-    trans = np.select(
-        [prev == -1, prev == _N],
-        [np.where(state == _N, math.log1p(-INITIAL_PERCEPT_PROBABILITY), log_eps + perceptual),
-         perceptual],
-        default=np.where(state == _N, log_gap, log_no_gap))
-    mean = np.select([state == _A, state == _B],
-                     [p.mean_dwell_s * np.exp(eta / 2.0), p.mean_dwell_s * np.exp(-eta / 2.0)],
-                     default=p.none_dwell_s)
-    shape = np.where(state == _N, p.none_shape, p.dwell_shape)
-    dwell = _gamma_logpdf_or_logsf(data.dwell, shape, mean, data.censored)
-    values = trans + dwell
+    values = _bistable_terms(p, data)
     out = np.zeros((n_rows, data.n_trials))
     for n_row in range(n_rows):  # bincount per row: the order of the scalar sum
         out[n_row] = np.bincount(data.trial, weights=values[n_row], minlength=data.n_trials)
