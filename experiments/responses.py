@@ -32,7 +32,7 @@ from types import MappingProxyType
 from typing import Any
 
 from models.errors import ConfigError, check_range
-from models.observers import RESPONSE_STATES, Interval
+from models.observers import OVERLAP_TOLERANCE_S, RESPONSE_STATES, Interval
 
 __all__ = [
     "Interval",
@@ -112,7 +112,9 @@ class ResponseTimeline:
         Parameters
         ----------
         intervals : iterable of (start_s, end_s, state)
-            In any order; they must not overlap.
+            In any order; they must not overlap (an overlap up to
+            :data:`models.observers.OVERLAP_TOLERANCE_S`, the rounding of recorded times, is
+            snapped to the previous end, as the analysis does).
         duration_s : float
             Response window, s.
         meta : mapping, optional
@@ -143,7 +145,7 @@ class ResponseTimeline:
             start, end = max(start, 0.0), min(end, duration_s)
             if end - start <= _EPS:
                 continue
-            if start < cursor - 1e-6:
+            if start < cursor - OVERLAP_TOLERANCE_S:  # recorded times round to 1 us
                 raise ConfigError(f"intervals overlap: {state!r} from {start:g} s starts before "
                                   f"the previous interval ends at {cursor:g} s")
             if start > cursor + _EPS:

@@ -25,6 +25,16 @@ def test_from_intervals_fills_gaps_merges_and_clips():
     assert ResponseTimeline.from_intervals([], 30.0).intervals[0].state == "none"
 
 
+def test_rounding_overlaps_of_recorded_times_are_snapped_real_ones_refused():
+    """An events file stores times to 1 us, so onset + duration can pass the next onset by
+    about 1 us; that is rounding (snapped), 50 us is two states at once (refused)."""
+    timeline = ResponseTimeline.from_intervals([(0.0, 1.4896715, "B"),
+                                                (1.4896700, 3.0, "A")], 4.0)  # 1.5 us
+    assert states(timeline) == [(0, 1.4896715, "B"), (1.4896715, 3.0, "A"), (3.0, 4.0, "none")]
+    with pytest.raises(ConfigError, match="overlap"):
+        ResponseTimeline.from_intervals([(0.0, 1.49, "B"), (1.48995, 3.0, "A")], 4.0)
+
+
 @pytest.mark.parametrize("bad, message", [
     ([(0, 10, "A"), (9, 12, "B")], "overlap"),
     ([(5, 4, "A")], "before start"),
