@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
-import json
 import os
 import shutil
 import subprocess
@@ -14,6 +13,8 @@ import time
 from pathlib import Path
 
 import pytest
+
+from experiments.data import read_journal
 
 SHORT_PROTOCOL = """\
 schema_version = 1
@@ -62,15 +63,7 @@ def write_protocol(folder: Path, *, name: str = "short-test", display: str = "cr
 
 def journal_records(path: Path) -> list[dict]:
     """The complete lines of a session journal."""
-    if not path.exists():
-        return []
-    out = []
-    for line in path.read_text().split("\n")[:-1]:
-        try:
-            out.append(json.loads(line))
-        except json.JSONDecodeError:
-            break
-    return out
+    return read_journal(path)[0]
 
 
 def wait_for(predicate, timeout: float, what: str, poll: float = 0.05):
