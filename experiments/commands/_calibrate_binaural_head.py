@@ -18,7 +18,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from experiments.commands.calibrate import seed
+from experiments.commands._types import seed
 
 __all__ = ["add_binaural_head"]
 

@@ -18,18 +18,9 @@ import argparse
 import sys
 from pathlib import Path
 
-__all__ = ["register", "seed"]
+from experiments.commands._types import seed
 
-
-def seed(text: str) -> int:
-    """An argparse type: a seed for numpy, an integer in [0, 2**63)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
-    if not 0 <= value < 2**63:
-        raise argparse.ArgumentTypeError(f"must be in [0, 2**63), got {value}")
-    return value
+__all__ = ["register"]
 
 
 def _binaural(args: argparse.Namespace) -> int:

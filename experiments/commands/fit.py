@@ -41,6 +41,8 @@ import math
 import warnings
 from pathlib import Path
 
+from experiments.commands._types import positive_int, seed
+
 __all__ = ["register"]
 
 
@@ -395,13 +397,6 @@ def _replay_dataset(console, args: argparse.Namespace, root: Path, out: Path) ->
                           grid=list(options.bvm.shape))
 
 
-def _positive(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
-
-
 def register(subparsers) -> None:
     """Add ``impep fit observer`` and ``impep fit hierarchy``."""
     parser = subparsers.add_parser(
@@ -417,18 +412,18 @@ def register(subparsers) -> None:
                                "ones the data cannot inform are refused, naming those they do")
     observer.add_argument("--task", action="append", metavar="TASK",
                           help="only these task labels (repeatable)")
-    observer.add_argument("--walkers", type=_positive, default=16)
-    observer.add_argument("--steps", type=_positive, default=600)
-    observer.add_argument("--population-steps", type=_positive, default=1500)
+    observer.add_argument("--walkers", type=positive_int, default=16)
+    observer.add_argument("--steps", type=positive_int, default=600)
+    observer.add_argument("--population-steps", type=positive_int, default=1500)
     observer.add_argument("--predictive", type=int, default=10,
                           help="posterior draws simulated per subject (0: none)")
     observer.add_argument("--no-hierarchical", action="store_true",
                           help="per-subject fits only")
-    observer.add_argument("--seed", type=int, default=0)
+    observer.add_argument("--seed", type=seed, default=0)
     observer.add_argument("--scheduler", default="local",
                           help="'local' (dask LocalCluster, default), 'serial', or a dask "
                                "scheduler address such as tcp://host:8786")
-    observer.add_argument("--workers", type=_positive, default=None,
+    observer.add_argument("--workers", type=positive_int, default=None,
                           help="workers of the local cluster (default: one per CPU)")
     observer.set_defaults(func=_observer)
     hierarchy = kinds.add_parser("hierarchy", help="fit the gaze hierarchy to fixations")
@@ -441,27 +436,27 @@ def register(subparsers) -> None:
     hierarchy.add_argument("--force", action="store_true",
                            help="replace an existing sequence file (--simulate's SOURCE, or "
                                 "OUT/sequences.npz of a replay)")
-    hierarchy.add_argument("--subjects", type=_positive, default=1)
-    hierarchy.add_argument("--fixations", type=_positive, default=300)
+    hierarchy.add_argument("--subjects", type=positive_int, default=1)
+    hierarchy.add_argument("--fixations", type=positive_int, default=300)
     hierarchy.add_argument("--levels", metavar="A,B,...", help="levels to fit (default all)")
     hierarchy.add_argument("--model", choices=("weighting", "switching"), default="weighting")
     hierarchy.add_argument("--compare", action="store_true",
                            help="also rank pi_A, pi_B, pi_C and switching by PSIS-LOO")
     hierarchy.add_argument("--by-subject", action="store_true")
-    hierarchy.add_argument("--walkers", type=_positive, default=None)
-    hierarchy.add_argument("--steps", type=_positive, default=800)
-    hierarchy.add_argument("--seed", type=int, default=0)
+    hierarchy.add_argument("--walkers", type=positive_int, default=None)
+    hierarchy.add_argument("--steps", type=positive_int, default=800)
+    hierarchy.add_argument("--seed", type=seed, default=0)
     hierarchy.add_argument("--scheduler", default="serial",
                            help="'serial' (default), 'local' or a dask scheduler address")
-    hierarchy.add_argument("--workers", type=_positive, default=None)
+    hierarchy.add_argument("--workers", type=positive_int, default=None)
     replay = hierarchy.add_argument_group(
         "replay of a free-viewing dataset (analysis.gaze.ReplayOptions)")
-    replay.add_argument("--n-distance", type=_positive, default=8, help="distance shells")
+    replay.add_argument("--n-distance", type=positive_int, default=8, help="distance shells")
     replay.add_argument("--rho-min", type=float, default=0.5, help="map near edge, m")
     replay.add_argument("--rho-max", type=float, default=8.0, help="map far edge, m")
     replay.add_argument("--d-theta-deg", type=float, default=5.0, help="azimuth cell, deg")
     replay.add_argument("--d-phi-deg", type=float, default=5.0, help="elevation cell, deg")
-    replay.add_argument("--render-width", type=_positive, default=160,
+    replay.add_argument("--render-width", type=positive_int, default=160,
                         help="width of the re-rendered stereo frames, px")
     replay.add_argument("--step", type=float, default=0.05, help="BVM time step, s")
     replay.add_argument("--calibration", metavar="FILE",

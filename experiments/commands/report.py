@@ -24,6 +24,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from experiments.commands._types import positive_int, seed
+
 __all__ = ["register"]
 
 
@@ -85,21 +87,6 @@ def _probability(text: str) -> float:
     return value
 
 
-def _positive(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
-
-
-def _seed(text: str) -> int:
-    """A seed for ``numpy.random.default_rng`` and JAX keys: an integer in [0, 2**63)."""
-    value = int(text)
-    if not 0 <= value < 2**63:
-        raise argparse.ArgumentTypeError(f"must be in [0, 2**63), got {value}")
-    return value
-
-
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add ``impep report`` and its four kinds."""
     parser = subparsers.add_parser("report", help="write an HTML/Markdown report",
@@ -111,7 +98,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     thesis.add_argument("--out", type=Path, required=True, metavar="DIR")
     thesis.add_argument("--quick", action="store_true",
                         help="fewer map sizes and repeats for Fig. 4.12")
-    thesis.add_argument("--seed", type=_seed, default=0, metavar="N",
+    thesis.add_argument("--seed", type=seed, default=0, metavar="N",
                         help="seed of every random draw, in [0, 2**63) (default 0)")
     thesis.set_defaults(func=_thesis)
 
@@ -135,6 +122,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     simulation.add_argument("--out", type=Path, required=True, metavar="DIR")
     simulation.add_argument("--threshold", type=_probability, default=0.7,
                             help="draw cells with P(O) above this (default 0.7, Fig. 4.13)")
-    simulation.add_argument("--max-snapshots", type=_positive, default=8,
+    simulation.add_argument("--max-snapshots", type=positive_int, default=8,
                             help="gaze shifts drawn at most (default 8)")
     simulation.set_defaults(func=_simulation)

@@ -20,14 +20,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from experiments.commands._types import positive_int, seed
+
 __all__ = ["register"]
-
-
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
 
 
 def _age(text: str) -> int:
@@ -40,13 +35,6 @@ def _age(text: str) -> int:
             from None
     if not 0 <= value <= MAX_AGE_YEARS:
         raise argparse.ArgumentTypeError(f"must be in [0, {MAX_AGE_YEARS}] years, got {value}")
-    return value
-
-
-def _seed(text: str) -> int:
-    value = int(text)
-    if not 0 <= value < 2**63:
-        raise argparse.ArgumentTypeError(f"must be in [0, 2**63), got {value}")
     return value
 
 
@@ -318,7 +306,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     who = parser.add_mutually_exclusive_group()
     who.add_argument("--participant", metavar="LABEL",
                      help="pseudonymous participant label (letters and digits, e.g. 01)")
-    who.add_argument("--participants", type=_positive_int, metavar="N",
+    who.add_argument("--participants", type=positive_int, metavar="N",
                      help="run a whole simulated study of N participants (labels 01..N)")
     parser.add_argument("--session", default="1", metavar="LABEL",
                         help="session label (default: 1)")
@@ -327,7 +315,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "(see --list-backends; default: window when installed)")
     parser.add_argument("--data", default="data", metavar="DIR",
                         help="BIDS dataset root (default: ./data)")
-    parser.add_argument("--seed", type=_seed, metavar="N",
+    parser.add_argument("--seed", type=seed, metavar="N",
                         help="session seed (a study's base seed with --participants); default:"
                              " derived from the protocol's seed and the labels")
     parser.add_argument("--resume", action="store_true",
@@ -350,7 +338,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="an option of the presentation backend, repeatable (window: "
                              "fullscreen, pacing, allow_refresh_mismatch, require_audio, ...; "
                              "browser: open_browser, port, allow_inexact_timing, ...)")
-    parser.add_argument("--first-participant", type=_positive_int, default=None, metavar="K",
+    parser.add_argument("--first-participant", type=positive_int, default=None, metavar="K",
                         help="with --participants: number of the first label (default 1)")
     parser.add_argument("--age", type=_age, metavar="YEARS",
                         help="a person's age, 0 to 120 years (not for simulated runs)")

@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from experiments.commands._types import seed
 from models.errors import ConfigError, ImpepError
 
 __all__ = ["register", "resolve_source", "ResolvedStimulus"]
@@ -386,13 +387,6 @@ def _list(args: argparse.Namespace) -> int:
     return 0
 
 
-def _seed(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0, got {value}")
-    return value
-
-
 def _add_source(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("source", metavar="SOURCE",
                         help="a stimulus preset (impep stimulus list) or a protocol name/path")
@@ -402,7 +396,7 @@ def _add_source(parser: argparse.ArgumentParser) -> None:
                         help="participant label that sets the trial order (default 01)")
     parser.add_argument("--session", default="1", metavar="LABEL",
                         help="session label that sets the trial order (default 1)")
-    parser.add_argument("--seed", type=_seed, metavar="N",
+    parser.add_argument("--seed", type=seed, metavar="N",
                         help="session seed (protocols) or noise seed (audio presets)")
     parser.add_argument("--orientation", metavar="A/B",
                         help="the pre-run orientation for protocols that depend on it; write "
