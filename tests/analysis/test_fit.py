@@ -272,8 +272,8 @@ def small_audio_visual_fit():
 
 def test_profiled_rows_of_the_recovery_report_claim_no_coverage(small_audio_visual_fit,
                                                                  tmp_path):
-    """Review finding 3: profiled parameters had mu/sigma/sample coverage hard-coded True in
-    recovery.json although no interval was computed for them."""
+    """A profiled parameter has no credible interval, so its coverage columns are null in
+    recovery.json (never True), and totals() counts only fitted parameters."""
     import json
 
     from analysis.fit import read_recovery, recovery_report
