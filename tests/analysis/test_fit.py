@@ -306,7 +306,7 @@ def test_profiled_rows_of_the_recovery_report_claim_no_coverage(small_audio_visu
 ])
 def test_settings_are_checked_before_any_subject_is_fitted(monkeypatch, change, error,
                                                            message):
-    """Review finding 14: a 1-subject hierarchical fit, --population-steps 5 and the like
+    """A 1-subject hierarchical fit, --population-steps 5 and the like
     failed only after every subject's fit (minutes); --predictive -1 was taken as 0."""
     import analysis.fit
     from models import errors
@@ -340,7 +340,7 @@ def _prerun_data(n_subjects=2, seed=0):
 
 
 def test_free_parameters_the_design_cannot_inform_are_refused_before_fitting(monkeypatch):
-    """Review finding 1: fitting the audio-visual observer to a pre-run wrote its priors as
+    """Fitting the audio-visual observer to a pre-run wrote its priors as
     estimates of the auditory parameters."""
     import analysis.fit
     from analysis.fit import DEFAULT_FREE, informed_parameters
@@ -401,7 +401,7 @@ class _DeafToRightward(BistableCoherenceObserver):
 
 
 def test_a_flat_log_likelihood_is_reported_as_a_warning():
-    """Review finding 1, numerical safeguard: the log-likelihood does not move across the
+    """The numerical safeguard: the log-likelihood does not move across the
     prior's 5-95 % range of a free parameter."""
     data = _prerun_data()
     priors = default_priors(BistableCoherenceObserver, ("coherence_bias", "rightward_bias"))

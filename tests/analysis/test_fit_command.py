@@ -19,7 +19,7 @@ HIERARCHY = ["--levels", "auditory", "--fixations", "30", "--steps", "20", "--wa
 
 
 def test_simulate_into_a_folder_is_refused_and_writes_nothing_beside_it(tmp_path, capsys):
-    """Review finding 13: 'impep fit hierarchy DATASET --simulate baseline' wrote DATASET.npz
+    """'impep fit hierarchy DATASET --simulate baseline' wrote DATASET.npz
     beside the dataset, reported it as written into DATASET, then failed."""
     dataset = tmp_path / "data"
     dataset.mkdir()
@@ -80,7 +80,7 @@ OBSERVER = ["--walkers", "6", "--steps", "20", "--population-steps", "20", "--pr
 
 
 def test_uninformed_parameters_exit_2_before_fitting(prerun, tmp_path, capsys):
-    """Review finding 1, verified case: 'impep fit observer PRERUN --model audiovisual' exited
+    """'impep fit observer PRERUN --model audiovisual' exited
     0 and wrote prior draws as estimates of the auditory parameters."""
     out = tmp_path / "fit"
     assert main(["fit", "observer", str(prerun), "--model", "audiovisual", "--out", str(out),
@@ -128,7 +128,7 @@ def test_a_flat_likelihood_is_printed_and_written_to_fit_json(prerun, tmp_path, 
     (["--walkers", "5"], "n_walkers must be even"),
 ])
 def test_bad_settings_exit_2_before_fitting(prerun, tmp_path, capsys, argv, message):
-    """Review finding 14 through the command line."""
+    """Bad fit settings through the command line: exit 2 before any subject is fitted."""
     out = tmp_path / "fit"
     assert main(["fit", "observer", str(prerun), "--model", "bistable", "--out", str(out),
                  "--params", "coherence_bias,rightward_bias", *OBSERVER, *argv]) == 2
@@ -137,8 +137,8 @@ def test_bad_settings_exit_2_before_fitting(prerun, tmp_path, capsys, argv, mess
 
 
 def test_a_broken_observer_parameters_cell_exits_2_before_fitting(prerun, tmp_path, capsys):
-    """Review finding 8 through the command line: the cell was parsed after the whole fit,
-    losing population.csv and fit.json."""
+    """A broken observer_parameters cell is reported before any fitting (parsed after the
+    fit, it would lose population.csv and fit.json)."""
     root = tmp_path / "data"
     shutil.copytree(prerun, root)
     path = root / "participants.tsv"

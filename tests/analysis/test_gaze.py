@@ -184,7 +184,7 @@ def test_sequence_files_round_trip(tmp_path):
 
 def test_saving_sequences_normalises_the_name_refuses_overwrites_and_is_atomic(tmp_path,
                                                                             monkeypatch):
-    """Review finding 13: savez_compressed appended .npz but save_sequences returned None, so
+    """np.savez_compressed appended .npz but save_sequences returned None, so
     callers loaded the name they passed (not found); an existing file was overwritten."""
     U, Q = random_maps(CFG, 5, 1, saliency=("face",))
     seq = simulate_gaze_sequence(HierarchyParams(), CFG, U, Q, rng=2, subject="03")

@@ -187,7 +187,7 @@ def _undefined(row) -> bool:
 
 @pytest.mark.parametrize("n_subjects", [2, 3])
 def test_sphericity_is_undefined_with_fewer_subjects_than_the_effect_needs(n_subjects):
-    """Review finding 2: with k = 4 levels (df1 = 3) and n - 1 < 3, pingouin runs and reports
+    """With k = 4 levels (df1 = 3) and n - 1 < 3, pingouin runs and reports
     W = 0 or 4.9e-33 with p = 0 or 1, eps = 1 / (k - 1) and a 'corrected' p; these are not
     estimates: NaN / NA."""
     df, within = _random_design(n_subjects, 4)

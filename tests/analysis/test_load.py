@@ -98,7 +98,7 @@ def test_missing_events_file_is_named(context_study, tmp_path):
     "sub-02/ses-1/sub-02_ses-1_task-contextvisualonauditory_protocol.toml",
 ])
 def test_a_non_utf8_byte_is_a_data_error_naming_file_and_line(context_study, tmp_path, name):
-    """Review finding 6: a stray non-UTF-8 byte raised UnicodeDecodeError (traceback, rc 1)."""
+    """A stray non-UTF-8 byte raised UnicodeDecodeError (traceback, rc 1)."""
     root = tmp_path / "latin1"
     shutil.copytree(context_study, root)
     path = root / name
@@ -187,7 +187,7 @@ def test_bad_eye_tracking_file_is_reported(tmp_path):
 
 @pytest.mark.parametrize("suffix", ["physioevents", "physio"])
 def test_truncated_gzip_recordings_are_data_errors(tmp_path, suffix):
-    """Review finding 7: half a .tsv.gz (a crash while recording) raised EOFError from
+    """Half a .tsv.gz (a crash while recording) raised EOFError from
     load_dataset, even with strict=False."""
     _eyetracking_dataset(tmp_path, with_events=True)
     path = next(tmp_path.glob(f"sub-07/ses-1/beh/*_{suffix}.tsv.gz"))
@@ -253,7 +253,7 @@ def test_free_viewing_layout_with_inherited_sidecars(tmp_path):
 ])
 def test_a_broken_observer_parameters_cell_fails_at_load_time(context_study, tmp_path, cell,
                                                                message):
-    """Review finding 8: a truncated JSON cell raised JSONDecodeError from
+    """A truncated JSON cell raised JSONDecodeError from
     Dataset.observer_parameters, which impep fit observer called after the whole fit."""
     root = tmp_path / "cells"
     shutil.copytree(context_study, root)
@@ -273,7 +273,7 @@ def test_a_broken_observer_parameters_cell_fails_at_load_time(context_study, tmp
 
 
 def test_a_trial_without_response_rows_is_named(context_study, tmp_path):
-    """Review finding 11: a trial with no response rows got an empty time line and the fit
+    """A trial with no response rows got an empty time line and the fit
     failed inside its job with a message naming no subject, trial or file."""
     root = tmp_path / "no-responses"
     shutil.copytree(context_study, root)

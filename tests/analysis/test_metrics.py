@@ -56,7 +56,7 @@ def test_bad_states_and_intervals_are_refused():
 
 
 def test_overlapping_duplicated_or_nan_intervals_are_refused():
-    """Review finding 4: overlaps were counted twice (A = B = 66.7 %, a duplicated row 133 %)
+    """Overlaps were counted twice (A = B = 66.7 %, a duplicated row 133 %)
     and a NaN end time gave NaN percentages."""
     with pytest.raises(DataError, match="overlap by 10 s"):
         timeline_measures([(0, 20, "A"), (10, 30, "B")], 30)

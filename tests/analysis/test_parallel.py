@@ -18,7 +18,7 @@ def test_valid_schedulers_are_kept(scheduler):
                                        "tcp://127.0.0.1", "tcp://host:99999", "http://h:80",
                                        "tcp://host:8786/path", 8786])
 def test_a_mistyped_scheduler_is_a_config_error_naming_the_choices(scheduler):
-    """Review finding 9: '--scheduler foo' reached dask's Client, whose ValueError ('missing
+    """'--scheduler foo' reached dask's Client, whose ValueError ('missing
     port number in address') was a traceback with exit status 1."""
     with pytest.raises(ConfigError, match="'serial', 'local' or a dask scheduler address"):
         resolve_scheduler(scheduler, 3)

@@ -46,7 +46,7 @@ def test_analyze_reports_a_missing_dataset(tmp_path, capsys):
 
 
 def test_analyze_checks_out_before_loading(study, tmp_path, capsys, monkeypatch):
-    """Review finding 14: an --out that is a file, or lies under one, is one line and exit
+    """An --out that is a file, or lies under one, is one line and exit
     status 2 before the dataset is loaded (it was a traceback after the analysis)."""
     import analysis.load
 

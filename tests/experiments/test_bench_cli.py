@@ -14,7 +14,7 @@ def _no_cases(*args, **kwargs):
 
 
 def test_bench_checks_out_before_running(tmp_path, capsys, monkeypatch):
-    """Review finding 14: ``impep bench --out FILE`` ran every case, then failed to write."""
+    """``impep bench --out FILE`` ran every case, then failed to write."""
     monkeypatch.setattr(reports.bench, "run_case", _no_cases)
     (tmp_path / "file").write_text("x")
     for out, message in ((tmp_path / "file", "--out must be a folder, but this is a file"),

@@ -111,7 +111,7 @@ def test_unknown_participant_and_usage_errors(dataset, tmp_path, capsys):
 
 
 def test_thesis_seed_is_range_checked(capsys):
-    """Review finding 15: a negative seed was a numpy traceback after minutes of work."""
+    """A negative seed was a numpy traceback after minutes of work."""
     for bad in ("-1", str(2**63), "abc"):
         with pytest.raises(SystemExit) as exit_info:
             cli.main(["report", "thesis", "--out", "x", "--seed", bad])
@@ -124,7 +124,7 @@ def test_thesis_seed_is_range_checked(capsys):
 
 @pytest.mark.parametrize("kind", ["thesis", "session", "study", "simulation"])
 def test_out_is_checked_before_any_work(kind, dataset, tmp_path, capsys, monkeypatch):
-    """Review finding 14: an --out that is a file, or lies under one, is refused in one line
+    """An --out that is a file, or lies under one, is refused in one line
     with exit status 2 before a figure is computed or a dataset loaded."""
     import analysis.load
 

@@ -156,7 +156,7 @@ def test_bad_requests_are_one_line_errors(tmp_path, capsys, monkeypatch, args, m
 
 
 def test_the_orientation_advice_can_be_typed(tmp_path, capsys):
-    """Review finding 19: the example the error gives is a command line argparse accepts
+    """The example the error gives is a command line argparse accepts
     (``--orientation -45/+45`` is refused: the value starts with '-')."""
     out = str(tmp_path / "x.png")
     status, _, err = _run(capsys, "preview", "context-visual-on-auditory", "--out", out)
@@ -174,7 +174,7 @@ def test_the_orientation_advice_can_be_typed(tmp_path, capsys):
 
 
 def test_trial_zero_is_out_of_range_not_trial_one(tmp_path, capsys):
-    """Review finding 20: ``--trial 0`` used to show trial 1 (``trial or 1``)."""
+    """``--trial 0`` used to show trial 1 (``trial or 1``)."""
     out = tmp_path / "x.png"
     status, _, err = _run(capsys, "preview", "exp1-aperture-coherence", "--trial", "0",
                           "--out", str(out))
@@ -192,7 +192,7 @@ def test_trial_zero_is_out_of_range_not_trial_one(tmp_path, capsys):
 ])
 def test_out_is_checked_before_anything_is_rendered(tmp_path, capsys, monkeypatch, action,
                                                     source, name):
-    """Review finding 14: ``--out`` under a file, or naming a folder, is one line, exit 2,
+    """``--out`` under a file, or naming a folder, is one line, exit 2,
     before the stimulus is resolved or rendered."""
     def not_now(*args, **kwargs):
         raise AssertionError("the stimulus was resolved before --out was checked")
@@ -207,7 +207,7 @@ def test_out_is_checked_before_anything_is_rendered(tmp_path, capsys, monkeypatc
 
 
 def test_a_period_below_two_pixels_is_refused(tmp_path, capsys):
-    """Review finding 26: a protocol grating of 0.0001 deg is not previewed as noise."""
+    """A protocol grating of 0.0001 deg is not previewed as noise."""
     text = load_protocol("exp1-aperture-coherence").source_path.read_text()
     bad = tmp_path / "bad.toml"
     bad.write_text(text.replace("period_deg = 1.1", "period_deg = 0.0001"))

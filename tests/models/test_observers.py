@@ -99,7 +99,7 @@ def test_coherence_log_odds_by_hand():
 
 
 def test_documented_coherent_shares_of_the_defaults():
-    """Review finding 5: the docstring said +-90 deg gives 12 % coherent for leftward motion;
+    """The docstring said +-90 deg gives 12 % coherent for leftward motion;
     eta = 2 - 2.5 * 180 / 90 + 0.5 = -2.5 gives 7.6 % (and 0 deg: eta = 2.5, 92.4 %)."""
     p = BistableCoherenceParams()
 
@@ -114,7 +114,7 @@ def test_documented_coherent_shares_of_the_defaults():
 
 
 def test_overlapping_or_nan_time_lines_are_refused_by_the_likelihoods():
-    """Review finding 4: _coded_intervals concatenated loose input without sorting or checks."""
+    """_coded_intervals concatenated loose input without sorting or checks."""
     visual = ObserverTrial(orientation_deg=(-45, 45), visual_direction="left", duration_s=10)
     params = BistableCoherenceParams()
     ordered = [(0.0, 1.0, "none"), (1.0, 6.0, "A"), (6.0, 10.0, "B")]
@@ -577,7 +577,7 @@ def _lines(observer, trials, seed=0):
 
 
 def test_one_orientation_cannot_separate_the_slopes_from_the_bias():
-    """Review finding 1: in a context experiment each subject sees one orientation, so
+    """In a context experiment each subject sees one orientation, so
     separation_slope, asymmetry_slope and coherence_bias cannot be told apart; only
     horizontal trials cannot inform horizontal_bias."""
     trials = [ObserverTrial(orientation_deg=(-45, 45), visual_direction=d)
@@ -602,7 +602,7 @@ def test_one_orientation_cannot_separate_the_slopes_from_the_bias():
 
 
 def test_auditory_parameters_need_audio_direction_trials():
-    """Review finding 1, verified case: a pre-run (visual-coherence trials only) fitted with
+    """A pre-run (visual-coherence trials only) fitted with
     the audio-visual observer gave prior draws as estimates of the auditory parameters."""
     observer = AudioVisualDirectionObserver()
     prerun = [ObserverTrial(orientation_deg=o, visual_direction=d)

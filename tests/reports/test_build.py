@@ -224,7 +224,7 @@ def test_study_report_with_tables_bars_and_a_fit(dataset, tmp_path):
 
 
 def _stale_population(fit):
-    """What a hierarchical fit of two parameters leaves behind (review finding 11)."""
+    """What a hierarchical fit of two parameters leaves behind."""
     pd.DataFrame({"parameter": ["coherence_bias", "separation_slope"], "mu_mean": [0.1, 0.2]}
                  ).to_csv(fit / "population.csv", index=False)
     pd.DataFrame({"parameter": ["separation_slope"], "true_mu": [0.3]}).to_csv(

@@ -392,7 +392,7 @@ def test_display_limits_are_enforced():
 
 
 def test_periods_below_two_pixels_are_refused():
-    """Review finding 26: a period under the pixel grid's Nyquist limit (two pixels at
+    """A period under the pixel grid's Nyquist limit (two pixels at
     fixation, 2 / 15.832 = 0.1263 deg on the thesis CRT) would be drawn as aliased noise."""
     limit = CRT.min_period_deg()
     assert limit == pytest.approx(2 / (36.0 * math.pi / 180 / (40.64 / 1024)), rel=1e-12)
