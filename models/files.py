@@ -16,7 +16,7 @@ from pathlib import Path
 
 from models.errors import DataError
 
-__all__ = ["atomic_write_bytes", "check_writable"]
+__all__ = ["atomic_write_bytes", "check_creatable", "check_writable"]
 
 
 def check_writable(path: str | Path, *, overwrite: bool = False) -> Path:
@@ -57,16 +57,36 @@ def check_writable(path: str | Path, *, overwrite: bool = False) -> Path:
     if path.exists() and not overwrite:
         raise DataError("already exists; refusing to replace it (choose another name, or "
                         "ask for it to be overwritten, e.g. --force)", path=str(path))
-    for parent in path.parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise DataError(f"cannot create the file: {parent} is not a folder",
-                                path=str(path))
-            if not os.access(parent, os.W_OK | os.X_OK):
-                raise DataError(f"cannot create the file: no write permission in {parent}",
-                                path=str(path))
-            break
+    check_creatable(path)
     return path
+
+
+def check_creatable(path: str | Path, *, what: str = "file", field: str = "") -> None:
+    """Refuse a path whose nearest existing ancestor is not a writable folder.
+
+    Parameters
+    ----------
+    path : str or Path
+        A file or folder to be created (missing parent folders are allowed).
+    what : str
+        ``"file"`` or ``"folder"``, for the message.
+    field : str
+        The option that named it (``"--out"``), prefixed to the message when given.
+
+    Raises
+    ------
+    DataError
+        If that ancestor is a file (or a dangling link), or has no write permission.
+    """
+    path = Path(path)
+    prefix = f"{field}: " if field else ""
+    existing = next((p for p in path.parents if os.path.lexists(p)), Path("."))
+    if not existing.is_dir():
+        raise DataError(f"{prefix}cannot create the {what}: {existing} is a file, not a folder",
+                        path=str(path))
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise DataError(f"{prefix}cannot create the {what}: no write permission in {existing}",
+                        path=str(path))
 
 
 def atomic_write_bytes(path: str | Path, data: bytes, *, overwrite: bool = False) -> Path:

@@ -59,6 +59,7 @@ import numpy as np
 import pandas as pd
 
 from models.errors import ConfigError, DataError
+from models.files import check_creatable
 
 __all__ = [
     "FigureItem",
@@ -156,25 +157,6 @@ class ReportFiles:
 
 
 # ======================================================================= output paths
-def _nearest_existing(path: Path) -> Path:
-    """``path`` or its closest ancestor that exists (a dangling link counts as existing)."""
-    for candidate in (path, *path.parents):
-        if os.path.lexists(candidate):
-            return candidate
-    return Path(".")
-
-
-def _check_creatable(path: Path, field: str, what: str) -> None:
-    """Refuse a missing ``path`` whose nearest existing ancestor is no writable folder."""
-    existing = _nearest_existing(path)
-    if not existing.is_dir():
-        raise DataError(f"{field}: cannot create the {what}: {existing} is a file, not a "
-                        "folder", path=str(path))
-    if not os.access(existing, os.W_OK | os.X_OK):
-        raise DataError(f"{field}: cannot create the {what}: no write permission in "
-                        f"{existing}", path=str(path))
-
-
 def check_output_folder(path: str | Path, *, field: str = "--out") -> Path:
     """Refuse, before any work is done, an output folder that cannot be written.
 
@@ -223,7 +205,7 @@ def check_output_folder(path: str | Path, *, field: str = "--out") -> Path:
         if not os.access(path, os.W_OK | os.X_OK):
             raise DataError(f"{field}: no write permission in this folder", path=str(path))
         return path
-    _check_creatable(path, field, "folder")
+    check_creatable(path, what="folder", field=field)
     return path
 
 
@@ -273,7 +255,7 @@ def check_output_file(path: str | Path, *, field: str = "--out",
         if not os.access(path, os.W_OK):
             raise DataError(f"{field}: no write permission for this file", path=str(path))
         return path
-    _check_creatable(path, field, "file")
+    check_creatable(path, what="file", field=field)
     return path
 
 
