@@ -9,9 +9,10 @@ models here:
 * ``pi_B`` -- exploration and sensory saliency (eq. 5.2): inhibition of return off;
 * ``pi_C`` -- the full hierarchy (eqs 5.3-5.5), weighting all levels in one product;
 * ``switching`` -- the same levels, but each fixation is driven by one behaviour picked with
-  probabilities ``w`` (:func:`analysis.gaze.switching_loglik`).
+  probabilities ``w`` (:func:`impep.analysis.gaze.switching_loglik`).
 
-Each is fitted with :func:`analysis.gaze.fit_hierarchy` (per-fixation log-likelihoods kept) and
+Each is fitted with :func:`impep.analysis.gaze.fit_hierarchy` (per-fixation log-likelihoods kept)
+and
 compared by PSIS-LOO or WAIC through ArviZ (:func:`information_criteria`: expected log
 predictive density with its standard error, differences with their standard errors, stacking
 weights, Pareto-k warnings). Across subjects, :func:`random_effects_bms` treats the model as a
@@ -51,10 +52,10 @@ import numpy as np
 import pandas as pd
 from scipy import integrate, special, stats
 
-from analysis.gaze import GazeSequence, HierarchyFit, fit_hierarchy
-from analysis.mcmc import Posterior
-from models.errors import ConfigError, DataError
-from models.hierarchy import HierarchyParams
+from impep.analysis.gaze import GazeSequence, HierarchyFit, fit_hierarchy
+from impep.analysis.mcmc import Posterior
+from impep.models.errors import ConfigError, DataError
+from impep.models.hierarchy import HierarchyParams
 
 __all__ = [
     "MODELS",
@@ -97,7 +98,7 @@ def model_levels(model: str, base: HierarchyParams, saliency: Sequence[str]
 
 def fit_models(data: Any, models: Sequence[str] = MODELS, *,
                base: HierarchyParams | None = None, **fit_options) -> dict[str, HierarchyFit]:
-    """Fit each named model with :func:`analysis.gaze.fit_hierarchy` (pointwise kept).
+    """Fit each named model with :func:`impep.analysis.gaze.fit_hierarchy` (pointwise kept).
 
     ``fit_options`` go to :func:`fit_hierarchy` (``n_steps``, ``seed``, ``by_subject``,
     ``scheduler``, ...); every model gets the same seed. ``n_walkers`` is a minimum: a model

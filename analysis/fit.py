@@ -2,14 +2,15 @@
 
 The ideal observer of Fig. 2.2 is "interchangeable with a human observer ... and performances
 can thus be compared": here its parameters are fitted to each subject's response time lines
-through the observer's own likelihood (``loglik`` of :mod:`models.observers`), and to the group.
+through the observer's own likelihood (``loglik`` of :mod:`impep.models.observers`), and to the
+group.
 
 Model
 -----
 For subject ``s`` with free parameters ``theta_s`` (natural scale; the others held at
 ``fixed``), the per-subject posterior is ``p(theta_s | y_s) ~ pi0(theta_s) L_s(theta_s)`` with
 ``pi0`` the given priors. The hierarchical model puts the population distribution of
-:class:`models.observers.PopulationDistribution` on the subjects -- independent normals on the
+:class:`impep.models.observers.PopulationDistribution` on the subjects -- independent normals on the
 observer's unconstrained scale, ``z_s = T(theta_s) ~ N(mu, sigma)`` (log for positive
 parameters, logit for probabilities) -- with hyperpriors ``mu_j ~ N(T(median pi0_j), 3)`` and
 ``sigma_j ~ HalfNormal(1)``.
@@ -31,7 +32,7 @@ Examples
 --------
 >>> import numpy as np
 >>> from scipy import stats
->>> from models.observers import BistableCoherenceObserver, ObserverTrial
+>>> from impep.models.observers import BistableCoherenceObserver, ObserverTrial
 >>> observer = BistableCoherenceObserver(seed=0)
 >>> trials = [ObserverTrial(orientation_deg=(-45, 45), visual_direction=d)
 ...           for d in ("left", "right", "up")] * 20
@@ -60,11 +61,11 @@ import pandas as pd
 from scipy import stats
 from scipy.special import logsumexp
 
-from analysis.mcmc import ConvergenceWarning, ParameterSpace, Posterior, sample
-from analysis.metrics import timeline_measures
-from analysis.parallel import map_jobs, resolve_scheduler
-from models.errors import ConfigError, DataError
-from models.observers import (
+from impep.analysis.mcmc import ConvergenceWarning, ParameterSpace, Posterior, sample
+from impep.analysis.metrics import timeline_measures
+from impep.analysis.parallel import map_jobs, resolve_scheduler
+from impep.models.errors import ConfigError, DataError
+from impep.models.observers import (
     AudioVisualDirectionObserver,
     BistableCoherenceObserver,
     ObserverTrial,
@@ -101,7 +102,7 @@ OBSERVERS: dict[str, type] = {
 #: observer: the coherence log-odds terms of Fig. 3.1 / sec. 3.3 and the dwell process; for the
 #: audio-visual observer: the auditory judgement and its visual-context weight (Fig. 3.4).
 #: ``reaction_s`` is never free by default (its likelihood is piecewise constant at the bin
-#: resolution, see :class:`models.observers.AudioVisualDirectionObserver`).
+#: resolution, see :class:`impep.models.observers.AudioVisualDirectionObserver`).
 DEFAULT_FREE: dict[str, tuple[str, ...]] = {
     "BistableCoherenceObserver": ("coherence_bias", "separation_slope", "horizontal_bias",
                                   "rightward_bias", "mean_dwell_s", "dwell_shape",
@@ -603,7 +604,7 @@ def recovery_population(observer: Any, free: Sequence[str] | None = None, *,
     """The population to simulate a recovery study from: only the fitted parameters vary.
 
     The observer's default population (:meth:`population` of
-    :mod:`models.observers`) with its between-subject SD kept on the parameters the fit
+    :mod:`impep.models.observers`) with its between-subject SD kept on the parameters the fit
     estimates per subject -- the sampled ones (``free``, default :data:`DEFAULT_FREE`) and the
     profiled ones (default: the keys of :data:`DEFAULT_PROFILED`) -- and set to 0 on all the
     others, which stay at the population mean for every subject.
@@ -731,7 +732,7 @@ class RecoveryReport:
         if self.held_varying:
             out.append("  biased by design: held parameters vary between subjects ("
                        + ", ".join(sorted(self.held_varying)) + "); simulate from "
-                       "analysis.fit.recovery_population")
+                       "impep.analysis.fit.recovery_population")
         return out
 
     def to_json(self) -> dict[str, Any]:
@@ -752,7 +753,7 @@ def recovery_report(fit: ObserverFit, truth: Mapping[str, Mapping[str, float]],
         A hierarchical fit.
     truth : mapping
         Each subject's true parameters by subject label (``"01"`` or ``"sub-01"``; flat
-        names), as :meth:`analysis.load.Dataset.observer_parameters` gives them.
+        names), as :meth:`impep.analysis.load.Dataset.observer_parameters` gives them.
     population : PopulationDistribution or None
         The simulating population (default :func:`recovery_population` of the fit's
         observer, whose means and SDs of the fitted parameters are the default
@@ -861,7 +862,7 @@ def _as_subject_data(dataset: Any, cls: type) -> list[SubjectData]:
         return items
     if isinstance(dataset, Sequence) and all(isinstance(v, SubjectData) for v in dataset):
         return list(dataset)
-    from analysis.load import observer_data  # a loaded BIDS dataset
+    from impep.analysis.load import observer_data  # a loaded BIDS dataset
 
     return observer_data(dataset, cls)
 
@@ -894,7 +895,7 @@ def _predictive(cls: type, base: Mapping[str, float], names: tuple[str, ...],
 def informed_parameters(observer: Any, dataset: Any) -> tuple[str, ...]:
     """The observer parameters that every subject's trials inform (what can be fitted).
 
-    The observer's ``uninformed_parameters`` rules (:mod:`models.observers`) applied to all
+    The observer's ``uninformed_parameters`` rules (:mod:`impep.models.observers`) applied to all
     its parameters -- the usual free ones (:data:`DEFAULT_FREE`) first, then the others, the
     grid-profiled ones (:data:`DEFAULT_PROFILED`) left out -- for each subject; a parameter is
     kept when no subject lacks what it needs. The coherence log-odds terms kept are ones the
@@ -913,7 +914,7 @@ def informed_parameters(observer: Any, dataset: Any) -> tuple[str, ...]:
 
     Examples
     --------
-    >>> from models.observers import ObserverTrial
+    >>> from impep.models.observers import ObserverTrial
     >>> trials = [ObserverTrial(orientation_deg=(-45, 45), visual_direction=d)
     ...           for d in ("left", "right")]
     >>> observer = BistableCoherenceObserver(seed=2)
@@ -1007,7 +1008,7 @@ def _check_settings(space: ParameterSpace, *, n_walkers: int, n_steps: int, burn
                     population_steps: int, max_samples: int, n_predictive: int,
                     pointwise_draws: int) -> None:
     """The sampler settings of :func:`fit_observer`, checked before any subject is fitted (the
-    same rules :func:`analysis.mcmc.sample` applies, which would otherwise fail only in the
+    same rules :func:`impep.analysis.mcmc.sample` applies, which would otherwise fail only in the
     population stage, after every subject's fit)."""
     p = space.n_params
     if int(n_walkers) != n_walkers or n_walkers < 2 * p + 2 or n_walkers % 2:
@@ -1039,12 +1040,12 @@ def fit_observer(observer: Any, dataset: Any, priors: Mapping[str, Any] | None =
     Parameters
     ----------
     observer : observer class, instance, or ``"bistable"`` / ``"audiovisual"``
-        :class:`models.observers.BistableCoherenceObserver` or
-        :class:`models.observers.AudioVisualDirectionObserver`.
+        :class:`impep.models.observers.BistableCoherenceObserver` or
+        :class:`impep.models.observers.AudioVisualDirectionObserver`.
     dataset : mapping, sequence of SubjectData, or a loaded dataset
         ``{subject: (trials, responses)}``, :class:`SubjectData` items, or the
-        :class:`analysis.load.Dataset` of ``load_dataset`` (converted by
-        :func:`analysis.load.observer_data`).
+        :class:`impep.analysis.load.Dataset` of ``load_dataset`` (converted by
+        :func:`impep.analysis.load.observer_data`).
     priors : mapping of str to scipy.stats frozen distribution, or None
         Priors ``pi0`` of the free parameters (natural scale; the support must match the
         parameter: real line, positive, or (0, 1)). None: :func:`default_priors`.

@@ -11,19 +11,19 @@ head tracking (Fig. 6.1). The chain here:
    the display geometry and the head orientation into a direction of the egocentric frame, and
    with the fixated depth into a cell of the log-spherical BVM grid;
 3. :func:`replay_maps` -- the same stimuli re-rendered along the subject's own head trajectory
-   and run through :func:`models.perception.perceive` (the pipeline the robot runs) for the
+   and run through :func:`impep.models.perception.perceive` (the pipeline the robot runs) for the
    ``U_C``, ``Q_C^i`` and ``R_C`` maps in force at each fixation;
 4. :func:`fit_hierarchy` -- emcee over the Beta parameters of
-   :class:`models.hierarchy.HierarchyParams` with the likelihood
-   :func:`models.hierarchy.gaze_sequence_loglik` (model ``"weighting"``: the product of
+   :class:`impep.models.hierarchy.HierarchyParams` with the likelihood
+   :func:`impep.models.hierarchy.gaze_sequence_loglik` (model ``"weighting"``: the product of
    eq. 5.5) or a switching mixture (model ``"switching"``: at each fixation one behaviour is
    picked, with probabilities ``w``, and the fixation drawn from that behaviour's own
    normalised map);
-5. fixation-prediction scores of the fitted posterior maps: :mod:`analysis.saliency`.
+5. fixation-prediction scores of the fitted posterior maps: :mod:`impep.analysis.saliency`.
 
 The choice model is the normalised posterior: a person fixates cell ``C`` with probability
 ``P([G^t = C] | ...)`` (eq. 5.5 normalised over cells), the stochastic counterpart of the
-robot's argmax -- what :func:`models.hierarchy.gaze_sequence_loglik` computes. Because the
+robot's argmax -- what :func:`impep.models.hierarchy.gaze_sequence_loglik` computes. Because the
 softmax over cells cancels each Beta's normaliser, only ``alpha - 1`` and ``beta - 1`` of each
 level are identified by fixations; a Beta with ``beta`` near 0 (auditory, Fig. 5.7) is told
 from ``beta = 0.1`` but barely from ``beta = 0.001``, which the credible intervals show.
@@ -54,11 +54,11 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from analysis.mcmc import ConvergenceWarning, ParameterSpace, Posterior, sample
-from analysis.parallel import map_jobs, resolve_scheduler
-from models.bvm import BVMConfig
-from models.errors import ConfigError, DataError
-from models.hierarchy import (
+from impep.analysis.mcmc import ConvergenceWarning, ParameterSpace, Posterior, sample
+from impep.analysis.parallel import map_jobs, resolve_scheduler
+from impep.models.bvm import BVMConfig
+from impep.models.errors import ConfigError, DataError
+from impep.models.hierarchy import (
     HierarchyParams,
     gaze_log_posterior,
     gaze_sequence_loglik,
@@ -414,10 +414,10 @@ def fixation_targets(cfg: BVMConfig, scene: Any, head_poses: Sequence[Any], eye_
                      eye_phi, times_s, *, reference: Any = None) -> pd.DataFrame:
     """Where each fixation landed in the scene: direction, distance and BVM cell.
 
-    For fixation ``n`` the subject's head pose (a :class:`stimuli.vr.pose.HeadPose` from the
+    For fixation ``n`` the subject's head pose (a :class:`impep.stimuli.vr.pose.HeadPose` from the
     head trajectory stored with the trial) is combined with the eye-in-head direction from the
     screen (:meth:`ScreenGeometry.eye_directions`) into the pose's gaze, and the scene
-    (:mod:`stimuli.vr`) is ray cast along that line of sight from the cyclopean eye at the
+    (:mod:`impep.stimuli.vr`) is ray cast along that line of sight from the cyclopean eye at the
     fixation's time: the distance to the first surface is the fixated depth. The direction is
     expressed in the egocentric frame of ``reference`` (the pose the map is anchored to, X
     left, Y up, Z forward; default: the first pose), which with the distance gives the cell.
@@ -440,9 +440,9 @@ def fixation_targets(cfg: BVMConfig, scene: Any, head_poses: Sequence[Any], eye_
         ``theta``, ``phi`` (rad, reference frame), ``distance_m`` (NaN when the gaze meets
         nothing), ``k``, ``i``, ``j`` (``-1`` outside the map).
     """
-    from models.camera import StereoCameraModel
-    from stimuli.vr.pose import camera_frames
-    from stimuli.vr.render import render_view
+    from impep.models.camera import StereoCameraModel
+    from impep.stimuli.vr.pose import camera_frames
+    from impep.stimuli.vr.render import render_view
 
     eye_theta = np.asarray(eye_theta, dtype=float)
     eye_phi = np.asarray(eye_phi, dtype=float)
@@ -663,7 +663,7 @@ def simulate_gaze_sequence(params: HierarchyParams, cfg: BVMConfig, U_seq, Q_seq
     """Fixations drawn from the hierarchy's normalised posterior over given U and Q maps.
 
     At each step ``R`` is the IoR map of the previous (simulated) fixation (eq. 5.4) and the
-    next cell is drawn from the softmax of :func:`models.hierarchy.gaze_log_posterior`
+    next cell is drawn from the softmax of :func:`impep.models.hierarchy.gaze_log_posterior`
     (``"weighting"``) or, for ``"switching"``, a behaviour is drawn with probabilities
     ``weights`` and the cell from that level's own normalised map.
     """
@@ -730,17 +730,17 @@ def replay_maps(perception_config: Any, initial_state: Any, measurements: Sequen
                 cells_frame: str = "map") -> dict[str, np.ndarray]:
     """U, Q and R maps at each fixation from measurements re-rendered along the subject's path.
 
-    The stimuli of the trial (``stimuli.vr`` scene) are rendered from the subject's own head
+    The stimuli of the trial (``impep.stimuli.vr`` scene) are rendered from the subject's own head
     (and eye) trajectory into the measurements the robot would have received -- stereo
     frames, binaural buffers, IMU samples with their timestamps -- and fed, in order, through
-    :func:`models.perception.perceive`, the same pure pipeline the online loop runs
+    :func:`impep.models.perception.perceive`, the same pure pipeline the online loop runs
     (DESIGN sec. 2). The maps the pipeline returns at the step before each fixation are the
     ones that fixation is scored against.
 
     Parameters
     ----------
     perception_config, initial_state
-        A ``models.perception.PerceptionConfig`` and its initial ``PerceptionState``.
+        A ``impep.models.perception.PerceptionConfig`` and its initial ``PerceptionState``.
     measurements : sequence
         One ``measurements`` argument of ``perceive`` per pipeline step, in time order.
     fixation_steps : sequence of int
@@ -752,7 +752,7 @@ def replay_maps(perception_config: Any, initial_state: Any, measurements: Sequen
         need not share. None: the pipeline's ``R``.
     perceive : callable or None
         The pipeline step ``(config, state, measurements) -> (state, maps)``; default
-        :func:`models.perception.perceive`.
+        :func:`impep.models.perception.perceive`.
     saliency_names : sequence of str or None
         Saliency properties to keep (default: every ``Q`` the pipeline returns).
     cells_frame : {"map", "neck"}
@@ -776,11 +776,11 @@ def replay_maps(perception_config: Any, initial_state: Any, measurements: Sequen
     Raises
     ------
     ConfigError
-        When ``models.perception`` is not available or its maps lack ``U``/``Q``/``R``.
+        When ``impep.models.perception`` is not available or its maps lack ``U``/``Q``/``R``.
     """
     if perceive is None:
         try:
-            from models.perception import perceive
+            from impep.models.perception import perceive
         except ImportError as exc:
             raise ConfigError("offline replay needs models.perception.perceive, which this "
                               "installation does not provide") from exc
@@ -834,7 +834,7 @@ def replay_maps(perception_config: Any, initial_state: Any, measurements: Sequen
 
 def map_cell(cfg: BVMConfig, cell, map_offset) -> tuple[int, int, int] | None:
     """A neck-frame cell's index in a map shifted by ``map_offset`` (the inverse of
-    :func:`models.perception.neck_cell`): ``(k, i + d_i, j + d_j)``, the azimuth wrapping on a
+    :func:`impep.models.perception.neck_cell`): ``(k, i + d_i, j + d_j)``, the azimuth wrapping on a
     full-circle map; None when the cell is shifted off the map.
 
     Examples
@@ -912,7 +912,7 @@ class ReplayOptions:
     audio_fs_hz : float
         Sampling rate of the rendered sound, Hz.
     saliency : tuple of str
-        Saliency properties the pipeline computes (``models.perception.SALIENCY_PROPERTIES``).
+        Saliency properties the pipeline computes (``impep.models.perception.SALIENCY_PROPERTIES``).
     seed : int
         Seed of the pipeline (written into the sequence file).
 
@@ -1004,7 +1004,7 @@ class FreeViewingRun:
     def pose_at(self, scene_time: float):
         """The head pose of the frame on the screen at ``scene_time`` (the last frame shown at
         or before it)."""
-        from stimuli.vr.pose import HeadPose
+        from impep.stimuli.vr.pose import HeadPose
 
         index = int(np.searchsorted(self.head[:, 0], scene_time, side="right")) - 1
         row = self.head[max(index, 0)]
@@ -1013,10 +1013,10 @@ class FreeViewingRun:
 
 
 def free_viewing_runs(dataset: Any) -> list[FreeViewingRun]:
-    """The free-viewing runs of a loaded dataset (:func:`analysis.load.load_dataset`).
+    """The free-viewing runs of a loaded dataset (:func:`impep.analysis.load.load_dataset`).
 
     Each run is one room presentation written by ``impep run <free-viewing protocol>``
-    (:mod:`experiments.presentation.vr_trials`): its ``_beh.tsv`` row (scene, stimulus file,
+    (:mod:`impep.experiments.presentation.vr_trials`): its ``_beh.tsv`` row (scene, stimulus file,
     scene onset and duration), the head trajectory recording, the fixations (from the
     physioevents file, or detected from the samples) and the eye tracker's screen geometry.
     Fixation onsets are moved from the run clock to the scene's.
@@ -1029,7 +1029,7 @@ def free_viewing_runs(dataset: Any) -> list[FreeViewingRun]:
     """
     import json
 
-    from stimuli.vr import scene_from_dict
+    from impep.stimuli.vr import scene_from_dict
 
     viewing = getattr(dataset, "viewing", None)
     if viewing is None or len(viewing) == 0 or "stim_file" not in viewing:
@@ -1081,7 +1081,7 @@ def free_viewing_runs(dataset: Any) -> list[FreeViewingRun]:
 
 @dataclass(frozen=True)
 class _Frame:
-    """A re-rendered stereo pair (the duck type of ``hardware.interfaces.StereoFrame``)."""
+    """A re-rendered stereo pair (the duck type of ``impep.hardware.interfaces.StereoFrame``)."""
 
     t: float
     left: np.ndarray
@@ -1091,7 +1091,7 @@ class _Frame:
 
 @dataclass(frozen=True)
 class _Buffer:
-    """A rendered binaural buffer (the duck type of ``hardware.interfaces.AudioBuffer``)."""
+    """A rendered binaural buffer (the duck type of ``impep.hardware.interfaces.AudioBuffer``)."""
 
     t: float
     left: np.ndarray
@@ -1101,7 +1101,7 @@ class _Buffer:
 
 @dataclass(frozen=True)
 class _Encoders:
-    """The head tracker's angles as encoder readings (``hardware.interfaces.HeadState``)."""
+    """The head tracker's angles as encoder readings (``impep.hardware.interfaces.HeadState``)."""
 
     t: float
     pan: float
@@ -1113,10 +1113,10 @@ def replay_camera(geometry: ScreenGeometry, width_px: int, baseline_m: float = 0
     """The stereo camera of a replay: the screen's geometry at ``width_px`` pixels.
 
     The focal length is the viewing distance in pixels of the rendered image, as the
-    free-viewing session rendered the room (:mod:`experiments.presentation.vr_trials`), so the
+    free-viewing session rendered the room (:mod:`impep.experiments.presentation.vr_trials`), so the
     image spans the visual angle the screen subtends.
     """
-    from models.camera import StereoCameraModel
+    from impep.models.camera import StereoCameraModel
 
     height = max(16, round(width_px * geometry.height_px / geometry.width_px))
     focal = geometry.distance_m * width_px / geometry.width_m
@@ -1125,8 +1125,8 @@ def replay_camera(geometry: ScreenGeometry, width_px: int, baseline_m: float = 0
 
 
 def replay_config(run: FreeViewingRun, options: ReplayOptions):
-    """The ``models.perception.PerceptionConfig`` of a replay (see :func:`replay_run`)."""
-    from models.perception import PerceptionConfig, StereoParams
+    """The ``impep.models.perception.PerceptionConfig`` of a replay (see :func:`replay_run`)."""
+    from impep.models.perception import PerceptionConfig, StereoParams
 
     camera = replay_camera(run.geometry, options.render_width_px, options.baseline_m)
     disparities = options.num_disparities
@@ -1143,17 +1143,17 @@ def replay_config(run: FreeViewingRun, options: ReplayOptions):
 def replay_measurements(run: FreeViewingRun, options: ReplayOptions, until_s: float) -> list:
     """The measurements the robot would have received along the subject's head trajectory.
 
-    One ``models.perception.Measurements`` per BVM step of ``options.step_s`` from the room's
+    One ``impep.models.perception.Measurements`` per BVM step of ``options.step_s`` from the room's
     onset to ``until_s`` (scene time): the newest stereo pair exposed during the step,
-    re-rendered (:func:`stimuli.vr.render_stereo`) from the head pose on the screen at its
+    re-rendered (:func:`impep.stimuli.vr.render_stereo`) from the head pose on the screen at its
     exposure time; with a calibration, the step's binaural buffer rendered
-    (:func:`stimuli.vr.render_ears`) from the pose at its start; and the head tracker's pan
+    (:func:`impep.stimuli.vr.render_ears`) from the pose at its start; and the head tracker's pan
     and tilt as encoder readings (the map's egomotion source: the head pose that set the
     viewpoint is known exactly, no vestibular estimate is needed). Frames are never flagged
     as moving: the rendered views are sharp, as the subject saw them.
     """
-    from models.perception import Measurements
-    from stimuli.vr import World, render_ears, render_stereo
+    from impep.models.perception import Measurements
+    from impep.stimuli.vr import World, render_ears, render_stereo
 
     world = World(run.scene)
     camera = replay_camera(run.geometry, options.render_width_px, options.baseline_m)
@@ -1190,7 +1190,7 @@ def replay_run(run: FreeViewingRun, options: ReplayOptions | None = None,
     The chain "the Bayesian model for saccade generation ... is then fed offline with the
     same stimuli as the subject": the room is re-rendered along the subject's own head
     trajectory (:func:`replay_measurements`) and run through
-    :func:`models.perception.perceive` (:func:`replay_maps`); each fixation is ray cast in
+    :func:`impep.models.perception.perceive` (:func:`replay_maps`); each fixation is ray cast in
     the scene from the head pose on the screen at its middle and its eye-in-head direction
     (:func:`fixation_targets`, in the world-aligned neck frame of the head tracker's angles),
     and its cell moved into the egocentric map of the step before its onset; ``R`` is the
@@ -1207,9 +1207,9 @@ def replay_run(run: FreeViewingRun, options: ReplayOptions | None = None,
         ``label``, ``fixations`` (recorded), ``used``, ``before_first_step``,
         ``after_end``, ``off_map``, ``steps``.
     """
-    from models.perception import init_perception
-    from stimuli.vr import World
-    from stimuli.vr.pose import HeadPose
+    from impep.models.perception import init_perception
+    from impep.stimuli.vr import World
+    from impep.stimuli.vr.pose import HeadPose
 
     options = ReplayOptions() if options is None else options
     fix = run.fixations
@@ -1279,7 +1279,7 @@ def dataset_sequences(dataset: Any, options: ReplayOptions | None = None, *,
         When the dataset has no free-viewing runs or no run has a usable fixation.
     """
     if isinstance(dataset, str | Path):
-        from analysis.load import load_dataset
+        from impep.analysis.load import load_dataset
 
         dataset = load_dataset(dataset)
     runs = free_viewing_runs(dataset)
@@ -1607,7 +1607,7 @@ def fit_hierarchy(data: Any, levels: Sequence[str] | None = None,
         baseline ``HierarchyParams()``). Saliency properties in the data but not in ``base``
         are added at Beta(1, 1).
     model : {"weighting", "switching"}
-        The product of eq. 5.5 (:func:`models.hierarchy.gaze_sequence_loglik`) or the
+        The product of eq. 5.5 (:func:`impep.models.hierarchy.gaze_sequence_loglik`) or the
         switching mixture (:func:`switching_loglik`).
     n_walkers : int or None
         Ensemble size (default ``max(16, 2 p + 2)`` for ``p`` parameters).
@@ -1617,9 +1617,9 @@ def fit_hierarchy(data: Any, levels: Sequence[str] | None = None,
     by_subject : bool
         Fit each subject's sequences separately (for random-effects model comparison).
     scheduler : str or None
-        How per-subject fits run (:func:`analysis.parallel.map_jobs`).
+        How per-subject fits run (:func:`impep.analysis.parallel.map_jobs`).
     pointwise : bool
-        Store per-fixation log-likelihoods (for PSIS-LOO / WAIC in :mod:`analysis.compare`).
+        Store per-fixation log-likelihoods (for PSIS-LOO / WAIC in :mod:`impep.analysis.compare`).
     chunk : int
         Posterior draws per vectorised pointwise evaluation (memory bound).
     pointwise_draws : int
@@ -1683,7 +1683,7 @@ def fit_hierarchy(data: Any, levels: Sequence[str] | None = None,
 
 def posterior_maps(params: HierarchyParams, data: GazeSequence) -> np.ndarray:
     """The normalised gaze posterior ``P([G^t = C] | ...)`` before each fixation, ``(T, *grid)``
-    (for the fixation-prediction scores of :mod:`analysis.saliency`)."""
+    (for the fixation-prediction scores of :mod:`impep.analysis.saliency`)."""
     def one(U_t, Q_t, R_t):
         return jax.nn.softmax(gaze_log_posterior(params, U_t, Q_t, R_t).ravel())
 

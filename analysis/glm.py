@@ -43,7 +43,7 @@ import pandas as pd
 import pingouin as pg
 from scipy import stats
 
-from models.errors import DataError
+from impep.models.errors import DataError
 
 __all__ = [
     "ANOVA_COLUMNS",

@@ -1,6 +1,6 @@
 """Read a BIDS dataset written by impep (or any with the same columns) into tidy tables.
 
-The layout and columns are those of :mod:`analysis.schema` (what :mod:`experiments.data`
+The layout and columns are those of :mod:`impep.analysis.schema` (what :mod:`impep.experiments.data`
 writes): ``participants.tsv``, per run ``..._beh.tsv`` (one row per trial) and
 ``..._events.tsv`` (fixation, stimulus and one row per response interval, sec. 3.2.2), and BIDS
 eye-tracking recordings -- ``..._recording-<label>_physio.tsv[.gz]`` with a JSON sidecar whose
@@ -19,7 +19,7 @@ tracker's own fixations, saccades and blinks were written.
 * ``gaze`` -- eye-tracking samples, ``time_s`` on the run clock;
 * ``fixations`` -- from the physioevents file when it lists fixations (position: the mean of
   the samples inside each, when the file gives none), else detected with
-  :func:`analysis.gaze.detect_fixations` (I-VT defaults) from the samples;
+  :func:`impep.analysis.gaze.detect_fixations` (I-VT defaults) from the samples;
 * ``head`` -- head trajectories (physio recordings with ``head_pan``/``head_tilt`` columns, the
   viewpoint of the free-viewing trials, Fig. 6.1);
 * ``viewing`` -- ``_beh.tsv`` rows of tasks without the ch. 3 response columns (the
@@ -27,7 +27,7 @@ tracker's own fixations, saccades and blinks were written.
 
 Sidecars are found beside their file or, by BIDS inheritance, at the task level.
 
-A missing or malformed file raises :class:`models.errors.DataError` naming the file and line;
+A missing or malformed file raises :class:`impep.models.errors.DataError` naming the file and line;
 with ``strict=False`` the error is recorded in ``Dataset.errors`` and the rest still loads.
 
 Examples
@@ -58,20 +58,15 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from analysis import schema
-from models.errors import ConfigError, DataError
+from impep.analysis import schema
+from impep.models.errors import ConfigError, DataError
 
 __all__ = [
-    "AUDIO_SAMPLE_STEP_S",
     "Dataset",
     "EyeRecording",
     "load_dataset",
     "observer_data",
-    "observer_trial",
 ]
-
-#: Sampling step of the ILD time course given to the observers (as in ``impep run``), s.
-AUDIO_SAMPLE_STEP_S = 0.05
 
 _RUN_FILE = re.compile(r"^sub-(?P<sub>[A-Za-z0-9]+)_ses-(?P<ses>[A-Za-z0-9]+)_task-"
                        r"(?P<task>[A-Za-z0-9]+)_run-(?P<run>\d+)_(?P<suffix>beh|events)\.tsv$")
@@ -108,8 +103,8 @@ class EyeRecording:
 
     @property
     def pixels_per_degree(self) -> float | None:
-        """From the screen geometry (:class:`analysis.gaze.ScreenGeometry`), or None."""
-        from analysis.gaze import ScreenGeometry
+        """From the screen geometry (:class:`impep.analysis.gaze.ScreenGeometry`), or None."""
+        from impep.analysis.gaze import ScreenGeometry
 
         try:
             return ScreenGeometry.from_sidecar(self.sidecar).pixels_per_degree
@@ -397,7 +392,7 @@ def _load_eyetracking(root: Path, beh_folder: Path, errors: list[DataError], str
                     "(ScreenSize, ScreenResolution, ScreenDistance) nor degree units",
                     path=str(sidecar_path)))
                 continue
-            from analysis.gaze import detect_fixations  # imports JAX: only when needed
+            from impep.analysis.gaze import detect_fixations  # imports JAX: only when needed
 
             table = detect_fixations(samples["time_s"].to_numpy(),
                                      samples["x_coordinate"].to_numpy(),
@@ -504,57 +499,9 @@ def load_dataset(root: str | Path, strict: bool = True) -> Dataset:
 
 
 # ------------------------------------------------------------------ observer fit inputs
-def observer_trial(row: Any, protocol: dict[str, Any] | None = None):
-    """The :class:`models.observers.ObserverTrial` a ``_beh.tsv`` row describes.
-
-    The auditory stimulus is rebuilt from the protocol copy's ``[stimulus.audio.params]`` and
-    the row's ``audio_motion`` through :class:`stimuli.audio.PannedNoiseParams` (the ILD of the
-    tangent-law gains, eq. 3.1, sampled every :data:`AUDIO_SAMPLE_STEP_S`, as ``impep run``
-    gives it to the simulated observer).
-
-    Raises
-    ------
-    DataError
-        When the row has sound but no protocol copy gives the audio parameters.
-    """
-    from models.observers import ObserverTrial
-
-    get = row.get if hasattr(row, "get") else (lambda k, d=None: getattr(row, k, d))
-
-    def present(value) -> bool:
-        return value is not None and not (isinstance(value, float) and math.isnan(value)) \
-            and value is not pd.NA
-
-    duration = float(get("stimulus_duration"))
-    direction = get("visual_direction")
-    has_visual = present(direction) and direction != "none" and present(
-        get("orientation_a_deg"))
-    orientation = ((float(get("orientation_a_deg")), float(get("orientation_b_deg")))
-                   if has_visual else None)
-    times = ild = None
-    motion = get("audio_motion")
-    if present(motion) and motion != "none":
-        audio = ((protocol or {}).get("stimulus", {}).get("audio") or {}).get("params")
-        if audio is None:
-            raise DataError(f"trial {get('trial')} has sound ({motion}) but no protocol copy "
-                            "with [stimulus.audio.params] was found to rebuild it")
-        from stimuli.audio import PannedNoiseParams
-
-        params = PannedNoiseParams(**{**audio, "motion": str(motion), "duration_s": duration})
-        times = np.arange(0.0, duration + AUDIO_SAMPLE_STEP_S / 2, AUDIO_SAMPLE_STEP_S)
-        g_l, g_r = params.trajectory().gains(times, params.theta0,
-                                             normalisation=params.normalisation)
-        ild = 20.0 * np.log10(np.asarray(g_l) / np.asarray(g_r))
-    return ObserverTrial(duration_s=duration, report=str(get("report")),
-                         orientation_deg=orientation,
-                         visual_direction=str(direction) if has_visual else None,
-                         stimulus_kind="plaid" if get("visual_stimulus") == "plaid"
-                         else "aperture", audio_times_s=times, audio_ild_db=ild)
-
-
 def observer_data(dataset: Dataset, observer: Any = None, *,
                   reports: Sequence[str] | None = None, tasks: Sequence[str] | None = None):
-    """Each participant's trials and response time lines as :class:`analysis.fit.SubjectData`.
+    """Each participant's trials and response time lines as :class:`impep.analysis.fit.SubjectData`.
 
     Parameters
     ----------
@@ -570,7 +517,7 @@ def observer_data(dataset: Dataset, observer: Any = None, *,
         When no trial is left, a trial's stimulus cannot be rebuilt, or a trial has no
         response rows in its ``_events.tsv`` (named with the participant, task and trial).
     """
-    from analysis.fit import SubjectData
+    from impep.analysis.fit import SubjectData
 
     allowed = set(reports) if reports is not None else None
     if observer is not None:
@@ -595,7 +542,8 @@ def observer_data(dataset: Dataset, observer: Any = None, *,
             key = (row["participant_id"], row["session"], row["task"], int(row["trial"]))
             protocol = dataset.protocols.get((pid[4:], row["session"], row["task"]))
             try:
-                items.append(observer_trial(row, protocol))
+                items.append(schema.observer_trial_from_row(
+                    row, schema.protocol_audio_params(protocol)))
             except ConfigError as exc:
                 raise DataError(f"{pid} trial {row['trial']} ({row['task']}): {exc}") from exc
             if key not in lines:

@@ -1,7 +1,8 @@
 """emcee sampling with priors, transforms, convergence checks and ArviZ output.
 
-The machinery shared by the observer fits (:mod:`analysis.fit`) and the hierarchy fits
-(:mod:`analysis.gaze`): parameters with priors given as :mod:`scipy.stats` frozen distributions
+The machinery shared by the observer fits (:mod:`impep.analysis.fit`) and the hierarchy fits
+(:mod:`impep.analysis.gaze`): parameters with priors given as :mod:`scipy.stats` frozen
+distributions
 (the natural, bounded space), sampled by emcee's affine-invariant ensemble in an unconstrained
 space (log for a one-sided support, logit for an interval; the Jacobian is part of the density),
 started from a Laplace approximation around the posterior mode, moved by emcee's
@@ -45,7 +46,7 @@ import numpy as np
 import pandas as pd
 from scipy import optimize
 
-from models.errors import ConfigError
+from impep.models.errors import ConfigError
 
 __all__ = [
     "ConvergenceWarning",

@@ -28,8 +28,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from models.errors import DataError, check_range
-from models.observers import checked_intervals
+from impep.models.errors import DataError, check_range
+from impep.models.observers import checked_intervals
 
 __all__ = [
     "STATES",
@@ -54,8 +54,8 @@ def timeline_measures(intervals: Iterable[Sequence], duration_s: float) -> dict[
         ``[0, duration_s]``; time not covered by an interval counts as no answer. The
         intervals may come in any order but must not overlap: a time line holds one state at a
         time (both keys held is the state ``"both"``, sec. 3.2.2). Overlaps up to
-        :data:`models.observers.OVERLAP_TOLERANCE_S` (10 us) are the rounding of recorded
-        times and are clipped (:func:`models.observers.checked_intervals`).
+        :data:`impep.models.observers.OVERLAP_TOLERANCE_S` (10 us) are the rounding of recorded
+        times and are clipped (:func:`impep.models.observers.checked_intervals`).
     duration_s : float
         The full trial length (the 30 s stimulus), s, > 0.
 

@@ -1,6 +1,7 @@
 """Independent fits in parallel through dask.distributed (a local cluster or a scheduler).
 
-Per-subject fits (:mod:`analysis.fit`, :mod:`analysis.gaze`) are independent jobs, each seeded
+Per-subject fits (:mod:`impep.analysis.fit`, :mod:`impep.analysis.gaze`) are independent jobs, each
+seeded
 from its own child of one :class:`numpy.random.SeedSequence`, so running them serially, on a
 ``LocalCluster`` or on a remote cluster gives identical results. :func:`map_jobs` is the one
 place that chooses how.
@@ -18,7 +19,7 @@ import re
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from models.errors import ConfigError
+from impep.models.errors import ConfigError
 
 __all__ = ["ADDRESS_SCHEMES", "LOCAL", "SERIAL", "map_jobs", "resolve_scheduler"]
 

@@ -36,8 +36,8 @@ from collections.abc import Sequence
 import numpy as np
 from scipy import ndimage, stats
 
-from models.bvm import BVMConfig
-from models.errors import ConfigError
+from impep.models.bvm import BVMConfig
+from impep.models.errors import ConfigError
 
 __all__ = [
     "auc_judd",

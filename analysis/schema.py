@@ -1,7 +1,7 @@
 """The BIDS column schema and file layout of impep session data (written once, read everywhere).
 
-:mod:`experiments.data` writes session data with these columns and names and
-:mod:`analysis.load` reads them back, so what is written is what is read (DESIGN sec. 2). The
+:mod:`impep.experiments.data` writes session data with these columns and names and
+:mod:`impep.analysis.load` reads them back, so what is written is what is read (DESIGN sec. 2). The
 layout is BIDS 1.10 ``beh`` data:
 
 ``<root>/dataset_description.json``, ``README``, ``.bidsignore``,
@@ -21,18 +21,18 @@ trial length (sec. 3.2.2).
 
 The same module turns rows back into what the models need, exactly as the runner built them:
 :func:`observer_trial_from_row` (a ``_beh.tsv`` row and the protocol's audio parameters ->
-:class:`models.observers.ObserverTrial`) and :func:`response_intervals` (``_events.tsv``
+:class:`impep.models.observers.ObserverTrial`) and :func:`response_intervals` (``_events.tsv``
 response rows -> the trial's time line), so that fitting an observer to recorded data
 (:mod:`analysis`) sees the trials the simulated observer saw.
 
 Examples
 --------
->>> from analysis.schema import BEH_COLUMNS, format_row, names, run_file
+>>> from impep.analysis.schema import BEH_COLUMNS, format_row, names, run_file
 >>> names(BEH_COLUMNS)[:4]
 ('trial', 'run', 'block', 'trial_in_run')
 >>> run_file("data", "01", "1", "prerunambiguity", 1, "beh").as_posix()
 'data/sub-01/ses-1/beh/sub-01_ses-1_task-prerunambiguity_run-1_beh.tsv'
->>> from analysis.schema import EVENTS_COLUMNS
+>>> from impep.analysis.schema import EVENTS_COLUMNS
 >>> format_row(EVENTS_COLUMNS, {"onset": 1.0, "duration": 0.5, "trial_type": "response",
 ...                             "trial": 1, "response": "none"})
 '1.000000\\t0.500000\\tresponse\\t1\\tnone\\tn/a\\n'
@@ -48,8 +48,8 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Literal
 
-from models.errors import ConfigError, DataError
-from models.observers import ObserverTrial
+from impep.models.errors import ConfigError, DataError
+from impep.models.observers import ObserverTrial
 
 __all__ = [
     "BIDS_VERSION",
@@ -83,6 +83,7 @@ __all__ = [
     "panned_ild_db",
     "observer_trial",
     "observer_trial_from_row",
+    "protocol_audio_params",
     "response_intervals",
 ]
 
@@ -313,11 +314,11 @@ PARTICIPANTS_COLUMNS: tuple[Column, ...] = (
     Column("sex", "str", "Sex as reported.", levels={
         "M": "male", "F": "female", "O": "other"}),
     Column("observer", "str", "Who answered: a person, or a simulated observer of "
-           "models.observers (sec. 2.1, Fig. 2.2: observers are interchangeable).",
+           "impep.models.observers (sec. 2.1, Fig. 2.2: observers are interchangeable).",
            nullable=False, levels={
                "human": "a person",
-               "bistable-coherence": "models.observers.BistableCoherenceObserver",
-               "audio-visual-direction": "models.observers.AudioVisualDirectionObserver",
+               "bistable-coherence": "impep.models.observers.BistableCoherenceObserver",
+               "audio-visual-direction": "impep.models.observers.AudioVisualDirectionObserver",
            }),
     Column("observer_seed", "int", "Seed from which a simulated observer's parameters were "
            "drawn; n/a for people."),
@@ -410,7 +411,7 @@ def read_utf8(path: str | Path) -> str:
 
     Every reader of recorded data goes through here, so that a damaged file -- a stray
     non-UTF-8 byte, a truncated gzip stream left by a crash during recording, no read
-    permission, a folder where a file should be -- is a :class:`models.errors.DataError`
+    permission, a folder where a file should be -- is a :class:`impep.models.errors.DataError`
     naming the file (and, for a bad byte, its line) rather than a traceback.
 
     Raises
@@ -520,8 +521,8 @@ def check_label(kind: str, label: str) -> str:
     >>> check_label("participant", "Jane Doe")
     Traceback (most recent call last):
     ...
-    models.errors.ConfigError: participant label must be letters and digits only (a pseudonym \
-such as 01 or P07, no spaces, dashes, underscores or names), got 'Jane Doe'
+    impep.models.errors.ConfigError: participant label must be letters and digits only ... \
+got 'Jane Doe'
     """
     if not isinstance(label, str) or not _LABEL.fullmatch(label):
         raise ConfigError(f"{kind} label must be letters and digits only (a pseudonym such as "
@@ -582,7 +583,7 @@ def panned_ild_db(audio_params: Mapping[str, Any], motion: str, duration_s: floa
     ----------
     audio_params : mapping
         The protocol's ``[stimulus.audio.params]`` (fields of
-        :class:`stimuli.audio.PannedNoiseParams` other than ``motion`` and ``duration_s``).
+        :class:`impep.stimuli.audio.PannedNoiseParams` other than ``motion`` and ``duration_s``).
     motion : str
         The trial's ``audio_motion`` (not ``"none"``).
     duration_s : float
@@ -592,20 +593,18 @@ def panned_ild_db(audio_params: Mapping[str, Any], motion: str, duration_s: floa
     """
     import numpy as np
 
-    from stimuli.audio import PannedNoiseParams
+    from impep.stimuli.audio import PannedNoiseParams
 
     params = PannedNoiseParams(**{**dict(audio_params), "motion": motion,
                                   "duration_s": duration_s})
-    g_l, g_r = params.trajectory().gains(np.asarray(times_s, dtype=float), params.theta0,
-                                         normalisation=params.normalisation)
-    return 20.0 * np.log10(np.asarray(g_l) / np.asarray(g_r))
+    return params.ild_db(np.asarray(times_s, dtype=float))
 
 
 def observer_trial(*, duration_s: float, report: str, orientation_deg: tuple | None,
                    visual_direction: str | None, visual_stimulus: str | None,
                    audio_motion: str | None, audio_params: Mapping[str, Any] | None
                    ) -> ObserverTrial:
-    """The :class:`~models.observers.ObserverTrial` of a trial's stimulus parameters.
+    """The :class:`~impep.models.observers.ObserverTrial` of a trial's stimulus parameters.
 
     ``visual_direction`` ``"none"`` (or None) means no visual stimulus; ``audio_motion``
     ``"none"`` (or None) no sound. The ILD is sampled every :data:`AUDIO_SAMPLE_STEP_S`.
@@ -634,26 +633,57 @@ def observer_trial(*, duration_s: float, report: str, orientation_deg: tuple | N
         audio_times_s=times, audio_ild_db=ild)
 
 
-def observer_trial_from_row(row: Mapping[str, Any],
-                            audio_params: Mapping[str, Any] | None = None) -> ObserverTrial:
+def observer_trial_from_row(row: Any, audio_params: Mapping[str, Any] | None = None
+                            ) -> ObserverTrial:
     """The observer's view of a ``_beh.tsv`` row (see :func:`observer_trial`).
+
+    The one constructor from written rows: :mod:`impep.analysis.load` calls it for every
+    trial it hands to a fit, so that fits see exactly what the runner's observer saw
+    (:meth:`impep.experiments.runner.TrialStimulus.observer_trial` calls
+    :func:`observer_trial` with the same fields before the row is written).
 
     Parameters
     ----------
-    row : mapping
-        A typed row of :data:`BEH_COLUMNS`.
+    row : mapping or object with attributes
+        A typed row of :data:`BEH_COLUMNS` (a dict, a pandas record or a named tuple); missing
+        values may be None, NaN or ``pandas.NA``.
     audio_params : mapping, optional
         ``[stimulus.audio.params]`` of the session's protocol copy (needed for trials with
         sound).
+
+    Raises
+    ------
+    DataError
+        When the row has sound but ``audio_params`` is missing.
     """
-    orientation = None
-    if row.get("orientation_a_deg") is not None and row.get("orientation_b_deg") is not None:
-        orientation = (float(row["orientation_a_deg"]), float(row["orientation_b_deg"]))
-    return observer_trial(duration_s=float(row["stimulus_duration"]), report=row["report"],
+    get = row.get if hasattr(row, "get") else (lambda k, d=None: getattr(row, k, d))
+
+    def present(value: Any) -> bool:
+        if value is None or (isinstance(value, float) and math.isnan(value)):
+            return False
+        return type(value).__name__ != "NAType"  # pandas.NA, without importing pandas here
+
+    direction = get("visual_direction")
+    has_visual = (present(direction) and direction != "none"
+                  and present(get("orientation_a_deg")) and present(get("orientation_b_deg")))
+    orientation = ((float(get("orientation_a_deg")), float(get("orientation_b_deg")))
+                   if has_visual else None)
+    motion = get("audio_motion")
+    has_audio = present(motion) and motion != "none"
+    if has_audio and audio_params is None:
+        raise DataError(f"trial {get('trial')} has sound ({motion}) but no protocol copy "
+                        "with [stimulus.audio.params] was found to rebuild it")
+    return observer_trial(duration_s=float(get("stimulus_duration")), report=str(get("report")),
                           orientation_deg=orientation,
-                          visual_direction=row.get("visual_direction"),
-                          visual_stimulus=row.get("visual_stimulus"),
-                          audio_motion=row.get("audio_motion"), audio_params=audio_params)
+                          visual_direction=str(direction) if has_visual else None,
+                          visual_stimulus=get("visual_stimulus"),
+                          audio_motion=str(motion) if has_audio else None,
+                          audio_params=audio_params)
+
+
+def protocol_audio_params(protocol: Mapping[str, Any] | None) -> Mapping[str, Any] | None:
+    """``[stimulus.audio.params]`` of a session's protocol copy (a parsed TOML), or None."""
+    return (((protocol or {}).get("stimulus") or {}).get("audio") or {}).get("params")
 
 
 def response_intervals(events_rows: Iterable[Mapping[str, Any]], trial: int,

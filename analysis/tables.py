@@ -1,6 +1,6 @@
 """The thesis's statistics tables for whichever ch. 3 experiments a dataset holds.
 
-For each task in a loaded dataset (:func:`analysis.load.load_dataset`) the analyses the thesis
+For each task in a loaded dataset (:func:`impep.analysis.load.load_dataset`) the analyses the thesis
 reports (sec. 3.2.1-3.2.2), on per-subject cell means:
 
 * aperture coherence (Exps 1-2) and the pre-run: main effect of grating angle on percent
@@ -30,9 +30,9 @@ import numpy as np
 import pandas as pd
 import pingouin as pg
 
-from analysis.glm import posthoc_pairwise, rm_anova, within_contrast
-from analysis.metrics import add_direction_index, subject_means
-from models.errors import DataError
+from impep.analysis.glm import posthoc_pairwise, rm_anova, within_contrast
+from impep.analysis.metrics import add_direction_index, subject_means
+from impep.models.errors import DataError
 
 __all__ = ["AnalysisTable", "experiment_tables", "write_tables"]
 

@@ -5,19 +5,19 @@ modality (sec. 2.3.2, "Dealing with sensory synchronisation": the 50 ms audio bu
 frames arrive at 15 Hz and IMU samples at 100 Hz into the measurement buffers of each step):
 
     wait for the step time -> newest camera frame, the step's audio buffers and IMU samples,
-    the encoders -> :func:`models.perception.perceive` (stereo, binaural and vestibular
+    the encoders -> :func:`impep.models.perception.perceive` (stereo, binaural and vestibular
     front-ends, sensor models, BVM step, U/Q/R, gaze posterior, fixation logic) -> a gaze-shift
     command to the head when the fixation has lasted long enough -> logs.
 
-Devices are seen only through :mod:`hardware.interfaces`, so the loop runs unchanged on the
-simulated head (:class:`hardware.sim.SimulatedHead`, in simulated time: :func:`simulated_rig`)
+Devices are seen only through :mod:`impep.hardware.interfaces`, so the loop runs unchanged on the
+simulated head (:class:`impep.hardware.sim.SimulatedHead`, in simulated time: :func:`simulated_rig`)
 and on the real drivers (a :class:`Rig` of real devices waits on the wall clock). A device that
-fails mid-run (:class:`models.errors.DeviceError`) is dropped: the loop goes on with the
+fails mid-run (:class:`impep.models.errors.DeviceError`) is dropped: the loop goes on with the
 remaining sensors and the gap is logged.
 
 Sessions (sec. 5.4) are protocol files ``protocols/impep-session-1.toml`` ..
 ``impep-session-5.toml``, validated by :class:`SessionProtocol` (:func:`load_session`): the
-scenario, the hierarchy parameters (a preset of :data:`models.hierarchy.PRESETS` and optional
+scenario, the hierarchy parameters (a preset of :data:`impep.models.hierarchy.PRESETS` and optional
 overrides), stage switches, the map, the camera and the loop timing.
 
 Logs (:class:`RunLog`; BIDS-style TSV files, each with a JSON sidecar describing its columns, in
@@ -25,7 +25,7 @@ the run folder): the gaze time line (one row per step: time, gaze cell, angles, 
 level, decision, command), the fixation list, the BVM occupancy snapshot at each gaze shift
 (``snapshots/*.npz``), per-stage timings, the head commands, and ``run.json`` with the protocol,
 the seed, the device gaps and the summary; with ``rerun=`` a rerun recording
-(:class:`reports.rerun_log.RerunLogger`). A simulated run is deterministic, so ``run.json`` is
+(:class:`impep.reports.rerun_log.RerunLogger`). A simulated run is deterministic, so ``run.json`` is
 also its replay recipe (:func:`replay_run` re-creates the simulated head from the scenario and
 seed, drives it with the logged commands and feeds the measurements through ``perceive``); with
 ``record=True`` the measurements themselves are saved (``measurements/*.npz``, listed in
@@ -67,7 +67,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from hardware.interfaces import (
+from impep.hardware.interfaces import (
     IMU,
     AudioBuffer,
     AudioInput,
@@ -78,11 +78,11 @@ from hardware.interfaces import (
     StereoCamera,
     StereoFrame,
 )
-from models.bvm import BVMConfig
-from models.camera import StereoCameraModel
-from models.errors import ConfigError, DataError, DeviceError, ProtocolError
-from models.hierarchy import PRESETS, Beta, HierarchyParams
-from models.perception import (
+from impep.models.bvm import BVMConfig
+from impep.models.camera import StereoCameraModel
+from impep.models.errors import ConfigError, DataError, DeviceError, ProtocolError
+from impep.models.hierarchy import PRESETS, Beta, HierarchyParams
+from impep.models.perception import (
     HEAD_AXES_IMU,
     SALIENCY_PROPERTIES,
     STAGES,
@@ -95,7 +95,7 @@ from models.perception import (
     init_perception,
     perceive,
 )
-from models.sensors.audition import BinauralCalibration
+from impep.models.sensors.audition import BinauralCalibration
 
 __all__ = [
     "GAZE_COLUMNS",
@@ -178,7 +178,7 @@ class StagesSpec(_Model):
 
 
 class GridSpec(_Model):
-    """A log-spherical grid (:class:`models.bvm.BVMConfig` fields)."""
+    """A log-spherical grid (:class:`impep.models.bvm.BVMConfig` fields)."""
 
     n_distance: int = Field(10, ge=1, le=64)
     rho_min: float = Field(1.0, ge=0.0)
@@ -262,7 +262,7 @@ class SessionProtocol(_Model):
     session : int
         Number of the thesis's experimental session, 1-5.
     scenario : str
-        The default virtual room (:func:`stimuli.vr.load_scenario`).
+        The default virtual room (:func:`impep.stimuli.vr.load_scenario`).
     scenario_options : dict
         Keyword parameters of the scenario builder.
     seconds : float
@@ -296,7 +296,7 @@ class SessionProtocol(_Model):
     @field_validator("scenario")
     @classmethod
     def _known_scenario(cls, value: str) -> str:
-        from stimuli.vr import scenario_names
+        from impep.stimuli.vr import scenario_names
 
         if value not in scenario_names():
             raise ValueError(f"scenario {value!r} is unknown; choose one of "
@@ -312,7 +312,7 @@ class SessionProtocol(_Model):
 
 def session_names() -> list[str]:
     """Names of the shipped session protocols (``impep-session-1`` ..)."""
-    folder = resources.files("experiments.protocols")
+    folder = resources.files("impep.experiments.protocols")
     return sorted(p.name[:-5] for p in folder.iterdir()
                   if p.name.startswith(_SESSION_PREFIX) and p.name.endswith(".toml"))
 
@@ -335,7 +335,7 @@ def load_session(name_or_path: str | Path, **overrides) -> SessionProtocol:
         if name.isdigit():
             name = f"{_SESSION_PREFIX}{name}"
         name = name[:-5] if name.endswith(".toml") else name
-        shipped = resources.files("experiments.protocols") / f"{name}.toml"
+        shipped = resources.files("impep.experiments.protocols") / f"{name}.toml"
         if not shipped.is_file():
             raise ProtocolError(f"{name_or_path}: no such session protocol file, and not a "
                                 f"shipped one (shipped: {', '.join(session_names())})")
@@ -361,7 +361,7 @@ def load_session(name_or_path: str | Path, **overrides) -> SessionProtocol:
 # ================================================================================ devices
 @dataclass
 class Rig:
-    """The devices of one head, as :mod:`hardware.interfaces` sees them.
+    """The devices of one head, as :mod:`impep.hardware.interfaces` sees them.
 
     Attributes
     ----------
@@ -372,7 +372,7 @@ class Rig:
     cameras, microphones, imu, head : device or None
         Any of them may be missing (then that modality is simply absent).
     simulation : object or None
-        The :class:`hardware.sim.SimulatedHead` behind a simulated rig (ground truth).
+        The :class:`impep.hardware.sim.SimulatedHead` behind a simulated rig (ground truth).
     """
 
     clock: Clock
@@ -386,9 +386,10 @@ class Rig:
 
 def simulated_rig(protocol: SessionProtocol, *, scenario: str | None = None,
                   seed: int | None = None, scenario_options: Mapping | None = None) -> Rig:
-    """A :class:`Rig` around a :class:`hardware.sim.SimulatedHead` in the protocol's scenario."""
-    from hardware.sim import SimulatedHead
-    from stimuli.vr import load_scenario
+    """A :class:`Rig` around a :class:`impep.hardware.sim.SimulatedHead` in the protocol's
+    scenario."""
+    from impep.hardware.sim import SimulatedHead
+    from impep.stimuli.vr import load_scenario
 
     name = protocol.scenario if scenario is None else scenario
     options = dict(protocol.scenario_options if scenario_options is None else scenario_options)
@@ -412,16 +413,16 @@ def simulator_calibration(audio: AudioSpec, *, seed: int = 0, cache: bool = True
     """The binaural calibration of the simulated head (sec. 4.2.3, eqs 4.9a-d).
 
     The procedure of Fig. 4.11 with the simulator's own ears: white noise at 65 dB SPL (at
-    1 m) rendered by :func:`stimuli.spatial.render_binaural` (the spherical head the simulated
+    1 m) rendered by :func:`impep.stimuli.spatial.render_binaural` (the spherical head the simulated
     microphones use) at ``calibration_per_cell`` uniform positions in every cell of the
     auditory grid's front-left quadrant (the symmetry reduction), processed by the binaural
     processor; the Z vectors per cell give the normal laws. The spherical head carries no
     distance cue, so every distance cell gets its direction's vectors. The result is cached
     (``$IMPEP_CACHE_DIR`` or ``~/.cache/impep``) under a hash of everything it depends on.
     """
-    from hardware.binaural_calibration import collect_measurements, fit_calibration
-    from models.frontends.binaural import BinauralConfig
-    from stimuli.spatial import render_binaural
+    from impep.hardware.binaural_calibration import collect_measurements, fit_calibration
+    from impep.models.frontends.binaural import BinauralConfig
+    from impep.stimuli.spatial import render_binaural
 
     grid = audio.grid.config()
     processor = BinauralConfig(fs=audio.fs, n_channels=audio.channels)
@@ -765,7 +766,7 @@ def run_session(protocol: SessionProtocol, rig: Rig, config: PerceptionConfig, o
     recorder = _Recorder(out / "measurements") if record else None
     rerun_log = None
     if rerun is not None:
-        from reports.rerun_log import RerunLogger
+        from impep.reports.rerun_log import RerunLogger
 
         scenario = None if rig.simulation is None else rig.simulation.scene.name
         rerun_log = RerunLogger(Path(rerun), config.bvm, camera=config.camera,
@@ -904,7 +905,7 @@ def _gaze_row(cfg: BVMConfig, maps: PerceptionMaps) -> dict:
 def speaker_directions(rig: Rig, t0: float = 0.0) -> dict[str, Callable[[float], float]]:
     """For each person of a simulated scene, their azimuth (rad, neck frame) as a function of
     run time."""
-    from stimuli.vr.scenarios import speaker_azimuth_deg
+    from impep.stimuli.vr.scenarios import speaker_azimuth_deg
 
     sim = rig.simulation
     base = math.radians(sim.scene.head.pan_deg)

@@ -1,11 +1,12 @@
 """Presentation backends: who is shown the trials and answers them (Fig. 2.2).
 
-The runner (:mod:`experiments.runner`) presents every trial through a :class:`Backend` and gets
-a :class:`~experiments.responses.ResponseTimeline` back. The observer behind the backend is
+The runner (:mod:`impep.experiments.runner`) presents every trial through a :class:`Backend` and
+gets
+a :class:`~impep.experiments.responses.ResponseTimeline` back. The observer behind the backend is
 interchangeable (sec. 2.1, Fig. 2.2): a person in front of a screen, or a model. Backends here:
 
 ``simulated``
-    A simulated observer of :mod:`models.observers` answers from the trial's stimulus
+    A simulated observer of :mod:`impep.models.observers` answers from the trial's stimulus
     parameters alone (no frames are rendered). Time is compressed: a 30 s trial takes
     microseconds, unless ``time_scale`` asks for wall-clock pacing (1.0 = real time).
 ``replay``
@@ -15,7 +16,7 @@ interchangeable (sec. 2.1, Fig. 2.2): a person in front of a screen, or a model.
 Other backends (the lab's ``window`` and ``browser`` presentation, the IMPEP head) register
 themselves with :func:`register_backend` -- from a module of their own, an entry point of the
 group ``impep.backends`` (value ``"module:factory"``), or the package
-``experiments.presentation`` (imported, if present, the first time a backend is looked up) --
+``impep.experiments.presentation`` (imported, if present, the first time a backend is looked up) --
 so that this module never needs to change for them.
 
 A factory takes ``(context, options)``: the :class:`SessionContext` and a mapping of
@@ -23,7 +24,7 @@ backend-specific options (from the CLI), and returns a :class:`Backend`.
 
 Examples
 --------
->>> from experiments.backends import available_backends
+>>> from impep.experiments.backends import available_backends
 >>> {"replay", "simulated"} <= set(available_backends())
 True
 """
@@ -39,8 +40,8 @@ from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from models.errors import ConfigError, DataError
-from models.observers import (
+from impep.models.errors import ConfigError, DataError
+from impep.models.observers import (
     AudioVisualDirectionObserver,
     AudioVisualDirectionParams,
     BistableCoherenceObserver,
@@ -48,9 +49,9 @@ from models.observers import (
 )
 
 if TYPE_CHECKING:
-    from experiments.protocol import Protocol as ExperimentProtocol
-    from experiments.responses import ResponseTimeline
-    from experiments.runner import Trial, TrialStimulus
+    from impep.experiments.protocol import Protocol as ExperimentProtocol
+    from impep.experiments.responses import ResponseTimeline
+    from impep.experiments.runner import Trial, TrialStimulus
 
 __all__ = [
     "Backend",
@@ -177,7 +178,7 @@ class BackendBase:
 
 
 class SimulatedBackend(BackendBase):
-    """A :mod:`models.observers` observer answers each trial (time-compressed).
+    """A :mod:`impep.models.observers` observer answers each trial (time-compressed).
 
     Each trial's randomness comes from its own ``trial.seed``, so a re-run of an interrupted
     trial, or a resumed session, gives the answers an uninterrupted session would have.
@@ -204,7 +205,7 @@ class SimulatedBackend(BackendBase):
         self._sleep = sleep
 
     def present(self, trial: Trial, stimulus: TrialStimulus) -> ResponseTimeline:
-        from experiments.responses import ResponseTimeline
+        from impep.experiments.responses import ResponseTimeline
 
         observer_trial = stimulus.observer_trial()
         reports = getattr(self.observer, "reports", ())
@@ -249,7 +250,7 @@ class ReplayBackend(BackendBase):
 
     def __init__(self, source_root: str | Path, participant: str, session: str, task: str):
         super().__init__()
-        from experiments.data import Dataset, SessionRecorder
+        from impep.experiments.data import Dataset, SessionRecorder
 
         self.source_root = Path(source_root)
         recorder = SessionRecorder(Dataset(self.source_root), participant, session, task)
@@ -264,7 +265,7 @@ class ReplayBackend(BackendBase):
                 self._events.setdefault(int(row["trial"]), []).append(row)
 
     def present(self, trial: Trial, stimulus: TrialStimulus) -> ResponseTimeline:
-        from experiments.responses import ResponseTimeline
+        from impep.experiments.responses import ResponseTimeline
 
         row = self._beh.get(trial.number)
         if row is None:
@@ -273,7 +274,7 @@ class ReplayBackend(BackendBase):
         if row["condition"] != trial.condition:
             raise DataError(f"trial {trial.number}: recorded condition {row['condition']!r} is "
                             f"not the presented {trial.condition!r}", path=str(self.source_root))
-        from analysis.schema import response_intervals
+        from impep.analysis.schema import response_intervals
 
         onset, duration = float(row["stimulus_onset"]), float(row["stimulus_duration"])
         intervals = response_intervals(self._events.get(trial.number, []), trial.number, onset,
@@ -339,12 +340,12 @@ def _load_plugins() -> None:
         return
     _PLUGINS_LOADED = True
     try:
-        importlib.import_module("experiments.presentation")
+        importlib.import_module("impep.experiments.presentation")
     except ModuleNotFoundError as exc:
-        if exc.name != "experiments.presentation":
-            PLUGIN_ERRORS["experiments.presentation"] = f"{type(exc).__name__}: {exc}"
+        if exc.name != "impep.experiments.presentation":
+            PLUGIN_ERRORS["impep.experiments.presentation"] = f"{type(exc).__name__}: {exc}"
     except Exception as exc:  # noqa: BLE001 - reported, see PLUGIN_ERRORS
-        PLUGIN_ERRORS["experiments.presentation"] = f"{type(exc).__name__}: {exc}"
+        PLUGIN_ERRORS["impep.experiments.presentation"] = f"{type(exc).__name__}: {exc}"
     from importlib.metadata import entry_points
 
     for point in entry_points(group="impep.backends"):

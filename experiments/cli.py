@@ -1,8 +1,10 @@
 """The ``impep`` command line.
 
-Sub-commands live one per module in :mod:`experiments.commands` and are discovered at start-up;
+Sub-commands live one per module in :mod:`impep.experiments.commands` and are discovered at
+start-up;
 each module's ``register(subparsers)`` adds its parser. Errors of impep's own types
-(:class:`models.errors.ImpepError`) are printed as one line on stderr, without a traceback, and
+(:class:`impep.models.errors.ImpepError`) are printed as one line on stderr, without a traceback,
+and
 the process exits with status 2; argparse usage errors also exit 2; Ctrl-C exits 130 after the
 command has saved what it recorded.
 """
@@ -15,29 +17,19 @@ import pkgutil
 import sys
 from collections.abc import Sequence
 
-from models.errors import ImpepError
+from impep import version
+from impep.models.errors import ImpepError
 
-__all__ = ["build_parser", "main", "version"]
+__all__ = ["build_parser", "main"]
 
 EXIT_OK = 0
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
 
 
-def version() -> str:
-    """The installed version of the ``impep`` distribution."""
-    from importlib.metadata import PackageNotFoundError
-    from importlib.metadata import version as dist_version
-
-    try:
-        return dist_version("impep")
-    except PackageNotFoundError:  # running from a source tree that is not installed
-        return "0+unknown"
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every discovered sub-command."""
-    import experiments.commands as commands
+    import impep.experiments.commands as commands
 
     parser = argparse.ArgumentParser(
         prog="impep",
@@ -51,7 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
         if info.name.startswith("_"):
             continue
-        module = importlib.import_module(f"experiments.commands.{info.name}")
+        module = importlib.import_module(f"impep.experiments.commands.{info.name}")
         module.register(subparsers)
     return parser
 

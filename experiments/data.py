@@ -1,4 +1,4 @@
-"""Crash-safe BIDS session data: the writer of :mod:`analysis.schema`'s layout.
+"""Crash-safe BIDS session data: the writer of :mod:`impep.analysis.schema`'s layout.
 
 Every finished trial survives Ctrl-C, a crash, ``kill -9`` or a power cut:
 
@@ -20,7 +20,8 @@ Recovery only ever removes bytes it can prove are impep's own uncommitted tail: 
 prefix of every file must still have its journalled digest, and the bytes past it (or a run
 file no trial committed) must belong to an attempt that started after the last commit. Anything
 else -- a file edited or re-saved outside impep (a CRLF conversion), a missing or damaged
-journal, a missing plan beside recorded trials -- stops with a :class:`~models.errors.DataError`
+journal, a missing plan beside recorded trials -- stops with a
+:class:`~impep.models.errors.DataError`
 that names the file and says what to do, and nothing is changed. Journals written before the
 digests existed stay readable (their prefixes are checked for ending at a line end).
 
@@ -33,7 +34,7 @@ rows.
 Examples
 --------
 >>> import tempfile
->>> from experiments.data import Dataset
+>>> from impep.experiments.data import Dataset
 >>> root = tempfile.mkdtemp()
 >>> dataset = Dataset(root)
 >>> dataset.ensure()
@@ -57,7 +58,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from analysis.schema import (
+from impep.analysis.schema import (
     BEH_COLUMNS,
     BIDS_VERSION,
     BIDSIGNORE,
@@ -77,8 +78,8 @@ from analysis.schema import (
     sidecar,
     task_sidecar,
 )
-from models.errors import ConfigError, DataError, check_range
-from models.files import atomic_write_bytes
+from impep.models.errors import ConfigError, DataError, check_range
+from impep.models.files import atomic_write_bytes
 
 __all__ = [
     "Dataset",
@@ -109,7 +110,7 @@ def atomic_write_text(path: str | Path, text: str) -> None:
     """Replace ``path`` by ``text`` atomically and durably (temp file, fsync, rename, fsync).
 
     A crash leaves either the old or the new file, never a mixture
-    (:func:`models.files.atomic_write_bytes`, UTF-8, ``\n`` line ends as given).
+    (:func:`impep.models.files.atomic_write_bytes`, UTF-8, ``\n`` line ends as given).
     """
     atomic_write_bytes(path, text.encode("utf-8"), overwrite=True)
 
@@ -273,7 +274,7 @@ class Dataset:
             self._ensure_locked()
 
     def _ensure_locked(self) -> None:
-        from experiments.cli import version
+        from impep import version
 
         description = self.root / "dataset_description.json"
         if not description.exists():

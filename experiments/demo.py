@@ -12,7 +12,7 @@
 4. **Thesis figures**: the model figures of the thesis recomputed by the library
    (``impep report thesis``).
 
-Every stage runs the very CLI command a user would type (:func:`experiments.cli.main`), writes
+Every stage runs the very CLI command a user would type (:func:`impep.experiments.cli.main`), writes
 under its own numbered folder of ``out``, and returns summary lines read back from the files it
 wrote, so the summary printed at the end is what the outputs hold.
 """
@@ -27,7 +27,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from models.errors import ImpepError
+from impep.models.errors import ImpepError
 
 __all__ = ["STAGES", "DemoStage", "run_demo"]
 
@@ -36,7 +36,7 @@ DEMO_SEED = 2010
 
 
 def _cli(*argv: str) -> None:
-    from experiments.cli import main
+    from impep.experiments.cli import main
 
     status = main(list(argv))
     if status != 0:
@@ -62,7 +62,7 @@ class DemoStage:
 
 
 def _installation(folder: Path, quick: bool, context: dict) -> list[str]:
-    from experiments.commands.doctor import run_checks
+    from impep.experiments.commands.doctor import run_checks
 
     checks = run_checks()
     lines = [f"{'OK' if c.ok else '--'}  {c.name}: {c.detail}" for c in checks]
@@ -83,8 +83,8 @@ STUDY_PROTOCOL = "context-visual-on-auditory"
 
 def _finished_sessions(data: Path) -> list[str]:
     """Labels of the participants whose demo-study session is finished (journal record)."""
-    from experiments.data import Dataset, SessionRecorder
-    from experiments.protocol import load_protocol
+    from impep.experiments.data import Dataset, SessionRecorder
+    from impep.experiments.protocol import load_protocol
 
     if not (data / "participants.tsv").is_file():
         return []

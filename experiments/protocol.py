@@ -1,6 +1,6 @@
 """Protocol files: the experiments of thesis ch. 3 as validated TOML data.
 
-A protocol (``protocols/*.toml``, installed as the package data :mod:`experiments.protocols`)
+A protocol (``protocols/*.toml``, installed as the package data :mod:`impep.experiments.protocols`)
 says everything a run needs: the factors and their levels, repetitions, runs, blocks (random
 sequences) and rests, the trial timing (1 s fixation/cue + 30 s stimulus, Fig. 3.3), the response
 keys and what A and B mean (Q/P held down, sec. 3.2.2), the instructions, the stimulus
@@ -28,10 +28,11 @@ all of a run's trials; ``"none"``: the factorial order);
 ``[response]`` ``report`` (``visual_coherence`` | ``audio_direction``), ``key_a``, ``key_b``,
 ``meaning_a``, ``meaning_b``, ``mode = "hold"``;
 ``[instructions]`` ``text``, ``rest``, ``end``;
-``[stimulus]`` ``display`` (a :mod:`stimuli.display` preset), ``[stimulus.visual]``
+``[stimulus]`` ``display`` (a :mod:`impep.stimuli.display` preset), ``[stimulus.visual]``
 ``generator`` (``aperture_array`` | ``plaid``), ``exact_timing`` and ``params`` (fields of
-:class:`stimuli.gratings.ApertureArrayParams` / ``PlaidParams``), ``[stimulus.audio]``
-``generator = "panned_noise"`` and ``params`` (fields of :class:`stimuli.audio.PannedNoiseParams`:
+:class:`impep.stimuli.gratings.ApertureArrayParams` / ``PlaidParams``), ``[stimulus.audio]``
+``generator = "panned_noise"`` and ``params`` (fields of
+:class:`impep.stimuli.audio.PannedNoiseParams`:
 ``speed_deg_s``, ``segment_s``, ``level_db_spl``, ``calibration_db_spl``,
 ``loudspeaker_separation_cm``, ``listening_distance_cm``, ``sample_rate_hz``, ``noise``, ...);
 ``[depends_on]`` ``protocol`` (name or path), ``select = "most-balanced"``,
@@ -41,11 +42,11 @@ all of a run's trials; ``"none"``: the factorial order);
 flagged in its ``frame_timing`` column by the window and browser backends).
 
 A wrong field, an unknown level or an impossible timing raises
-:class:`models.errors.ProtocolError` whose message names the file, the field and the reason.
+:class:`impep.models.errors.ProtocolError` whose message names the file, the field and the reason.
 
 Examples
 --------
->>> from experiments.protocol import load_protocol, shipped_protocols
+>>> from impep.experiments.protocol import load_protocol, shipped_protocols
 >>> "prerun-ambiguity" in shipped_protocols()
 True
 >>> p = load_protocol("prerun-ambiguity")
@@ -67,8 +68,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError
 
-from analysis.schema import AUDIO_MOTIONS, VISUAL_DIRECTIONS, check_label
-from models.errors import ConfigError, ProtocolError
+from impep.analysis.schema import AUDIO_MOTIONS, VISUAL_DIRECTIONS, check_label
+from impep.models.errors import ConfigError, ProtocolError
 
 __all__ = [
     "Protocol",
@@ -151,14 +152,14 @@ class Instructions(_Model):
 
 
 class VisualStimulus(_Model):
-    """Visual stimulus: a :mod:`stimuli.gratings` generator and its keyword arguments.
+    """Visual stimulus: a :mod:`impep.stimuli.gratings` generator and its keyword arguments.
 
     The per-trial orientation pair (``angles_deg``), global direction (``direction``) and
     duration (``duration_s``, the protocol's ``timing.stimulus_s``) come from the trial; the
-    ``params`` are the other fields of :class:`stimuli.gratings.ApertureArrayParams` or
-    :class:`stimuli.gratings.PlaidParams` (validated by building them). ``exact_timing``
+    ``params`` are the other fields of :class:`impep.stimuli.gratings.ApertureArrayParams` or
+    :class:`impep.stimuli.gratings.PlaidParams` (validated by building them). ``exact_timing``
     refuses a display on which the stimulus frame rate cannot be shown exactly
-    (:func:`stimuli.display.frame_schedule`).
+    (:func:`impep.stimuli.display.frame_schedule`).
     """
 
     generator: Literal["aperture_array", "plaid"]
@@ -171,7 +172,7 @@ class AudioStimulus(_Model):
 
     The per-trial motion (``motion``, from the trial's ``audio_motion``) and duration
     (``duration_s``, the protocol's ``timing.stimulus_s``) come from the trial; ``params`` are
-    the other fields of :class:`stimuli.audio.PannedNoiseParams` (validated by building them
+    the other fields of :class:`impep.stimuli.audio.PannedNoiseParams` (validated by building them
     for every motion the protocol uses).
     """
 
@@ -361,7 +362,7 @@ PROTOCOL_KINDS: dict[str, str] = {
 
 
 def shipped_protocols(kind: str | None = None) -> list[str]:
-    """Names of the protocols installed with impep (``experiments.protocols``).
+    """Names of the protocols installed with impep (``impep.experiments.protocols``).
 
     Parameters
     ----------
@@ -370,7 +371,7 @@ def shipped_protocols(kind: str | None = None) -> list[str]:
     """
     if kind is not None and kind not in PROTOCOL_KINDS:
         raise ProtocolError(f"kind must be one of {sorted(PROTOCOL_KINDS)}, got {kind!r}")
-    folder = resources.files("experiments.protocols")
+    folder = resources.files("impep.experiments.protocols")
     names = sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
     return [n for n in names if kind is None or protocol_kind(n) == kind]
 
@@ -419,7 +420,7 @@ def resolve_protocol_path(name_or_path: str | Path, *, relative_to: Path | None 
     name = candidate.name[:-5] if candidate.name.endswith(".toml") else candidate.name
     if relative_to is not None and (Path(relative_to) / f"{name}.toml").is_file():
         return Path(relative_to) / f"{name}.toml"
-    shipped = resources.files("experiments.protocols") / f"{name}.toml"
+    shipped = resources.files("impep.experiments.protocols") / f"{name}.toml"
     if candidate.parent == Path(".") and shipped.is_file():
         return Path(str(shipped))
     raise ProtocolError(f"{name_or_path}: no such protocol file, and not a shipped protocol "
@@ -631,8 +632,8 @@ RESERVED_AUDIO_PARAMS = ("motion", "duration_s")
 
 
 def visual_params_class(generator: str) -> type:
-    """The :mod:`stimuli.gratings` parameter class of a visual generator."""
-    from stimuli import gratings
+    """The :mod:`impep.stimuli.gratings` parameter class of a visual generator."""
+    from impep.stimuli import gratings
 
     return {"aperture_array": gratings.ApertureArrayParams, "plaid": gratings.PlaidParams}[
         generator]
@@ -643,8 +644,8 @@ def _check_stimulus_api(p: Protocol, label: str) -> None:
     (by building them) and the frame schedule."""
     import dataclasses
 
-    from stimuli.display import DISPLAY_PRESETS, frame_schedule
-    from stimuli.gratings import check_displayable
+    from impep.stimuli.display import DISPLAY_PRESETS, frame_schedule
+    from impep.stimuli.gratings import check_displayable
 
     if p.stimulus.display not in DISPLAY_PRESETS:
         _fail(label, "stimulus.display", f"unknown display preset {p.stimulus.display!r} "
@@ -661,7 +662,7 @@ def _check_stimulus_api(p: Protocol, label: str) -> None:
                   "and timing; remove it here")
         if key not in allowed:
             _fail(label, f"stimulus.visual.params.{key}", f"not a parameter of "
-                  f"stimuli.gratings.{cls.__name__} (allowed: {', '.join(allowed)})")
+                  f"impep.stimuli.gratings.{cls.__name__} (allowed: {', '.join(allowed)})")
     try:
         params = cls(duration_s=p.timing.stimulus_s, **visual.params)
     except (ConfigError, TypeError, ValueError) as exc:
@@ -685,7 +686,7 @@ def _check_audio_api(p: Protocol, label: str) -> None:
         return
     import dataclasses
 
-    from stimuli.audio import PannedNoiseParams
+    from impep.stimuli.audio import PannedNoiseParams
 
     allowed = [f.name for f in dataclasses.fields(PannedNoiseParams)
                if f.name not in RESERVED_AUDIO_PARAMS]
@@ -695,7 +696,7 @@ def _check_audio_api(p: Protocol, label: str) -> None:
                   "and timing; remove it here")
         if key not in allowed:
             _fail(label, f"stimulus.audio.params.{key}", "not a parameter of "
-                  f"stimuli.audio.PannedNoiseParams (allowed: {', '.join(allowed)})")
+                  f"impep.stimuli.audio.PannedNoiseParams (allowed: {', '.join(allowed)})")
     motions = p.factors["audio_motion"].levels if "audio_motion" in p.factors else [
         p.fixed.get("audio_motion", "none")]
     for motion in motions:

@@ -15,7 +15,7 @@ the total averages (sec. 3.2.2, Fig. 3.3). This module holds that record:
 
 Examples
 --------
->>> from experiments.responses import ResponseTimeline
+>>> from impep.experiments.responses import ResponseTimeline
 >>> timeline = ResponseTimeline.from_intervals([(0.5, 10.0, "A"), (12.0, 30.0, "B")], 30.0)
 >>> [tuple(i) for i in timeline.intervals]
 [(0.0, 0.5, 'none'), (0.5, 10.0, 'A'), (10.0, 12.0, 'none'), (12.0, 30.0, 'B')]
@@ -31,8 +31,8 @@ from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any
 
-from models.errors import ConfigError, check_range
-from models.observers import OVERLAP_TOLERANCE_S, RESPONSE_STATES, Interval
+from impep.models.errors import ConfigError, check_range
+from impep.models.observers import OVERLAP_TOLERANCE_S, RESPONSE_STATES, Interval
 
 __all__ = [
     "Interval",
@@ -113,7 +113,7 @@ class ResponseTimeline:
         ----------
         intervals : iterable of (start_s, end_s, state)
             In any order; they must not overlap (an overlap up to
-            :data:`models.observers.OVERLAP_TOLERANCE_S`, the rounding of recorded times, is
+            :data:`impep.models.observers.OVERLAP_TOLERANCE_S`, the rounding of recorded times, is
             snapped to the previous end, as the analysis does).
         duration_s : float
             Response window, s.
@@ -169,7 +169,8 @@ class ResponseTimeline:
         ----------
         events : iterable
             Objects with ``t`` (s, any clock), ``key`` and ``down`` attributes (such as
-            :class:`hardware.interfaces.KeyEvent`) or ``(t, key, down)`` tuples, in time order.
+            :class:`impep.hardware.interfaces.KeyEvent`) or ``(t, key, down)`` tuples, in time
+            order.
         duration_s : float
             Response window, s.
         key_a, key_b : str

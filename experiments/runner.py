@@ -4,10 +4,10 @@ The procedure of Fig. 3.3 with an interchangeable observer (Fig. 2.2):
 
 1. :func:`make_trial_list` -- the protocol's conditions, repeated and permuted per block with a
    seeded generator, numbered and scheduled (nominal onsets). The seed and the whole list are
-   saved before the first trial (:meth:`experiments.data.SessionRecorder.begin`).
+   saved before the first trial (:meth:`impep.experiments.data.SessionRecorder.begin`).
 2. for each trial: :func:`build_stimulus` (lazy: only parameters; frames and sound are rendered
    by whoever needs them), ``backend.present(trial, stimulus)`` -> a
-   :class:`~experiments.responses.ResponseTimeline`, then its ``_events.tsv`` and ``_beh.tsv``
+   :class:`~impep.experiments.responses.ResponseTimeline`, then its ``_events.tsv`` and ``_beh.tsv``
    rows, fsync'ed, committed in the journal.
 3. at the end, the experiment summary (sec. 3.2.2).
 
@@ -21,8 +21,8 @@ the observer's population distribution.
 
 Examples
 --------
->>> from experiments.protocol import load_protocol
->>> from experiments.runner import make_trial_list
+>>> from impep.experiments.protocol import load_protocol
+>>> from impep.experiments.runner import make_trial_list
 >>> trials = make_trial_list(load_protocol("prerun-ambiguity"), seed=1)
 >>> len(trials), sorted({t.visual_direction for t in trials})
 (8, ['left', 'right'])
@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from analysis.schema import (
+from impep.analysis.schema import (
     AUDIO_SAMPLE_STEP_S,
     BEH_COLUMNS,
     EVENTS_COLUMNS,
@@ -50,9 +50,9 @@ from analysis.schema import (
     observer_trial,
     sidecar,
 )
-from experiments.backends import SessionContext, backend_observer, create_backend
-from experiments.data import MAX_AGE_YEARS, Dataset, SessionRecorder, read_journal
-from experiments.protocol import (
+from impep.experiments.backends import SessionContext, backend_observer, create_backend
+from impep.experiments.data import MAX_AGE_YEARS, Dataset, SessionRecorder, read_journal
+from impep.experiments.protocol import (
     Protocol,
     format_orientation,
     load_protocol,
@@ -60,9 +60,9 @@ from experiments.protocol import (
     resolve_protocol_path,
     visual_params_class,
 )
-from experiments.responses import ExperimentSummary, ResponseTimeline, summarise
-from models.errors import ConfigError, DataError, ProtocolError, check_range
-from models.observers import ObserverTrial
+from impep.experiments.responses import ExperimentSummary, ResponseTimeline, summarise
+from impep.models.errors import ConfigError, DataError, ProtocolError, check_range
+from impep.models.observers import ObserverTrial
 
 __all__ = [
     "Trial",
@@ -246,8 +246,8 @@ class TrialStimulus:
     """The stimulus of one trial, as parameters; rendering is lazy.
 
     A simulated observer needs only :meth:`observer_trial`; the presentation backends render
-    the frames with :meth:`visual_frames` (a lazy :class:`stimuli.gratings.GratingFrames`) and
-    the sound with :meth:`audio_signal` (:func:`stimuli.audio.panned_noise`).
+    the frames with :meth:`visual_frames` (a lazy :class:`impep.stimuli.gratings.GratingFrames`) and
+    the sound with :meth:`audio_signal` (:func:`impep.stimuli.audio.panned_noise`).
 
     Attributes
     ----------
@@ -256,7 +256,7 @@ class TrialStimulus:
     report : str
         ``visual_coherence`` or ``audio_direction``.
     display : str
-        :mod:`stimuli.display` preset.
+        :mod:`impep.stimuli.display` preset.
     fixation_s, duration_s : float
         Fixation/cue and stimulus durations, s.
     visual_generator : str or None
@@ -267,7 +267,7 @@ class TrialStimulus:
     exact_timing : bool
         Whether the frame rate must be shown exactly.
     audio_params : dict or None
-        All fields of :class:`stimuli.audio.PannedNoiseParams` for this trial (``motion`` and
+        All fields of :class:`impep.stimuli.audio.PannedNoiseParams` for this trial (``motion`` and
         ``duration_s`` included); None without sound.
     audio_motion : str
         The trial's auditory motion.
@@ -300,10 +300,10 @@ class TrialStimulus:
         return None if self.visual_params is None else tuple(self.visual_params["angles_deg"])
 
     def noise_params(self):
-        """The :class:`stimuli.audio.PannedNoiseParams` of the trial's sound."""
+        """The :class:`impep.stimuli.audio.PannedNoiseParams` of the trial's sound."""
         if not self.has_audio:
             raise ConfigError("this trial has no sound")
-        from stimuli.audio import PannedNoiseParams
+        from impep.stimuli.audio import PannedNoiseParams
 
         return PannedNoiseParams(**self.audio_params)
 
@@ -314,25 +314,23 @@ class TrialStimulus:
     def audio_ild_db(self, times_s: np.ndarray) -> np.ndarray:
         """ILD implied by the tangent-law gains (eq. 3.1), ``20 log10(g_l / g_r)``, dB.
 
-        The gains are those of :meth:`stimuli.audio.Trajectory.gains`, restart crossfades
+        The gains are those of :meth:`impep.stimuli.audio.Trajectory.gains`, restart crossfades
         included.
         """
-        params = self.noise_params()
-        g_l, g_r = params.trajectory().gains(times_s, params.theta0,
-                                             normalisation=params.normalisation)
-        return 20.0 * np.log10(np.asarray(g_l) / np.asarray(g_r))
+        return self.noise_params().ild_db(times_s)
 
     def audio_signal(self, *, binaural: bool = False):
-        """The trial's sound, rendered (:func:`stimuli.audio.panned_noise`, seeded by the
+        """The trial's sound, rendered (:func:`impep.stimuli.audio.panned_noise`, seeded by the
         trial's seed)."""
-        from stimuli.audio import panned_noise
+        from impep.stimuli.audio import panned_noise
 
         return panned_noise(self.noise_params(), self.trial.seed, binaural=binaural)
 
     def observer_trial(self) -> ObserverTrial:
         """What a simulated observer is given (no frames, no samples of sound).
 
-        Built by :func:`analysis.schema.observer_trial`, the function that rebuilds it from the
+        Built by :func:`impep.analysis.schema.observer_trial`, the function that rebuilds it from
+        the
         written rows for fitting, so that fits see exactly what the observer saw.
         """
         audio = None
@@ -347,11 +345,11 @@ class TrialStimulus:
             audio_params=audio)
 
     def visual_frames(self):
-        """The lazy movie of the visual stimulus (:mod:`stimuli.gratings`)."""
+        """The lazy movie of the visual stimulus (:mod:`impep.stimuli.gratings`)."""
         if not self.has_visual:
             raise ConfigError("this trial has no visual stimulus")
-        from stimuli import gratings
-        from stimuli.display import Display, frame_schedule
+        from impep.stimuli import gratings
+        from impep.stimuli.display import Display, frame_schedule
 
         display = Display.preset(self.display)
         params = visual_params_class(self.visual_generator)(**self.visual_params)
@@ -592,14 +590,14 @@ def _coerce_protocol(protocol: Protocol | str | Path) -> Protocol:
 
 
 def _typical_observer(kind: str) -> dict[str, Any]:
-    from experiments.backends import make_observer
+    from impep.experiments.backends import make_observer
 
     return {"kind": kind, "parameters": make_observer(kind).params.flat(), "seed": None}
 
 
 def _existing_observer(dataset: Dataset, participant: str) -> dict[str, Any] | None:
     """The simulated observer ``participants.tsv`` already records for ``participant``."""
-    from experiments.backends import OBSERVERS
+    from impep.experiments.backends import OBSERVERS
 
     row = dataset.participant(participant)
     if row is None or row.get("observer") not in OBSERVERS:
@@ -610,7 +608,7 @@ def _existing_observer(dataset: Dataset, participant: str) -> dict[str, Any] | N
 
 
 def _check_reports(observer: Mapping[str, Any], protocol: Protocol, participant: str) -> None:
-    from experiments.backends import OBSERVERS
+    from impep.experiments.backends import OBSERVERS
 
     kind = observer["kind"]
     if kind not in OBSERVERS:
@@ -671,7 +669,7 @@ _BEH_NAMES = frozenset(c.name for c in BEH_COLUMNS)
 def _sidecars(protocol: Protocol, backend: str) -> tuple[dict, dict]:
     import platform
 
-    from experiments.cli import version
+    from impep import version
 
     r = protocol.response
     meaning = {"A": f"{r.meaning_a} (key {r.key_a.upper()} held)",
@@ -681,7 +679,7 @@ def _sidecars(protocol: Protocol, backend: str) -> tuple[dict, dict]:
               "Instructions": protocol.instructions.text}
     presentation = {"OperatingSystem": f"{platform.system()} {platform.release()}",
                     "SoftwareName": "impep", "SoftwareVersion": version(),
-                    "Code": f"experiments.runner with the {backend} backend at the start of "
+                    "Code": f"impep.experiments.runner with the {backend} backend at the start of "
                             "the session (each trial's backend is in _beh.tsv)"}
     events = sidecar(EVENTS_COLUMNS, levels={"response": meaning},
                      extra={**common, "StimulusPresentation": presentation})
@@ -693,7 +691,7 @@ def _sidecars(protocol: Protocol, backend: str) -> tuple[dict, dict]:
 def _plan(protocol: Protocol, participant: str, session: str, seed: int, seed_source: str,
           trials: list[Trial], backend: str, observer: Mapping[str, Any] | None,
           dependency: DependencyChoice | None, recorder: SessionRecorder) -> dict[str, Any]:
-    from experiments.cli import version
+    from impep import version
 
     return {
         "impep_version": version(),
@@ -746,7 +744,7 @@ def run_session(protocol: Protocol | str | Path, *, dataset_root: str | Path, pa
     participant_info : mapping, optional
         ``age`` and ``sex`` for ``participants.tsv``.
     durable : bool, optional
-        fsync each trial (:class:`~experiments.data.SessionRecorder`). Default: yes, except
+        fsync each trial (:class:`~impep.experiments.data.SessionRecorder`). Default: yes, except
         for the simulated backend, whose sessions are reproducible from their seeds (a killed
         process loses no finished trial either way; only a power cut could).
     on_event : callable, optional
@@ -822,7 +820,7 @@ def _check_resume(protocol: Protocol, plan: Mapping[str, Any], seed: int | None,
     saved = plan["protocol"]
     if saved["hash"] != protocol.canonical_hash():
         try:
-            from experiments.protocol import parse_protocol
+            from impep.experiments.protocol import parse_protocol
 
             old = parse_protocol(recorder.protocol_path.read_text(encoding="utf-8"),
                                  source=recorder.protocol_path)
@@ -919,7 +917,7 @@ def _run_locked(protocol: Protocol, dataset: Dataset, recorder: SessionRecorder,
                                  if dependency else None)
         plan = _plan(protocol, participant, session, seed, seed_source, trials, backend_name,
                      observer, dependency, recorder)
-        from experiments.data import RecoveryState
+        from impep.experiments.data import RecoveryState
 
         state = RecoveryState()
     context = SessionContext(protocol, participant, session, dataset.root, int(plan["seed"]),
@@ -1049,7 +1047,7 @@ def run_study(protocol: Protocol | str | Path, *, dataset_root: str | Path,
     """A whole simulated study: ``n_participants`` simulated subjects through the protocol.
 
     Each subject's observer parameters are drawn from the observer's population distribution
-    (``population``, default :meth:`~models.observers.BistableCoherenceObserver.population` or
+    (``population``, default :meth:`~impep.models.observers.BistableCoherenceObserver.population` or
     its audio-visual counterpart) with the seed ``SeedSequence([seed, i])`` of participant
     ``i`` (independent of how many are run), and recorded in ``participants.tsv``; a
     participant already recorded there as a simulated observer keeps that observer (the same
@@ -1069,7 +1067,7 @@ def run_study(protocol: Protocol | str | Path, *, dataset_root: str | Path,
         One per participant, in label order.
     """
     protocol = _coerce_protocol(protocol)
-    from experiments.backends import OBSERVERS
+    from impep.experiments.backends import OBSERVERS
 
     kind = protocol.simulation.observer
     observer_cls = OBSERVERS[kind][0]

@@ -2,7 +2,7 @@
 
 The IMPEP head's binaural set-up is two microphones into a two-channel audio interface
 (thesis sec. 2.2.1: AKG C417 microphones, Edirol FA-66); the binaural front-end
-(:mod:`models.frontends.binaural`, after Lu et al. 2007) works on consecutive buffers, and the
+(:mod:`impep.models.frontends.binaural`, after Lu et al. 2007) works on consecutive buffers, and the
 BVM loop runs at the rate of the fastest modality (sec. 4.2.2). :class:`SounddeviceInput`
 opens a two-channel PortAudio input stream at 44.1 or 48 kHz (any rate the device supports
 is accepted), whose callback hands every block of ``buffer_s`` seconds (50 ms by default:
@@ -15,7 +15,7 @@ stream's clock and the host's is measured when the stream starts); where the hos
 no ADC time, the callback's arrival time minus the buffer duration is used.
 
 Faults: PortAudio not installed (``OSError`` when :mod:`sounddevice` is imported), no such
-device, or an unsupported rate give a clear :class:`models.errors.DeviceError` (PortAudio's
+device, or an unsupported rate give a clear :class:`impep.models.errors.DeviceError` (PortAudio's
 error code kept). Input overflows reported by PortAudio are counted per buffer
 (``AudioBuffer.overflows``) and in ``stats.overflows``; a queue that fills up (the consumer
 stopped reading for longer than ``max_queue_s``) drops the oldest buffer and counts it as
@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from models.errors import ConfigError, DeviceError, check_range
+from impep.models.errors import ConfigError, DeviceError, check_range
 
 from .faults import as_device_error
 from .interfaces import AudioBuffer, Clock, DeviceInfo, DeviceStats

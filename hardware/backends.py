@@ -72,19 +72,19 @@ class DriverStatus:
     entry_point: str
 
 
-#: Every real driver (the simulated twins live in :mod:`hardware.sim`).
+#: Every real driver (the simulated twins live in :mod:`impep.hardware.sim`).
 DRIVERS: tuple[DriverSpec, ...] = (
-    DriverSpec("xsens-usb", "imu", "pyusb/libusb", "hardware.xsens.XsensMTi.usb",
+    DriverSpec("xsens-usb", "imu", "pyusb/libusb", "impep.hardware.xsens.XsensMTi.usb",
                "Xsens MTi, native USB (vendor 0x2639), MT binary protocol"),
-    DriverSpec("xsens-serial", "imu", "pyserial", "hardware.xsens.XsensMTi.serial",
+    DriverSpec("xsens-serial", "imu", "pyserial", "impep.hardware.xsens.XsensMTi.serial",
                "Xsens MTi behind an FTDI USB-serial converter or on a UART"),
-    DriverSpec("hid-keys", "keys", "hidapi", "hardware.hid_keys.HidResponseKeys",
+    DriverSpec("hid-keys", "keys", "hidapi", "impep.hardware.hid_keys.HidResponseKeys",
                "keyboard or USB response pad (HID boot-keyboard reports)"),
-    DriverSpec("opencv", "stereo", "opencv-videoio", "hardware.cameras.OpenCVStereoCamera",
+    DriverSpec("opencv", "stereo", "opencv-videoio", "impep.hardware.cameras.OpenCVStereoCamera",
                "stereo pair: two cameras or one side-by-side stream"),
-    DriverSpec("sounddevice", "audio", "portaudio", "hardware.audio_input.SounddeviceInput",
+    DriverSpec("sounddevice", "audio", "portaudio", "impep.hardware.audio_input.SounddeviceInput",
                "binaural microphones, two channels at 44.1/48 kHz"),
-    DriverSpec("dynamixel", "head", "pyserial", "hardware.pan_tilt.DynamixelPanTilt.serial",
+    DriverSpec("dynamixel", "head", "pyserial", "impep.hardware.pan_tilt.DynamixelPanTilt.serial",
                "pan-tilt head of Dynamixel X-series servos, Protocol 2.0"),
 )
 

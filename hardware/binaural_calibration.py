@@ -1,10 +1,11 @@
 """Binaural system calibration (thesis sec. 4.2.3, eqs 4.9a-d, Fig. 4.11).
 
 Calibration presents a broadband stimulus from the centre of every cell of the auditory sensor
-space, runs the binaural processor (:mod:`models.frontends.binaural`) on what the ears receive,
+space, runs the binaural processor (:mod:`impep.models.frontends.binaural`) on what the ears
+receive,
 collects the measurement vectors ``Z = [tau, dL(f_1) .. dL(f_m)]`` (eq. 2.6) per cell (the sets
 ``M_c``) and learns the per-cell normal distributions of eqs 4.9a-d with
-:meth:`models.sensors.audition.BinauralCalibration.fit`.
+:meth:`impep.models.sensors.audition.BinauralCalibration.fit`.
 
 The procedure is split so that each step can be reused by any way of producing the ear
 signals:
@@ -21,7 +22,7 @@ signals:
 
 :func:`virtual_calibration` is steps 1-4 with an HRIR set standing in for the loudspeaker of
 Fig. 4.11: broadband Gaussian noise convolved with the set's impulse responses at each cell
-(:func:`stimuli.spatial.render_binaural`). Choice: the noise is placed at three uniform
+(:func:`impep.stimuli.spatial.render_binaural`). Choice: the noise is placed at three uniform
 positions inside each cell by default rather than at its centre only (see
 :func:`cell_positions`), so the learned spreads describe a source anywhere in the cell.
 Everything is in physical units (``tau`` in seconds, ILD in dB), so a calibration made at the
@@ -34,8 +35,8 @@ a localised source is not informative (recorded as ``meta["distance_informative"
 Examples
 --------
 >>> import numpy as np
->>> from models.bvm import BVMConfig
->>> from stimuli.spatial import HRIRSet
+>>> from impep.models.bvm import BVMConfig
+>>> from impep.stimuli.spatial import HRIRSet
 >>> grid = BVMConfig(n_distance=1, rho_min=0.5, rho_max=2.0, d_theta_deg=30, d_phi_deg=30,
 ...                  phi_range_deg=(-15, 15), log_unit=0.1)
 >>> hrirs = HRIRSet.spherical_head(16000, np.radians([[t, 0.0] for t in range(-180, 180, 15)]))
@@ -53,10 +54,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from models.bvm import BVMConfig
-from models.errors import ConfigError, DataError, check_range
-from models.frontends.binaural import BinauralConfig, analyse
-from models.sensors.audition import BinauralCalibration
+from impep.models.bvm import BVMConfig
+from impep.models.errors import ConfigError, DataError, check_range
+from impep.models.frontends.binaural import BinauralConfig, analyse
+from impep.models.sensors.audition import BinauralCalibration
 
 __all__ = [
     "CalibrationMeasurements",
@@ -359,7 +360,7 @@ def virtual_calibration(
         With ``meta`` recording the HRIR set, the noise, the seed, the processor and
         ``distance_informative = False``.
     """
-    from stimuli.spatial import HRIRSet, render_binaural
+    from impep.stimuli.spatial import HRIRSet, render_binaural
 
     if not isinstance(hrirs, HRIRSet):
         raise ConfigError(f"hrirs must be a stimuli.spatial.HRIRSet, got {type(hrirs)}")
@@ -413,7 +414,7 @@ def _resampled(hrirs, fs: float):
 
     import scipy.signal
 
-    from stimuli.spatial import HRIRSet
+    from impep.stimuli.spatial import HRIRSet
 
     check_range("fs", fs, low=4000.0)
     ratio = Fraction(fs / hrirs.fs).limit_denominator(1000)

@@ -5,30 +5,30 @@ loudspeaker, for each of the N_d considered distances from the binaural system, 
 front of the active perception head (i.e. (theta, phi) = (0, 0)) and to *rotate the active
 head* so that the whole range of azimuths and elevations of the auditory sensor space is
 covered." Combined with the symmetry reduction to the front-left quadrant, this is what
-:func:`head_calibration` does, on any :class:`hardware.interfaces.PanTiltHead` and
-:class:`hardware.interfaces.AudioInput`:
+:func:`head_calibration` does, on any :class:`impep.hardware.interfaces.PanTiltHead` and
+:class:`impep.hardware.interfaces.AudioInput`:
 
 1. for each distance cell ``k`` (the N_d distances are the cells' centre distances), a
    :data:`Station` puts the loudspeaker straight ahead at that distance, playing broadband
    noise (the operator on the real head: :func:`operator_station`; a loudspeaker placed in a
    virtual room on the simulated head: :func:`simulated_station`);
-2. for each calibration cell of that distance (:func:`hardware.binaural_calibration.
+2. for each calibration cell of that distance (:func:`impep.hardware.binaural_calibration.
    calibration_cells`), the head turns so that the loudspeaker appears at the cell's centre
    (:func:`head_angles_for_direction`), waits until the motion has ended, records
    ``record_s`` seconds and extracts the measurement vectors ``Z`` of eq. 2.6
-   (:func:`hardware.binaural_calibration.measurement_vectors`);
+   (:func:`impep.hardware.binaural_calibration.measurement_vectors`);
 3. each recording is assigned to the cell in which the loudspeaker *actually* was, computed
    from the head's encoder reading (:func:`source_direction`), so joint quantisation or a
    clipped command cannot mislabel data; cells the joints cannot reach are listed in
    ``meta["unreachable_cells"]``;
 4. the per-cell normal distributions of eqs 4.9a-d are fitted by
-   :func:`hardware.binaural_calibration.fit_calibration`: the result is the same
-   :class:`models.sensors.audition.BinauralCalibration` (and file) as the virtual
+   :func:`impep.hardware.binaural_calibration.fit_calibration`: the result is the same
+   :class:`impep.models.sensors.audition.BinauralCalibration` (and file) as the virtual
    ``impep calibrate binaural --hrir``, with distance information (``distance_informative``)
    because the loudspeaker really is at each distance.
 
 Kinematics (pan, then tilt about the pan stage's horizontal axis, rotations about the
-cyclopean point; :mod:`stimuli.vr.pose` and :class:`hardware.interfaces.HeadState`: pan
+cyclopean point; :mod:`impep.stimuli.vr.pose` and :class:`impep.hardware.interfaces.HeadState`: pan
 positive left, tilt positive up): a loudspeaker straight ahead of the neck is seen by the head
 at direction ``d = (-sin pan, -cos pan sin tilt, cos pan cos tilt)`` (X left, Y up, Z forward),
 so the head angles that put it at azimuth ``theta`` and elevation ``phi`` are
@@ -53,10 +53,10 @@ from typing import Any
 
 import numpy as np
 
-from models.bvm import BVMConfig
-from models.errors import ConfigError, DataError, DeviceError, check_range
-from models.frontends.binaural import BinauralConfig
-from models.sensors.audition import BinauralCalibration
+from impep.models.bvm import BVMConfig
+from impep.models.errors import ConfigError, DataError, DeviceError, check_range
+from impep.models.frontends.binaural import BinauralConfig
+from impep.models.sensors.audition import BinauralCalibration
 
 from .binaural_calibration import (
     CalibrationMeasurements,
@@ -311,15 +311,15 @@ def simulated_station(scene=None, *, level_db_spl: float = 70.0, seed: int = 0,
     audio_fs, audio_buffer_s : float
         Microphone rate (Hz) and buffer length (s).
     **rig_options
-        Passed to :class:`hardware.sim.SimulatedHead` (``limits``, ``hrirs``, ...).
+        Passed to :class:`impep.hardware.sim.SimulatedHead` (``limits``, ``hrirs``, ...).
 
     Raises
     ------
     ConfigError
         If a loudspeaker position falls outside the room.
     """
-    from stimuli.vr.pose import head_rotation
-    from stimuli.vr.scene import NoiseSignal, Scene, SoundSource
+    from impep.stimuli.vr.pose import head_rotation
+    from impep.stimuli.vr.scene import NoiseSignal, Scene, SoundSource
 
     from .sim import SimulatedHead
 

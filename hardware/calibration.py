@@ -9,7 +9,7 @@ Stereo (eq. 4.4)
     reprojection errors), and
     the rectification that makes the pair frontoparallel (``cv2.stereoRectify`` with zero
     disparity at infinity) plus its pixel maps (``cv2.initUndistortRectifyMap``). The rectified
-    pair is exactly :class:`models.camera.StereoCameraModel` (focal length ``f``, baseline
+    pair is exactly :class:`impep.models.camera.StereoCameraModel` (focal length ``f``, baseline
     ``b``, principal point), so eq. 4.4 applies to rectified disparities.
 sigma_min (eqs 2.18-2.19)
     "Using reprojection error measurements given by the calibration procedure, parameter
@@ -26,7 +26,8 @@ Camera-IMU rotation (eqs 4.7-4.8, Figs 4.9-4.10)
     A chessboard placed vertically gives the vertical direction in the camera frame as the
     vanishing point of its vertical lines of corners (Lobo and Dias 2007); the IMU at rest
     gives it as the direction of the sensed specific force (accepted only when its magnitude
-    equals gravity). :func:`models.calibration.rotation_from_verticals` finds the rotation that
+    equals gravity). :func:`impep.models.calibration.rotation_from_verticals` finds the rotation
+    that
     best maps the IMU verticals onto the camera verticals (max q^T N q); the residual angle of
     every frame is reported (Fig. 4.10, bottom). The thesis uses the right camera as the
     dominant eye; so does impep by default.
@@ -59,10 +60,10 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 
-from models.calibration import rotation_from_verticals
-from models.camera import StereoCameraModel
-from models.errors import ConfigError, DataError, check_range
-from models.files import atomic_write_bytes, check_writable
+from impep.models.calibration import rotation_from_verticals
+from impep.models.camera import StereoCameraModel
+from impep.models.errors import ConfigError, DataError, check_range
+from impep.models.files import atomic_write_bytes, check_writable
 
 __all__ = [
     "CALIBRATION_VERSION",
@@ -443,7 +444,7 @@ class StereoCalibration:
         """Write the JSON file (and ``<stem>.maps.npz`` with the rectification maps).
 
         Each file is written whole and renamed into place
-        (:func:`models.files.atomic_write_bytes`); existing files are replaced only with
+        (:func:`impep.models.files.atomic_write_bytes`); existing files are replaced only with
         ``overwrite=True`` (else :class:`DataError`, before anything is written).
         """
         path = check_writable(path, overwrite=overwrite)
@@ -858,7 +859,7 @@ def calibrate_camera_imu(stereo: StereoCalibration, images: Sequence[np.ndarray]
     orientation each time) is detected in ``camera``'s raw image and its vertical vanishing
     direction computed (:func:`vertical_from_corners`); the IMU's specific-force reading(s) at
     that moment give the IMU vertical (:func:`gravity_vertical`); the rotation maximising
-    eq. 4.7 is found by :func:`models.calibration.rotation_from_verticals` (eq. 4.8).
+    eq. 4.7 is found by :func:`impep.models.calibration.rotation_from_verticals` (eq. 4.8).
 
     Parameters
     ----------

@@ -1,9 +1,10 @@
 """Stereo cameras through OpenCV ``VideoCapture``: two devices or one side-by-side stream.
 
 The IMPEP head's stereovision pair (thesis sec. 2.2.1; 640x480 images processed at up to
-40 Hz, sec. 4.2.1) delivers :class:`hardware.interfaces.StereoFrame` objects: both images
+40 Hz, sec. 4.2.1) delivers :class:`impep.hardware.interfaces.StereoFrame` objects: both images
 grabbed at (nearly) the same instant, rectified with the stereo calibration
-(:mod:`hardware.calibration`) so that they obey :class:`models.camera.StereoCameraModel`,
+(:mod:`impep.hardware.calibration`) so that they obey
+:class:`impep.models.camera.StereoCameraModel`,
 timestamped on the host clock. A camera pair is either two capture devices (``left=0,
 right=1``) or one device delivering both views side by side in one image (many USB stereo
 cameras), or a video file (replay).
@@ -15,7 +16,7 @@ wait in a short queue. :meth:`OpenCVStereoCamera.grab` therefore never blocks lo
 the oldest frame is dropped and counted (``stats.skipped_packets``): the perception loop wants
 the newest view of the world. A device that stops delivering (unplugged) ends the thread; the
 frames already queued are still returned, then :meth:`~OpenCVStereoCamera.grab` raises
-:class:`models.errors.DeviceError`.
+:class:`impep.models.errors.DeviceError`.
 
 Examples
 --------
@@ -41,8 +42,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from models.camera import StereoCameraModel
-from models.errors import ConfigError, DeviceError, check_range
+from impep.models.camera import StereoCameraModel
+from impep.models.errors import ConfigError, DeviceError, check_range
 
 from .calibration import StereoCalibration
 from .interfaces import Clock, DeviceInfo, DeviceStats, StereoFrame

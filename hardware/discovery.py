@@ -2,7 +2,8 @@
 
 Lists USB devices (Linux sysfs, which needs no permissions; pyusb/libusb elsewhere), HID
 devices (hidapi), serial ports (pyserial), video nodes and PortAudio inputs, and matches each
-to a driver of :data:`hardware.backends.DRIVERS` by USB vendor/product id or, where ids are not
+to a driver of :data:`impep.hardware.backends.DRIVERS` by USB vendor/product id or, where ids are
+not
 specific, by interface class or HID usage:
 
 ========================================  =====================================================

@@ -1,9 +1,9 @@
-"""Eye trackers behind :class:`hardware.interfaces.EyeTracker`: the mouse and a log replay.
+"""Eye trackers behind :class:`impep.hardware.interfaces.EyeTracker`: the mouse and a log replay.
 
 The free-viewing experiments of thesis sec. 6.2.1 (Figs 6.1-6.2) record where a subject looks
 in a virtual room; the lab's setup had eye trackers integrated in a head-mounted display. Two
 trackers here stand in for a real one, behind the same interface (``open``, ``read(timeout)``
-returning :class:`~hardware.interfaces.GazeSample` on the screen, ``close``), so that a real
+returning :class:`~impep.hardware.interfaces.GazeSample` on the screen, ``close``), so that a real
 driver can be added later without touching the experiments:
 
 :class:`MouseEyeTracker`
@@ -16,7 +16,7 @@ driver can be added later without touching the experiments:
     Re-plays a recorded gaze log in real time on the presentation clock (the first sample at
     :meth:`~ReplayEyeTracker.open`), or as fast as it is read (``realtime=False``): a BIDS
     eye-tracking recording (``*_physio.tsv.gz`` with its ``*_physio.json`` sidecar, as
-    :mod:`experiments.presentation.eyetracking` writes it) or a TSV/CSV file with a header
+    :mod:`impep.experiments.presentation.eyetracking` writes it) or a TSV/CSV file with a header
     (``t``/``timestamp``, ``x``/``x_coordinate``, ``y``/``y_coordinate``, optional
     ``pupil``/``pupil_size``, ``valid``). Samples are re-timed, never re-ordered or
     interpolated; an invalid sample (``valid = 0``, or NaN coordinates) stays invalid.
@@ -54,7 +54,7 @@ from pathlib import Path
 
 import numpy as np
 
-from models.errors import ConfigError, DataError, DeviceError, check_range
+from impep.models.errors import ConfigError, DataError, DeviceError, check_range
 
 from .interfaces import DeviceInfo, DeviceStats, GazeSample
 
@@ -118,7 +118,7 @@ def x11_pointer(display: str | None = None) -> Pointer:
 
 
 class MouseEyeTracker:
-    """The pointer as a gaze tracker (implements :class:`hardware.interfaces.EyeTracker`).
+    """The pointer as a gaze tracker (implements :class:`impep.hardware.interfaces.EyeTracker`).
 
     Parameters
     ----------
@@ -360,7 +360,7 @@ def _flag(text: str) -> bool:
 
 
 class ReplayEyeTracker:
-    """Re-plays a gaze log (implements :class:`hardware.interfaces.EyeTracker`).
+    """Re-plays a gaze log (implements :class:`impep.hardware.interfaces.EyeTracker`).
 
     Parameters
     ----------

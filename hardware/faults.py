@@ -1,4 +1,4 @@
-"""One place that turns raw device failures into :class:`models.errors.DeviceError`.
+"""One place that turns raw device failures into :class:`impep.models.errors.DeviceError`.
 
 pyusb's shape (STYLE "Hardware"): every back end (libusb through pyusb, hidapi, pyserial,
 PortAudio, OpenCV) reports failures its own way; :func:`as_device_error` maps each to one
@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import errno as errno_codes
 
-from models.errors import ConfigError, DeviceError
+from impep.models.errors import ConfigError, DeviceError
 
 __all__ = [
     "LIBUSB_ERRORS",

@@ -18,7 +18,7 @@ can carry, every slot holds ErrorRollOver (0x01): that report says nothing about
 down, so the previous state is kept and the report counted (``rollover_reports``).
 
 :class:`HidResponseKeys` reads the reports through hidapi (``hid.device``), stamps each with
-the host clock at arrival, and implements :class:`hardware.interfaces.ResponseKeys`. The
+the host clock at arrival, and implements :class:`impep.hardware.interfaces.ResponseKeys`. The
 mapping from usage codes to key names is configurable per protocol (``usage_names``), so a pad
 whose buttons send digits can answer as ``"q"`` / ``"p"``.
 
@@ -41,7 +41,7 @@ import os
 from collections.abc import Iterable, Mapping
 from typing import Any
 
-from models.errors import ConfigError, DeviceError, check_range
+from impep.models.errors import ConfigError, DeviceError, check_range
 
 from .faults import as_device_error, udev_fix
 from .interfaces import Clock, DeviceInfo, DeviceStats, KeyEvent

@@ -1,13 +1,14 @@
 """One interface per device kind, shared by the real drivers and their simulated twins.
 
-The active-perception loop (:mod:`experiments.active_perception`) and the experiment runner
+The active-perception loop (:mod:`impep.experiments.active_perception`) and the experiment runner
 only ever see these types, so they run unchanged on the IMPEP head or on the simulated head of
-:mod:`hardware.sim`. Every sample carries a timestamp in seconds from the device's
+:mod:`impep.hardware.sim`. Every sample carries a timestamp in seconds from the device's
 :class:`Clock` (``time.monotonic`` for real devices, the simulated clock for twins); a driver
 never blocks longer than the ``timeout`` it is given.
 
 Faults follow pyusb's shape: a backend whose library cannot load is reported as unavailable
-with the reason; raw error codes are wrapped in :class:`models.errors.DeviceError`, which keeps
+with the reason; raw error codes are wrapped in :class:`impep.models.errors.DeviceError`, which
+keeps
 them; a corrupt packet is counted in :attr:`DeviceStats` and skipped, never raised.
 """
 
@@ -18,7 +19,7 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from models.camera import StereoCameraModel
+from impep.models.camera import StereoCameraModel
 
 __all__ = [
     "AudioBuffer",

@@ -8,7 +8,7 @@ Chosen over the FLIR/DP PTU ASCII protocol because (1) every byte is specified (
 byte stuffing, CRC-16 and status errors), so the driver is testable byte by byte against the
 manual's example packets; (2) Dynamixel servos are what research pan-tilt heads are commonly
 built from today; (3) the servo reports position, velocity and a "moving" flag in one sync
-read, which is what :class:`hardware.interfaces.HeadState` needs, and enforces position limits
+read, which is what :class:`impep.hardware.interfaces.HeadState` needs, and enforces position limits
 in its own EEPROM as a second line of defence.
 
 Packet (instruction and status)
@@ -51,7 +51,7 @@ from typing import Any
 
 import numpy as np
 
-from models.errors import ConfigError, DeviceError, check_range
+from impep.models.errors import ConfigError, DeviceError, check_range
 
 from .interfaces import Clock, DeviceInfo, DeviceStats, HeadLimits, HeadState
 from .timing import Deadline, MonotonicClock

@@ -1,7 +1,8 @@
 """A simulated IMPEP head in a virtual room: stereo cameras, binaural microphones, IMU and a
 pan-tilt(-vergence) head on one simulated clock (thesis sec. 2.2.1, Fig. 2.3; sec. 4.3 rates).
 
-The twins implement the Protocols of :mod:`hardware.interfaces` exactly, so the active-perception
+The twins implement the Protocols of :mod:`impep.hardware.interfaces` exactly, so the
+active-perception
 loop runs unchanged on them and on the real drivers. Nothing sleeps: time is a
 :class:`SimulatedClock` that the caller advances (:meth:`SimulatedHead.advance`,
 :meth:`SimulatedHead.next_event`); a sensor read with a ``timeout`` advances the clock as far as
@@ -9,32 +10,33 @@ the real device would have made the caller wait (to the next sample, or by the t
 none comes). Sensor data are produced lazily, for exactly the instants they belong to:
 
 * **cameras** (15 Hz): frame ``k`` is exposed over ``[k / rate - exposure_s, k / rate]`` and
-  stamped ``k / rate``; it is rendered (:func:`stimuli.vr.render.render_stereo`) from the head
+  stamped ``k / rate``; it is rendered (:func:`impep.stimuli.vr.render.render_stereo`) from the head
   pose at mid-exposure when it is grabbed. A frame exposed while the head moves is flagged
   ``moving=True`` and blurred along the image motion (the loop suppresses vision then:
   saccadic suppression, sec. 4.2.2). At most ``buffer_frames`` frames wait (1: the newest);
   older ones are dropped and counted in ``stats.overflows``, like a camera's ring buffer.
 * **microphones** (44.1 kHz, 50 ms buffers): buffer ``k`` covers ``[k B, (k + 1) B)`` and is
-  ready at ``(k + 1) B`` (:func:`stimuli.vr.sound.render_ears`, the head turning sample by
+  ready at ``(k + 1) B`` (:func:`impep.stimuli.vr.sound.render_ears`, the head turning sample by
   sample during the buffer). Unread buffers beyond ``max_buffers`` are dropped and reported as
   ``overflows`` of the next buffer.
 * **IMU** (100 Hz): gyro, specific force and magnetic field of the moving head
-  (:mod:`stimuli.vr.imu`), with noise and bias, seeded.
+  (:mod:`impep.stimuli.vr.imu`), with noise and bias, seeded.
 * **pan-tilt head**: each joint follows a time-optimal trapezoidal velocity profile under the
   joint's maximum speed and acceleration (:class:`AxisMove`), from its current position and
   velocity; targets are clipped to the joint limits; encoders are quantised. So a commanded
   gaze shift takes realistic time (a 30 deg shift at 180 deg/s and 1000 deg/s^2 takes 0.35 s).
 
 The head's egocentric origin (cyclopean point) sits at the scene's ``head.position``; pan and
-tilt rotate about it (:mod:`stimuli.vr.pose`), added to the scene's base ``pan_deg``/``tilt_deg``.
+tilt rotate about it (:mod:`impep.stimuli.vr.pose`), added to the scene's base
+``pan_deg``/``tilt_deg``.
 Everything is deterministic for a seed: pixel noise is seeded per frame index, the IMU noise
 per stream, the microphones' ambient noise by the scene.
 
 Examples
 --------
 >>> import numpy as np
->>> from models.camera import StereoCameraModel
->>> from stimuli.vr import load_scenario
+>>> from impep.models.camera import StereoCameraModel
+>>> from impep.stimuli.vr import load_scenario
 >>> sim = SimulatedHead(load_scenario("two-speakers"),
 ...                     camera=StereoCameraModel(width=64, height=48, focal_px=60.0))
 >>> sim.head.command(np.radians(22.0), 0.0)      # a gaze shift to the left speaker
@@ -58,20 +60,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from models.camera import StereoCameraModel
-from models.errors import ConfigError, DeviceError, check_range
-from stimuli.vr.imu import ImuNoise, ImuNoiseState, add_imu_noise, ideal_imu, magnetometer
-from stimuli.vr.pose import HeadPose
-from stimuli.vr.render import (
+from impep.models.camera import StereoCameraModel
+from impep.models.errors import ConfigError, DeviceError, check_range
+from impep.stimuli.vr.imu import ImuNoise, ImuNoiseState, add_imu_noise, ideal_imu, magnetometer
+from impep.stimuli.vr.pose import HeadPose
+from impep.stimuli.vr.render import (
     DEFAULT_CAMERA,
     StereoRender,
     add_sensor_noise,
     motion_blur,
     render_stereo,
 )
-from stimuli.vr.scene import Scene
-from stimuli.vr.sound import render_ears
-from stimuli.vr.world import World
+from impep.stimuli.vr.scene import Scene
+from impep.stimuli.vr.sound import render_ears
+from impep.stimuli.vr.world import World
 
 from .interfaces import (
     AudioBuffer,
@@ -796,11 +798,11 @@ class SimulatedHead:
 
     def ground_truth_occupancy(self, cfg, *, t: float | None = None, frame: str = "head",
                                **options) -> np.ndarray:
-        """Ground-truth occupancy (:func:`stimuli.vr.occupancy.ground_truth_occupancy`) now.
+        """Ground-truth occupancy (:func:`impep.stimuli.vr.occupancy.ground_truth_occupancy`) now.
 
         ``frame="head"`` uses the head's current egocentric frame, ``"neck"`` its base pose.
         """
-        from stimuli.vr.occupancy import ground_truth_occupancy
+        from impep.stimuli.vr.occupancy import ground_truth_occupancy
 
         t = self.clock.now() if t is None else t
         if frame not in ("head", "neck"):

@@ -1,6 +1,6 @@
 """Host clock and deadlines shared by the real device drivers.
 
-Every real driver stamps its samples with a :class:`hardware.interfaces.Clock`; by default the
+Every real driver stamps its samples with a :class:`impep.hardware.interfaces.Clock`; by default the
 host's monotonic clock (``time.monotonic``, seconds, never jumps with wall-clock changes), so
 samples of different devices on one host are comparable. A :class:`Deadline` turns a driver's
 ``timeout`` argument into the remaining time of each blocking call, so that no driver call
@@ -22,7 +22,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
-from models.errors import check_range
+from impep.models.errors import check_range
 
 from .interfaces import Clock
 

@@ -1,16 +1,16 @@
 """Byte transports of the real drivers: a serial port (pyserial) and USB bulk endpoints (pyusb).
 
-The Xsens MTi (:mod:`hardware.xsens`) reaches the host either natively over USB (MTi-10/100
+The Xsens MTi (:mod:`impep.hardware.xsens`) reaches the host either natively over USB (MTi-10/100
 series, USB vendor 0x2639, bulk endpoints on interface 1, the interface Linux's ``xsens_mt``
 driver binds) or through an FTDI-based USB-serial converter; the Dynamixel pan-tilt head
-(:mod:`hardware.pan_tilt`) through a USB-serial adapter (U2D2). Both drivers talk to a
+(:mod:`impep.hardware.pan_tilt`) through a USB-serial adapter (U2D2). Both drivers talk to a
 :class:`ByteTransport`, so tests run them on a fake transport built from the protocol
 specification, and pyserial's ``loop://`` URL exercises the real serial code path.
 
 Every call is bounded: ``read`` returns what arrived within ``timeout`` seconds (``b""`` when
 nothing did) and ``timeout <= 0`` returns only what is already buffered; ``write`` gives up
-after ``timeout``. Failures are :class:`models.errors.DeviceError` from
-:func:`hardware.faults.as_device_error` (raw code kept, udev rule on a permission error).
+after ``timeout``. Failures are :class:`impep.models.errors.DeviceError` from
+:func:`impep.hardware.faults.as_device_error` (raw code kept, udev rule on a permission error).
 
 Examples
 --------
@@ -30,7 +30,7 @@ import errno
 from collections.abc import Callable
 from typing import Any, Protocol, runtime_checkable
 
-from models.errors import DeviceError, check_range
+from impep.models.errors import DeviceError, check_range
 
 from .faults import as_device_error
 

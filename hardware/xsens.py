@@ -28,8 +28,8 @@ Streaming
 
 :class:`XsensMTi` puts the device in configuration mode, sets the outputs (packet counter,
 sample time, acceleration, rate of turn, magnetic field, orientation quaternion) at ``rate_hz``,
-starts measurement and delivers :class:`hardware.interfaces.ImuSample` objects over a
-:class:`hardware.transports.ByteTransport` (native USB via pyusb, or an FTDI serial port).
+starts measurement and delivers :class:`impep.hardware.interfaces.ImuSample` objects over a
+:class:`impep.hardware.transports.ByteTransport` (native USB via pyusb, or an FTDI serial port).
 
 Units: acceleration in m/s^2 (specific force, +9.81 along the upward axis at rest), rate of
 turn in rad/s, magnetic field in arbitrary units normalised to the local earth field,
@@ -60,7 +60,7 @@ from typing import Any
 
 import numpy as np
 
-from models.errors import ConfigError, DeviceError, check_range
+from impep.models.errors import ConfigError, DeviceError, check_range
 
 from .interfaces import Clock, DeviceInfo, DeviceStats, ImuSample
 from .timing import Deadline, MonotonicClock

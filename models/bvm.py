@@ -33,8 +33,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from models.errors import ConfigError, check_range
-from models.frames import array_namespace
+from impep.models.errors import ConfigError, check_range
+from impep.models.frames import array_namespace
 
 __all__ = [
     "BVMConfig",

@@ -34,7 +34,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from models.errors import ConfigError
+from impep.models.errors import ConfigError
 
 __all__ = [
     "VerticalsRotation",

@@ -19,7 +19,7 @@ sign of X flipped because the thesis's image X points right) gives, for a left-i
 
 A *depth map* in impep is the Z coordinate (metres along the optical axis) of the scene point
 seen at each pixel of the named view (left, right or cyclopean), NaN where nothing is seen. Its
-spherical coordinates come from :func:`models.frames.cartesian_to_spherical`, which is exact;
+spherical coordinates come from :func:`impep.models.frames.cartesian_to_spherical`, which is exact;
 eq. 4.5's ``theta = 2 atan(X / 2f)`` is only a small-angle form of the same geometry.
 
 Examples
@@ -39,8 +39,8 @@ from typing import Literal
 
 import numpy as np
 
-from models.errors import ConfigError, check_range
-from models.frames import array_namespace, cartesian_to_spherical
+from impep.models.errors import ConfigError, check_range
+from impep.models.frames import array_namespace, cartesian_to_spherical
 
 __all__ = ["StereoCameraModel", "View"]
 

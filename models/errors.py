@@ -6,11 +6,11 @@ one line of stderr, without a traceback, and exits with status 2.
 
 Examples
 --------
->>> from models.errors import ConfigError, check_range
+>>> from impep.models.errors import ConfigError, check_range
 >>> check_range("n_distance", 0, low=1)
 Traceback (most recent call last):
 ...
-models.errors.ConfigError: n_distance must be >= 1, got 0
+impep.models.errors.ConfigError: n_distance must be >= 1, got 0
 """
 
 from __future__ import annotations

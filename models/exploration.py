@@ -13,7 +13,7 @@ Examples
 A map that has seen an object straight ahead, 2.5 m away:
 
 >>> import math
->>> from models.bvm import BVMConfig, init_state, step
+>>> from impep.models.bvm import BVMConfig, init_state, step
 >>> cfg = BVMConfig(n_distance=6, rho_min=1.0, rho_max=4.0, d_theta_deg=30, d_phi_deg=30)
 >>> l1 = np.zeros(cfg.shape, np.float32); l0 = np.zeros(cfg.shape, np.float32)
 >>> k, i, j = (int(v) for v in cfg.cell_index(2.5, 0.01, 0.01))
@@ -35,8 +35,8 @@ from jax.scipy.special import entr
 
 # _from_planes: the ghost-plane layout of models.bvm, read here without a detour through the
 # full joint (both modules are the BVM's; the layout is private to them).
-from models.bvm import BVMConfig, BVMState, _from_planes
-from models.errors import ConfigError
+from impep.models.bvm import BVMConfig, BVMState, _from_planes
+from impep.models.errors import ConfigError
 
 __all__ = [
     "entropy",
@@ -56,7 +56,7 @@ def entropy(state: BVMState) -> jax.Array:
     """Joint entropy ``H(c) = -sum_{o, v} P(v, o | z, c) log P(v, o | z, c)`` (eq. 4.1).
 
     Natural log (nats), ``0 log 0 = 0``; ranges from 0 (a certain state) to ``log 14``
-    (the uniform prior of :func:`models.bvm.init_state`).
+    (the uniform prior of :func:`impep.models.bvm.init_state`).
 
     Parameters
     ----------
@@ -70,7 +70,7 @@ def entropy(state: BVMState) -> jax.Array:
     Examples
     --------
     >>> import math
-    >>> from models.bvm import BVMConfig, init_state
+    >>> from impep.models.bvm import BVMConfig, init_state
     >>> cfg = BVMConfig(n_distance=2, rho_min=1.0, rho_max=2.0, d_theta_deg=90, d_phi_deg=90)
     >>> bool(jnp.allclose(entropy(init_state(cfg)), math.log(14)))
     True

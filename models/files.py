@@ -14,7 +14,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from models.errors import DataError
+from impep.models.errors import DataError
 
 __all__ = ["atomic_write_bytes", "check_creatable", "check_writable"]
 
@@ -49,7 +49,7 @@ def check_writable(path: str | Path, *, overwrite: bool = False) -> Path:
     >>> check_writable(folder / "cal.npz")
     Traceback (most recent call last):
     ...
-    models.errors.DataError: ... already exists; ...
+    impep.models.errors.DataError: ... already exists; ...
     """
     path = Path(path)
     if path.is_dir():

@@ -17,7 +17,7 @@ fitted by gradient or MCMC through :func:`gaze_sequence_loglik`.
 Examples
 --------
 >>> import numpy as np
->>> from models.bvm import BVMConfig
+>>> from impep.models.bvm import BVMConfig
 >>> cfg = BVMConfig(n_distance=2, rho_min=1.0, rho_max=3.0, d_theta_deg=90, d_phi_deg=90)
 >>> U = np.zeros(cfg.shape); U[1, 2, 0] = 1.0
 >>> R = ior_map(cfg, None)
@@ -40,8 +40,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.special import betaln, logsumexp
 
-from models.bvm import BVMConfig
-from models.errors import ConfigError
+from impep.models.bvm import BVMConfig
+from impep.models.errors import ConfigError
 
 __all__ = [
     "Beta",

@@ -49,7 +49,7 @@ dominance durations of bistable percepts.
 Examples
 --------
 >>> import numpy as np
->>> from models.observers import BistableCoherenceObserver, ObserverTrial
+>>> from impep.models.observers import BistableCoherenceObserver, ObserverTrial
 >>> trial = ObserverTrial(orientation_deg=(-45.0, 45.0), visual_direction="right")
 >>> observer = BistableCoherenceObserver()
 >>> timeline = observer.simulate(trial, np.random.default_rng(1))
@@ -71,7 +71,7 @@ from typing import Any, ClassVar, Literal, NamedTuple
 
 import numpy as np
 
-from models.errors import ConfigError, DataError, check_range
+from impep.models.errors import ConfigError, DataError, check_range
 
 __all__ = [
     "Interval",
@@ -719,7 +719,7 @@ def checked_intervals(response: Any) -> list[Interval]:
     >>> checked_intervals([(0, 20, "A"), (0, 20, "A")])
     Traceback (most recent call last):
     ...
-    models.errors.DataError: response intervals overlap by 20 s: (0.0, 20.0, 'A') and \
+    impep.models.errors.DataError: response intervals overlap by 20 s: (0.0, 20.0, 'A') and \
 (0.0, 20.0, 'A')
     """
     items = []
@@ -1100,7 +1100,7 @@ class BistableCoherenceObserver:
             The trials, one per time line.
         responses : sequence
             Per trial, a sequence of ``(start_s, end_s, state)`` (or an object with
-            ``.intervals``, such as ``experiments.responses.ResponseTimeline``).
+            ``.intervals``, such as ``impep.experiments.responses.ResponseTimeline``).
         pointwise : bool
             Return the per-trial values (for LOO/WAIC) instead of their sum.
 

@@ -4,24 +4,26 @@ One call of :func:`perceive` is one BVM time step of the activity diagram of Fig
 
 1. **IMU -> vestibular filter -> egomotion** (sec. 2.2.2, Fig. 2.13; sec. 2.3.2 "Using the BVM
    for sensory combination ... vestibular sensing"): the IMU samples of the step advance the
-   particle filter of :mod:`models.sensors.vestibular`; the head's orientation, expressed as the
+   particle filter of :mod:`impep.models.sensors.vestibular`; the head's orientation, expressed as
+   the
    azimuth and elevation of its forward axis in the neck frame, becomes an integer index shift
    of the map (the map is egocentric: it turns with the head, and its content is shifted the
    other way so that the world stays put);
 2. **camera frames -> stereo -> vision log-likelihoods** (sec. 2.3.3, Fig. 4.7): the newest frame
    of the step, unless it was exposed while the head moved or a gaze shift is under way
-   (*saccadic suppression*, sec. 4.2.2), is matched (:class:`~models.frontends.stereo.
+   (*saccadic suppression*, sec. 4.2.2), is matched (:class:`~impep.models.frontends.stereo.
    StereoMatcher`) and its depth map scattered on the grid
-   (:func:`~models.sensors.vision.make_depth_to_loglik`); the same frame gives the visual
+   (:func:`~impep.models.sensors.vision.make_depth_to_loglik`); the same frame gives the visual
    saliency maps ``Q_C`` (sec. 5.3.1: face detection and optical-flow magnitude on the right,
    dominant, camera, projected through its depth);
 3. **audio buffers -> binaural processor -> audition log-likelihoods** (sec. 2.2.2, Fig. 2.12):
-   every buffer goes through :func:`~models.frontends.binaural.process_buffer`; each detected
-   source's ``Z`` vector gives :func:`~models.sensors.audition.binaural_loglik` and the auditory
+   every buffer goes through :func:`~impep.models.frontends.binaural.process_buffer`; each detected
+   source's ``Z`` vector gives :func:`~impep.models.sensors.audition.binaural_loglik` and the
+   auditory
    saliency ``P([S_C = 1] | Z C)`` (sec. 5.3.2);
 4. **BVM step** (eqs 2.12-2.16) with the egomotion shift and the summed log-likelihoods;
 5. ``U_C`` (eq. 4.3), ``Q_C`` by property and ``R_C = (1/2)^d_IoR`` (eq. 5.4) -> the gaze
-   log-posterior of eq. 5.5 (:mod:`models.hierarchy`) -> the gaze cell and, when the current
+   log-posterior of eq. 5.5 (:mod:`impep.models.hierarchy`) -> the gaze cell and, when the current
    fixation has lasted ``fixation_s``, a gaze-shift command for the head (sec. 4.2.2: fixation
    for a few hundred milliseconds, then the shift with vision suspended).
 
@@ -29,8 +31,8 @@ The function is pure: the state goes in and a new state comes out, nothing is re
 or a device (time comes in with the measurements) and nothing is written. The per-stage
 timings it reports are measured, but nothing computed depends on them, so replaying recorded
 :class:`Measurements` through :func:`perceive` reproduces the same gaze sequence exactly; the
-online loop (:mod:`experiments.active_perception`) and the offline replay of gaze fits
-(:mod:`analysis.gaze`) run this same code.
+online loop (:mod:`impep.experiments.active_perception`) and the offline replay of gaze fits
+(:mod:`impep.analysis.gaze`) run this same code.
 
 Choices where the thesis is silent (each documented where it is made, and tested)
 --------------------------------------------------------------------------------
@@ -71,7 +73,7 @@ Examples
 --------
 A step with no measurements at all only predicts the map; the gaze stays ahead:
 
->>> from models.bvm import BVMConfig
+>>> from impep.models.bvm import BVMConfig
 >>> cfg = PerceptionConfig(bvm=BVMConfig(n_distance=2, rho_min=1.0, rho_max=2.0,
 ...                                      d_theta_deg=30, d_phi_deg=30))
 >>> state = init_perception(cfg)
@@ -94,30 +96,30 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from models import bvm as bvm_lib
-from models.bvm import BVMConfig, BVMState
-from models.camera import StereoCameraModel
-from models.errors import ConfigError, check_range
-from models.exploration import uncertainty_interest
-from models.frontends import binaural as binaural_lib
-from models.frontends.binaural import BinauralConfig, BinauralState
-from models.frontends.saliency import (
+from impep.models import bvm as bvm_lib
+from impep.models.bvm import BVMConfig, BVMState
+from impep.models.camera import StereoCameraModel
+from impep.models.errors import ConfigError, check_range
+from impep.models.exploration import uncertainty_interest
+from impep.models.frontends import binaural as binaural_lib
+from impep.models.frontends.binaural import BinauralConfig, BinauralState
+from impep.models.frontends.saliency import (
     detect_faces,
     flow_conspicuity,
     gaussian_spots,
     project_to_grid,
 )
-from models.frontends.stereo import METHODS, StereoMatcher, to_grey
-from models.hierarchy import HierarchyParams, ior_map, level_log_densities
-from models.sensors.audition import BinauralCalibration, binaural_loglik, sound_source_map
-from models.sensors.vestibular import (
+from impep.models.frontends.stereo import METHODS, StereoMatcher, to_grey
+from impep.models.hierarchy import HierarchyParams, ior_map, level_log_densities
+from impep.models.sensors.audition import BinauralCalibration, binaural_loglik, sound_source_map
+from impep.models.sensors.vestibular import (
     SENSOR_TO_EGOCENTRIC,
     VestibularParams,
     VestibularState,
     vestibular_init,
     vestibular_step,
 )
-from models.sensors.vision import make_depth_to_loglik
+from impep.models.sensors.vision import make_depth_to_loglik
 
 __all__ = [
     "EGOMOTION_SOURCES",
@@ -150,7 +152,7 @@ STAGES = ("vestibular", "stereo", "vision_model", "saliency", "binaural", "audit
 TIE_NATS = 1e-4
 
 #: IMU axes of a unit mounted with the head's egocentric axes (X left, Y up, Z forward), as the
-#: simulated IMU of :mod:`hardware.sim` is: the rotation that takes its readings to the
+#: simulated IMU of :mod:`impep.hardware.sim` is: the rotation that takes its readings to the
 #: vestibular model's sensor axes (X forward, Y left, Z up); pass it as
 #: ``PerceptionConfig.imu_to_sensor``.
 HEAD_AXES_IMU = tuple(tuple(float(v) for v in row) for row in SENSOR_TO_EGOCENTRIC.T)
@@ -161,7 +163,7 @@ _IDENTITY = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
 # ------------------------------------------------------------------------- configuration
 @dataclass(frozen=True)
 class StereoParams:
-    """Parameters of the stereo front-end (:class:`models.frontends.stereo.StereoMatcher`).
+    """Parameters of the stereo front-end (:class:`impep.models.frontends.stereo.StereoMatcher`).
 
     Parameters
     ----------
@@ -403,7 +405,7 @@ class PerceptionConfig:
 class Measurements:
     """What the sensors delivered during one BVM time step (plain data, no devices).
 
-    The items are duck-typed on the sample types of :mod:`hardware.interfaces` (which this
+    The items are duck-typed on the sample types of :mod:`impep.hardware.interfaces` (which this
     library does not import): any object with the same attributes will do.
 
     Parameters
@@ -541,7 +543,7 @@ class PerceptionMaps:
         ``(pan, tilt)`` in radians to send to the head (a gaze shift), or None.
     dominant : str or None
         At a decision, the hierarchy level that pulled the gaze most
-        (:func:`models.hierarchy.dominant_level`); None when no level pulled the chosen cell
+        (:func:`impep.models.hierarchy.dominant_level`); None when no level pulled the chosen cell
         above its average (a flat posterior: the gaze stays near the heading).
     phase : str
         ``"fixating"`` or ``"shifting"`` after the step.
@@ -1057,7 +1059,7 @@ def _reach_mask(cfg: BVMConfig, pan_range_deg, tilt_range_deg, map_offset) -> ja
 
 def _level_names(params: HierarchyParams, Q: Mapping[str, Any]) -> tuple[str, ...]:
     """Levels of eq. 5.5 in the order of the kernel's pulls: the keys of
-    :func:`models.hierarchy.level_log_densities`, which come out of ``jax.jit`` sorted."""
+    :func:`impep.models.hierarchy.level_log_densities`, which come out of ``jax.jit`` sorted."""
     return tuple(sorted(("exploration", *[n for n in params.saliency if n in Q], "ior")))
 
 

@@ -1,6 +1,6 @@
 """The ``impep bench`` harness: every kernel timed beside a naive or peer implementation.
 
-Each module in :mod:`reports.benchmarks` (one per subsystem: ``bvm``, ``sensors``,
+Each module in :mod:`impep.reports.benchmarks` (one per subsystem: ``bvm``, ``sensors``,
 ``frontends``, ...) defines ``cases(quick: bool) -> list[BenchCase]``. The harness warms each case
 up (compile time reported separately), times repeated runs, and reports the median and the
 interquartile range of our implementation and of its reference in the same process, their
@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from models.errors import ConfigError
+from impep.models.errors import ConfigError
 
 __all__ = [
     "BenchCase",
@@ -52,7 +52,7 @@ class BenchCase:
     name : str
         Case name (unique within its group), e.g. ``"step (10, 360, 90)"``.
     group : str
-        Subsystem, the module name under :mod:`reports.benchmarks`.
+        Subsystem, the module name under :mod:`impep.reports.benchmarks`.
     run : callable
         Runs our implementation once to completion (JAX code must block on its result).
     reference : callable or None
@@ -87,8 +87,8 @@ class BenchCase:
 
 
 def available_groups() -> list[str]:
-    """Names of the benchmark modules under :mod:`reports.benchmarks`."""
-    import reports.benchmarks as package
+    """Names of the benchmark modules under :mod:`impep.reports.benchmarks`."""
+    import impep.reports.benchmarks as package
 
     return sorted(m.name for m in pkgutil.iter_modules(package.__path__) if not m.ispkg
                   and not m.name.startswith("_"))
@@ -109,7 +109,7 @@ def load_cases(groups: Iterable[str] | None = None, *, quick: bool = False) -> l
         raise ConfigError(f"unknown benchmark group(s) {unknown}; available: {known}")
     cases: list[BenchCase] = []
     for group in chosen:
-        module = importlib.import_module(f"reports.benchmarks.{group}")
+        module = importlib.import_module(f"impep.reports.benchmarks.{group}")
         cases.extend(module.cases(quick))
     return cases
 
@@ -228,10 +228,10 @@ def run_benchmarks(
     ------
     DataError
         If ``out`` cannot be written: checked before the first case runs
-        (:func:`reports.build.check_output_folder`).
+        (:func:`impep.reports.build.check_output_folder`).
     """
     if out is not None:
-        from reports.build import check_output_folder
+        from impep.reports.build import check_output_folder
 
         out = check_output_folder(out)
     repeats, min_time = (3, 0.2) if quick else (10, 1.0)

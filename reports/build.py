@@ -13,12 +13,12 @@ command, seeds, machine, impep version) and sections of paragraphs, figures and 
 Four builders make the reports of ``impep report``:
 
 * :func:`thesis_report` -- the model figures of the thesis (Figs 2.14, 2.15, 2.17, 2.18, 4.12,
-  5.7) reproduced from the library itself (:mod:`reports.figures`), each next to a sentence
+  5.7) reproduced from the library itself (:mod:`impep.reports.figures`), each next to a sentence
   stating what the thesis shows and what ours shows, with the numbers computed here;
 * :func:`session_report` -- one participant of a BIDS dataset: response time lines per trial,
   percent A/B per condition, frame timing (dropped frames);
 * :func:`study_report` -- a whole dataset: the thesis's repeated-measures tables
-  (:func:`analysis.tables.experiment_tables`) with the thesis-style bar plots of Figs 3.1b-c,
+  (:func:`impep.analysis.tables.experiment_tables`) with the thesis-style bar plots of Figs 3.1b-c,
   3.2 and 3.4-3.6, and observer fits (``impep fit observer`` folders): posteriors and the
   posterior predictive against the data;
 * :func:`simulation_report` -- an active-perception run folder (``impep simulate``): the map at
@@ -58,8 +58,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from models.errors import ConfigError, DataError
-from models.files import check_creatable
+from impep.models.errors import ConfigError, DataError
+from impep.models.files import check_creatable
 
 __all__ = [
     "FigureItem",
@@ -193,7 +193,7 @@ def check_output_folder(path: str | Path, *, field: str = "--out") -> Path:
     >>> check_output_folder(root / "notes.txt" / "report")
     Traceback (most recent call last):
     ...
-    models.errors.DataError: ...: --out: cannot create the folder: ... is a file, not a folder
+    impep.models.errors.DataError: ...: --out: cannot create the folder: ... is a file, not a folder
     """
     path = Path(path)
     if os.path.lexists(path):
@@ -242,7 +242,7 @@ def check_output_file(path: str | Path, *, field: str = "--out",
     >>> check_output_file("frame.jpg", suffixes=(".png",))
     Traceback (most recent call last):
     ...
-    models.errors.ConfigError: --out must be a .png file, got frame.jpg
+    impep.models.errors.ConfigError: --out must be a .png file, got frame.jpg
     """
     path = Path(path)
     if suffixes and path.suffix.lower() not in suffixes:
@@ -433,7 +433,7 @@ def _json_default(value):
 def _base_meta(command: str, **extra) -> dict:
     from importlib.metadata import PackageNotFoundError, version
 
-    from reports.bench import machine_info
+    from impep.reports.bench import machine_info
 
     try:
         impep_version = version("impep")
@@ -486,7 +486,7 @@ def thesis_report(out: str | Path, *, quick: bool = False, seed: int = 0,
     DataError
         If ``out`` cannot be written (checked before any figure is computed).
     """
-    from reports import figures as F
+    from impep.reports import figures as F
 
     out = check_output_folder(out)
     say = progress or (lambda text: None)
@@ -610,7 +610,7 @@ def thesis_report(out: str | Path, *, quick: bool = False, seed: int = 0,
     section = report.section("Fig. 5.7 -- the Beta distributions of the hierarchy")
     section.figure("fig-5-7-hierarchy-betas", F.fig_hierarchy_betas(data),
                    "Densities of the baseline Beta likelihoods of every level, from "
-                   "models.hierarchy.HierarchyParams().")
+                   "impep.models.hierarchy.HierarchyParams().")
     shapes = data["params"]
     ratios = data["facts"]["ratio_095_05"]
     ranking = sorted(ratios, key=ratios.get, reverse=True)
@@ -713,8 +713,8 @@ def session_report(dataset: str | Path, participant: str, out: str | Path, *,
         If ``out`` cannot be written (checked first), or the dataset cannot be read or
         holds no trial of the participant.
     """
-    from analysis.load import load_dataset
-    from reports import figures as F
+    from impep.analysis.load import load_dataset
+    from impep.reports import figures as F
 
     out = check_output_folder(out)
     data = load_dataset(dataset)
@@ -808,7 +808,7 @@ def _kind(task: str, protocol: str | None, trials: pd.DataFrame) -> str:
 
 
 def _means(trials: pd.DataFrame, dv: str, by: Sequence[str]) -> pd.DataFrame:
-    from analysis.metrics import subject_means
+    from impep.analysis.metrics import subject_means
 
     return subject_means(trials, dv, list(by), "participant_id")
 
@@ -835,10 +835,10 @@ def study_report(dataset: str | Path, out: str | Path, *,
         If the output folder cannot be written, the dataset has no trials, or a fit folder
         lacks ``fit.json`` or a file it lists (all checked before any analysis).
     """
-    from analysis.load import load_dataset
-    from analysis.metrics import add_direction_index
-    from analysis.tables import experiment_tables
-    from reports import figures as F
+    from impep.analysis.load import load_dataset
+    from impep.analysis.metrics import add_direction_index
+    from impep.analysis.tables import experiment_tables
+    from impep.reports import figures as F
 
     out = check_output_folder(out)
     fit_files = [(Path(folder), *fit_folder_files(folder)) for folder in fits]
@@ -1149,8 +1149,8 @@ def simulation_report(run: str | Path, out: str | Path, *, threshold: float = 0.
     DataError
         If ``out`` cannot be written (checked first), or ``run`` is not a run folder.
     """
-    from models.bvm import BVMConfig
-    from reports import figures as F
+    from impep.models.bvm import BVMConfig
+    from impep.reports import figures as F
 
     out = check_output_folder(out)
     run = Path(run)

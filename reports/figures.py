@@ -5,7 +5,7 @@ Every ``fig_*`` function draws with Matplotlib's object interface (a fresh
 and, when ``path`` is given, saves it there as a PNG. The thesis figures are split into a pure
 ``compute_*`` function that returns the numbers (NumPy arrays and floats, from the model
 library itself) and a ``fig_*`` function that draws them, so that the report can state the
-numbers in words beside the picture (:mod:`reports.build`).
+numbers in words beside the picture (:mod:`impep.reports.build`).
 
 Thesis figures (``impep report thesis``)
 -----------------------------------------
@@ -41,8 +41,8 @@ Choices where the thesis is silent
   value across its distance interval) and the elementary model of the reading's cell as the
   probability of each reading cell, on a second axis.
 * Fig. 2.17: the thesis processed a recording of its own head; here the source is rendered
-  with the spherical-head model of :mod:`stimuli.spatial`, and the calibration is made the
-  same way (sec. 4.2.3 procedure, :mod:`hardware.binaural_calibration`). That head carries no
+  with the spherical-head model of :mod:`impep.stimuli.spatial`, and the calibration is made the
+  same way (sec. 4.2.3 procedure, :mod:`impep.hardware.binaural_calibration`). That head carries no
   distance cue, so the occupied cells fill whole lines of sight (the thesis's real head gave
   some distance information through near-field ILDs). The map is the personal-space map of
   Fig. 4.14 (N = 10, 1-2.5 m) with 2 x 2 degree cells.
@@ -67,8 +67,8 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
-from models.bvm import BVMConfig
-from models.errors import ConfigError, DataError
+from impep.models.bvm import BVMConfig
+from impep.models.errors import ConfigError, DataError
 
 __all__ = [
     "LEVEL_LABELS",
@@ -153,7 +153,7 @@ def compute_direct_vision(*, cell: int = 13, p_empty: float = 0.9,
     >>> round(data["facts"]["dirac"]["at_cell_occupied"], 4)
     0.2542
     """
-    from models.sensors.vision import direct_model, elementary_dirac, elementary_gaussian
+    from impep.models.sensors.vision import direct_model, elementary_dirac, elementary_gaussian
 
     cfg = BVMConfig(**_THESIS_LINE)
     n = cfg.n_distance
@@ -230,7 +230,7 @@ def compute_line_of_sight(cases: Sequence[tuple[float, float]] = ((0.02, 1.2), (
     >>> case["reading"], case["front_max"] < 0.1, case["at_reading"] > 0.5
     (23, True, True)
     """
-    from models.sensors.vision import elementary_gaussian, occupancy_posterior
+    from impep.models.sensors.vision import elementary_gaussian, occupancy_posterior
 
     cfg = BVMConfig(**_THESIS_LINE)
     edges = cfg.distance_edges()
@@ -318,13 +318,13 @@ def compute_binaural_localisation(*, source=(1.32, 36.0, 20.0), threshold: float
     """A single BVM inference step from the binaural processing of one audio snippet.
 
     The snippet (white noise, 65 dB SPL at 1 m, ``snippet_s`` long) is rendered from
-    ``source`` to the two ears (:func:`stimuli.spatial.render_binaural`, spherical head, with
+    ``source`` to the two ears (:func:`impep.stimuli.spatial.render_binaural`, spherical head, with
     its distance); the calibration is the sec. 4.2.3 procedure with the same renderer on a
     10 x 10 degree auditory grid (``auditory_cell_deg``; elevations -40..40 deg,
     symmetry-reduced); the binaural
-    processor (:func:`models.frontends.binaural.analyse`) gives the ``Z`` vector(s) of the
-    last window; :func:`models.sensors.audition.binaural_loglik` and one
-    :func:`models.bvm.step` from the uninformed map give ``P(O)``.
+    processor (:func:`impep.models.frontends.binaural.analyse`) gives the ``Z`` vector(s) of the
+    last window; :func:`impep.models.sensors.audition.binaural_loglik` and one
+    :func:`impep.models.bvm.step` from the uninformed map give ``P(O)``.
 
     Parameters
     ----------
@@ -350,16 +350,16 @@ def compute_binaural_localisation(*, source=(1.32, 36.0, 20.0), threshold: float
     dict
         ``cfg``, ``source``, ``occupancy`` (map), ``cells`` (k, i, j of the cells above the
         threshold), their Cartesian ``points`` (n, 3), ``z`` (the cue vectors), the MAP
-        direction of :func:`models.sensors.audition.sound_source_map`, and facts: the number
+        direction of :func:`impep.models.sensors.audition.sound_source_map`, and facts: the number
         of cells above the threshold, the fractions within 15 degrees of the true direction
         and of its front-back mirror ``(180 - theta, phi)``, the largest occupancy near each,
         and the seed.
     """
-    from hardware.binaural_calibration import collect_measurements, fit_calibration
-    from models.bvm import init_state, occupancy, step
-    from models.frontends.binaural import BinauralConfig, analyse
-    from models.sensors.audition import binaural_loglik, sound_source_map
-    from stimuli.spatial import render_binaural
+    from impep.hardware.binaural_calibration import collect_measurements, fit_calibration
+    from impep.models.bvm import init_state, occupancy, step
+    from impep.models.frontends.binaural import BinauralConfig, analyse
+    from impep.models.sensors.audition import binaural_loglik, sound_source_map
+    from impep.stimuli.spatial import render_binaural
 
     rho_s, theta_deg, phi_deg = (float(v) for v in source)
     theta_s, phi_s = math.radians(theta_deg), math.radians(phi_deg)
@@ -393,7 +393,7 @@ def compute_binaural_localisation(*, source=(1.32, 36.0, 20.0), threshold: float
     p = np.asarray(occupancy(state), dtype=np.float64)
     k, i, j = np.nonzero(p > threshold)
     rho, theta, phi = cfg.cell_center(k, i, j)
-    from models.frames import spherical_to_cartesian
+    from impep.models.frames import spherical_to_cartesian
 
     points = np.stack(spherical_to_cartesian(rho, theta, phi), axis=-1)
     directions = np.stack(spherical_to_cartesian(1.0, theta, phi), axis=-1)
@@ -526,7 +526,7 @@ def compute_vestibular(*, duration_s: float = 30.0, rate_hz: float = 100.0,
     """The vestibular particle filter on synthetic head rotations with known truth (Fig. 2.18).
 
     The head yaws (+-40 deg, 0.1 Hz plus 0.23 Hz) and pitches (+-20 deg, 0.15 Hz) without
-    translating; :func:`models.sensors.vestibular.synthetic_rotation_imu` gives the gyro and
+    translating; :func:`impep.models.sensors.vestibular.synthetic_rotation_imu` gives the gyro and
     accelerometer readings with white noise and a constant gyro bias (the source of drift).
 
     Returns
@@ -538,7 +538,7 @@ def compute_vestibular(*, duration_s: float = 30.0, rate_hz: float = 100.0,
     """
     from scipy.spatial.transform import Rotation
 
-    from models.sensors.vestibular import (
+    from impep.models.sensors.vestibular import (
         VestibularFilter,
         synthetic_rotation_imu,
         ypr_from_rotation,
@@ -616,7 +616,7 @@ def fig_vestibular(data: Mapping[str, Any], path=None) -> Figure:
 
 # ========================================================================= Fig. 5.7
 def compute_hierarchy_betas(params=None, n: int = 999) -> dict[str, Any]:
-    """Densities of every level's Beta distribution (Fig. 5.7), from :mod:`models.hierarchy`.
+    """Densities of every level's Beta distribution (Fig. 5.7), from :mod:`impep.models.hierarchy`.
 
     Returns
     -------
@@ -631,7 +631,7 @@ def compute_hierarchy_betas(params=None, n: int = 999) -> dict[str, Any]:
     >>> data["params"]["exploration"], data["params"]["auditory"]
     ((1.0, 0.92), (1.0, 0.01))
     """
-    from models.hierarchy import HierarchyParams, beta_log_density
+    from impep.models.hierarchy import HierarchyParams, beta_log_density
 
     params = HierarchyParams() if params is None else params
     x = np.linspace(0.0005, 0.9995, n)
@@ -673,12 +673,13 @@ def compute_processing_times(n_values: Sequence[int] = (5, 7, 9, 11),
     For every ``N`` and ``dphi`` (``dtheta = d_theta_deg``, 1 deg as the thesis; the whole
     sphere, 1-2.5 m) the jitted
     kernels are called once to compile, then ``repeats`` times, each blocked until done:
-    ``bvm`` (:func:`models.bvm.step` with an egomotion shift), ``vision`` (the depth-map kernel
-    of :func:`models.sensors.vision.make_depth_to_loglik` on a 320 x 240 map of a plane 1.6 m
-    ahead, with confidence), ``audition`` (:func:`models.sensors.audition.binaural_loglik`
+    ``bvm`` (:func:`impep.models.bvm.step` with an egomotion shift), ``vision`` (the depth-map
+    kernel
+    of :func:`impep.models.sensors.vision.make_depth_to_loglik` on a 320 x 240 map of a plane 1.6 m
+    ahead, with confidence), ``audition`` (:func:`impep.models.sensors.audition.binaural_loglik`
     with a spherical-head calibration on a 10 x 10 degree grid), ``exploration``
-    (:func:`models.exploration.uncertainty_interest`, eq. 4.3) and ``gaze`` (eq. 5.5,
-    :func:`models.hierarchy.gaze_log_posterior` with three saliency maps).
+    (:func:`impep.models.exploration.uncertainty_interest`, eq. 4.3) and ``gaze`` (eq. 5.5,
+    :func:`impep.models.hierarchy.gaze_log_posterior` with three saliency maps).
 
     Returns
     -------
@@ -688,16 +689,16 @@ def compute_processing_times(n_values: Sequence[int] = (5, 7, 9, 11),
     """
     import jax
 
-    from models.bvm import init_state, step
-    from models.camera import StereoCameraModel
-    from models.exploration import uncertainty_interest
-    from models.hierarchy import HierarchyParams, gaze_log_posterior
-    from models.sensors.audition import (
+    from impep.models.bvm import init_state, step
+    from impep.models.camera import StereoCameraModel
+    from impep.models.exploration import uncertainty_interest
+    from impep.models.hierarchy import HierarchyParams, gaze_log_posterior
+    from impep.models.sensors.audition import (
         binaural_loglik,
         spherical_head_calibration,
         spherical_head_cues,
     )
-    from models.sensors.vision import make_depth_to_loglik
+    from impep.models.sensors.vision import make_depth_to_loglik
 
     check = int(repeats)
     if check < 1:
@@ -790,7 +791,7 @@ def fig_response_timelines(intervals: pd.DataFrame, trials: pd.DataFrame, *, tit
     Parameters
     ----------
     intervals : DataFrame
-        ``analysis.load.Dataset.intervals`` rows of one participant and task (``run``,
+        ``impep.analysis.load.Dataset.intervals`` rows of one participant and task (``run``,
         ``trial``, ``start_s``, ``end_s``, ``state``).
     trials : DataFrame
         The same trials (``run``, ``trial``, ``condition``, ``stimulus_duration``).
@@ -895,7 +896,7 @@ def fig_condition_bars(per_subject: pd.DataFrame, factor: str, dv: str, *, order
     Parameters
     ----------
     per_subject : DataFrame
-        One row per subject and cell (:func:`analysis.metrics.subject_means`), with columns
+        One row per subject and cell (:func:`impep.analysis.metrics.subject_means`), with columns
         ``participant_id``, ``factor``, optionally ``group`` and ``dv``.
     factor : str
         The abscissa (e.g. ``visual_direction``).
@@ -985,7 +986,7 @@ def fig_posterior_predictive(predictive: pd.DataFrame, *, title: str, path=None)
     ``predictive`` is the ``posterior_predictive.csv`` of ``impep fit observer``: one row per
     subject and trial with observed and predicted columns (``observed_<m>``,
     ``predicted_<m>``, ``predicted_<m>_lower``, ``predicted_<m>_upper`` for each measure
-    ``m``), as written by :class:`analysis.fit.ObserverFit`.
+    ``m``), as written by :class:`impep.analysis.fit.ObserverFit`.
     """
     measures = [c[len("observed_"):] for c in predictive.columns if c.startswith("observed_")]
     measures = [m for m in measures if f"predicted_{m}" in predictive.columns]
@@ -1028,10 +1029,10 @@ def fig_map_snapshots(snapshots: Sequence[Mapping[str, Any]], cfg: BVMConfig, *,
     ``gaze`` = (theta, phi) neck-frame radians and ``label``) becomes two panels: a frontal
     view (Z pointing out of the page, X to the left shown on the left) of the cells in front of
     the neck with ``P(O) > threshold``, coloured by distance, and a top view. Cells are placed
-    in the neck frame (:func:`reports.rerun_log.cell_geometry`). At most ``max_panels``
+    in the neck frame (:func:`impep.reports.rerun_log.cell_geometry`). At most ``max_panels``
     snapshots are drawn, evenly spread over the run.
     """
-    from reports.rerun_log import cell_geometry
+    from impep.reports.rerun_log import cell_geometry
 
     if not snapshots:
         raise DataError("no map snapshots to draw")

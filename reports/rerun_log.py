@@ -3,7 +3,7 @@
 One :class:`RerunLogger` writes one run to one ``.rrd`` file on one timeline (simulated or
 real time, seconds since the start of the run). The active-perception loop calls
 :meth:`RerunLogger.log_step` (plain arrays) or :meth:`RerunLogger.log_perception` (a
-:class:`models.perception.PerceptionMaps` as it comes out of ``perceive``) once per BVM step;
+:class:`impep.models.perception.PerceptionMaps` as it comes out of ``perceive``) once per BVM step;
 ``impep view out.rrd`` opens the file in the rerun viewer. :func:`read_recording` re-reads a
 file with rerun's own reader (:class:`rerun.chunk.RrdReader`) and summarises it.
 
@@ -47,7 +47,8 @@ the neck azimuth ``theta - map_offset[0] * d_theta`` (likewise elevation), so ce
 at their neck-frame positions and a world-fixed object stays put in the viewer while the head
 turns. The head's pose is the rotation ``R_y(pan) R_x(-tilt)`` (pan positive to the left about
 +Y, tilt positive up), which turns the forward axis +Z to the direction ``(pan, tilt)``. The
-camera is the cyclopean view of :class:`models.camera.StereoCameraModel` (image u to the right,
+camera is the cyclopean view of :class:`impep.models.camera.StereoCameraModel` (image u to the
+right,
 v down), logged as a rerun pinhole in ``RDF`` coordinates under a 180-degree turn about Z.
 
 Choices where the thesis is silent
@@ -79,7 +80,7 @@ Examples
 --------
 >>> import tempfile, pathlib
 >>> import numpy as np
->>> from models.bvm import BVMConfig
+>>> from impep.models.bvm import BVMConfig
 >>> cfg = BVMConfig(n_distance=4, rho_min=1.0, rho_max=3.0, d_theta_deg=30, d_phi_deg=30)
 >>> path = pathlib.Path(tempfile.mkdtemp()) / "run.rrd"
 >>> occupancy = np.full(cfg.shape, 0.5, np.float32)
@@ -103,10 +104,10 @@ from typing import Any
 
 import numpy as np
 
-from models.bvm import VELOCITIES, VELOCITY_OFFSETS, BVMConfig
-from models.camera import StereoCameraModel
-from models.errors import ConfigError, DataError, check_range
-from models.frames import cartesian_to_spherical, spherical_to_cartesian
+from impep.models.bvm import VELOCITIES, VELOCITY_OFFSETS, BVMConfig
+from impep.models.camera import StereoCameraModel
+from impep.models.errors import ConfigError, DataError, check_range
+from impep.models.frames import cartesian_to_spherical, spherical_to_cartesian
 
 __all__ = [
     "ENTITY_PATHS",
@@ -180,7 +181,7 @@ def head_rotation(pan: float, tilt: float) -> np.ndarray:
     Examples
     --------
     >>> import math
-    >>> from models.frames import cartesian_to_spherical
+    >>> from impep.models.frames import cartesian_to_spherical
     >>> forward = head_rotation(math.radians(30), math.radians(10)) @ [0.0, 0.0, 1.0]
     >>> [round(math.degrees(float(a)), 6) for a in cartesian_to_spherical(*forward)[1:]]
     [30.0, 10.0]
@@ -248,8 +249,8 @@ def velocity_arrows(cfg: BVMConfig, velocity, k, i, j, map_offset=(0, 0),
     cfg : BVMConfig
         Map geometry.
     velocity : array_like, ``cfg.shape + (7,)``
-        ``P(V_C = v)`` of every cell (:func:`models.bvm.velocity`), last axis in the order of
-        :data:`models.bvm.VELOCITIES`.
+        ``P(V_C = v)`` of every cell (:func:`impep.models.bvm.velocity`), last axis in the order of
+        :data:`impep.models.bvm.VELOCITIES`.
     k, i, j : array_like of int
         The cells to consider (normally the drawn, occupied ones), shapes ``(n,)``.
     map_offset : tuple of int
@@ -488,7 +489,7 @@ class RerunLogger:
             Length of the gaze arrow (the gaze cell's distance), metres; ``rho_max`` if None.
         cyclopean : array_like (height, width[, 3]) or None
             Cyclopean image, grey levels on the 0-255 scale (any dtype, e.g. the float32
-            :attr:`~models.frontends.stereo.StereoResult.cyclopean`): cell greys,
+            :attr:`~impep.models.frontends.stereo.StereoResult.cyclopean`): cell greys,
             ``images/cyclopean`` and the 3-D pinhole.
         images : mapping of str to array, optional
             Further camera images (``left``, ``right``...; 0-255 scale), logged under
@@ -590,7 +591,7 @@ class RerunLogger:
                        audio_directions: Sequence[tuple[float, float]] | None = None,
                        imu_angles: Mapping[str, float] | None = None, t: float | None = None,
                        key_frame: bool | None = None) -> int:
-        """Log one step from the output of :func:`models.perception.perceive`.
+        """Log one step from the output of :func:`impep.models.perception.perceive`.
 
         Parameters
         ----------
@@ -612,7 +613,7 @@ class RerunLogger:
         int
             Number of cells drawn.
         """
-        from models.bvm import velocity as bvm_velocity
+        from impep.models.bvm import velocity as bvm_velocity
 
         events = []
         if getattr(maps, "command", None) is not None:
@@ -639,7 +640,7 @@ class RerunLogger:
     # -------------------------------------------------------------------------- internals
     def _require_open(self):
         if self._rec is None:
-            from models.errors import ImpepError
+            from impep.models.errors import ImpepError
             raise ImpepError(f"the recording {self.path} is closed")
         return self._rec
 

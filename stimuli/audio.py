@@ -10,7 +10,7 @@ law (eq. 3.1, Bennett via Pulkki 1998)::
 with ``g_l + g_r = 1`` (constant virtual volume, ``C = 1``, as in the thesis) or, as an
 option, the constant-power normalisation ``g_l^2 + g_r^2 = 1``. Here ``phi`` is the virtual
 source azimuth, positive toward the LEFT loudspeaker (the egocentric convention of
-:mod:`models.frames`). Stereo arrays have shape ``(n_samples, 2)``, columns (left, right).
+:mod:`impep.models.frames`). Stereo arrays have shape ``(n_samples, 2)``, columns (left, right).
 
 Motions (deg/s of visual angle, matched to the 2 deg/s visual motion): the first context
 experiment's 30 s stimulus alternates 5 s left-to-right and right-to-left sweeps (two mirrored
@@ -39,8 +39,8 @@ from pathlib import Path
 
 import numpy as np
 
-from models.errors import ConfigError, DataError, check_range
-from stimuli.spatial import HRIRSet, render_binaural
+from impep.models.errors import ConfigError, DataError, check_range
+from impep.stimuli.spatial import HRIRSet, render_binaural
 
 __all__ = [
     "THESIS_THETA0",
@@ -549,7 +549,7 @@ def binaural_motion(signal, trajectory: Trajectory | Callable, fs: float, *,
     """Render a mono source moving along a trajectory directly to the two ears (headphones).
 
     The trajectory's azimuth is used as the source azimuth in the horizontal plane, through
-    :func:`stimuli.spatial.render_binaural` (spherical-head ITD/ILD or HRIR convolution).
+    :func:`impep.stimuli.spatial.render_binaural` (spherical-head ITD/ILD or HRIR convolution).
 
     Parameters
     ----------
@@ -690,6 +690,36 @@ class PannedNoiseParams:
     def replace(self, **changes) -> PannedNoiseParams:
         """A copy with some fields changed (validated again)."""
         return dataclasses.replace(self, **changes)
+
+    def ild_db(self, times_s) -> np.ndarray:
+        """The interaural level difference the panning implies, ``20 log10(g_l / g_r)``, dB.
+
+        The one place impep computes the ILD of eq. 3.1: the gains of
+        :meth:`Trajectory.gains` (tangent law with this stimulus's normalisation, restart
+        crossfades included) at ``times_s``. The runner hands it to simulated observers, and
+        the analysis rebuilds it from the recorded rows with this same method.
+
+        Parameters
+        ----------
+        times_s : array_like
+            Times from stimulus onset, s.
+
+        Returns
+        -------
+        ndarray
+            ILD in dB, positive when the source is to the left (g_l > g_r).
+
+        Examples
+        --------
+        >>> params = PannedNoiseParams(motion="static")  # a source at the midline
+        >>> params.ild_db([0.0, 15.0]).tolist()
+        [0.0, 0.0]
+        >>> bool(PannedNoiseParams(motion="lr").ild_db([0.5])[0] > 0)  # starts to the left
+        True
+        """
+        g_l, g_r = self.trajectory().gains(np.asarray(times_s, dtype=float), self.theta0,
+                                           normalisation=self.normalisation)
+        return 20.0 * np.log10(np.asarray(g_l) / np.asarray(g_r))
 
 
 @dataclass(frozen=True, eq=False)

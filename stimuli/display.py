@@ -37,7 +37,7 @@ from types import MappingProxyType
 
 import numpy as np
 
-from models.errors import ConfigError, check_range
+from impep.models.errors import ConfigError, check_range
 
 __all__ = [
     "LuminanceCalibration",

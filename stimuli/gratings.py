@@ -1,11 +1,11 @@
 """Aperture-grating arrays (Alais et al. 1998) and plaids: the visual stimuli of thesis ch. 3.
 
-Both are pure functions of a :class:`~stimuli.display.Display` and a frozen parameter object,
+Both are pure functions of a :class:`~impep.stimuli.display.Display` and a frozen parameter object,
 returning a :class:`GratingFrames`: a lazy, deterministic movie (a frame function of the frame
 index or of time, and a generator), in luminance (cd/m^2, float32) or in frame-buffer grey
 levels through the display's calibration.
 
-Geometry (exact visual angle, see :mod:`stimuli.display`):
+Geometry (exact visual angle, see :mod:`impep.stimuli.display`):
 
 * aperture ``(row, column)`` of the ``n_rows x n_cols`` array is centred at the visual-angle
   position ``((column - (n_cols - 1) / 2) s, ((n_rows - 1) / 2 - row) s)`` with ``s`` the
@@ -28,7 +28,7 @@ speed is zero (bars parallel to the global axis): that condition carries no moti
 
 Examples
 --------
->>> from stimuli.display import Display
+>>> from impep.stimuli.display import Display
 >>> params = ApertureArrayParams(angles_deg=(-45, 45), fixation_diameter_deg=0.0)
 >>> movie = aperture_array(Display.preset("thesis-crt"), params)
 >>> movie.n_frames, movie.cycle_frames, movie.frame(0).shape
@@ -47,8 +47,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from models.errors import ConfigError, check_range
-from stimuli.display import Display
+from impep.models.errors import ConfigError, check_range
+from impep.stimuli.display import Display
 
 __all__ = [
     "DIRECTIONS_DEG",
@@ -546,7 +546,7 @@ def check_displayable(display: Display, params: ApertureArrayParams | PlaidParam
     >>> check_displayable(Display.preset("thesis-crt"), PlaidParams(period_deg=0.0001))
     Traceback (most recent call last):
     ...
-    models.errors.ConfigError: period_deg must be >= 0.1263 deg on display thesis-crt ...
+    impep.models.errors.ConfigError: period_deg must be >= 0.1263 deg on display thesis-crt ...
     """
     limit = display.min_period_deg()
     if params.period_deg < limit:
@@ -655,7 +655,7 @@ def plaid(display: Display | str, params: PlaidParams | None = None, **overrides
 
     Examples
     --------
-    >>> from stimuli.display import Display
+    >>> from impep.stimuli.display import Display
     >>> movie = plaid(Display.preset("thesis-crt"), direction="down", fixation_diameter_deg=0)
     >>> f = movie.frame(0)
     >>> round(float(f.max()), 2), round(float(f.min()), 2)

@@ -1,7 +1,8 @@
 """Spatial hearing: spherical-head ITD/ILD, HRIR sets (SOFA) and binaural rendering.
 
-The models shared by the panned-audio stimuli (:mod:`stimuli.audio`), the virtual rooms
-(:mod:`stimuli.vr`) and binaural calibration. Thesis sec. 2.2.2 ("audition") describes the cues:
+The models shared by the panned-audio stimuli (:mod:`impep.stimuli.audio`), the virtual rooms
+(:mod:`impep.stimuli.vr`) and binaural calibration. Thesis sec. 2.2.2 ("audition") describes the
+cues:
 the interaural time difference (ITD), nearly independent of frequency and the main cue below
 ~1.5 kHz, and the interaural level difference (ILD) from the head's acoustic shadow, which grows
 with frequency. Here both come from a rigid spherical head:
@@ -13,7 +14,7 @@ with frequency. Here both come from a rigid spherical head:
   ``w0 = c / a`` and ``alpha(theta_inc) = (1 + alpha_min / 2) + (1 - alpha_min / 2)
   cos(theta_inc / theta_min * 180 deg)``, ``alpha_min = 0.1``, ``theta_min = 150 deg``.
 
-Conventions (egocentric frame of :mod:`models.frames`: X left, Y up, Z forward; azimuth
+Conventions (egocentric frame of :mod:`impep.models.frames`: X left, Y up, Z forward; azimuth
 ``theta`` positive to the LEFT, elevation ``phi`` positive up, radians):
 
 * the left ear is on the +X axis, the right ear on -X (ears at azimuth +-90 deg);
@@ -50,7 +51,7 @@ from typing import Any
 import numpy as np
 import scipy.special
 
-from models.errors import ConfigError, DataError, check_range
+from impep.models.errors import ConfigError, DataError, check_range
 
 __all__ = [
     "SPEED_OF_SOUND_M_S",

@@ -1,4 +1,21 @@
-"""Shared test configuration: hypothesis profile sized for the 2-core CI machine."""
+"""Shared test configuration: the hypothesis profiles.
+
+Two profiles, chosen with the environment variable ``IMPEP_HYPOTHESIS_PROFILE``:
+
+``impep`` (the default, what ``make test`` and CI run, whatever the environment)
+    Derandomized: the examples are derived from each test's source, so every run on every
+    machine tries the same inputs and a failure found once is found again. No example
+    database is read or written, and a failure prints its reproduction blob
+    (``@reproduce_failure``). 60 examples a test (``IMPEP_HYPOTHESIS_EXAMPLES`` changes it),
+    sized for the 2-core CI machine.
+``impep-dev``
+    Random search for local exploration: fresh inputs each run, the example database under
+    ``.hypothesis/`` replays past failures first, blobs printed. For example
+    ``IMPEP_HYPOTHESIS_PROFILE=impep-dev IMPEP_HYPOTHESIS_EXAMPLES=1000 .venv/bin/pytest
+    tests/models``.
+
+Hypothesis's own built-in ``ci`` profile is left as it is (it is the parent of ``impep``).
+"""
 
 from __future__ import annotations
 
@@ -6,10 +23,29 @@ import os
 
 from hypothesis import HealthCheck, settings
 
+_EXAMPLES = int(os.environ.get("IMPEP_HYPOTHESIS_EXAMPLES", "60"))
+_PROFILES = ("impep", "impep-dev")
+
 settings.register_profile(
-    "ci",
-    max_examples=int(os.environ.get("IMPEP_HYPOTHESIS_EXAMPLES", "60")),
+    "impep",
+    parent=settings.get_profile("ci"),
+    max_examples=_EXAMPLES,
+    derandomize=True,
+    database=None,
+    print_blob=True,
     deadline=None,
     suppress_health_check=[HealthCheck.too_slow],
 )
-settings.load_profile("ci")
+settings.register_profile(
+    "impep-dev",
+    max_examples=_EXAMPLES,
+    derandomize=False,
+    print_blob=True,
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow],
+)
+
+_CHOSEN = os.environ.get("IMPEP_HYPOTHESIS_PROFILE", "impep")
+if _CHOSEN not in _PROFILES:
+    raise ValueError(f"IMPEP_HYPOTHESIS_PROFILE must be one of {_PROFILES}, got {_CHOSEN!r}")
+settings.load_profile(_CHOSEN)

@@ -1,8 +1,15 @@
-"""The dependency order of DESIGN sec. 2: a package imports only packages before it."""
+"""The dependency order of DESIGN sec. 2: a package imports only packages before it.
+
+Every package is a subpackage of the one import name ``impep`` (``impep.models`` is the folder
+``models/``); code imports them by that name only, never by the bare folder name.
+"""
 
 from __future__ import annotations
 
 import ast
+import importlib
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -11,21 +18,32 @@ ROOT = Path(__file__).resolve().parents[1]
 ORDER = ["models", "stimuli", "hardware", "analysis", "reports", "experiments"]
 
 
+def _package_of(module: str) -> str:
+    """``impep.models.bvm`` -> ``models``; a bare ``models.bvm`` -> ``bare models``."""
+    parts = module.split(".")
+    if parts[0] == "impep" and len(parts) > 1:
+        return parts[1]
+    return f"bare {parts[0]}" if parts[0] in ORDER else parts[0]
+
+
 def _imported_top_levels(path: Path) -> set[tuple[str, int]]:
     tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
     found = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             for alias in node.names:
-                found.add((alias.name.split(".")[0], node.lineno))
+                found.add((_package_of(alias.name), node.lineno))
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-            found.add((node.module.split(".")[0], node.lineno))
+            if node.module == "impep":  # from impep import models, version
+                found.update((_package_of(f"impep.{a.name}"), node.lineno) for a in node.names)
+            else:
+                found.add((_package_of(node.module), node.lineno))
     return found
 
 
 def _violations(package: str, root: Path = ROOT) -> list[str]:
     allowed = set(ORDER[: ORDER.index(package) + 1])
-    forbidden = set(ORDER) - allowed
+    forbidden = (set(ORDER) - allowed) | {f"bare {name}" for name in ORDER}
     problems = []
     for path in sorted((root / package).rglob("*.py")):
         for name, line in _imported_top_levels(path):
@@ -43,23 +61,40 @@ def test_checker_detects_an_upward_import(tmp_path):
     fake = tmp_path / "models"
     fake.mkdir()
     (fake / "bad.py").write_text(
-        "import experiments.cli\nfrom reports import bench\nimport numpy\n")
+        "import impep.experiments.cli\nfrom impep.reports import bench\nimport numpy\n"
+        "from impep import analysis, version\nimport models.bvm\nfrom impep.models import bvm\n")
     problems = _violations("models", tmp_path)
-    assert {p.split(" imports ")[1] for p in problems} == {"experiments", "reports"}
+    assert {p.split(" imports ")[1] for p in problems} == {
+        "experiments", "reports", "analysis", "bare models"}
 
 
-def test_installed_top_level_packages_are_the_six_code_folders():
-    from importlib.metadata import distribution
+def test_the_distribution_installs_the_one_import_name_impep():
+    """One top-level name, ``impep``, whose subpackages are every code folder of the tree."""
+    import tomllib
 
-    top = distribution("impep").read_text("top_level.txt")
-    if top is None:  # editable installs may not record it; fall back to pyproject's rule
-        import tomllib
+    setuptools = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    assert setuptools["package-dir"] == {"impep": "."}
+    listed = set(setuptools["packages"])
+    assert {name.split(".")[0] for name in listed} == {"impep"}
+    on_disk = {"impep"} | {
+        "impep." + ".".join(init.parent.relative_to(ROOT).parts)
+        for package in ORDER for init in (ROOT / package).rglob("__init__.py")}
+    assert on_disk <= listed, f"packages missing from pyproject.toml: {sorted(on_disk - listed)}"
+    assert listed - on_disk == {"impep.experiments.protocols"}  # the data package of TOML files
+    import impep
 
-        include = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"][
-            "packages"]["find"]["include"]
-        assert sorted(p.rstrip("*") for p in include) == sorted(ORDER)
-    else:
-        assert sorted(top.split()) == sorted(ORDER)
+    assert Path(impep.__file__).resolve() == ROOT / "__init__.py"
     for package in ORDER:
-        doc = __import__(package).__doc__
-        assert doc and len(doc.split()) > 20, f"{package} needs a module docstring"
+        module = importlib.import_module(f"impep.{package}")
+        assert Path(module.__file__).resolve() == ROOT / package / "__init__.py"
+        assert module.__doc__ and len(module.__doc__.split()) > 20, f"{package} needs a docstring"
+
+
+def test_no_bare_folder_name_is_importable_from_outside_the_tree(tmp_path):
+    """``import models`` from a user's folder finds no copy of impep's models."""
+    code = ("import importlib.util, sys\n"
+            f"names = {ORDER!r}\n"
+            "print(sorted(n for n in names if importlib.util.find_spec(n) is not None))\n")
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
+                         text=True, timeout=120, check=True)
+    assert out.stdout.strip() == "[]"

@@ -2,5 +2,5 @@
 
 Every module defines ``register(subparsers)``, which adds its parser and sets ``func`` (a
 callable taking the parsed ``argparse.Namespace`` and returning an exit status). The CLI
-(:mod:`experiments.cli`) discovers them, so a new command is a new module here.
+(:mod:`impep.experiments.cli`) discovers them, so a new command is a new module here.
 """

@@ -1,9 +1,9 @@
 """``impep calibrate binaural-head``: the head-based binaural calibration of Fig. 4.11.
 
-Registered by :mod:`experiments.commands.calibrate`. A loudspeaker straight ahead of the head
+Registered by :mod:`impep.experiments.commands.calibrate`. A loudspeaker straight ahead of the head
 at each of the grid's N_d distances, the head turned toward every cell of the front-left
 quadrant, Z vectors per cell -> the normal distributions of eqs 4.9a-d
-(:func:`hardware.binaural_head_calibration.head_calibration`), written as the same ``.npz``
+(:func:`impep.hardware.binaural_head_calibration.head_calibration`), written as the same ``.npz``
 file as ``impep calibrate binaural --hrir`` (read by ``impep localise``).
 
 ``--head sim`` runs it on the simulated head in a virtual room (a white-noise loudspeaker is
@@ -18,7 +18,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from experiments.commands._types import seed
+from impep.experiments.commands._types import seed
 
 __all__ = ["add_binaural_head"]
 
@@ -26,8 +26,8 @@ __all__ = ["add_binaural_head"]
 def _scene(name: str | None):
     if name is None:
         return None
-    from stimuli.vr import load_scenario
-    from stimuli.vr.scene import load_scene
+    from impep.stimuli.vr import load_scenario
+    from impep.stimuli.vr.scene import load_scene
 
     path = Path(name)
     return load_scene(path) if path.suffix or path.exists() else load_scenario(name)
@@ -36,14 +36,14 @@ def _scene(name: str | None):
 def _run(args: argparse.Namespace) -> int:
     from rich.progress import Progress
 
-    from hardware.binaural_head_calibration import (
+    from impep.hardware.binaural_head_calibration import (
         head_calibration,
         operator_station,
         simulated_station,
     )
-    from models.bvm import BVMConfig
-    from models.errors import ConfigError
-    from models.files import check_writable
+    from impep.models.bvm import BVMConfig
+    from impep.models.errors import ConfigError
+    from impep.models.files import check_writable
 
     grid = BVMConfig(n_distance=args.n_distance, rho_min=args.rho_min, rho_max=args.rho_max,
                      d_theta_deg=args.d_theta_deg, d_phi_deg=args.d_phi_deg,
@@ -58,8 +58,8 @@ def _run(args: argparse.Namespace) -> int:
                                     seed=args.seed, audio_fs=args.fs)
         where = "simulated head" + (f" in {args.scene}" if args.scene else "")
     else:
-        from hardware.audio_input import SounddeviceInput
-        from hardware.pan_tilt import DynamixelPanTilt
+        from impep.hardware.audio_input import SounddeviceInput
+        from impep.hardware.pan_tilt import DynamixelPanTilt
 
         if args.port is None:
             raise ConfigError("--head dynamixel needs --port (the U2D2's serial port, see "

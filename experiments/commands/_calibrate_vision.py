@@ -1,11 +1,11 @@
 """``impep calibrate stereo`` and ``impep calibrate camera-imu`` (thesis sec. 4.2.3).
 
-Registered by :mod:`experiments.commands.calibrate` beside ``binaural``.
+Registered by :mod:`impep.experiments.commands.calibrate` beside ``binaural``.
 
 ``stereo``
     Chessboard image pairs -> intrinsics, distortion, R, T, rectification and its maps, the
-    rectified :class:`models.camera.StereoCameraModel`, the reprojection errors per view, and
-    sigma_min for the vision sensor model (:mod:`hardware.calibration`). Pairs come from a
+    rectified :class:`impep.models.camera.StereoCameraModel`, the reprojection errors per view, and
+    sigma_min for the vision sensor model (:mod:`impep.hardware.calibration`). Pairs come from a
     folder (``left*`` / ``right*`` files matched by the rest of their names), two globs, or
     side-by-side images.
 ``camera-imu``
@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from models.errors import ConfigError, DataError
-from models.files import check_writable
+from impep.models.errors import ConfigError, DataError
+from impep.models.files import check_writable
 
 __all__ = ["add_camera_imu", "add_stereo"]
 
@@ -73,7 +73,7 @@ def _pairs_in_folder(folder: Path) -> list[tuple[str, Path, Path]]:
 
 
 def _load_pairs(args: argparse.Namespace):
-    from hardware.calibration import split_side_by_side
+    from impep.hardware.calibration import split_side_by_side
 
     if args.pairs is not None:
         triples = _pairs_in_folder(args.pairs)
@@ -101,7 +101,7 @@ def _progress():
 
 
 def _stereo(args: argparse.Namespace) -> int:
-    from hardware.calibration import ChessboardSpec, calibrate_stereo
+    from impep.hardware.calibration import ChessboardSpec, calibrate_stereo
 
     check_writable(args.out, overwrite=args.force)  # before the images are read
     if not args.no_maps:
@@ -193,7 +193,7 @@ def _read_imu_csv(path: Path) -> dict[str, np.ndarray]:
 
 
 def _camera_imu(args: argparse.Namespace) -> int:
-    from hardware.calibration import (
+    from impep.hardware.calibration import (
         ChessboardSpec,
         calibrate_camera_imu,
         load_stereo_calibration,

@@ -1,7 +1,8 @@
 """``impep analyze DATASET [--out DIR]``: the thesis's statistics for a BIDS dataset.
 
-Loads the dataset (:func:`analysis.load.load_dataset`), runs the repeated-measures analyses of
-thesis sec. 3.2.1-3.2.2 for every experiment it holds (:func:`analysis.tables.experiment_tables`:
+Loads the dataset (:func:`impep.analysis.load.load_dataset`), runs the repeated-measures analyses of
+thesis sec. 3.2.1-3.2.2 for every experiment it holds
+(:func:`impep.analysis.tables.experiment_tables`:
 main effects of grating angle and of direction, right vs left and horizontal vs vertical
 contrasts, visual context on auditory direction with the Fig. 3.4 index, auditory context on
 visual coherence), prints each table with what the thesis reported beside it, and writes them
@@ -26,10 +27,10 @@ def _run(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from analysis.load import load_dataset
-    from analysis.tables import experiment_tables, write_tables
-    from models.errors import DataError
-    from reports.build import check_output_folder
+    from impep.analysis.load import load_dataset
+    from impep.analysis.tables import experiment_tables, write_tables
+    from impep.models.errors import DataError
+    from impep.reports.build import check_output_folder
 
     root = Path(args.dataset)
     if not root.is_dir():

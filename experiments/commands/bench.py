@@ -18,8 +18,8 @@ def _run(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.table import Table
 
-    from reports.bench import available_groups, machine_info, run_benchmarks
-    from reports.build import check_output_folder
+    from impep.reports.bench import available_groups, machine_info, run_benchmarks
+    from impep.reports.build import check_output_folder
 
     console = Console()
     if args.list:

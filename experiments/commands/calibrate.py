@@ -7,9 +7,9 @@ loudspeaker of Fig. 4.11, and the binaural processor's Z vectors per cell give t
 distributions of eqs 4.9a-d, written as an ``.npz`` file that ``impep localise`` reads.
 ``impep calibrate stereo`` (chessboard pairs -> intrinsics, R, T, rectification, sigma_min) and
 ``impep calibrate camera-imu`` (vertical chessboards + gravity -> eqs 4.7-4.8) are in
-:mod:`experiments.commands._calibrate_vision`; ``impep calibrate binaural-head`` (Fig. 4.11: a
+:mod:`impep.experiments.commands._calibrate_vision`; ``impep calibrate binaural-head`` (Fig. 4.11: a
 fixed loudspeaker and the head turning, on the simulated or the real head) in
-:mod:`experiments.commands._calibrate_binaural_head`.
+:mod:`impep.experiments.commands._calibrate_binaural_head`.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from experiments.commands._types import seed
+from impep.experiments.commands._types import seed
 
 __all__ = ["register"]
 
@@ -26,11 +26,11 @@ __all__ = ["register"]
 def _binaural(args: argparse.Namespace) -> int:
     from rich.progress import Progress
 
-    from hardware.binaural_calibration import virtual_calibration
-    from models.bvm import BVMConfig
-    from models.errors import ConfigError
-    from models.files import check_writable
-    from stimuli.spatial import HRIRSet
+    from impep.hardware.binaural_calibration import virtual_calibration
+    from impep.models.bvm import BVMConfig
+    from impep.models.errors import ConfigError
+    from impep.models.files import check_writable
+    from impep.stimuli.spatial import HRIRSet
 
     if args.hrir is None:
         raise ConfigError("give --hrir SET.sofa (the head-based procedure of Fig. 4.11 needs "
@@ -126,10 +126,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         return 2
 
     parser.set_defaults(func=usage)  # no procedure named: show the procedures
-    from experiments.commands._calibrate_vision import add_camera_imu, add_stereo
+    from impep.experiments.commands._calibrate_vision import add_camera_imu, add_stereo
 
     add_stereo(procedures)  # stereo chessboards (eq. 4.4, sigma_min)
     add_camera_imu(procedures)  # camera-IMU rotation (eqs 4.7-4.8)
-    from experiments.commands._calibrate_binaural_head import add_binaural_head
+    from impep.experiments.commands._calibrate_binaural_head import add_binaural_head
 
     add_binaural_head(procedures)  # Fig. 4.11: fixed loudspeaker, turning head

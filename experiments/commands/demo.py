@@ -1,6 +1,6 @@
 """``impep demo``: the whole toolkit end to end, no hardware, no network.
 
-The demo runs, in order, each stage of :mod:`experiments.demo` and writes every output under
+The demo runs, in order, each stage of :mod:`impep.experiments.demo` and writes every output under
 ``--out`` (default ``demo-output``), ending with where each output is and a short summary.
 """
 
@@ -13,7 +13,7 @@ __all__ = ["register"]
 
 
 def _run(args: argparse.Namespace) -> int:
-    from experiments.demo import run_demo
+    from impep.experiments.demo import run_demo
 
     return run_demo(args.out, quick=args.quick)
 

@@ -3,7 +3,7 @@
 Lists USB devices (sysfs on Linux, pyusb elsewhere), HID devices (hidapi), serial ports
 (pyserial), ``/dev/video*`` nodes and PortAudio inputs; for each, the driver that would take it
 (matched by USB vendor/product id, interface class or HID usage; see
-:mod:`hardware.discovery`); then every driver of :mod:`hardware` with the load status of its
+:mod:`impep.hardware.discovery`); then every driver of :mod:`hardware` with the load status of its
 back end. ``--json`` prints the same as JSON. ``--udev VID:PID[:SUBSYSTEM]`` prints the udev
 rule that grants access to one device. Exits 0 (a missing device is not an error).
 """
@@ -12,13 +12,13 @@ from __future__ import annotations
 
 import argparse
 
-from models.errors import ConfigError
+from impep.models.errors import ConfigError
 
 __all__ = ["register"]
 
 
 def _udev(spec: str) -> str:
-    from hardware.faults import RULES_FILE, udev_rule
+    from impep.hardware.faults import RULES_FILE, udev_rule
 
     parts = spec.split(":")
     if len(parts) not in (2, 3):
@@ -38,7 +38,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.udev:
         print(_udev(args.udev))
         return 0
-    from hardware.discovery import discover, format_report
+    from impep.hardware.discovery import discover, format_report
 
     report = discover()
     print(report.to_json() if args.json else format_report(report))

@@ -97,7 +97,7 @@ def _opencv() -> Check:
 
 def run_checks() -> list[Check]:
     """All checks of the report, in the order printed."""
-    from hardware.discovery import discover
+    from impep.hardware.discovery import discover
 
     checks = [Check("python", sys.version_info >= (3, 11),
                     f"{platform.python_version()} ({sys.executable})")]
@@ -119,7 +119,7 @@ def run_checks() -> list[Check]:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from experiments.cli import version
+    from impep import version
 
     print(f"impep {version()}")
     checks = run_checks()

@@ -1,8 +1,8 @@
 """``impep fit observer|hierarchy``: MCMC fits of models to people.
 
 ``impep fit observer DATASET --model bistable|audiovisual --out DIR``
-    Fits a ch. 3 observer (:mod:`models.observers`) to every participant's response time lines
-    in a BIDS dataset with emcee (:func:`analysis.fit.fit_observer`): per subject, then the
+    Fits a ch. 3 observer (:mod:`impep.models.observers`) to every participant's response time lines
+    in a BIDS dataset with emcee (:func:`impep.analysis.fit.fit_observer`): per subject, then the
     population (mean and SD on the unconstrained scale, two-stage hierarchical model). The
     per-subject fits run in parallel on a dask ``LocalCluster`` (``--scheduler ADDRESS`` to
     use a running cluster, ``--scheduler serial`` for none; the results do not depend on it).
@@ -16,12 +16,14 @@
 
 ``impep fit hierarchy SOURCE --out DIR``
     Fits the Beta parameters of the gaze hierarchy (ch. 5, eq. 5.5) to fixation sequences
-    (:func:`analysis.gaze.fit_hierarchy`). SOURCE is a free-viewing BIDS dataset written by
+    (:func:`impep.analysis.gaze.fit_hierarchy`). SOURCE is a free-viewing BIDS dataset written by
     ``impep run free-viewing-vr --participant P ...`` -- every room presentation is re-rendered
-    along the subject's own head trajectory, run through ``models.perception.perceive`` and its
-    fixations mapped to cells (:func:`analysis.gaze.dataset_sequences`; the sequences are saved
+    along the subject's own head trajectory, run through ``impep.models.perception.perceive`` and
+    its
+    fixations mapped to cells (:func:`impep.analysis.gaze.dataset_sequences`; the sequences are
+    saved
     as ``OUT/sequences.npz`` for refits) -- or a gaze-sequence ``.npz`` file
-    (:func:`analysis.gaze.save_sequences`). ``--simulate PRESET`` first writes SOURCE with
+    (:func:`impep.analysis.gaze.save_sequences`). ``--simulate PRESET`` first writes SOURCE with
     fixations drawn from a Fig. 5.7 / sec. 5.4 preset on random maps, a check that the fit
     recovers known parameters; SOURCE must then be a file (``.npz`` is appended when missing), and
     an existing one is replaced only with ``--force`` (as is ``OUT/sequences.npz`` of an earlier
@@ -41,7 +43,7 @@ import math
 import warnings
 from pathlib import Path
 
-from experiments.commands._types import positive_int, seed
+from impep.experiments.commands._types import positive_int, seed
 
 __all__ = ["register"]
 
@@ -135,7 +137,7 @@ def _observer(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.markup import escape
 
-    from analysis.fit import (
+    from impep.analysis.fit import (
         DEFAULT_FREE,
         OBSERVERS,
         default_priors,
@@ -143,8 +145,8 @@ def _observer(args: argparse.Namespace) -> int:
         recovery_population,
         recovery_report,
     )
-    from analysis.load import load_dataset, observer_data
-    from models.errors import ConfigError
+    from impep.analysis.load import load_dataset, observer_data
+    from impep.models.errors import ConfigError
 
     console = Console()
     cls = OBSERVERS[args.model]
@@ -256,8 +258,8 @@ def _observer(args: argparse.Namespace) -> int:
 def _hierarchy(args: argparse.Namespace) -> int:
     from rich.console import Console
 
-    from analysis.compare import MODELS, fit_models, information_criteria
-    from analysis.gaze import (
+    from impep.analysis.compare import MODELS, fit_models, information_criteria
+    from impep.analysis.gaze import (
         fit_hierarchy,
         load_sequences,
         random_maps,
@@ -265,9 +267,9 @@ def _hierarchy(args: argparse.Namespace) -> int:
         sequence_path,
         simulate_gaze_sequence,
     )
-    from models.bvm import BVMConfig
-    from models.errors import ConfigError, DataError
-    from models.hierarchy import PRESETS, HierarchyParams
+    from impep.models.bvm import BVMConfig
+    from impep.models.errors import ConfigError, DataError
+    from impep.models.hierarchy import PRESETS, HierarchyParams
 
     console = Console()
     out = Path(args.out)
@@ -359,10 +361,10 @@ def _hierarchy(args: argparse.Namespace) -> int:
 
 def _replay_dataset(console, args: argparse.Namespace, root: Path, out: Path) -> Path:
     """Replay a free-viewing BIDS dataset into ``OUT/sequences.npz`` (its path)."""
-    from analysis.gaze import ReplayOptions, dataset_sequences, save_sequences
-    from analysis.load import load_dataset
-    from models.bvm import BVMConfig
-    from models.errors import DataError
+    from impep.analysis.gaze import ReplayOptions, dataset_sequences, save_sequences
+    from impep.analysis.load import load_dataset
+    from impep.models.bvm import BVMConfig
+    from impep.models.errors import DataError
 
     try:
         dataset = load_dataset(root)
@@ -371,7 +373,7 @@ def _replay_dataset(console, args: argparse.Namespace, root: Path, out: Path) ->
                         f"({exc})") from None
     calibration = None
     if args.calibration:
-        from models.sensors.audition import BinauralCalibration
+        from impep.models.sensors.audition import BinauralCalibration
 
         calibration = BinauralCalibration.load(args.calibration)
     options = ReplayOptions(

@@ -1,8 +1,8 @@
 """``impep localise WAV --calibration FILE [--json]``: where the sounds of a recording come from.
 
 A two-channel recording (left channel = left ear) runs through the binaural processor of
-Fig. 2.6 (:mod:`models.frontends.binaural`) in analysis windows; for every source it detects,
-the binaural sensor model (:mod:`models.sensors.audition`, Fig. 2.12) with the calibration of
+Fig. 2.6 (:mod:`impep.models.frontends.binaural`) in analysis windows; for every source it detects,
+the binaural sensor model (:mod:`impep.models.sensors.audition`, Fig. 2.12) with the calibration of
 ``impep calibrate binaural`` gives the map ``P([S_C = 1] | Z C)`` and its maximum a posteriori
 cell. One line per window is printed: the MAP azimuth, elevation and distance of each source,
 most salient first, and ``P(S = 1)`` there. With ``--json`` each line is one JSON object::
@@ -76,7 +76,7 @@ def read_wav(path) -> tuple[np.ndarray, np.ndarray, float]:
     """
     import scipy.io.wavfile
 
-    from models.errors import DataError
+    from impep.models.errors import DataError
 
     path = Path(path)
     if not path.is_file():
@@ -122,10 +122,10 @@ def localise(left, right, fs: float, calibration, *, window_s: float = 0.25,
     -------
     list of LocalisationWindow
     """
-    from hardware.binaural_calibration import processor_config
-    from models.errors import check_range
-    from models.frontends.binaural import analyse
-    from models.sensors.audition import sound_source_map
+    from impep.hardware.binaural_calibration import processor_config
+    from impep.models.errors import check_range
+    from impep.models.frontends.binaural import analyse
+    from impep.models.sensors.audition import sound_source_map
 
     check_range("window_s", window_s, low=0.005, high=10.0)
     config = processor_config(calibration, fs)
@@ -169,7 +169,7 @@ def _resolve_ties(grid, calibration, result) -> tuple[int, int, int]:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from models.sensors.audition import BinauralCalibration
+    from impep.models.sensors.audition import BinauralCalibration
 
     calibration = BinauralCalibration.load(args.calibration)
     left, right, fs = read_wav(args.wav)

@@ -3,7 +3,7 @@
 ``impep report thesis --out DIR [--quick] [--seed N]``
     Reproduces the thesis's model figures from the library (Figs 2.14, 2.15, 2.17, 2.18,
     4.12 measured on this machine, 5.7), each beside what the thesis shows and what ours
-    shows, with the numbers computed now (:func:`reports.build.thesis_report`).
+    shows, with the numbers computed now (:func:`impep.reports.build.thesis_report`).
 ``impep report session DATASET --participant 01 [--session 1] --out DIR``
     One participant: response time lines per trial, percent A/B per condition, dropped frames.
 ``impep report study DATASET [--fit FIT_DIR ...] --out DIR``
@@ -24,7 +24,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from experiments.commands._types import positive_int, seed
+from impep.experiments.commands._types import positive_int, seed
 
 __all__ = ["register"]
 
@@ -41,7 +41,7 @@ def _done(console, files) -> int:
 def _thesis(args: argparse.Namespace) -> int:
     from rich.console import Console
 
-    from reports.build import thesis_report
+    from impep.reports.build import thesis_report
 
     console = Console()
     files = thesis_report(args.out, quick=args.quick, seed=args.seed,
@@ -52,7 +52,7 @@ def _thesis(args: argparse.Namespace) -> int:
 def _session(args: argparse.Namespace) -> int:
     from rich.console import Console
 
-    from reports.build import session_report
+    from impep.reports.build import session_report
 
     console = Console()
     files = session_report(args.dataset, args.participant, args.out, session=args.session)
@@ -62,7 +62,7 @@ def _session(args: argparse.Namespace) -> int:
 def _study(args: argparse.Namespace) -> int:
     from rich.console import Console
 
-    from reports.build import study_report
+    from impep.reports.build import study_report
 
     console = Console()
     files = study_report(args.dataset, args.out, fits=args.fit or ())
@@ -72,7 +72,7 @@ def _study(args: argparse.Namespace) -> int:
 def _simulation(args: argparse.Namespace) -> int:
     from rich.console import Console
 
-    from reports.build import simulation_report
+    from impep.reports.build import simulation_report
 
     console = Console()
     files = simulation_report(args.run, args.out, threshold=args.threshold,

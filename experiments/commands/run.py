@@ -20,13 +20,13 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from experiments.commands._types import positive_int, seed
+from impep.experiments.commands._types import positive_int, seed
 
 __all__ = ["register"]
 
 
 def _age(text: str) -> int:
-    from experiments.data import MAX_AGE_YEARS
+    from impep.experiments.data import MAX_AGE_YEARS
 
     try:
         value = int(text)
@@ -39,8 +39,8 @@ def _age(text: str) -> int:
 
 
 def _default_backend() -> str:
-    from experiments.backends import available_backends
-    from models.errors import ConfigError
+    from impep.experiments.backends import available_backends
+    from impep.models.errors import ConfigError
 
     available = available_backends()
     if "window" in available:
@@ -59,7 +59,7 @@ def _options(args: argparse.Namespace) -> dict:
         if value is not None:
             options[name] = str(value)
     for item in getattr(args, "backend_option", None) or []:
-        from models.errors import ConfigError
+        from impep.models.errors import ConfigError
 
         name, sep, value = item.partition("=")
         if not sep or not name.strip():
@@ -189,7 +189,7 @@ def _print_study(console, results, protocol, dataset_root: Path) -> None:
     from rich import box
     from rich.table import Table
 
-    from experiments.responses import summarise
+    from impep.experiments.responses import summarise
 
     table = Table(title=f"{protocol.name}: {len(results)} simulated participants",
                   title_justify="left", box=box.SIMPLE_HEAD)
@@ -219,13 +219,13 @@ def _print_study(console, results, protocol, dataset_root: Path) -> None:
 def _run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
-    from experiments.backends import available_backends
-    from experiments.protocol import load_protocol, protocol_kind, shipped_protocols
-    from experiments.runner import run_session, run_study
-    from models.errors import ConfigError
+    from impep.experiments.backends import available_backends
+    from impep.experiments.protocol import load_protocol, protocol_kind, shipped_protocols
+    from impep.experiments.runner import run_session, run_study
+    from impep.models.errors import ConfigError
 
     console = Console()
-    from experiments.presentation.vr_trials import (
+    from impep.experiments.presentation.vr_trials import (
         is_free_viewing_protocol,
         load_free_viewing_protocol,
         run_from_cli,
@@ -246,7 +246,7 @@ def _run(args: argparse.Namespace) -> int:
                 console.print(f"{name}: [red]invalid[/red] ({exc})")
         return 0
     if args.list_backends:
-        from experiments.backends import PLUGIN_ERRORS
+        from impep.experiments.backends import PLUGIN_ERRORS
 
         for name, description in available_backends().items():
             console.print(f"{name}: {description}")

@@ -1,7 +1,7 @@
 """``impep simulate SCENARIO``: an active-perception session on the simulated IMPEP head.
 
 The closed loop of Fig. 4.5 (thesis chs 4-5) runs in simulated time in a virtual room
-(``stimuli.vr`` scenario: two-speakers, session-1, walker, ...): stereo, binaural and inertial
+(``impep.stimuli.vr`` scenario: two-speakers, session-1, walker, ...): stereo, binaural and inertial
 front-ends, the sensor models, the BVM, the gaze hierarchy of ch. 5 with the parameters of a
 session protocol (``--protocol``, default session 1: baseline priorities) and fixations with
 saccadic suppression. The run folder gets the gaze time line, the fixation list, occupancy
@@ -32,7 +32,7 @@ def _run(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from experiments.active_perception import (
+    from impep.experiments.active_perception import (
         check_run_folder,
         load_session,
         perception_config,
@@ -40,8 +40,8 @@ def _run(args: argparse.Namespace) -> int:
         simulated_rig,
         simulator_calibration,
     )
-    from models.errors import ConfigError
-    from stimuli.vr import scenario_names
+    from impep.models.errors import ConfigError
+    from impep.stimuli.vr import scenario_names
 
     if args.scenario not in scenario_names():
         raise ConfigError(f"unknown scenario {args.scenario!r}; choose one of "

@@ -34,8 +34,8 @@ from typing import Any
 
 import numpy as np
 
-from experiments.commands._types import seed
-from models.errors import ConfigError, ImpepError
+from impep.experiments.commands._types import seed
+from impep.models.errors import ConfigError, ImpepError
 
 __all__ = ["register", "resolve_source", "ResolvedStimulus"]
 
@@ -77,7 +77,7 @@ def resolve_source(source: str, *, trial: int | None = None, display: str | None
         Unknown source, a trial number out of range, or a missing ``orientation`` for a
         protocol that depends on the pre-run.
     """
-    from stimuli import audio, gratings
+    from impep.stimuli import audio, gratings
 
     if source in gratings.visual_preset_names() or source in audio.audio_preset_names():
         if trial not in (None, 1):
@@ -101,11 +101,11 @@ def resolve_source(source: str, *, trial: int | None = None, display: str | None
 
 
 def _resolve_protocol(source, number, display, participant, session, seed, orientation):
-    from experiments.protocol import load_protocol
-    from experiments.runner import build_stimulus, derive_seed, make_trial_list
-    from models.errors import ProtocolError
-    from stimuli import gratings
-    from stimuli.display import Display, frame_schedule
+    from impep.experiments.protocol import load_protocol
+    from impep.experiments.runner import build_stimulus, derive_seed, make_trial_list
+    from impep.models.errors import ProtocolError
+    from impep.stimuli import gratings
+    from impep.stimuli.display import Display, frame_schedule
 
     try:
         protocol = load_protocol(source)
@@ -174,7 +174,7 @@ def _need_frames(resolved: ResolvedStimulus):
 def _check_out(path: Path, suffixes: tuple[str, ...]) -> Path:
     """Refuse a bad ``--out`` before anything is rendered (imported here: reports.build
     pulls in pandas, which every ``impep`` start-up would otherwise pay for)."""
-    from reports.build import check_output_file
+    from impep.reports.build import check_output_file
 
     return check_output_file(path, suffixes=suffixes)
 
@@ -192,7 +192,7 @@ def _to_image(frames, frame: np.ndarray | None, *, stretch: bool, k: int | None 
 
 
 def _schedule_line(frames) -> str:
-    from stimuli.display import frame_schedule
+    from impep.stimuli.display import frame_schedule
 
     return frame_schedule(frames.display, frames.fps).describe()
 
@@ -319,8 +319,8 @@ def _write_gif(path: Path, images, fps: float, count: int) -> list[int]:
 
 
 def _audio(args: argparse.Namespace) -> int:
-    from stimuli.audio import level_db_spl, panned_noise, write_wav
-    from stimuli.spatial import HRIRSet
+    from impep.stimuli.audio import level_db_spl, panned_noise, write_wav
+    from impep.stimuli.spatial import HRIRSet
 
     out = _check_out(args.out, (".wav",))
     _check_out(Path(f"{out}.json"), ())
@@ -363,10 +363,10 @@ def _audio(args: argparse.Namespace) -> int:
 
 
 def _list(args: argparse.Namespace) -> int:
-    from experiments.protocol import load_protocol, shipped_protocols
-    from stimuli.audio import audio_preset_names
-    from stimuli.display import DISPLAY_PRESETS
-    from stimuli.gratings import visual_preset_names
+    from impep.experiments.protocol import load_protocol, shipped_protocols
+    from impep.stimuli.audio import audio_preset_names
+    from impep.stimuli.display import DISPLAY_PRESETS
+    from impep.stimuli.gratings import visual_preset_names
 
     print("displays:")
     for name, d in DISPLAY_PRESETS.items():

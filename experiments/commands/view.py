@@ -50,7 +50,7 @@ def viewer_executable() -> str | None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from reports.rerun_log import read_recording
+    from impep.reports.rerun_log import read_recording
 
     summary = read_recording(args.recording)  # DataError (exit 2) if missing or unreadable
     print(summary.describe())

@@ -1,30 +1,30 @@
 """On-screen presentation for real subjects: the ``window`` and ``browser`` backends and the
 free-viewing VR trials (thesis ch. 3, Fig. 3.3; sec. 6.2.1, Figs 6.1-6.2).
 
-Importing this package registers two backends with :mod:`experiments.backends` (the runner
+Importing this package registers two backends with :mod:`impep.experiments.backends` (the runner
 imports it the first time a backend is looked up); neither imports its window or server
 library until a session starts, so ``impep`` works without a display:
 
 ``window``
-    :mod:`experiments.presentation.window` -- a vsync'ed full-screen pyglet window: frames as
+    :mod:`impep.experiments.presentation.window` -- a vsync'ed full-screen pyglet window: frames as
     textures, one flip per refresh with a timestamp each, the frame schedule of
-    :func:`stimuli.display.frame_schedule`, sound started with the first stimulus frame, held
+    :func:`impep.stimuli.display.frame_schedule`, sound started with the first stimulus frame, held
     Q/P keys on the flip clock, dropped frames per trial, instruction/fixation/rest screens,
     Escape to pause and confirm quitting.
 ``browser``
-    :mod:`experiments.presentation.browser` -- a page served on 127.0.0.1 (free port, random
-    per-session token), the same frames pre-rendered by :mod:`stimuli.gratings`, WebAudio on
+    :mod:`impep.experiments.presentation.browser` -- a page served on 127.0.0.1 (free port, random
+    per-session token), the same frames pre-rendered by :mod:`impep.stimuli.gratings`, WebAudio on
     the AudioContext clock, keydown/keyup with ``performance.now()``, the rAF interval log,
     each finished trial posted back at once and written by the runner; a closed tab resumes.
 
-Modules: :mod:`~experiments.presentation.timing` (flip statistics, dropped frames, software
-pacing), :mod:`~experiments.presentation.keys` (held keys, key repeat, focus loss ->
-response time line), :mod:`~experiments.presentation.audio` (scheduled PortAudio output, or a
-logged "no audio device"), :mod:`~experiments.presentation.eyetracking` (BIDS eye-tracking
-files), :mod:`~experiments.presentation.vr_trials` (the ``free-viewing-vr`` protocol of
-sec. 6.2.1), :mod:`~experiments.presentation.measure` (frame-interval and key-timestamp
+Modules: :mod:`~impep.experiments.presentation.timing` (flip statistics, dropped frames, software
+pacing), :mod:`~impep.experiments.presentation.keys` (held keys, key repeat, focus loss ->
+response time line), :mod:`~impep.experiments.presentation.audio` (scheduled PortAudio output, or a
+logged "no audio device"), :mod:`~impep.experiments.presentation.eyetracking` (BIDS eye-tracking
+files), :mod:`~impep.experiments.presentation.vr_trials` (the ``free-viewing-vr`` protocol of
+sec. 6.2.1), :mod:`~impep.experiments.presentation.measure` (frame-interval and key-timestamp
 measurements of both backends, run by ``impep bench presentation``). The eye trackers
-themselves (``mouse``, log replay) are in :mod:`hardware.eyetrackers`.
+themselves (``mouse``, log replay) are in :mod:`impep.hardware.eyetrackers`.
 """
 
 from __future__ import annotations
@@ -32,21 +32,21 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
-from experiments.backends import Backend, SessionContext, register_backend
+from impep.experiments.backends import Backend, SessionContext, register_backend
 
 __all__ = ["window_backend", "browser_backend"]
 
 
 def window_backend(context: SessionContext, options: Mapping[str, Any]) -> Backend:
     """Factory of the ``window`` backend (imports pyglet only now)."""
-    from experiments.presentation.window import window_factory
+    from impep.experiments.presentation.window import window_factory
 
     return window_factory(context, options)
 
 
 def browser_backend(context: SessionContext, options: Mapping[str, Any]) -> Backend:
     """Factory of the ``browser`` backend."""
-    from experiments.presentation.browser import browser_factory
+    from impep.experiments.presentation.browser import browser_factory
 
     return browser_factory(context, options)
 

@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from models.errors import ConfigError, DeviceError
+from impep.models.errors import ConfigError, DeviceError
 
 __all__ = ["AudioStatus", "NoAudio", "PortAudioOutput", "fill_buffer", "open_audio_output"]
 

@@ -12,13 +12,13 @@ its small JSON API.
 The page (``static/impep.js``) runs the steps the runner hands the backend -- calibration,
 instruction and rest screens, trials, the end screen -- one at a time:
 
-* **frames** are the :mod:`stimuli.gratings` frames rendered by Python, sent as lossless grey
+* **frames** are the :mod:`impep.stimuli.gratings` frames rendered by Python, sent as lossless grey
   PNGs and drawn 1:1 into a canvas with smoothing off, so what is shown is the Python
   generator's grey level exactly (0 difference; the test reads the canvas back). A cycling
   stimulus (31 frames) is decoded before the trial starts; a longer one is streamed ahead;
 * **timing** follows ``requestAnimationFrame``: the stimulus starts at the first rAF after the
   fixation period, each rAF shows the frame the frame schedule assigns to its refresh
-  (:func:`stimuli.display.frame_schedule` on the refresh rate measured at calibration; a late
+  (:func:`impep.stimuli.display.frame_schedule` on the refresh rate measured at calibration; a late
   rAF skips the refreshes it missed), every rAF timestamp is logged, and intervals longer than
   1.5 refresh periods are dropped frames. Note that a rAF timestamp is the start of the frame
   whose drawing appears at the next vsync: the onset the page reports leads the photons by
@@ -30,7 +30,7 @@ instruction and rest screens, trials, the end screen -- one at a time:
   trial goes on without sound;
 * **keys** are ``keydown``/``keyup`` with ``event.timeStamp`` (the ``performance.now()``
   timeline), ``event.repeat`` marked; ``blur``/``visibilitychange`` release held keys
-  (:class:`~experiments.presentation.keys.KeyRecorder` builds the time line server-side, the
+  (:class:`~impep.experiments.presentation.keys.KeyRecorder` builds the time line server-side, the
   same code as the window backend).
 
 Escape has no special meaning in the page: the experimenter stops a session with Ctrl-C in the
@@ -72,15 +72,15 @@ from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 
-from experiments.backends import BackendBase, SessionContext
-from experiments.presentation.keys import KeyRecorder, normalise_key_name
-from experiments.presentation.timing import frame_statistics, n_refreshes
-from experiments.presentation.window import fixation_image, max_dropped_frames, parse_options
-from models.errors import ConfigError, DataError, DeviceError, check_range
+from impep.experiments.backends import BackendBase, SessionContext
+from impep.experiments.presentation.keys import KeyRecorder, normalise_key_name
+from impep.experiments.presentation.timing import frame_statistics, n_refreshes
+from impep.experiments.presentation.window import fixation_image, max_dropped_frames, parse_options
+from impep.models.errors import ConfigError, DataError, DeviceError, check_range
 
 if TYPE_CHECKING:
-    from experiments.responses import ResponseTimeline
-    from experiments.runner import Trial, TrialStimulus
+    from impep.experiments.responses import ResponseTimeline
+    from impep.experiments.runner import Trial, TrialStimulus
 
 __all__ = [
     "BrowserOptions",
@@ -352,7 +352,7 @@ class SessionServer:
 
 
 def _load_static() -> dict[str, bytes]:
-    folder = resources.files("experiments.presentation") / "static"
+    folder = resources.files("impep.experiments.presentation") / "static"
     return {name: (folder / name).read_bytes() for name in _STATIC}
 
 
@@ -488,8 +488,8 @@ class BrowserBackend(BackendBase):
         self._frames_cache: dict[Any, dict[str, tuple[bytes, str]]] = {}
 
     def start(self, context: SessionContext) -> None:
-        from experiments.data import Dataset, SessionRecorder
-        from stimuli.display import Display
+        from impep.experiments.data import Dataset, SessionRecorder
+        from impep.stimuli.display import Display
 
         super().start(context)
         self.display = Display.preset(context.protocol.stimulus.display)
@@ -520,7 +520,7 @@ class BrowserBackend(BackendBase):
         return self.server
 
     def calibrate(self) -> Mapping[str, Any]:
-        from stimuli.display import frame_schedule
+        from impep.stimuli.display import frame_schedule
 
         result = self._run_step({"kind": "calibrate", "n_frames": self.options.calibration_frames,
                                  "width": self.display.width_px,
@@ -598,7 +598,7 @@ class BrowserBackend(BackendBase):
         return dict(self._frames_cache[key]), n_images
 
     def present(self, trial: Trial, stimulus: TrialStimulus) -> ResponseTimeline:
-        from stimuli.display import frame_schedule
+        from impep.stimuli.display import frame_schedule
 
         protocol = self.context.protocol
         movie = stimulus.visual_frames() if stimulus.has_visual else None
@@ -672,5 +672,5 @@ def _nearly_exact(schedule, fps: float) -> bool:
 
 
 def browser_factory(context: SessionContext, options: Mapping[str, Any]) -> BrowserBackend:
-    """``browser`` backend factory for :func:`experiments.backends.register_backend`."""
+    """``browser`` backend factory for :func:`impep.experiments.backends.register_backend`."""
     return BrowserBackend(parse_options(BrowserOptions, options, "browser"))

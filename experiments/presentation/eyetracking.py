@@ -17,7 +17,7 @@ from its fixation point to the key press):
     ``onset`` (the same clock, ``OnsetSource: timestamp``), ``duration``, ``trial_type``
     (``fixation``, ``trial``) and ``message`` (``trial 2 start scene office``, ``trial 2 end
     by key``, fixation position): the fixations of each trial, detected by
-    :func:`analysis.gaze.detect_fixations` (I-VT) when the trial ends, and the trial markers.
+    :func:`impep.analysis.gaze.detect_fixations` (I-VT) when the trial ends, and the trial markers.
 ``..._run-<n>_recording-head_physio.tsv.gz``
     The head trajectory that drove the viewpoint (Fig. 6.1), one row per rendered frame:
     ``timestamp``, ``scene_time`` (s since the room appeared), ``trial``, ``head_pan``,
@@ -37,7 +37,7 @@ geometry (``ScreenSize`` and ``ScreenDistance`` in metres, ``ScreenResolution``,
 ``StimulusPresentation``. Each scene is saved once, as JSON, under
 ``<dataset>/stimuli/free-viewing-vr/``.
 
-Crash safety follows :mod:`experiments.data`: when a trial ends, each of its files is
+Crash safety follows :mod:`impep.experiments.data`: when a trial ends, each of its files is
 written whole and atomically (a temporary file, fsync, rename, fsync of the folder), and only
 then is the trial committed by a ``done`` journal record holding the files' sizes and SHA-256
 digests; :meth:`FreeViewingRecorder.recover` deletes the files of a trial that was never
@@ -60,10 +60,10 @@ from typing import Any
 
 import numpy as np
 
-from analysis.schema import Column, format_row, header, sidecar
-from experiments.data import Dataset, SessionRecorder, atomic_write_text
-from models.errors import DataError
-from models.files import atomic_write_bytes
+from impep.analysis.schema import Column, format_row, header, sidecar
+from impep.experiments.data import Dataset, SessionRecorder, atomic_write_text
+from impep.models.errors import DataError
+from impep.models.files import atomic_write_bytes
 
 __all__ = [
     "EVENTS_COLUMNS",
@@ -189,7 +189,7 @@ class ScreenInfo:
 
     @classmethod
     def from_display(cls, display) -> ScreenInfo:
-        """From a :class:`stimuli.display.Display`."""
+        """From a :class:`impep.stimuli.display.Display`."""
         return cls(display.width_cm / 100.0, display.height_cm / 100.0, display.width_px,
                    display.height_px, display.distance_cm / 100.0, display.refresh_hz)
 
@@ -258,8 +258,8 @@ def gzip_rows(columns: Sequence[Column], rows: Sequence[Mapping[str, Any]]) -> b
 
 def detect_trial_fixations(gaze: np.ndarray, pixels_per_degree: float) -> list[dict[str, float]]:
     """Fixations of a trial's samples (``timestamp, x, y, ...`` rows, NaN when invalid) by
-    :func:`analysis.gaze.detect_fixations` (I-VT, 30 deg/s, its defaults)."""
-    from analysis.gaze import detect_fixations
+    :func:`impep.analysis.gaze.detect_fixations` (I-VT, 30 deg/s, its defaults)."""
+    from impep.analysis.gaze import detect_fixations
 
     gaze = np.asarray(gaze, dtype=float)
     if gaze.shape[0] < 3:
@@ -282,7 +282,7 @@ def _atomic_write_bytes(path: Path, data: bytes) -> int:
 class FreeViewingRecorder:
     """Writes a free-viewing session (module docstring), trial by trial, crash-safely.
 
-    Wraps the :class:`experiments.data.SessionRecorder` of the session (plan, protocol copy,
+    Wraps the :class:`impep.experiments.data.SessionRecorder` of the session (plan, protocol copy,
     journal, lock) and adds the eye-tracking, head and scene files.
 
     Parameters
@@ -323,7 +323,7 @@ class FreeViewingRecorder:
         self.beh_folder.mkdir(parents=True, exist_ok=True)
         presentation = {"OperatingSystem": task.get("OperatingSystem", ""),
                         "SoftwareName": "impep", "SoftwareVersion": task.get("version", ""),
-                        "Code": "experiments.presentation.vr_trials (window backend)",
+                        "Code": "impep.experiments.presentation.vr_trials (window backend)",
                         **screen.bids(), "HeadStabilization": task.get("head_stabilization",
                                                                        "none")}
         common = {"TaskName": task["task"], "TaskDescription": task.get("title", ""),
@@ -386,7 +386,7 @@ class FreeViewingRecorder:
             ``.tsv.gz`` file no attempt wrote is there (a missing journal included): nothing
             is deleted then.
         """
-        from experiments.data import run_number, sha256_prefix
+        from impep.experiments.data import run_number, sha256_prefix
 
         state = self.session.read_state()
         stray = []

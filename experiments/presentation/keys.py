@@ -2,9 +2,9 @@
 
 The ch. 3 experiments record a *continuous* report: Q held while answer A holds, P while
 answer B holds, nothing when unsure (thesis sec. 3.2.2, Fig. 3.3). Both presentation backends
-turn what the keyboard did into :class:`hardware.interfaces.KeyEvent` objects on the same
+turn what the keyboard did into :class:`impep.hardware.interfaces.KeyEvent` objects on the same
 clock as their frame timestamps and build the trial's
-:class:`~experiments.responses.ResponseTimeline` from them here, so the window and the browser
+:class:`~impep.experiments.responses.ResponseTimeline` from them here, so the window and the browser
 backends (and their tests) share one definition of the time line:
 
 * **key repeat** -- the operating system's auto-repeat sends further key-downs while a key is
@@ -44,9 +44,9 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
-from experiments.responses import ResponseTimeline
-from hardware.interfaces import KeyEvent
-from models.errors import ConfigError
+from impep.experiments.responses import ResponseTimeline
+from impep.hardware.interfaces import KeyEvent
+from impep.models.errors import ConfigError
 
 __all__ = ["FocusChange", "KeyRecorder", "normalise_key_name"]
 

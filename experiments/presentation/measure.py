@@ -4,7 +4,7 @@
 one JSON object:
 
 ``window``
-    A full-screen :class:`~experiments.presentation.window.Screen` on the display preset
+    A full-screen :class:`~impep.experiments.presentation.window.Screen` on the display preset
     (``thesis-crt``: 125 Hz) flips a 31-frame aperture-grating cycle, each frame held 4
     refreshes, for ``--seconds``; meanwhile ``--keys`` key presses are injected through the
     XTest extension (``XTestFakeKeyEvent`` on a connection of its own, as xdotool does, but
@@ -16,7 +16,7 @@ one JSON object:
     Without a ``DISPLAY`` it starts a private Xvfb.
 ``browser``
     Debian's chromium, headless, driven by Playwright, opens the session page of
-    :class:`~experiments.presentation.browser.SessionServer`; the page's calibration step logs
+    :class:`~impep.experiments.presentation.browser.SessionServer`; the page's calibration step logs
     ``requestAnimationFrame`` for ``--seconds``; then ``--keys`` key presses are dispatched and
     the ``event.timeStamp`` the page receives is compared with the ``performance.now()``
     bracket around each dispatch.
@@ -58,7 +58,7 @@ def _summary(values: list[float]) -> dict[str, float | None]:
 
 
 def _frame_summary(times: np.ndarray, period: float) -> dict[str, Any]:
-    from experiments.presentation.timing import frame_statistics
+    from impep.experiments.presentation.timing import frame_statistics
 
     stats = frame_statistics(times, period)
     return {"frame_interval_mean_ms": stats.mean_s * 1e3, "frame_interval_sd_ms": stats.sd_s * 1e3,
@@ -83,9 +83,9 @@ def _xvfb() -> tuple[subprocess.Popen | None, str]:
 def measure_window(seconds: float = 3.0, keys: int = 10,
                    preset: str = "thesis-crt") -> dict[str, Any]:
     """The window backend's refresh intervals and key-timestamp error (module docstring)."""
-    from experiments.presentation.window import Screen, WindowOptions
-    from stimuli.display import Display
-    from stimuli.gratings import ApertureArrayParams, aperture_array
+    from impep.experiments.presentation.window import Screen, WindowOptions
+    from impep.stimuli.display import Display
+    from impep.stimuli.gratings import ApertureArrayParams, aperture_array
 
     if shutil.which("xdotool") is None or (not os.environ.get("DISPLAY")
                                            and shutil.which("Xvfb") is None):
@@ -209,7 +209,7 @@ def measure_browser(seconds: float = 3.0, keys: int = 10) -> dict[str, Any]:
         return {"skipped": "playwright is not installed (pip install -e .[dev])"}
     if not Path(CHROMIUM).exists():
         return {"skipped": f"{CHROMIUM} is not installed (make system-deps)"}
-    from experiments.presentation.browser import SessionServer
+    from impep.experiments.presentation.browser import SessionServer
 
     server = SessionServer()
     try:

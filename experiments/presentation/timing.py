@@ -13,7 +13,7 @@ written into the trial's row of ``_beh.tsv``:
 * a flag, ``"flagged"``, when that number exceeds the protocol's
   ``presentation.max_dropped_frames``, else ``"ok"``.
 
-Which stimulus frame a refresh shows follows :func:`stimuli.display.frame_schedule`: at
+Which stimulus frame a refresh shows follows :func:`impep.stimuli.display.frame_schedule`: at
 31.25 frames/s each frame is held 4 refreshes at 125 Hz and 2 at 62.5 Hz (thesis sec. 3.2.2;
 the CRT of the thesis ran at a whole multiple of the frame rate). On a display whose rate is
 not a whole multiple the frames are still held whole refreshes (``refreshes_per_frame``, the
@@ -47,7 +47,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from models.errors import ConfigError, check_range
+from impep.models.errors import ConfigError, check_range
 
 __all__ = [
     "DROP_FACTOR",

@@ -10,12 +10,12 @@ an exploratory task ("Look at the following scene; you must be able to describe 
 when you're finished", or counting objects, people and animals).
 
 A trial here: a fixation point for ``timing.fixation_s`` (a gaze check), then the room of
-:mod:`stimuli.vr` rendered from the subject's virtual head, frame after frame at
+:mod:`impep.stimuli.vr` rendered from the subject's virtual head, frame after frame at
 ``display.render_rate_hz``, in the ``window`` backend's full-screen window, until the end key
 (not before ``timing.min_trial_s``) or ``timing.max_trial_s``. The virtual camera has the
 display's own geometry (its focal length is the viewing distance in pixels), so the rendered
 view covers exactly the visual angle the screen subtends and a gaze position on the screen is
-a direction in the head frame (:class:`analysis.gaze.ScreenGeometry`).
+a direction in the head frame (:class:`impep.analysis.gaze.ScreenGeometry`).
 
 How the viewpoint follows gaze (a choice: the thesis's HMD had a head tracker; a monitor and
 a mouse or desktop eye tracker do not). ``head.mode = "gaze-follow"``: the virtual head turns
@@ -27,10 +27,11 @@ each instant follows the gaze history. ``"fixed"``: the head stays at the scene'
 The eye-in-head gaze is recorded, never used to rotate the image (that would make the image
 chase the gaze).
 
-Output (:mod:`experiments.presentation.eyetracking`): BIDS eye-tracking physio files (the gaze
+Output (:mod:`impep.experiments.presentation.eyetracking`): BIDS eye-tracking physio files (the gaze
 samples, fixations and trial markers), the head trajectory of every frame (a physio recording),
 the scene files under ``/stimuli``, events and a per-trial summary -- everything
-:mod:`analysis.gaze` needs to re-render the same stimuli along the same head trajectory and fit
+:mod:`impep.analysis.gaze` needs to re-render the same stimuli along the same head trajectory and
+fit
 the gaze hierarchy offline. Sessions are crash-safe and resumable like the ch. 3 ones; each
 room presentation is its own BIDS run (run ``n`` is trial ``n``, its clock starting at its
 fixation point), so a resumed session simply goes on with the first trial not yet recorded.
@@ -44,9 +45,9 @@ Protocol file (``kind = "free-viewing-vr"``; every table refuses unknown fields)
 ``recorded_eye``; ``[head]`` ``mode``, ``dead_zone_deg``, ``gain_per_s``, ``max_speed_deg_s``,
 ``pan_limit_deg``, ``tilt_limit_deg``; ``[response]`` ``end_key``;
 ``[instructions]`` ``text``, ``rest``, ``end``; ``[[trials]]`` ``scene`` (a table of
-``[scenes]`` in the file, a :func:`stimuli.vr.load_scenario` name, or a scene TOML path
+``[scenes]`` in the file, a :func:`impep.stimuli.vr.load_scenario` name, or a scene TOML path
 relative to the protocol) and an optional ``task_text``; ``[scenes.<name>]`` inline scenes
-(the :mod:`stimuli.vr.scene` schema).
+(the :mod:`impep.stimuli.vr.scene` schema).
 
 Examples
 --------
@@ -76,8 +77,8 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError
 
-from experiments.presentation.eyetracking import FreeViewingRecorder, ScreenInfo, TrialRecord
-from models.errors import ConfigError, DataError, ImpepError, ProtocolError
+from impep.experiments.presentation.eyetracking import FreeViewingRecorder, ScreenInfo, TrialRecord
+from impep.models.errors import ConfigError, DataError, ImpepError, ProtocolError
 
 __all__ = [
     "FreeViewingProtocol",
@@ -120,7 +121,7 @@ class VRDesign(_Model):
 
 
 class VRDisplay(_Model):
-    """The screen (a :mod:`stimuli.display` preset) and the rendering of the room."""
+    """The screen (a :mod:`impep.stimuli.display` preset) and the rendering of the room."""
 
     preset: str = "thesis-crt"
     render_width_px: int = Field(320, ge=32, le=4096)
@@ -128,7 +129,7 @@ class VRDisplay(_Model):
 
 
 class VREyeTracker(_Model):
-    """Which :mod:`hardware.eyetrackers` tracker measures gaze."""
+    """Which :mod:`impep.hardware.eyetrackers` tracker measures gaze."""
 
     kind: Literal["mouse", "replay"] = "mouse"
     rate_hz: float = Field(120.0, gt=0.0, le=10000.0)
@@ -226,7 +227,7 @@ def _error(label: str, exc: ValidationError) -> ProtocolError:
 
 
 def _resolve_path(name_or_path: str | Path) -> Path:
-    from experiments.protocol import resolve_protocol_path
+    from impep.experiments.protocol import resolve_protocol_path
 
     return resolve_protocol_path(name_or_path)
 
@@ -275,8 +276,8 @@ def load_free_viewing_protocol(name_or_path: str | Path) -> FreeViewingProtocol:
 
 
 def _check(p: FreeViewingProtocol, label: str) -> None:
-    from experiments.presentation.keys import normalise_key_name
-    from stimuli.display import DISPLAY_PRESETS
+    from impep.experiments.presentation.keys import normalise_key_name
+    from impep.stimuli.display import DISPLAY_PRESETS
 
     if p.display.preset not in DISPLAY_PRESETS:
         raise ProtocolError(f"{label}: display.preset: unknown display preset "
@@ -314,8 +315,8 @@ def _relative(p: FreeViewingProtocol, name: str) -> Path:
 
 
 def resolve_scene(protocol: FreeViewingProtocol, name: str):
-    """The :class:`stimuli.vr.scene.Scene` called ``name``: an inline ``[scenes.<name>]``
-    table, else a :func:`stimuli.vr.load_scenario` name, else a scene TOML file (relative to
+    """The :class:`impep.stimuli.vr.scene.Scene` called ``name``: an inline ``[scenes.<name>]``
+    table, else a :func:`impep.stimuli.vr.load_scenario` name, else a scene TOML file (relative to
     the protocol).
 
     Raises
@@ -323,7 +324,7 @@ def resolve_scene(protocol: FreeViewingProtocol, name: str):
     ConfigError
         When nothing matches, or the scene is invalid (naming the field).
     """
-    from stimuli.vr import load_scenario, load_scene, scenario_names, scene_from_dict
+    from impep.stimuli.vr import load_scenario, load_scene, scenario_names, scene_from_dict
 
     if name in protocol.scenes:
         return scene_from_dict(dict(protocol.scenes[name]), origin=f"scenes.{name}")
@@ -357,7 +358,7 @@ class VRTrial:
 def make_vr_trials(protocol: FreeViewingProtocol, seed: int) -> list[VRTrial]:
     """The session's trials: every room ``repetitions`` times, each repetition in a seeded
     random order (``randomisation = "shuffle"``) or the file's order."""
-    from experiments.runner import trial_seed
+    from impep.experiments.runner import trial_seed
 
     rng = np.random.default_rng(seed)
     order: list[VRTrialSpec] = []
@@ -411,7 +412,7 @@ class FreeViewingResult:
 
 
 def _tracker(protocol: FreeViewingProtocol, screen_px: tuple[int, int], clock):
-    from hardware.eyetrackers import MouseEyeTracker, ReplayEyeTracker
+    from impep.hardware.eyetrackers import MouseEyeTracker, ReplayEyeTracker
 
     spec = protocol.eye_tracker
     if spec.kind == "mouse":
@@ -425,9 +426,9 @@ class _Session:
 
     def __init__(self, protocol: FreeViewingProtocol, recorder: FreeViewingRecorder,
                  screen, tracker, display, emit: Callable):
-        from analysis.gaze import ScreenGeometry
-        from experiments.presentation.keys import normalise_key_name
-        from models.camera import StereoCameraModel
+        from impep.analysis.gaze import ScreenGeometry
+        from impep.experiments.presentation.keys import normalise_key_name
+        from impep.models.camera import StereoCameraModel
 
         self.protocol = protocol
         self.recorder = recorder
@@ -472,7 +473,7 @@ class _Session:
         return None
 
     def wait_key(self, keys: tuple[str, ...]) -> str:
-        from experiments.presentation.window import _Paused
+        from impep.experiments.presentation.window import _Paused
 
         seen = len(self.keys)
         while True:
@@ -493,7 +494,7 @@ class _Session:
 
     def pause_dialog(self) -> str:
         """The confirm-to-quit screen: ``"quit"`` (Escape again) or ``"continue"`` (Space)."""
-        from experiments.presentation.window import _PAUSE_TEXT
+        from impep.experiments.presentation.window import _PAUSE_TEXT
 
         self.screen.show_text(_PAUSE_TEXT)
         self.pause_at = None
@@ -511,13 +512,13 @@ class _Session:
             seen = len(self.keys)
 
     def _quit(self) -> None:
-        from experiments.presentation.window import QuitRequested
+        from impep.experiments.presentation.window import QuitRequested
 
         raise QuitRequested("the experimenter quit with Escape; finished trials are saved "
                             "(continue with impep run ... --resume)")
 
     def _guarded(self, action: Callable[[], Any]) -> Any:
-        from experiments.presentation.window import _Paused
+        from impep.experiments.presentation.window import _Paused
 
         while True:
             try:
@@ -530,7 +531,7 @@ class _Session:
 
     def present(self, trial: VRTrial, attempt: int) -> TrialRecord:
         """Present one room (again from its fixation after a pause)."""
-        from experiments.presentation.window import _Paused
+        from impep.experiments.presentation.window import _Paused
 
         while True:
             try:
@@ -543,9 +544,9 @@ class _Session:
                     self._quit()
 
     def _present_once(self, trial: VRTrial, attempt: int) -> TrialRecord:
-        from experiments.presentation.timing import frame_statistics
-        from experiments.presentation.window import _Paused, fixation_image
-        from stimuli.vr import HeadPose, World, camera_frames, render_view
+        from impep.experiments.presentation.timing import frame_statistics
+        from impep.experiments.presentation.window import _Paused, fixation_image
+        from impep.stimuli.vr import HeadPose, World, camera_frames, render_view
 
         p = self.protocol
         scene = resolve_scene(p, trial.scene)
@@ -643,7 +644,7 @@ class _Session:
         gaze[:, 0] -= t0
         scene_onset, scene_end = onset - t0, end - t0
         inside = gaze[(gaze[:, 0] >= scene_onset) & (gaze[:, 0] <= scene_end)]
-        from experiments.presentation.eyetracking import detect_trial_fixations
+        from impep.experiments.presentation.eyetracking import detect_trial_fixations
 
         fixations = detect_trial_fixations(inside, self.info.pixels_per_degree)
         stats = frame_statistics(flips, period)
@@ -678,11 +679,11 @@ def run_free_viewing(protocol: FreeViewingProtocol | str | Path, *, dataset_root
         Labels.
     seed : int, optional
         Default: derived from the protocol's seed and the labels
-        (:func:`experiments.runner.derive_seed`).
+        (:func:`impep.experiments.runner.derive_seed`).
     resume : bool
         Continue an interrupted session at its first unrecorded trial.
     window_options : mapping, optional
-        :class:`~experiments.presentation.window.WindowOptions` fields.
+        :class:`~impep.experiments.presentation.window.WindowOptions` fields.
     tracker : EyeTracker, optional
         Replaces the protocol's tracker (tests, a real device).
     participant_info : mapping, optional
@@ -696,16 +697,16 @@ def run_free_viewing(protocol: FreeViewingProtocol | str | Path, *, dataset_root
         When the session exists and ``resume`` is False, or was started with another protocol
         or seed.
     """
-    from analysis.schema import check_label
-    from experiments.cli import version
-    from experiments.data import Dataset
-    from experiments.presentation.window import Screen, WindowOptions, parse_options
-    from experiments.runner import derive_seed
-    from stimuli.display import Display
+    from impep import version
+    from impep.analysis.schema import check_label
+    from impep.experiments.data import Dataset
+    from impep.experiments.presentation.window import Screen, WindowOptions, parse_options
+    from impep.experiments.runner import derive_seed
+    from impep.stimuli.display import Display
 
     if not isinstance(protocol, FreeViewingProtocol):
         protocol = load_free_viewing_protocol(protocol)
-    import analysis.gaze  # noqa: F401 - heavy (JAX, dask): loaded now, not after the first room
+    import impep.analysis.gaze  # noqa: F401 - heavy (JAX, dask): loaded now, not after the first room
 
     check_label("participant", participant)
     check_label("session", session)
@@ -748,7 +749,7 @@ def run_free_viewing(protocol: FreeViewingProtocol | str | Path, *, dataset_root
                                          session_recorder.folder, int(seed), len(trials), 0,
                                          True, [])
         else:
-            from experiments.data import RecoveryState
+            from impep.experiments.data import RecoveryState
 
             if seed is None:
                 seed = derive_seed(protocol.seed, protocol.task, participant, session)
@@ -771,7 +772,7 @@ def run_free_viewing(protocol: FreeViewingProtocol | str | Path, *, dataset_root
             if resumed:
                 session_recorder.note({"event": "resume", "completed": len(state.done)})
                 return
-            from experiments.data import atomic_write_text
+            from impep.experiments.data import atomic_write_text
 
             session_recorder.beh_folder.mkdir(parents=True, exist_ok=True)
             atomic_write_text(session_recorder.protocol_path, protocol.source_text)
@@ -848,7 +849,7 @@ def run_free_viewing(protocol: FreeViewingProtocol | str | Path, *, dataset_root
                 tracker.close()
             screen.close()
         if len(state.done) == len(trials):
-            from experiments.data import atomic_write_text
+            from impep.experiments.data import atomic_write_text
 
             atomic_write_text(session_recorder.summary_path, json.dumps(
                 {"protocol": protocol.name, "task": protocol.task, "seed": int(seed),
@@ -860,7 +861,8 @@ def run_free_viewing(protocol: FreeViewingProtocol | str | Path, *, dataset_root
 
 
 def run_from_cli(args, console) -> int:
-    """``impep run <free-viewing protocol> ...`` (dispatched by :mod:`experiments.commands.run`).
+    """``impep run <free-viewing protocol> ...`` (dispatched by
+    :mod:`impep.experiments.commands.run`).
 
     Raises
     ------

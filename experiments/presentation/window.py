@@ -9,8 +9,8 @@ the event queue is polled.
 What a trial looks like (thesis Fig. 3.3): the fixation screen (the stimulus's background and
 fixation point) for ``timing.fixation_s``, then the stimulus for ``timing.stimulus_s``, one
 flip per display refresh, each stimulus frame held ``refreshes_per_frame`` refreshes
-(:func:`stimuli.display.frame_schedule`: 4 at 125 Hz, 2 at 62.5 Hz for 31.25 frames/s), the
-sound started by :mod:`experiments.presentation.audio` at the predicted time of the first
+(:func:`impep.stimuli.display.frame_schedule`: 4 at 125 Hz, 2 at 62.5 Hz for 31.25 frames/s), the
+sound started by :mod:`impep.experiments.presentation.audio` at the predicted time of the first
 stimulus flip. Then the post-stimulus screen (the fixation screen again) is flipped, which ends
 the stimulus after exactly its number of refreshes.
 
@@ -19,11 +19,11 @@ Clocks. Every flip is stamped with ``time.monotonic()`` right after ``flip()`` a
 clock: on X11 from the X server's event time (milliseconds; its offset to the monotonic clock
 is measured at start from ``PropertyNotify`` round trips, and is about 0 on Linux where both
 are ``CLOCK_MONOTONIC``), elsewhere at the moment pyglet dispatches them. Key repeats, focus
-loss and both keys are handled by :class:`experiments.presentation.keys.KeyRecorder`.
+loss and both keys are handled by :class:`impep.experiments.presentation.keys.KeyRecorder`.
 
 Pacing. When the driver paces the swaps (vsync), flips land on refreshes. When it does not --
 a virtual X server (Xvfb) or vsync disabled in the driver -- the calibration sees flips far
-shorter than a refresh, logs it, and a :class:`~experiments.presentation.timing.SoftwarePacer`
+shorter than a refresh, logs it, and a :class:`~impep.experiments.presentation.timing.SoftwarePacer`
 holds each flip to the nominal refresh grid instead (``pacing = "auto"``). With vsync effective
 the measured refresh must match the display preset's ``refresh_hz`` within 1 % (else the frame
 schedule would be wrong): a mismatch is refused unless ``allow_refresh_mismatch`` is set.
@@ -58,22 +58,22 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from experiments.backends import BackendBase, SessionContext
-from experiments.presentation.audio import open_audio_output
-from experiments.presentation.keys import KeyRecorder, normalise_key_name
-from experiments.presentation.timing import (
+from impep.experiments.backends import BackendBase, SessionContext
+from impep.experiments.presentation.audio import open_audio_output
+from impep.experiments.presentation.keys import KeyRecorder, normalise_key_name
+from impep.experiments.presentation.timing import (
     SoftwarePacer,
     frame_statistics,
     measured_refresh_period,
     n_refreshes,
     refresh_frame_indices,
 )
-from models.errors import ConfigError, DeviceError, ImpepError, check_range
+from impep.models.errors import ConfigError, DeviceError, ImpepError, check_range
 
 if TYPE_CHECKING:
-    from experiments.responses import ResponseTimeline
-    from experiments.runner import Trial, TrialStimulus
-    from stimuli.display import Display
+    from impep.experiments.responses import ResponseTimeline
+    from impep.experiments.runner import Trial, TrialStimulus
+    from impep.stimuli.display import Display
 
 __all__ = [
     "WindowOptions",
@@ -193,8 +193,8 @@ def parse_options(cls: type, options: Mapping[str, Any], backend: str):
 def fixation_image(movie, display: Display) -> np.ndarray:
     """The fixation/cue screen (Fig. 3.3) of a trial as frame-buffer grey levels.
 
-    With a visual stimulus (``movie``, a :class:`stimuli.gratings.GratingFrames`): its
-    background and fixation point (:meth:`~stimuli.gratings.GratingFrames.fixation_frame`);
+    With a visual stimulus (``movie``, a :class:`impep.stimuli.gratings.GratingFrames`): its
+    background and fixation point (:meth:`~impep.stimuli.gratings.GratingFrames.fixation_frame`);
     without (None: the "no visual stimulus" control): the mid-grey of the display's calibrated
     range with a 0.2 deg fixation point at the top of the range.
     """
@@ -626,8 +626,8 @@ class WindowBackend(BackendBase):
     # -- lifecycle ---------------------------------------------------------------------------
 
     def start(self, context: SessionContext) -> None:
-        from experiments.data import Dataset, SessionRecorder
-        from stimuli.display import Display
+        from impep.experiments.data import Dataset, SessionRecorder
+        from impep.stimuli.display import Display
 
         super().start(context)
         protocol = context.protocol
@@ -827,7 +827,7 @@ class WindowBackend(BackendBase):
                 screen.release(texture)
 
     def _run_trial(self, trial: Trial, stimulus: TrialStimulus, made: list) -> ResponseTimeline:
-        from stimuli.display import frame_schedule
+        from impep.stimuli.display import frame_schedule
 
         screen = self._need_screen()
         protocol = self.context.protocol
@@ -936,5 +936,5 @@ def max_dropped_frames(protocol) -> int:
 
 
 def window_factory(context: SessionContext, options: Mapping[str, Any]) -> WindowBackend:
-    """``window`` backend factory for :func:`experiments.backends.register_backend`."""
+    """``window`` backend factory for :func:`impep.experiments.backends.register_backend`."""
     return WindowBackend(parse_options(WindowOptions, options, "window"))

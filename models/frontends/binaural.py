@@ -2,7 +2,7 @@
 
 Two ear signals, in buffers, become interaural cues and, per detected sound source, the
 measurement vector ``Z = [tau, dL(f_1) ... dL(f_m)]`` (eq. 2.6) that
-:mod:`models.sensors.audition` consumes. The stages are those of Fig. 2.6:
+:mod:`impep.models.sensors.audition` consumes. The stages are those of Fig. 2.6:
 
 1. **Monaural cochlear unit.** A 4th-order gammatone filterbank (Patterson et al. 1988) with
    centre frequencies equally spaced on the ERB-rate scale of Glasberg & Moore (1990), designed
@@ -108,7 +108,7 @@ import scipy.signal
 from llvmlite import ir as llvm_ir
 from numba.extending import intrinsic
 
-from models.errors import ConfigError, check_range
+from impep.models.errors import ConfigError, check_range
 
 __all__ = [
     "BinauralConfig",

@@ -19,7 +19,7 @@ This module provides three maps (all ``(H, W)`` float32 in [0, 1]) and step 2:
   operator N) built from OpenCV primitives (``cv2.saliency`` is not in opencv-python-headless);
 - :func:`project_to_grid` -- step 2, giving ``Q_C`` with the BVM's shape.
 
-The auditory conspicuity map is :func:`models.sensors.audition.sound_source_map` (sec. 5.3.2).
+The auditory conspicuity map is :func:`impep.models.sensors.audition.sound_source_map` (sec. 5.3.2).
 
 Examples
 --------
@@ -40,10 +40,10 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
-from models.bvm import BVMConfig
-from models.camera import StereoCameraModel, View
-from models.errors import ConfigError, DataError, check_range
-from models.frontends.stereo import to_grey
+from impep.models.bvm import BVMConfig
+from impep.models.camera import StereoCameraModel, View
+from impep.models.errors import ConfigError, DataError, check_range
+from impep.models.frontends.stereo import to_grey
 
 __all__ = [
     "FaceDetection",
@@ -74,7 +74,7 @@ def flow_conspicuity(previous, current, *, preset: str = "fast",
     Parameters
     ----------
     previous, current : array_like (H, W) or (H, W, 3)
-        Consecutive frames (grey or RGB; see :func:`models.frontends.stereo.to_grey`).
+        Consecutive frames (grey or RGB; see :func:`impep.models.frontends.stereo.to_grey`).
     preset : {"ultrafast", "fast", "medium"}
         DIS speed/quality preset.
     min_full_scale_px : float
@@ -344,7 +344,7 @@ def project_to_grid(cfg: BVMConfig, conspicuity, depth, camera: StereoCameraMode
         Values in [0, 1] (NaN ignored).
     depth : array_like (H, W)
         Depth map of ``view`` (Z in metres, NaN where unknown); for the right camera's maps use
-        :meth:`models.frontends.stereo.StereoMeasurement.depth_in_view` (``"right"``).
+        :meth:`impep.models.frontends.stereo.StereoMeasurement.depth_in_view` (``"right"``).
     camera : StereoCameraModel
         The rig.
     view : {"left", "right", "cyclopean"}
@@ -363,8 +363,8 @@ def project_to_grid(cfg: BVMConfig, conspicuity, depth, camera: StereoCameraMode
     Examples
     --------
     >>> import numpy as np
-    >>> from models.bvm import BVMConfig
-    >>> from models.camera import StereoCameraModel
+    >>> from impep.models.bvm import BVMConfig
+    >>> from impep.models.camera import StereoCameraModel
     >>> cfg = BVMConfig(n_distance=10, rho_min=0.5, rho_max=5.0, d_theta_deg=5, d_phi_deg=5)
     >>> cam = StereoCameraModel(width=64, height=48, focal_px=60.0)
     >>> q = np.zeros((48, 64)); q[24, 32] = 0.9; q[24, 33] = 0.4   # two pixels, one cell

@@ -3,7 +3,8 @@
 A rectified, frontoparallel image pair becomes a :class:`StereoMeasurement`: a disparity map
 (pixels, Middlebury convention: the left pixel ``u`` matches the right pixel ``u - d``; NaN where
 invalid), a per-pixel confidence ``lambda`` in [0, 1], a depth map (the Z coordinate of what each
-LEFT-view pixel sees, eq. 4.4 through :class:`models.camera.StereoCameraModel`) and the cyclopean
+LEFT-view pixel sees, eq. 4.4 through :class:`impep.models.camera.StereoCameraModel`) and the
+cyclopean
 image (eq. 2.3). All maps share the left image's pixel grid.
 
 Methods
@@ -62,8 +63,8 @@ import cv2
 import numba
 import numpy as np
 
-from models.camera import StereoCameraModel, View
-from models.errors import ConfigError, check_range
+from impep.models.camera import StereoCameraModel, View
+from impep.models.errors import ConfigError, check_range
 
 __all__ = ["StereoMatcher", "StereoMeasurement", "to_grey", "METHODS"]
 

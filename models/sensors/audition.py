@@ -37,7 +37,7 @@ measurement for its three mirror images (``BinauralCalibration.fit(..., symmetri
 Examples
 --------
 >>> import numpy as np
->>> from models.bvm import BVMConfig
+>>> from impep.models.bvm import BVMConfig
 >>> grid = BVMConfig(n_distance=4, rho_min=0.5, rho_max=3.0, d_theta_deg=15, d_phi_deg=15,
 ...                  phi_range_deg=(-45, 45), log_unit=0.1)
 >>> calibration = spherical_head_calibration(grid, rng=0)
@@ -66,9 +66,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from models.bvm import BVMConfig
-from models.errors import ConfigError, DataError, check_range
-from models.files import atomic_write_bytes, check_writable
+from impep.models.bvm import BVMConfig
+from impep.models.errors import ConfigError, DataError, check_range
+from impep.models.files import atomic_write_bytes, check_writable
 
 __all__ = [
     "BinauralCalibration",
@@ -278,7 +278,7 @@ class BinauralCalibration:
         """Write the calibration to an ``.npz`` file (with a format version) and return its path.
 
         The file is written whole to a temporary file and renamed over ``path``
-        (:func:`models.files.atomic_write_bytes`), so an interrupted save leaves the previous
+        (:func:`impep.models.files.atomic_write_bytes`), so an interrupted save leaves the previous
         file intact; an existing file is replaced only with ``overwrite=True``.
 
         Raises

@@ -17,7 +17,7 @@ Model (Fig. 2.13):
 * priors: ``P(Omega) ~ N(|Omega|; 0, sigma_omega)`` and ``P(A) ~ N(|A|; 0, sigma_a)``, with the
   thesis defaults ``sigma_a = 0.3 m/s^2`` and ``sigma_omega = 1 rad/s`` (Fig. 2.18).
 
-Inputs are what an IMU gives (:class:`hardware.interfaces.ImuSample`): ``gyro`` as body rates
+Inputs are what an IMU gives (:class:`impep.hardware.interfaces.ImuSample`): ``gyro`` as body rates
 ``(omega_x, omega_y, omega_z)`` in rad/s (so ``Omega = (omega_z, omega_y, omega_x)`` in the
 thesis's yaw-pitch-roll order) and ``accel`` as the specific force in m/s^2, +9.81 upward at rest.
 The accelerometer of eq. 2.8 measures ``G - A`` (downward at rest), so ``Upsilon = -accel``.
@@ -42,7 +42,8 @@ resamples at every step, which ``resample_threshold=1`` reproduces.
 Egomotion of the BVM
 --------------------
 :func:`egomotion_shift` turns two orientation estimates into the BVM index shift
-``(d_i, d_j)`` that :func:`models.bvm.step` takes: a world-fixed point seen straight ahead before
+``(d_i, d_j)`` that :func:`impep.models.bvm.step` takes: a world-fixed point seen straight ahead
+before
 the rotation is seen at azimuth ``d_theta`` and elevation ``d_phi`` after it (egocentric frame of
 DESIGN sec. 3: X left, Y up, Z forward; the sensor's X forward, Y left, Z up map to the
 egocentric Z, X, Y), and the map content moves by ``d_i = d_theta / cfg.d_theta`` azimuth cells
@@ -73,8 +74,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from models.bvm import BVMConfig
-from models.errors import ConfigError, check_range
+from impep.models.bvm import BVMConfig
+from impep.models.errors import ConfigError, check_range
 
 __all__ = [
     "GRAVITY",
@@ -717,7 +718,7 @@ def egomotion_shift(
 
     Examples
     --------
-    >>> from models.bvm import BVMConfig
+    >>> from impep.models.bvm import BVMConfig
     >>> cfg = BVMConfig(n_distance=10, rho_min=1.0, rho_max=11.0, d_theta_deg=1, d_phi_deg=2)
     >>> before = rotation_ypr(0.0, 0.0, 0.0)
     >>> after = rotation_ypr(np.radians(5.3), 0.0, 0.0)  # 5.3 degrees yaw to the left

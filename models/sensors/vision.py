@@ -14,7 +14,7 @@ cell index ``0..N-1`` or "No Detection" (stored last, at index ``N``):
 * :func:`depth_to_loglik` applies the model to every pixel of a depth map (eqs 4.4-4.6) and
   accumulates the log-likelihoods of all the lines of sight into the BVM grid -- the many-to-one
   scatter of Fig. 4.7 -- as the ``loglik_occupied`` / ``loglik_empty`` arrays of
-  :func:`models.bvm.step`.
+  :func:`impep.models.bvm.step`.
 
 Coordinate transform of eq. 2.19
 --------------------------------
@@ -41,7 +41,7 @@ centimetre-wide error spreads over many of them, as the logarithmic partition im
 
 Readings
 --------
-A pixel's depth is turned into the egocentric point of eq. 4.4 (:mod:`models.camera`), whose
+A pixel's depth is turned into the egocentric point of eq. 4.4 (:mod:`impep.models.camera`), whose
 exact spherical coordinates give its line of sight ``(theta, phi)`` and its reading ``rho``
 (eq. 4.5; eq. 4.6 is the same distance). The reading ``Z`` is the cell containing ``rho``
 (eq. 2.19 quantises readings by the same cells); a reading beyond ``rho_max`` is "No Detection"
@@ -77,10 +77,10 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.special import log_ndtr
 
-from models.bvm import BVMConfig
-from models.camera import StereoCameraModel
-from models.errors import ConfigError, check_range
-from models.frames import cartesian_to_spherical
+from impep.models.bvm import BVMConfig
+from impep.models.camera import StereoCameraModel
+from impep.models.errors import ConfigError, check_range
+from impep.models.frames import cartesian_to_spherical
 
 __all__ = [
     "VisionInfo",
@@ -196,7 +196,7 @@ def elementary_gaussian(cfg: BVMConfig, sigma_rho) -> np.ndarray:
 
     Examples
     --------
-    >>> from models.bvm import BVMConfig
+    >>> from impep.models.bvm import BVMConfig
     >>> cfg = BVMConfig(n_distance=40, rho_min=1.0, rho_max=11.0, d_theta_deg=1, d_phi_deg=2)
     >>> model = elementary_gaussian(cfg, 0.001)
     >>> model.shape, bool(np.allclose(model.sum(axis=1), 1.0)), int(model[13].argmax())
@@ -710,9 +710,9 @@ def depth_to_loglik(
         The map.
     depth : array_like, shape (H, W), a stereo measurement, or None
         Depth map: the Z coordinate in metres of what each pixel of ``view`` sees, NaN where
-        nothing (:mod:`models.camera`). Any object with attributes ``depth`` (or None),
+        nothing (:mod:`impep.models.camera`). Any object with attributes ``depth`` (or None),
         ``disparity`` (pixels), ``confidence`` and ``camera`` (such as
-        ``models.frontends.stereo.StereoMeasurement``) is accepted too: its depth is used, or
+        ``impep.models.frontends.stereo.StereoMeasurement``) is accepted too: its depth is used, or
         its disparity through the camera when depth is None, and its confidence and camera fill
         the arguments left as None. None with ``disparity=`` uses a disparity map.
     confidence : array_like, shape (H, W), or None
@@ -751,8 +751,8 @@ def depth_to_loglik(
     Examples
     --------
     >>> import numpy as np
-    >>> from models.bvm import BVMConfig
-    >>> from models.camera import StereoCameraModel
+    >>> from impep.models.bvm import BVMConfig
+    >>> from impep.models.camera import StereoCameraModel
     >>> cfg = BVMConfig(n_distance=10, rho_min=1.0, rho_max=11.0, d_theta_deg=5, d_phi_deg=5)
     >>> cam = StereoCameraModel(width=64, height=48, focal_px=60.0)
     >>> depth = np.full((48, 64), 3.0); depth[0, 0] = np.nan

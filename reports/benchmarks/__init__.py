@@ -1,5 +1,5 @@
 """Benchmark cases for ``impep bench``, one module per subsystem.
 
 Each module defines ``cases(quick: bool) -> list[reports.bench.BenchCase]``; the harness in
-:mod:`reports.bench` discovers them by name (``impep bench bvm`` runs ``bvm.py``'s cases).
+:mod:`impep.reports.bench` discovers them by name (``impep bench bvm`` runs ``bvm.py``'s cases).
 """

@@ -1,6 +1,6 @@
 """Timing helpers shared by the ``frontends``, ``sensors`` and ``vr`` benchmark modules.
 
-Private (the leading underscore keeps :func:`reports.bench.available_groups` from listing it).
+Private (the leading underscore keeps :func:`impep.reports.bench.available_groups` from listing it).
 """
 
 from __future__ import annotations

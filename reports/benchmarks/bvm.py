@@ -3,7 +3,7 @@
 Cases (``cases(quick)``):
 
 * ``step (N, 360, 90)`` for N = 10 and 40 (the thesis's real-time map and the Fig. 2.19
-  map): :func:`models.bvm.step` after warm-up (compile time reported separately), beside
+  map): :func:`impep.models.bvm.step` after warm-up (compile time reported separately), beside
   :func:`reference_step`, a straightforward NumPy implementation of the same equations on
   the ``(N, T, P, 2, 7)`` joint layout. Metrics: the memory-bandwidth bound (the ~120 bytes
   per cell a step must move at least, divided by a copy bandwidth measured in the same run),
@@ -17,7 +17,7 @@ The NumPy references are also the oracles of ``tests/models/test_bvm.py`` and
 
 Examples
 --------
->>> from models.bvm import BVMConfig, init_state, joint
+>>> from impep.models.bvm import BVMConfig, init_state, joint
 >>> cfg = BVMConfig(n_distance=2, rho_min=1.0, rho_max=2.0, d_theta_deg=90, d_phi_deg=90)
 >>> ll = np.zeros(cfg.shape, np.float32)
 >>> out = reference_step(cfg, np.asarray(joint(init_state(cfg))), ll, ll)
@@ -33,7 +33,7 @@ from concurrent.futures import ThreadPoolExecutor
 import jax
 import numpy as np
 
-from models.bvm import (
+from impep.models.bvm import (
     EVIDENCE_CLIP_NATS,
     VELOCITY_FLOOR,
     VELOCITY_OFFSETS,
@@ -44,8 +44,8 @@ from models.bvm import (
     step,
     step_into,
 )
-from models.exploration import gaze_target, uncertainty_interest
-from reports.bench import BenchCase
+from impep.models.exploration import gaze_target, uncertainty_interest
+from impep.reports.bench import BenchCase
 
 __all__ = [
     "cases",
@@ -64,7 +64,7 @@ def reference_step(cfg: BVMConfig, probabilities: np.ndarray, loglik_occupied,
                    loglik_empty, shift=(0, 0)) -> np.ndarray:
     """One BVM filter step written directly from eqs 2.12-2.15, in NumPy.
 
-    Same semantics as :func:`models.bvm.step` (antecedent ``a = c - v_k``, uniform
+    Same semantics as :func:`impep.models.bvm.step` (antecedent ``a = c - v_k``, uniform
     ``P(A)``, marginals of the antecedent, transition matrix ``T``, unknown prior beyond
     the borders, azimuth wrap, the same evidence clip and velocity floor), but on the
     ``(N, T, P, 2, 7)`` joint layout with ``np.roll`` / ``np.pad``, and with ``exp`` of the
@@ -229,7 +229,7 @@ def _map_config(n: int) -> BVMConfig:
 def _inputs(cfg: BVMConfig, seed: int = 0):
     """A non-trivial state (random joint distributions) and one step's log-likelihoods.
 
-    Built without calling :func:`models.bvm.step`, so that the first timed call of each case
+    Built without calling :func:`impep.models.bvm.step`, so that the first timed call of each case
     is the one that compiles (reported as ``compile_s``).
     """
     rng = np.random.default_rng(seed)
@@ -284,7 +284,7 @@ def _step_cases(n: int, with_variants: bool) -> list[BenchCase]:
     out = [BenchCase(
         name=f"step {cfg.shape}", group="bvm", run=run, reference=reference,
         reference_label=label, unit_label="step", metrics=metrics, target_ms=target,
-        notes=f"models.bvm.step, fresh output buffers each call; stretch target {stretch} ms",
+        notes=f"impep.models.bvm.step, fresh output buffers each call; stretch target {stretch} ms",
         params=params,
     )]
     if not with_variants:

@@ -1,10 +1,10 @@
 """``impep bench fit``: model-fitting costs (thesis sec. 3.2, ch. 5; issue "analysis").
 
 * ``hierarchical fit 12 subjects``: the two-stage hierarchical emcee fit of the bistable
-  observer (:func:`analysis.fit.fit_observer`) to a simulated 12-subject study, run on a dask
+  observer (:func:`impep.analysis.fit.fit_observer`) to a simulated 12-subject study, run on a dask
   ``LocalCluster`` of 2 worker processes (ours) against the same fit run serially (the
   reference); the ratio is the parallel speed-up. Results are identical (same seeds).
-* ``gaze_sequence_loglik``: one evaluation of :func:`models.hierarchy.gaze_sequence_loglik`
+* ``gaze_sequence_loglik``: one evaluation of :func:`impep.models.hierarchy.gaze_sequence_loglik`
   (jitted JAX) on a replay-sized problem against the same equations in NumPy (Beta
   log-densities of every level, log-softmax over cells, observed cells picked).
 """
@@ -16,13 +16,13 @@ import warnings
 import numpy as np
 from scipy import special
 
-from reports.bench import BenchCase
+from impep.reports.bench import BenchCase
 
 __all__ = ["cases", "numpy_sequence_loglik"]
 
 
 def numpy_sequence_loglik(params, U, Q, R, cells) -> float:
-    """:func:`models.hierarchy.gaze_sequence_loglik` written in NumPy (float64), the
+    """:func:`impep.models.hierarchy.gaze_sequence_loglik` written in NumPy (float64), the
     reference of the benchmark and of its accuracy metric."""
     clip = 1e-6
 
@@ -42,7 +42,7 @@ def numpy_sequence_loglik(params, U, Q, R, cells) -> float:
 
 
 def _study(n_subjects: int, seed: int):
-    from models.observers import BistableCoherenceObserver, ObserverTrial
+    from impep.models.observers import BistableCoherenceObserver, ObserverTrial
 
     population = BistableCoherenceObserver.population()
     rng = np.random.default_rng(seed)
@@ -55,8 +55,8 @@ def _study(n_subjects: int, seed: int):
 
 
 def _fit_case(quick: bool) -> BenchCase:
-    from analysis.fit import default_priors, fit_observer
-    from models.observers import BistableCoherenceObserver
+    from impep.analysis.fit import default_priors, fit_observer
+    from impep.models.observers import BistableCoherenceObserver
 
     data = _study(12, seed=1)
     names = ("coherence_bias", "horizontal_bias", "rightward_bias")
@@ -96,9 +96,9 @@ def _fit_case(quick: bool) -> BenchCase:
 def _loglik_case(quick: bool) -> BenchCase:
     import jax
 
-    from analysis.gaze import random_maps, simulate_gaze_sequence
-    from models.bvm import BVMConfig
-    from models.hierarchy import HierarchyParams, gaze_sequence_loglik
+    from impep.analysis.gaze import random_maps, simulate_gaze_sequence
+    from impep.models.bvm import BVMConfig
+    from impep.models.hierarchy import HierarchyParams, gaze_sequence_loglik
 
     # a replay-sized grid: 5 distances, 6 x 6 deg over +-90 / +-45 deg (thesis maps are
     # N = 10, 1 x 2 deg over 360 x 180 deg; this keeps the benchmark in memory)

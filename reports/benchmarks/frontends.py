@@ -2,7 +2,7 @@
 
 Cases (``cases(quick)``):
 
-* ``stereo sgbm|bm 640x480 64d`` -- :class:`models.frontends.stereo.StereoMatcher` (both views
+* ``stereo sgbm|bm 640x480 64d`` -- :class:`impep.models.frontends.stereo.StereoMatcher` (both views
   matched, left-right confidence, depth, cyclopean image) on the Middlebury motorcycle pair
   cropped to 640x480, beside a single OpenCV matcher call with its built-in left-right check
   (``disp12MaxDiff=1``, no confidence map). Target 66.7 ms (15 Hz, the thesis's rate).
@@ -10,7 +10,8 @@ Cases (``cases(quick)``):
   pixels with ground truth) for ours and for the reference; our CPU time per pair and the
   wall time of our two OpenCV matcher calls alone (the floor of a two-view check).
 * ``stereo population`` -- Henkel's coherence detection (eqs 2.1-2.2), no reference.
-* ``binaural 16ch 44.1k`` -- :func:`models.frontends.binaural.process_buffer` over 1 s of stereo
+* ``binaural 16ch 44.1k`` -- :func:`impep.models.frontends.binaural.process_buffer` over 1 s of
+  stereo
   noise in 50 ms buffers, serial and on all cores, beside a SciPy implementation of the
   cochlear stage alone (complex ``sosfilt`` per channel, NumPy hair cell, ``sosfilt``
   low-pass). Target 50 ms (20x real time). Metrics: the real-time factor and the CPU time per
@@ -35,18 +36,18 @@ import cv2
 import numpy as np
 import scipy.signal
 
-from models.bvm import BVMConfig
-from models.camera import StereoCameraModel
-from models.frontends.binaural import BinauralConfig, init_state, process_buffer
-from models.frontends.saliency import (
+from impep.models.bvm import BVMConfig
+from impep.models.camera import StereoCameraModel
+from impep.models.frontends.binaural import BinauralConfig, init_state, process_buffer
+from impep.models.frontends.saliency import (
     face_conspicuity,
     flow_conspicuity,
     itti_koch_conspicuity,
     project_to_grid,
 )
-from models.frontends.stereo import StereoMatcher, to_grey
-from reports.bench import BenchCase
-from reports.benchmarks._timing import cpu_ms, wall_ms
+from impep.models.frontends.stereo import StereoMatcher, to_grey
+from impep.reports.bench import BenchCase
+from impep.reports.benchmarks._timing import cpu_ms, wall_ms
 
 __all__ = ["cases", "stereo_pair", "cochlea_reference", "localisation_errors"]
 
@@ -217,8 +218,8 @@ def _saliency_cases(quick: bool) -> list[BenchCase]:
 @lru_cache(maxsize=2)
 def _localisation_setup(quick: bool, seed: int = 0):
     """A spherical-head HRIR set and its virtual calibration (cached: it takes a while)."""
-    from hardware.binaural_calibration import virtual_calibration
-    from stimuli.spatial import HRIRSet
+    from impep.hardware.binaural_calibration import virtual_calibration
+    from impep.stimuli.spatial import HRIRSet
 
     fs = 16000 if quick else 44100
     step_deg = 10 if quick else 5
@@ -233,9 +234,9 @@ def _localisation_setup(quick: bool, seed: int = 0):
 
 def _our_azimuth(left, right, fs, calibration) -> float:
     """The MAP azimuth (deg) of the most salient source of the last 0.25 s window."""
-    from hardware.binaural_calibration import processor_config
-    from models.frontends.binaural import analyse
-    from models.sensors.audition import sound_source_map
+    from impep.hardware.binaural_calibration import processor_config
+    from impep.models.frontends.binaural import analyse
+    from impep.models.sensors.audition import sound_source_map
 
     frames = analyse(left, right, fs, buffer_s=0.25, config=processor_config(calibration, fs))
     if not frames[-1].cues:
@@ -248,7 +249,7 @@ def localisation_errors(quick: bool, *, seed: int = 0) -> dict[str, float]:
     """Median frontal azimuth errors (deg) of ours and of pyroomacoustics SRP-PHAT."""
     import pyroomacoustics as pra
 
-    from stimuli.spatial import HEAD_RADIUS_M, render_binaural
+    from impep.stimuli.spatial import HEAD_RADIUS_M, render_binaural
 
     fs, head, calibration = _localisation_setup(quick, seed)
     rng = np.random.default_rng(seed + 1)
@@ -293,7 +294,7 @@ def _folded_error(estimate_deg: float, truth_deg: float) -> float:
 
 def _reflections(x, fs, head, position, room, theta, pra) -> np.ndarray:
     """Image sources of a shoebox room (order 3) rendered through the HRIR set."""
-    from stimuli.spatial import render_binaural
+    from impep.stimuli.spatial import render_binaural
 
     source = position + 2.0 * np.array([math.cos(theta), math.sin(theta), 0.0])
     shoebox = pra.ShoeBox(list(room), fs=fs, materials=pra.Material(0.3), max_order=3)
@@ -332,7 +333,7 @@ def cases(quick: bool) -> list[BenchCase]:
 
     def one_localisation():
         fs, head, calibration = _localisation_setup(quick)
-        from stimuli.spatial import render_binaural
+        from impep.stimuli.spatial import render_binaural
 
         x = np.random.default_rng(5).standard_normal(fs // 2) * 0.05
         ears = render_binaural(x, fs, math.radians(30.0), 0.0, method=head)

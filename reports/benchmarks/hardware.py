@@ -2,16 +2,16 @@
 
 Cases (``cases(quick)``):
 
-* ``MTData2 batch decode``: :func:`hardware.xsens.decode_mtdata2_batch` on a recording of
+* ``MTData2 batch decode``: :func:`impep.hardware.xsens.decode_mtdata2_batch` on a recording of
   ``n`` MTi messages (packet counter, sample time, acceleration, rate of turn, magnetic field,
   quaternion, status word; 83 bytes each) beside :func:`naive_mtdata2`, the textbook decoder
   that walks every message and unpacks every field with ``struct`` into Python objects. Metric:
   messages per second of ours, and the largest difference between the two decodings (0).
-* ``Xbus stream parse``: :class:`hardware.xsens.MTStreamParser` reassembling the same
+* ``Xbus stream parse``: :class:`impep.hardware.xsens.MTStreamParser` reassembling the same
   recording from 4 kB reads with 3 % garbage bytes between messages (what a serial link after
   a baud glitch looks like), beside :func:`naive_stream`, a byte-at-a-time state machine.
   Metric: MB/s, and whether both recover every message.
-* ``Dynamixel CRC-16``: :func:`hardware.pan_tilt.crc16` on 1 kB, beside a bit-wise CRC (the
+* ``Dynamixel CRC-16``: :func:`impep.hardware.pan_tilt.crc16` on 1 kB, beside a bit-wise CRC (the
   loop the ROBOTIS manual's table replaces). Metric: MB/s.
 
 A 400 Hz MTi produces 400 messages per second; the targets say how much headroom remains.
@@ -29,14 +29,14 @@ import struct
 
 import numpy as np
 
-from hardware.pan_tilt import crc16
-from hardware.xsens import (
+from impep.hardware.pan_tilt import crc16
+from impep.hardware.xsens import (
     MID,
     MTStreamParser,
     decode_mtdata2_batch,
     encode_message,
 )
-from reports.bench import BenchCase
+from impep.reports.bench import BenchCase
 
 __all__ = ["bitwise_crc16", "cases", "mti_recording", "naive_mtdata2", "naive_stream"]
 

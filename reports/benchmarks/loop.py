@@ -7,7 +7,7 @@ sec. 5.3.4) and 6-10 Hz for entropy-based exploration alone (sec. 4.3); impep's 
 
 The measurements of a closed-loop run of the simulated head in the ``two-speakers`` room
 (320 x 240 stereo at 15 Hz, 44.1 kHz audio in 50 ms buffers, 100 Hz IMU, session 1's
-camera and map) are recorded once, then replayed through :func:`models.perception.perceive`:
+camera and map) are recorded once, then replayed through :func:`impep.models.perception.perceive`:
 one timed call is one simulated second (20 BVM steps: every front-end, sensor model, the BVM
 step with its egomotion shift, U/Q/R, the gaze posterior and the fixation logic). The
 simulator's rendering is not timed: on the head the frames come from the cameras. The metrics
@@ -22,10 +22,10 @@ import time
 
 import numpy as np
 
-from models.bvm import BVMConfig
-from models.camera import StereoCameraModel
-from models.hierarchy import HierarchyParams
-from models.perception import (
+from impep.models.bvm import BVMConfig
+from impep.models.camera import StereoCameraModel
+from impep.models.hierarchy import HierarchyParams
+from impep.models.perception import (
     HEAD_AXES_IMU,
     STAGES,
     Measurements,
@@ -35,7 +35,7 @@ from models.perception import (
     init_perception,
     perceive,
 )
-from reports.bench import BenchCase
+from impep.reports.bench import BenchCase
 
 __all__ = ["cases", "record_run"]
 
@@ -46,11 +46,11 @@ STEP_S = 0.05
 
 def _calibration(fs: float, seed: int):
     """The simulator's binaural calibration on a 10 x 10 degree auditory grid (sec. 4.2.3),
-    the recipe of ``experiments.active_perception.simulator_calibration`` (which this layer
+    the recipe of ``impep.experiments.active_perception.simulator_calibration`` (which this layer
     cannot import)."""
-    from hardware.binaural_calibration import collect_measurements, fit_calibration
-    from models.frontends.binaural import BinauralConfig
-    from stimuli.spatial import render_binaural
+    from impep.hardware.binaural_calibration import collect_measurements, fit_calibration
+    from impep.models.frontends.binaural import BinauralConfig
+    from impep.stimuli.spatial import render_binaural
 
     grid = BVMConfig(n_distance=1, rho_min=0.5, rho_max=3.0, d_theta_deg=10.0, d_phi_deg=10.0,
                      phi_range_deg=(-20.0, 20.0), log_unit=0.01)
@@ -83,8 +83,8 @@ def _config(hierarchy: HierarchyParams, saliency: tuple[str, ...], calibration):
 
 def record_run(config: PerceptionConfig, seconds: float, *, scenario: str = "two-speakers"):
     """Closed-loop measurements of the simulated head: one :class:`Measurements` per step."""
-    from hardware.sim import SimulatedHead
-    from stimuli.vr import load_scenario
+    from impep.hardware.sim import SimulatedHead
+    from impep.stimuli.vr import load_scenario
 
     sim = SimulatedHead(load_scenario(scenario, seed=SEED), camera=config.camera, seed=SEED)
     state = init_perception(config)

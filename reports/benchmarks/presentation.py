@@ -25,7 +25,7 @@ import subprocess
 import sys
 from typing import Any
 
-from reports.bench import BenchCase
+from impep.reports.bench import BenchCase
 
 __all__ = ["cases", "PEER_NUMBERS"]
 
@@ -42,7 +42,7 @@ PEER_NUMBERS = {
 
 
 def _measure(backend: str, seconds: float, keys: int) -> dict[str, Any]:
-    out = subprocess.run([sys.executable, "-m", "experiments.presentation.measure", backend,
+    out = subprocess.run([sys.executable, "-m", "impep.experiments.presentation.measure", backend,
                           "--seconds", str(seconds), "--keys", str(keys)],
                          capture_output=True, text=True, timeout=300)
     if out.returncode != 0:

@@ -24,21 +24,21 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 from scipy.stats import norm
 
-from models.bvm import BVMConfig
-from models.camera import StereoCameraModel
-from models.sensors.audition import (
+from impep.models.bvm import BVMConfig
+from impep.models.camera import StereoCameraModel
+from impep.models.sensors.audition import (
     binaural_loglik,
     spherical_head_calibration,
     spherical_head_cues,
 )
-from models.sensors.vestibular import (
+from impep.models.sensors.vestibular import (
     VestibularFilter,
     synthetic_rotation_imu,
     ypr_from_rotation,
 )
-from models.sensors.vision import depth_to_loglik, depth_to_loglik_reference
-from reports.bench import BenchCase
-from reports.benchmarks._timing import cpu_ms
+from impep.models.sensors.vision import depth_to_loglik, depth_to_loglik_reference
+from impep.reports.bench import BenchCase
+from impep.reports.benchmarks._timing import cpu_ms
 
 __all__ = ["cases"]
 

@@ -22,11 +22,17 @@ import numpy as np
 import scipy.signal
 import scipy.special
 
-from reports.bench import BenchCase
-from stimuli.audio import THESIS_THETA0, PannedNoiseParams, panned_noise, tangent_law_gains
-from stimuli.display import Display
-from stimuli.gratings import ApertureArrayParams, aperture_array, plaid
-from stimuli.spatial import HRIRSet, ear_delays, head_shadow_alpha, lateral_angle, render_binaural
+from impep.reports.bench import BenchCase
+from impep.stimuli.audio import THESIS_THETA0, PannedNoiseParams, panned_noise, tangent_law_gains
+from impep.stimuli.display import Display
+from impep.stimuli.gratings import ApertureArrayParams, aperture_array, plaid
+from impep.stimuli.spatial import (
+    HRIRSet,
+    ear_delays,
+    head_shadow_alpha,
+    lateral_angle,
+    render_binaural,
+)
 
 __all__ = ["cases"]
 

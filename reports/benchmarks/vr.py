@@ -20,13 +20,13 @@ import math
 
 import numpy as np
 
-from models.bvm import BVMConfig
-from models.camera import StereoCameraModel
-from reports.bench import BenchCase
-from reports.benchmarks._timing import cpu_ms
-from stimuli.vr import HeadPose, World, camera_frames, load_scenario, render_stereo
-from stimuli.vr.occupancy import ground_truth_occupancy
-from stimuli.vr.sound import render_ears
+from impep.models.bvm import BVMConfig
+from impep.models.camera import StereoCameraModel
+from impep.reports.bench import BenchCase
+from impep.reports.benchmarks._timing import cpu_ms
+from impep.stimuli.vr import HeadPose, World, camera_frames, load_scenario, render_stereo
+from impep.stimuli.vr.occupancy import ground_truth_occupancy
+from impep.stimuli.vr.sound import render_ears
 
 __all__ = ["cases"]
 
@@ -156,7 +156,7 @@ def cases(quick: bool) -> list[BenchCase]:
         notes="objects and room surfaces, 3 x 3 rays per cell"))
 
     def simulated_second():
-        from hardware.sim import SimulatedHead
+        from impep.hardware.sim import SimulatedHead
 
         sim = SimulatedHead(world, camera=small)
         sim.head.command(math.radians(22.0), 0.0)

@@ -6,32 +6,32 @@ speakers. Here one scene drives both, so a robot and a person see and hear the s
 
 Layout
 ------
-:mod:`~stimuli.vr.scene`
+:mod:`~impep.stimuli.vr.scene`
     The validated scene schema (pydantic) and :func:`load_scene` for TOML files.
-:mod:`~stimuli.vr.scenarios`
+:mod:`~impep.stimuli.vr.scenarios`
     The thesis's named scenarios (:func:`scenario_names`, :func:`load_scenario`).
-:mod:`~stimuli.vr.pose`
+:mod:`~impep.stimuli.vr.pose`
     Head, eye and camera poses (:class:`HeadPose`, :func:`camera_frames`).
-:mod:`~stimuli.vr.motion`
+:mod:`~impep.stimuli.vr.motion`
     Trajectories (waypoints at a speed) and where things are at time t.
-:mod:`~stimuli.vr.world`
+:mod:`~impep.stimuli.vr.world`
     A scene compiled for evaluation: solids, labels, people's bodies, source positions.
-:mod:`~stimuli.vr.primitives`
+:mod:`~impep.stimuli.vr.primitives`
     Convex solids with analytic ray intervals (shared by rendering and occupancy).
-:mod:`~stimuli.vr.textures`
+:mod:`~impep.stimuli.vr.textures`
     Procedural textures and the face texture.
-:mod:`~stimuli.vr.render`
+:mod:`~impep.stimuli.vr.render`
     Textured stereo pairs with ground-truth depth (:func:`render_stereo`).
-:mod:`~stimuli.vr.sound`
+:mod:`~impep.stimuli.vr.sound`
     Binaural microphone signals (:func:`render_ears`).
-:mod:`~stimuli.vr.imu`
+:mod:`~impep.stimuli.vr.imu`
     Gyro, accelerometer and magnetometer readings from a head trajectory.
-:mod:`~stimuli.vr.occupancy`
+:mod:`~impep.stimuli.vr.occupancy`
     Ground-truth occupancy on a BVM grid (:func:`ground_truth_occupancy`).
 
 Examples
 --------
->>> from models.camera import StereoCameraModel
+>>> from impep.models.camera import StereoCameraModel
 >>> scene = load_scenario("two-speakers")
 >>> pair = render_stereo(scene, HeadPose(position=(0.0, 1.45, 0.0)), 0.0,
 ...                      StereoCameraModel(width=80, height=60, focal_px=75.0))

@@ -7,7 +7,7 @@ An IMU rigidly mounted on the head measures, in its own sensor frame,
   gravity ``g = (0, -9.81, 0)`` (world Y up), so a sensor at rest reads ``+9.81`` along its up
   axis. The thesis's eq. 2.8 writes the gravito-inertial acceleration ``F = Theta^-1 (G - A)``,
   the same vector with the opposite sign; impep follows the convention of
-  :class:`hardware.interfaces.ImuSample` and of real accelerometers (+g up at rest);
+  :class:`impep.hardware.interfaces.ImuSample` and of real accelerometers (+g up at rest);
 * optionally the unit earth magnetic field (north along world +Z, dipping by the inclination).
 
 Each sensor adds white Gaussian noise of standard deviation ``*_noise_std`` (the thesis's
@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from models.errors import ConfigError, check_range
+from impep.models.errors import ConfigError, check_range
 
 __all__ = [
     "GRAVITY_M_S2",

@@ -1,18 +1,18 @@
 """Where things are at time t: trajectories, carrier poses and sound-source positions.
 
-A :class:`~stimuli.vr.scene.Trajectory` (waypoints walked at a constant speed, with a start
+A :class:`~impep.stimuli.vr.scene.Trajectory` (waypoints walked at a constant speed, with a start
 time, dwell at each waypoint and a once/loop/pingpong mode) becomes a piecewise-linear keyframe
 path, :class:`Path`, evaluated exactly (no numerical integration) and vectorised over time, so
 the renderer, the occupancy ground truth and the per-sample audio all see one motion.
 
-Orientation of objects follows :func:`stimuli.vr.pose.head_rotation` with their
+Orientation of objects follows :func:`impep.stimuli.vr.pose.head_rotation` with their
 ``yaw_deg, pitch_deg, roll_deg``; a person turns about the vertical only: toward the observing
 head (``facing = "head"``), along the direction of travel (``"walking"``; while standing still
 the last heading is kept) or to a fixed yaw.
 
 Examples
 --------
->>> from stimuli.vr.scene import Trajectory
+>>> from impep.stimuli.vr.scene import Trajectory
 >>> path = Path.from_trajectory(Trajectory(waypoints=[(0, 0, 1), (1, 0, 1)], speed_m_s=0.5,
 ...                                        start_s=2.0, mode="pingpong"))
 >>> [float(x) for x in path.position([0.0, 3.0, 4.0, 5.0])[:, 0]]

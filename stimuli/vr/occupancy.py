@@ -1,14 +1,14 @@
 """Ground-truth occupancy of a virtual room on a BVM grid (thesis sec. 2.3.1, Figs 2.9-2.10).
 
 To evaluate a Bayesian Volumetric Map against the world it was built from, each log-spherical
-cell of a :class:`models.bvm.BVMConfig` (in the egocentric frame of a head pose: X left, Y up,
+cell of a :class:`impep.models.bvm.BVMConfig` (in the egocentric frame of a head pose: X left, Y up,
 Z forward from the cyclopean point, rotated with the head but not with eye gaze) is marked
 with the fraction of its volume that objects fill.
 
 The fraction is computed along lines of sight, exactly in distance and sampled in direction:
 every angular cell is crossed by ``samples x samples`` rays through its stratified
 sub-directions (centres of a ``samples x samples`` split of its azimuth and elevation span);
-each solid's interval ``[t_in, t_out]`` along a ray (:mod:`stimuli.vr.primitives`) is
+each solid's interval ``[t_in, t_out]`` along a ray (:mod:`impep.stimuli.vr.primitives`) is
 intersected with every distance cell ``]rho_k, rho_{k+1}]``. Weighting each ray by the solid
 angle of its sub-cell (``cos(phi)``) and each overlap by ``rho^2 d rho`` gives the cell's filled
 volume fraction. With ``samples`` rays per axis the angular error is at most half a sub-cell.
@@ -19,8 +19,8 @@ inner surfaces (what a sensor sees there is occupied); ``include_room=False`` le
 Examples
 --------
 >>> import numpy as np
->>> from models.bvm import BVMConfig
->>> from stimuli.vr.scene import scene_from_dict
+>>> from impep.models.bvm import BVMConfig
+>>> from impep.stimuli.vr.scene import scene_from_dict
 >>> scene = scene_from_dict({"objects": [{"name": "ball", "shape": "sphere",
 ...                                       "position": [0.0, 1.45, 1.5], "radius": 0.2}]})
 >>> cfg = BVMConfig(n_distance=10, rho_min=1.0, rho_max=2.5, d_theta_deg=2, d_phi_deg=2)
@@ -36,8 +36,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from models.bvm import BVMConfig
-from models.errors import ConfigError, check_range
+from impep.models.bvm import BVMConfig
+from impep.models.errors import ConfigError, check_range
 
 from .pose import HeadPose
 from .primitives import Primitive

@@ -2,7 +2,7 @@
 
 World frame
 -----------
-A room's world frame uses the same axes as the egocentric frame of :mod:`models.frames`
+A room's world frame uses the same axes as the egocentric frame of :mod:`impep.models.frames`
 (X to the left, Y up, Z forward; metres), with the floor at the room's lowest Y. A head pose puts
 the *cyclopean point* (midway between the cameras or eyes, the egocentric origin of Fig. 2.4)
 at ``position`` and orients the head by
@@ -25,7 +25,7 @@ Fig. 6.1) turns the whole virtual stereo rig about the cyclopean point, which ke
 rectified so the same stereo front-end reads it. With vergence ``v`` each camera additionally
 turns toward the midline by ``v / 2`` about its own vertical axis (left camera by ``-v / 2``,
 right by ``+v / 2``). Optical centres sit at ``position + R_view @ (+-baseline / 2, 0, 0)``
-(left camera at ``+b/2``, as in :class:`models.camera.StereoCameraModel`).
+(left camera at ``+b/2``, as in :class:`impep.models.camera.StereoCameraModel`).
 
 Examples
 --------
@@ -45,8 +45,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from models.camera import StereoCameraModel, View
-from models.errors import ConfigError, check_range
+from impep.models.camera import StereoCameraModel, View
+from impep.models.errors import ConfigError, check_range
 
 __all__ = [
     "HeadPose",

@@ -225,7 +225,8 @@ class Primitive:
     material : Material
         Surface appearance.
     label : int
-        Which scene object this is part of (0 is the room; see :class:`stimuli.vr.world.World`).
+        Which scene object this is part of (0 is the room; see
+        :class:`impep.stimuli.vr.world.World`).
     texture_offset : ndarray, shape (2,)
         Offset (metres) of the pattern, so equal materials on different solids differ.
     velocity : ndarray, shape (3,)

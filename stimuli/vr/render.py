@@ -1,9 +1,9 @@
 """Textured stereo images with ground-truth depth from a head pose (thesis Fig. 2.4, sec. 6.2.1).
 
-A ray caster: one ray per pixel centre of a :class:`models.camera.StereoCameraModel` view,
-placed by :func:`stimuli.vr.pose.camera_frames` (frontoparallel, verged, or turned by
+A ray caster: one ray per pixel centre of a :class:`impep.models.camera.StereoCameraModel` view,
+placed by :func:`impep.stimuli.vr.pose.camera_frames` (frontoparallel, verged, or turned by
 eye-in-head gaze). Every ray gets the distance at which it leaves the room box (walls, floor,
-ceiling); every solid (:mod:`stimuli.vr.primitives`) is intersected analytically, but only by
+ceiling); every solid (:mod:`impep.stimuli.vr.primitives`) is intersected analytically, but only by
 the rays of the pixel rectangle its bounds cover, and a z-buffer keeps the nearest hit. The
 rectangle is the intersection of two conservative bounds: the projection of the solid's
 oriented bounding box (the hull of its 8 projected corners, when all are in front of the
@@ -13,8 +13,8 @@ camera's vertical axis that touch a sphere of radius ``r`` whose centre is at ho
 columns ``u = cx - f tan(angle)``; likewise rows).
 
 Shading is Lambertian under one directional light plus ambient light, on procedural textures
-(:mod:`stimuli.vr.textures`); heads show a photographic face. The *depth map* follows
-:mod:`models.camera`: the Z coordinate, in the view's own camera frame, of the surface point
+(:mod:`impep.stimuli.vr.textures`); heads show a photographic face. The *depth map* follows
+:mod:`impep.models.camera`: the Z coordinate, in the view's own camera frame, of the surface point
 each pixel sees (metres, NaN where nothing is seen), so that for a frontoparallel pair
 ``disparity = f b / depth`` holds exactly.
 
@@ -22,8 +22,9 @@ Implementation (float32, structure of arrays). A pixel's ray is ``o + z R (a, b,
 ``(a, b) = (-(u - cx) / f, -(v - cy) / f)``, so the ray parameter is the depth ``Z`` itself and
 the z-buffer is the depth map. Three Numba kernels do the per-pixel work, each a scalar
 restatement, operation by operation in float32, of the vectorised functions the rest of
-:mod:`stimuli.vr` uses (:func:`stimuli.vr.primitives.local_intervals`,
-:func:`~stimuli.vr.primitives.local_surface`, :func:`stimuli.vr.textures.shade`), pinned to
+:mod:`impep.stimuli.vr` uses (:func:`impep.stimuli.vr.primitives.local_intervals`,
+:func:`~impep.stimuli.vr.primitives.local_surface`, :func:`impep.stimuli.vr.textures.shade`),
+pinned to
 them bit for bit in the tests: the room pass (where each ray leaves the room box), the solid
 pass (every (pixel, solid) pair of each solid's rectangle, in solid order: entry depths into
 the z-buffer, then the pairs whose depth equals the final z-buffer value write their surface
@@ -36,8 +37,8 @@ Faces are shaded afterwards on their pixels with :func:`face_albedo`.
 Examples
 --------
 >>> import numpy as np
->>> from models.camera import StereoCameraModel
->>> from stimuli.vr.scene import scene_from_dict
+>>> from impep.models.camera import StereoCameraModel
+>>> from impep.stimuli.vr.scene import scene_from_dict
 >>> scene = scene_from_dict({"room": {"min_corner": [-2, 0, -1], "max_corner": [2, 3, 3]}})
 >>> cam = StereoCameraModel(width=64, height=48, focal_px=60.0, baseline_m=0.1)
 >>> pair = render_stereo(scene, HeadPose(position=(0.0, 1.5, 0.0)), 0.0, cam)
@@ -57,8 +58,8 @@ from functools import lru_cache
 import numba
 import numpy as np
 
-from models.camera import StereoCameraModel
-from models.errors import ConfigError, check_range
+from impep.models.camera import StereoCameraModel
+from impep.models.errors import ConfigError, check_range
 
 from .pose import CameraFrame, HeadPose, camera_frames
 from .primitives import Primitive
@@ -126,7 +127,7 @@ class ViewRender:
         Distance along the ray from the optical centre, metres; NaN where nothing is seen.
     labels : ndarray, (height, width) int16
         Which scene object each pixel sees: 0 the room, ``k`` the k-th entry of
-        :attr:`stimuli.vr.world.World.labels`, -1 nothing.
+        :attr:`impep.stimuli.vr.world.World.labels`, -1 nothing.
     """
 
     image: np.ndarray
@@ -166,7 +167,7 @@ class StereoRender:
 
 
 DEFAULT_CAMERA = StereoCameraModel()
-"""The default 640 x 480 pair of :mod:`models.camera`."""
+"""The default 640 x 480 pair of :mod:`impep.models.camera`."""
 
 
 @dataclass(frozen=True)
@@ -475,7 +476,7 @@ def _nan_min(a, b):  # pragma: no cover - numba
 
 @numba.njit(inline="always")
 def _interval(o0, o1, o2, d0, d1, d2, q0, q1, q2, h0, h1, h2):  # pragma: no cover - numba
-    """:func:`stimuli.vr.primitives.local_intervals` for one float32 ray and solid."""
+    """:func:`impep.stimuli.vr.primitives.local_intervals` for one float32 ray and solid."""
     one = np.float32(1.0)
     dd = d0 * d0 + d1 * d1 + d2 * d2
     t_c = -(o0 * d0 + o1 * d1 + o2 * d2) / (dd if dd > 0 else one)
@@ -513,7 +514,7 @@ def _interval(o0, o1, o2, d0, d1, d2, q0, q1, q2, h0, h1, h2):  # pragma: no cov
 
 @numba.njit(inline="always")
 def _surface(p0, p1, p2, q0, q1, q2, h0, h1, h2, uv_radius):  # pragma: no cover - numba
-    """:func:`stimuli.vr.primitives.local_surface` for one float32 point."""
+    """:func:`impep.stimuli.vr.primitives.local_surface` for one float32 point."""
     one, zero = np.float32(1.0), np.float32(0.0)
     s0, s1, s2 = q0 * q0, q1 * q1, q2 * q2
     on_quadric = np.sqrt(p0 * p0 * s0 + p1 * p1 * s1 + p2 * p2 * s2)
@@ -540,7 +541,7 @@ def _surface(p0, p1, p2, q0, q1, q2, h0, h1, h2, uv_radius):  # pragma: no cover
 
 @numba.njit(inline="always")
 def _atan2(y, x):  # pragma: no cover - numba
-    """:func:`stimuli.vr.primitives.fast_atan2` for one float32 pair."""
+    """:func:`impep.stimuli.vr.primitives.fast_atan2` for one float32 pair."""
     ax, ay = abs(x), abs(y)
     big = max(ax, ay)
     ratio = min(ax, ay) / (big if big > 0 else np.float32(1.0))
@@ -561,7 +562,7 @@ def _shade_pixels(d, normals, distance, length, row, u, v, inv_focal, light, amb
                   brightness):  # pragma: no cover - compiled by numba
     """Lambertian shading of every pixel on its material's texture, one pass (8-bit RGB).
 
-    Per pixel, float32 operation by operation as :func:`stimuli.vr.textures.shade` and the
+    Per pixel, float32 operation by operation as :func:`impep.stimuli.vr.textures.shade` and the
     lighting of :func:`render_views` (the tests pin the two): the footprint ``distance / f``
     over the cosine of incidence picks the noise stack's blur level; the value noise is read
     bilinearly (periodic tile); checkers and stripes are box-filtered square waves mixed with
@@ -623,7 +624,7 @@ def _max32(a, b):  # pragma: no cover - numba
 
 @numba.njit(inline="always")
 def _square_wave(x, width):  # pragma: no cover - numba
-    """``stimuli.vr.textures._square_wave`` for one float32 value."""
+    """``impep.stimuli.vr.textures._square_wave`` for one float32 value."""
     w = _max32(width, np.float32(1e-6))
     return (_square_integral(x + np.float32(0.5) * w)
             - _square_integral(x - np.float32(0.5) * w)) / w
@@ -646,7 +647,7 @@ def render_views(world: World | Scene, frames: Sequence[CameraFrame],
         The scene (a Scene is compiled on the fly).
     frames : sequence of CameraFrame
         Optical centres and world-from-camera rotations
-        (:func:`stimuli.vr.pose.camera_frames`).
+        (:func:`impep.stimuli.vr.pose.camera_frames`).
     camera : StereoCameraModel
         Intrinsics (the baseline is already in the frames).
     t : float

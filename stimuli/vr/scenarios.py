@@ -49,7 +49,7 @@ from typing import Any
 
 import numpy as np
 
-from models.errors import ConfigError
+from impep.models.errors import ConfigError
 
 from .scene import Scene, scene_from_dict
 

@@ -8,10 +8,10 @@ textured head), sound sources attached to objects or people with their signals a
 schedules, the acoustics, and the base pose of the observing head.
 
 Scenes are pydantic models (frozen, unknown fields rejected) and load from TOML with
-:func:`load_scene`; every invalid field raises :class:`models.errors.ConfigError` naming the
+:func:`load_scene`; every invalid field raises :class:`impep.models.errors.ConfigError` naming the
 field (``objects[1].radius``), the value and the rule. Units are SI; angles in a field whose
 name ends in ``_deg`` are degrees. Coordinates are in the room's world frame (X left, Y up,
-Z forward, metres; :mod:`stimuli.vr.pose`).
+Z forward, metres; :mod:`impep.stimuli.vr.pose`).
 
 A minimal scene file::
 
@@ -42,7 +42,7 @@ Examples
 ...                                "radius": -1}]})
 Traceback (most recent call last):
 ...
-models.errors.ConfigError: scene: objects[0].radius: Input should be greater than 0 (got -1)
+impep.models.errors.ConfigError: scene: objects[0].radius: Input should be greater than 0 (got -1)
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from models.errors import ConfigError
+from impep.models.errors import ConfigError
 
 __all__ = [
     "Vec3",

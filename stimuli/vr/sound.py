@@ -5,7 +5,7 @@ noise, a tone, white/pink noise, or the user's WAV file) at ``level_db_spl`` (RM
 field) while its schedule is on. Each source, and optionally its six first-order image sources
 in the room's walls, floor and ceiling (Allen & Berkley's image method, pressure reflection
 coefficient ``wall_reflection``), reaches the ears through
-:func:`stimuli.spatial.render_binaural`: propagation delay ``r / c`` and ``1 / r`` attenuation
+:func:`impep.stimuli.spatial.render_binaural`: propagation delay ``r / c`` and ``1 / r`` attenuation
 per sample (so moving sources and a turning head give Doppler shifts and smoothly varying
 cues), the spherical-head ITD (Woodworth; positive when the left ear leads, a source at
 ``theta > 0``) and frequency-dependent ILD (Brown & Duda's head shadow), or an HRIR set when
@@ -26,7 +26,7 @@ filter delays, and only its own samples are kept.
 Examples
 --------
 >>> import numpy as np
->>> from stimuli.vr.scene import scene_from_dict
+>>> from impep.stimuli.vr.scene import scene_from_dict
 >>> scene = scene_from_dict({"sources": [{"name": "tone", "position": [1.0, 1.45, 1.0],
 ...     "signal": {"kind": "tone", "frequency_hz": 500.0}, "level_db_spl": 70.0}],
 ...     "acoustics": {"ambient_noise_db_spl": None}})
@@ -45,8 +45,8 @@ from pathlib import Path
 import numpy as np
 import scipy.signal
 
-from models.errors import ConfigError, DataError, check_range
-from stimuli.spatial import HEAD_RADIUS_M, HRIRSet, render_binaural
+from impep.models.errors import ConfigError, DataError, check_range
+from impep.stimuli.spatial import HEAD_RADIUS_M, HRIRSet, render_binaural
 
 from .pose import HeadPose
 from .scene import NoiseSignal, Scene, SoundSource, SpeechSignal, ToneSignal, WavSignal

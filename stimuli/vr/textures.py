@@ -1,6 +1,6 @@
 """Procedural surface textures for the virtual rooms (stereo matching needs texture).
 
-A rectified stereo matcher (sec. 2.2.2, the ``models.frontends.stereo`` front-end) finds
+A rectified stereo matcher (sec. 2.2.2, the ``impep.models.frontends.stereo`` front-end) finds
 disparities only where the image has texture, and finds wrong ones where a pattern repeats, so
 every surface of a virtual room carries band-limited value noise: alone (``"noise"``) or mixed
 over a checker, stripes or a plain colour. People's heads carry the photographic face of
@@ -16,7 +16,7 @@ would differ between the two cameras. Lookups are bilinear and fully vectorised.
 Examples
 --------
 >>> import numpy as np
->>> from stimuli.vr.scene import Material
+>>> from impep.stimuli.vr.scene import Material
 >>> rgb = albedo(Material(pattern="checker", colour=(1, 1, 1), colour2=(0, 0, 0), noise=0.0,
 ...                       scale_m=1.0), np.array([0.5, 1.5]), np.array([0.5, 0.5]),
 ...              footprint=np.full(2, 1e-3))

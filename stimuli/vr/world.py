@@ -1,8 +1,9 @@
 """A scene compiled for evaluation at any time: solids, labels, people's bodies, source positions.
 
-:class:`World` turns a validated :class:`~stimuli.vr.scene.Scene` into what the renderer, the
+:class:`World` turns a validated :class:`~impep.stimuli.vr.scene.Scene` into what the renderer, the
 ground-truth occupancy and the binaural renderer need at time ``t``: the list of convex
-:class:`~stimuli.vr.primitives.Primitive` solids (each object is one; each person is seven), the
+:class:`~impep.stimuli.vr.primitives.Primitive` solids (each object is one; each person is seven),
+the
 label of every solid (label 0 is the room, label ``k >= 1`` the k-th of ``objects`` then
 ``people``), and the world position of every sound source (vectorised over time, for
 per-sample audio).
@@ -20,7 +21,7 @@ A person's sound source sits at the mouth, 9 cm in front of and 4 cm below the h
 
 Examples
 --------
->>> from stimuli.vr.scene import scene_from_dict
+>>> from impep.stimuli.vr.scene import scene_from_dict
 >>> world = World(scene_from_dict({"people": [{"name": "p", "position": [0.0, 0.0, 2.0]}],
 ...                                "sources": [{"name": "v", "attach": "p",
 ...                                             "signal": {"kind": "tone", "frequency_hz": 440}}]}))
@@ -128,7 +129,7 @@ class World:
         try:
             return self._label[name]
         except KeyError:
-            from models.errors import ConfigError
+            from impep.models.errors import ConfigError
 
             raise ConfigError(f"no object or person named {name!r}; known: "
                               f"{self.labels}") from None
@@ -228,7 +229,7 @@ def schedule_gain(source: SoundSource, t) -> np.ndarray:
 
     Examples
     --------
-    >>> from stimuli.vr.scene import SoundSource, ToneSignal
+    >>> from impep.stimuli.vr.scene import SoundSource, ToneSignal
     >>> s = SoundSource(name="s", position=(0, 1, 1), signal=ToneSignal(frequency_hz=100),
     ...                 schedule=[(1.0, 2.0)], ramp_s=0.1)
     >>> schedule_gain(s, [0.5, 1.05, 1.5, 2.5]).round(3).tolist()

@@ -8,18 +8,18 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from analysis.compare import (
+from impep.analysis.compare import (
     exceedance_probabilities,
     fit_models,
     information_criteria,
     model_levels,
     random_effects_bms,
 )
-from analysis.gaze import random_maps, simulate_gaze_sequence
-from analysis.mcmc import ConvergenceWarning
-from models.bvm import BVMConfig
-from models.errors import ConfigError
-from models.hierarchy import Beta, HierarchyParams
+from impep.analysis.gaze import random_maps, simulate_gaze_sequence
+from impep.analysis.mcmc import ConvergenceWarning
+from impep.models.bvm import BVMConfig
+from impep.models.errors import ConfigError
+from impep.models.hierarchy import Beta, HierarchyParams
 
 CFG = BVMConfig(n_distance=2, rho_min=0.5, rho_max=5.0, d_theta_deg=30.0, d_phi_deg=30.0)
 

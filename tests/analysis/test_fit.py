@@ -11,10 +11,10 @@ from hypothesis import given
 from hypothesis import strategies as st
 from scipy import integrate, stats
 
-from analysis.fit import default_priors, fit_observer
-from analysis.mcmc import ConvergenceWarning, ParameterSpace, _fast_logpdf, sample
-from models.errors import ConfigError
-from models.observers import (
+from impep.analysis.fit import default_priors, fit_observer
+from impep.analysis.mcmc import ConvergenceWarning, ParameterSpace, _fast_logpdf, sample
+from impep.models.errors import ConfigError
+from impep.models.observers import (
     BistableCoherenceObserver,
     BistableCoherenceParams,
     ObserverTrial,
@@ -135,7 +135,7 @@ def test_dask_local_cluster_gives_the_serial_results():
 def _context_study(population: PopulationDistribution, n: int, seed: int):
     """A simulated first context experiment (sec. 3.2.2): per subject 60 trials of alternating
     panned sound, visual context left / right / none on the -45/+45 gratings."""
-    from models.observers import AudioVisualDirectionObserver
+    from impep.models.observers import AudioVisualDirectionObserver
 
     t = np.arange(0.0, 30.0 + 0.025, 0.05)
     theta0 = math.atan2(28.0, 36.0)
@@ -160,8 +160,8 @@ def _context_study(population: PopulationDistribution, n: int, seed: int):
 
 
 def test_recovery_population_varies_only_the_fitted_parameters():
-    from analysis.fit import DEFAULT_FREE, EXACT_HELD, recovery_population
-    from models.observers import AudioVisualDirectionObserver
+    from impep.analysis.fit import DEFAULT_FREE, EXACT_HELD, recovery_population
+    from impep.models.observers import AudioVisualDirectionObserver
 
     population = recovery_population("audiovisual")
     default = AudioVisualDirectionObserver.population()
@@ -180,8 +180,8 @@ def test_recovery_population_varies_only_the_fitted_parameters():
 
 
 def test_batched_subject_likelihood_equals_the_scalar_one():
-    from analysis.fit import _batched
-    from models.observers import AudioVisualDirectionObserver
+    from impep.analysis.fit import _batched
+    from impep.models.observers import AudioVisualDirectionObserver
 
     data, _ = _context_study(AudioVisualDirectionObserver.population(), 1, seed=4)
     trials, responses = data["01"]
@@ -206,8 +206,8 @@ def test_batched_subject_likelihood_equals_the_scalar_one():
 
 @pytest.mark.slow
 def test_audio_visual_recovery_of_a_12_subject_study():
-    from analysis.fit import recovery_population, recovery_report
-    from models.observers import AudioVisualDirectionObserver
+    from impep.analysis.fit import recovery_population, recovery_report
+    from impep.models.observers import AudioVisualDirectionObserver
 
     truth_population = recovery_population(AudioVisualDirectionObserver)
     data, truth = _context_study(truth_population, 12, seed=21)
@@ -235,7 +235,7 @@ def test_audio_visual_recovery_of_a_12_subject_study():
 def test_population_likelihood_kernel_is_the_log_mean_of_importance_weights():
     """Stage 2, per walker: sum_s log mean_k N(z_sk | mu, sigma) / pi0(z_sk), computed here
     with scipy (the -p/2 log 2 pi per subject added back)."""
-    from analysis.fit import _population_kernel
+    from impep.analysis.fit import _population_kernel
 
     rng = np.random.default_rng(3)
     n_subjects, n_samples, p, walkers = 4, 50, 3, 6
@@ -258,8 +258,8 @@ def test_population_likelihood_kernel_is_the_log_mean_of_importance_weights():
 @pytest.fixture(scope="module")
 def small_audio_visual_fit():
     """A quick hierarchical audio-visual fit of 2 simulated subjects (10 trials each)."""
-    from analysis.fit import recovery_population
-    from models.observers import AudioVisualDirectionObserver
+    from impep.analysis.fit import recovery_population
+    from impep.models.observers import AudioVisualDirectionObserver
 
     data, truth = _context_study(recovery_population(AudioVisualDirectionObserver), 2, seed=7)
     data = {k: (trials[::6], responses[::6]) for k, (trials, responses) in data.items()}
@@ -276,7 +276,7 @@ def test_profiled_rows_of_the_recovery_report_claim_no_coverage(small_audio_visu
     recovery.json (never True), and totals() counts only fitted parameters."""
     import json
 
-    from analysis.fit import read_recovery, recovery_report
+    from impep.analysis.fit import read_recovery, recovery_report
 
     fit, truth = small_audio_visual_fit
     report = recovery_report(fit, truth)
@@ -308,13 +308,13 @@ def test_settings_are_checked_before_any_subject_is_fitted(monkeypatch, change, 
                                                            message):
     """A 1-subject hierarchical fit, --population-steps 5 and the like
     failed only after every subject's fit (minutes); --predictive -1 was taken as 0."""
-    import analysis.fit
-    from models import errors
+    import impep.analysis.fit
+    from impep.models import errors
 
     def must_not_run(job):
         raise AssertionError(f"subject {job.data.subject} was fitted before the check")
 
-    monkeypatch.setattr(analysis.fit, "_fit_subject", must_not_run)
+    monkeypatch.setattr(impep.analysis.fit, "_fit_subject", must_not_run)
     trials = [ObserverTrial(orientation_deg=(-45, 45), visual_direction=d)
               for d in ("left", "right", "up")]
     observer = BistableCoherenceObserver()
@@ -342,15 +342,15 @@ def _prerun_data(n_subjects=2, seed=0):
 def test_free_parameters_the_design_cannot_inform_are_refused_before_fitting(monkeypatch):
     """Fitting the audio-visual observer to a pre-run wrote its priors as
     estimates of the auditory parameters."""
-    import analysis.fit
-    from analysis.fit import DEFAULT_FREE, informed_parameters
-    from models.errors import DataError
-    from models.observers import AudioVisualDirectionObserver
+    import impep.analysis.fit
+    from impep.analysis.fit import DEFAULT_FREE, informed_parameters
+    from impep.models.errors import DataError
+    from impep.models.observers import AudioVisualDirectionObserver
 
     def must_not_run(job):
         raise AssertionError("a subject was fitted")
 
-    monkeypatch.setattr(analysis.fit, "_fit_subject", must_not_run)
+    monkeypatch.setattr(impep.analysis.fit, "_fit_subject", must_not_run)
     data = _prerun_data()
     with pytest.raises(DataError) as info:
         fit_observer(AudioVisualDirectionObserver, data, scheduler="serial")

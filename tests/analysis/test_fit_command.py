@@ -12,8 +12,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from experiments.cli import main
-from models.observers import BistableCoherenceObserver, BistableCoherenceParams
+from impep.experiments.cli import main
+from impep.models.observers import BistableCoherenceObserver, BistableCoherenceParams
 
 HIERARCHY = ["--levels", "auditory", "--fixations", "30", "--steps", "20", "--walkers", "6"]
 
@@ -52,7 +52,7 @@ def test_terminal_tables_keep_bracketed_level_names():
     and printed ten rows labelled only alpha / beta."""
     from rich.console import Console
 
-    from experiments.commands.fit import _print_table
+    from impep.experiments.commands.fit import _print_table
 
     console = Console(file=io.StringIO(), width=160, color_system=None)
     frame = pd.DataFrame({"parameter": ["alpha[exploration]", "beta[auditory]"],
@@ -68,7 +68,7 @@ def test_terminal_tables_keep_bracketed_level_names():
 def prerun(tmp_path_factory):
     """Two simulated bistable observers through the pre-run (visual-coherence trials, four
     orientations, left and right motion)."""
-    from experiments.runner import run_study
+    from impep.experiments.runner import run_study
 
     root = tmp_path_factory.mktemp("prerun")
     run_study("prerun-ambiguity", dataset_root=root, n_participants=2, seed=3)
@@ -107,9 +107,8 @@ class _DeafToRightward(BistableCoherenceObserver):
 
 def test_a_flat_likelihood_is_printed_and_written_to_fit_json(prerun, tmp_path, capsys,
                                                               monkeypatch):
-    import analysis.fit
-
-    monkeypatch.setitem(analysis.fit.OBSERVERS, "bistable", _DeafToRightward)
+    import impep.analysis.fit
+    monkeypatch.setitem(impep.analysis.fit.OBSERVERS, "bistable", _DeafToRightward)
     out = tmp_path / "fit"
     assert main(["fit", "observer", str(prerun), "--model", "bistable", "--out", str(out),
                  "--params", "coherence_bias,rightward_bias", "--no-hierarchical",

@@ -10,7 +10,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from analysis.gaze import (
+from impep.analysis.gaze import (
     GazeSequence,
     ScreenGeometry,
     detect_fixations,
@@ -26,8 +26,8 @@ from analysis.gaze import (
     simulate_gaze_sequence,
     switching_loglik,
 )
-from analysis.mcmc import ConvergenceWarning
-from analysis.saliency import (
+from impep.analysis.mcmc import ConvergenceWarning
+from impep.analysis.saliency import (
     auc_judd,
     auc_shuffled,
     cc,
@@ -37,9 +37,14 @@ from analysis.saliency import (
     nss,
     score_maps,
 )
-from models.bvm import BVMConfig
-from models.errors import ConfigError, DataError
-from models.hierarchy import HierarchyParams, gaze_sequence_loglik, ior_map, level_log_densities
+from impep.models.bvm import BVMConfig
+from impep.models.errors import ConfigError, DataError
+from impep.models.hierarchy import (
+    HierarchyParams,
+    gaze_sequence_loglik,
+    ior_map,
+    level_log_densities,
+)
 
 CFG = BVMConfig(n_distance=2, rho_min=0.5, rho_max=5.0, d_theta_deg=30.0, d_phi_deg=30.0)
 
@@ -154,7 +159,7 @@ def test_replay_calls_perceive_and_uses_the_subjects_own_ior():
 
 
 def test_replay_through_models_perception():
-    from models.perception import Measurements, PerceptionConfig, init_perception, perceive
+    from impep.models.perception import Measurements, PerceptionConfig, init_perception, perceive
 
     config = PerceptionConfig(bvm=CFG)
     steps = [Measurements(t=0.1 * (k + 1)) for k in range(4)]  # no sensor data: prior maps
@@ -327,8 +332,8 @@ def test_gaze_sequence_checks_shapes():
 
 
 def test_fixation_targets_ray_cast_the_scene():
-    from stimuli.vr.pose import HeadPose
-    from stimuli.vr.scene import Scene
+    from impep.stimuli.vr.pose import HeadPose
+    from impep.stimuli.vr.scene import Scene
 
     cfg = BVMConfig(n_distance=10, rho_min=0.5, rho_max=8.0, d_theta_deg=10.0, d_phi_deg=10.0)
     pose = HeadPose(position=(0.0, 1.45, 0.0))  # default room: walls at X = +-3 m, Z = 5.5 m
@@ -368,14 +373,14 @@ def _write_free_viewing_dataset(root, scene_onset=0.3, duration=1.3):
     the default room (walls at X = +-3 m and Z = 5.5 m), the eyes 5 deg left, the head turning
     35 deg left between the first two fixations, the eyes 12 deg left in the third, all 3 deg
     below the horizon."""
-    from experiments.data import Dataset
-    from experiments.presentation.eyetracking import (
+    from impep.experiments.data import Dataset
+    from impep.experiments.presentation.eyetracking import (
         FreeViewingRecorder,
         ScreenInfo,
         TrialRecord,
         detect_trial_fixations,
     )
-    from stimuli.vr.scene import Scene
+    from impep.stimuli.vr.scene import Scene
 
     dataset = Dataset(root)
     dataset.ensure()
@@ -419,13 +424,13 @@ def _write_free_viewing_dataset(root, scene_onset=0.3, duration=1.3):
 
 @pytest.fixture(scope="module")
 def free_viewing(tmp_path_factory):
-    from analysis.load import load_dataset
+    from impep.analysis.load import load_dataset
 
     return load_dataset(_write_free_viewing_dataset(tmp_path_factory.mktemp("fv")))
 
 
 def test_free_viewing_runs_read_the_presentation_files(free_viewing):
-    from analysis.gaze import free_viewing_runs
+    from impep.analysis.gaze import free_viewing_runs
 
     (run,) = free_viewing_runs(free_viewing)
     assert (run.participant, run.session, run.task, run.run) == ("01", "1", "fvtest", 1)
@@ -442,7 +447,7 @@ def test_free_viewing_runs_read_the_presentation_files(free_viewing):
 
 
 def test_replay_puts_each_fixation_in_the_map_cell_of_its_step(free_viewing):
-    from analysis.gaze import (
+    from impep.analysis.gaze import (
         ReplayOptions,
         free_viewing_runs,
         map_cell,
@@ -450,7 +455,7 @@ def test_replay_puts_each_fixation_in_the_map_cell_of_its_step(free_viewing):
         replay_measurements,
         replay_run,
     )
-    from models.perception import init_perception, perceive
+    from impep.models.perception import init_perception, perceive
 
     (run,) = free_viewing_runs(free_viewing)
     options = ReplayOptions(bvm=FV_CFG, render_width_px=48, num_disparities=16)
@@ -493,7 +498,7 @@ def test_replay_puts_each_fixation_in_the_map_cell_of_its_step(free_viewing):
 
 
 def test_fit_hierarchy_takes_a_free_viewing_dataset(free_viewing):
-    from analysis.gaze import ReplayOptions, dataset_sequences, informative_levels
+    from impep.analysis.gaze import ReplayOptions, dataset_sequences, informative_levels
 
     info = []
     sequences = dataset_sequences(free_viewing, ReplayOptions(

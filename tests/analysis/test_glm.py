@@ -10,8 +10,14 @@ from hypothesis import strategies as st
 from scipy import stats
 from statsmodels.stats.anova import AnovaRM
 
-from analysis.glm import ANOVA_COLUMNS, cell_means, posthoc_pairwise, rm_anova, within_contrast
-from models.errors import DataError
+from impep.analysis.glm import (
+    ANOVA_COLUMNS,
+    cell_means,
+    posthoc_pairwise,
+    rm_anova,
+    within_contrast,
+)
+from impep.models.errors import DataError
 
 
 def _design(n_subjects=10, levels=("left", "right", "up"), effects=(0.0, 8.0, -6.0),

@@ -9,10 +9,11 @@ import shutil
 import numpy as np
 import pytest
 
-from analysis.load import load_dataset, observer_data, observer_trial
-from analysis.metrics import timeline_measures
-from models.errors import DataError
-from models.observers import AudioVisualDirectionObserver
+from impep.analysis.load import load_dataset, observer_data
+from impep.analysis.metrics import timeline_measures
+from impep.analysis.schema import observer_trial_from_row, protocol_audio_params
+from impep.models.errors import DataError
+from impep.models.observers import AudioVisualDirectionObserver
 
 
 def test_loads_trials_intervals_and_participants(context_study):
@@ -38,8 +39,8 @@ def test_loads_trials_intervals_and_participants(context_study):
 
 
 def test_observer_trials_equal_the_runner_stimuli(context_study):
-    from experiments.protocol import load_protocol
-    from experiments.runner import Trial, build_stimulus
+    from impep.experiments.protocol import load_protocol
+    from impep.experiments.runner import Trial, build_stimulus
 
     data = load_dataset(context_study)
     folder = context_study / "sub-02" / "ses-1"
@@ -51,8 +52,9 @@ def test_observer_trials_equal_the_runner_stimuli(context_study):
     copy = data.protocols[("02", "1", "contextvisualonauditory")]
     for item in plan["trials"][:8]:
         reference = build_stimulus(protocol, Trial.from_dict(item)).observer_trial()
-        ours = observer_trial(rows.loc[item["number"]].to_dict() | {"trial": item["number"]},
-                              copy)
+        ours = observer_trial_from_row(
+            rows.loc[item["number"]].to_dict() | {"trial": item["number"]},
+            protocol_audio_params(copy))
         assert ours.report == reference.report
         assert ours.orientation_deg == reference.orientation_deg
         assert ours.visual_direction == reference.visual_direction

@@ -10,14 +10,14 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from analysis.metrics import (
+from impep.analysis.metrics import (
     add_direction_index,
     direction_index,
     percent_coherent,
     subject_means,
     timeline_measures,
 )
-from models.errors import DataError
+from impep.models.errors import DataError
 
 
 def test_timeline_measures_by_hand():
@@ -39,7 +39,7 @@ def test_no_answer_gives_nan_latency_and_no_switch():
 
 
 def test_timeline_measures_match_the_runner_record():
-    from experiments.responses import ResponseTimeline
+    from impep.experiments.responses import ResponseTimeline
 
     intervals = [(0.2, 4.0, "A"), (4.0, 9.5, "none"), (9.5, 21.0, "B"), (21.0, 30.0, "A")]
     record = ResponseTimeline.from_intervals(intervals, 30.0)

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from analysis.parallel import map_jobs, resolve_scheduler
-from models.errors import ConfigError
+from impep.analysis.parallel import map_jobs, resolve_scheduler
+from impep.models.errors import ConfigError
 
 
 @pytest.mark.parametrize("scheduler", ["serial", "local", "tcp://127.0.0.1:8786",

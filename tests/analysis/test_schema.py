@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from analysis.schema import (
+from impep.analysis.schema import (
     BEH_COLUMNS,
     BIDSIGNORE,
     EVENTS_COLUMNS,
@@ -27,7 +27,7 @@ from analysis.schema import (
     sidecar,
     task_sidecar,
 )
-from models.errors import ConfigError, DataError
+from impep.models.errors import ConfigError, DataError
 
 
 def test_events_start_with_onset_and_duration_and_every_column_is_described():
@@ -144,11 +144,11 @@ def test_rows_rebuild_exactly_what_the_simulated_observer_saw(tmp_path):
 
     import numpy as np
 
-    from analysis.schema import observer_trial_from_row, response_intervals
-    from experiments.data import Dataset, SessionRecorder
-    from experiments.protocol import load_protocol
-    from experiments.runner import Trial, build_stimulus, run_session
-    from models.observers import AudioVisualDirectionObserver, AudioVisualDirectionParams
+    from impep.analysis.schema import observer_trial_from_row, response_intervals
+    from impep.experiments.data import Dataset, SessionRecorder
+    from impep.experiments.protocol import load_protocol
+    from impep.experiments.runner import Trial, build_stimulus, run_session
+    from impep.models.observers import AudioVisualDirectionObserver, AudioVisualDirectionParams
 
     protocol = load_protocol("context-visual-on-auditory")
     result = run_session(protocol, dataset_root=tmp_path, participant="01",

@@ -14,7 +14,7 @@ import math
 import numpy as np
 import pytest
 
-from experiments.active_perception import (
+from impep.experiments.active_perception import (
     FIXATION_COLUMNS,
     GAZE_COLUMNS,
     load_session,
@@ -27,10 +27,10 @@ from experiments.active_perception import (
     simulated_rig,
     simulator_calibration,
 )
-from hardware.sim import _head_rotations
-from models.errors import DeviceError, ProtocolError
-from models.exploration import entropy, entropy_gradient, frontier
-from stimuli.vr.pose import head_rotation, rotation_y
+from impep.hardware.sim import _head_rotations
+from impep.models.errors import DeviceError, ProtocolError
+from impep.models.exploration import entropy, entropy_gradient, frontier
+from impep.stimuli.vr.pose import head_rotation, rotation_y
 
 GRID = {"n_distance": 8, "rho_min": 1.0, "rho_max": 2.5, "d_theta_deg": 2.0, "d_phi_deg": 4.0,
         "epsilon": 0.002}
@@ -274,8 +274,8 @@ def test_exploration_only_visits_directions_of_high_entropy_gradient(tmp_path, c
     protocol = load_session("3", scenario="session-1", seconds=4.0, **FAST)
     rig = simulated_rig(protocol)
     config = perception_config(protocol, calibration=calibration)
-    from experiments.active_perception import _drain_audio
-    from models.perception import Measurements, init_perception, perceive
+    from impep.experiments.active_perception import _drain_audio
+    from impep.models.perception import Measurements, init_perception, perceive
 
     sim, state = rig.simulation, init_perception(config)
     chosen, typical = [], []

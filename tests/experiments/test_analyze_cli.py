@@ -5,12 +5,12 @@ from __future__ import annotations
 import pandas as pd
 import pytest
 
-from experiments.cli import main
+from impep.experiments.cli import main
 
 
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
-    from experiments.runner import run_study
+    from impep.experiments.runner import run_study
 
     root = tmp_path_factory.mktemp("study")
     run_study("context-visual-on-auditory", dataset_root=root, n_participants=6, seed=5)
@@ -48,12 +48,11 @@ def test_analyze_reports_a_missing_dataset(tmp_path, capsys):
 def test_analyze_checks_out_before_loading(study, tmp_path, capsys, monkeypatch):
     """An --out that is a file, or lies under one, is one line and exit
     status 2 before the dataset is loaded (it was a traceback after the analysis)."""
-    import analysis.load
-
+    import impep.analysis.load
     def not_now(*args, **kwargs):
         raise AssertionError("the dataset was loaded before --out was checked")
 
-    monkeypatch.setattr(analysis.load, "load_dataset", not_now)
+    monkeypatch.setattr(impep.analysis.load, "load_dataset", not_now)
     (tmp_path / "file").write_text("x")
     for out, message in ((tmp_path / "file", "--out must be a folder, but this is a file"),
                          (tmp_path / "file" / "t", "file is a file, not a folder")):

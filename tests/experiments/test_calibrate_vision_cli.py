@@ -10,14 +10,14 @@ import cv2
 import numpy as np
 import pytest
 
-from experiments import cli
-from hardware.calibration import (
+from impep.experiments import cli
+from impep.hardware.calibration import (
     ChessboardRenderer,
     ChessboardSpec,
     load_camera_imu_calibration,
     load_stereo_calibration,
 )
-from models.camera import StereoCameraModel
+from impep.models.camera import StereoCameraModel
 
 SIZE = (640, 480)
 SPEC = ChessboardSpec(9, 6, 0.025)
@@ -162,7 +162,7 @@ def test_camera_imu_bad_imu_file(stereo_file, tmp_path, capsys):
 # --------------------------------------------------------------- binaural-head (Fig. 4.11)
 @pytest.mark.slow
 def test_binaural_head_on_the_simulated_head(tmp_path, capsys):
-    from models.sensors.audition import BinauralCalibration
+    from impep.models.sensors.audition import BinauralCalibration
 
     out = tmp_path / "head.npz"
     status = cli.main(["calibrate", "binaural-head", "--head", "sim", "--out", str(out),

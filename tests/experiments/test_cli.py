@@ -8,20 +8,21 @@ import sys
 
 import pytest
 
-from experiments import cli
-from models.errors import ConfigError, DataError, DeviceError, ImpepError, ProtocolError
+import impep
+from impep.experiments import cli
+from impep.models.errors import ConfigError, DataError, DeviceError, ImpepError, ProtocolError
 
 
 def _impep(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "experiments.cli", *args],
+    return subprocess.run([sys.executable, "-m", "impep.experiments.cli", *args],
                           capture_output=True, text=True, timeout=300)
 
 
 def test_version_prints_the_installed_version():
     result = _impep("--version")
     assert result.returncode == 0
-    assert result.stdout.strip() == f"impep {cli.version()}"
-    assert cli.version() != "0+unknown"
+    assert result.stdout.strip() == f"impep {impep.version()}"
+    assert impep.version() != "0+unknown"
 
 
 def test_help_lists_commands_and_no_command_exits_2():
@@ -109,7 +110,7 @@ def test_a_refused_path_is_one_line_and_exit_2(monkeypatch, capsys, tmp_path):
 
 
 def test_an_escape_quit_is_a_stop_not_bad_input(monkeypatch, capsys):
-    from experiments.presentation.window import QuitRequested
+    from impep.experiments.presentation.window import QuitRequested
 
     monkeypatch.setattr(cli, "build_parser", lambda: _parser_raising(
         QuitRequested("the experimenter quit with Escape; finished trials are saved")))

@@ -13,9 +13,14 @@ from pathlib import Path
 
 import pytest
 
-from analysis.schema import BEH_COLUMNS, EVENTS_COLUMNS, read_table
-from experiments.backends import BackendBase, SimulatedBackend, make_observer, register_backend
-from experiments.data import (
+from impep.analysis.schema import BEH_COLUMNS, EVENTS_COLUMNS, read_table
+from impep.experiments.backends import (
+    BackendBase,
+    SimulatedBackend,
+    make_observer,
+    register_backend,
+)
+from impep.experiments.data import (
     Dataset,
     SessionRecorder,
     append_durable,
@@ -23,9 +28,9 @@ from experiments.data import (
     read_journal,
     sha256_prefix,
 )
-from experiments.protocol import load_protocol
-from experiments.runner import run_session, run_study
-from models.errors import ConfigError, DataError
+from impep.experiments.protocol import load_protocol
+from impep.experiments.runner import run_session, run_study
+from impep.models.errors import ConfigError, DataError
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -103,7 +108,7 @@ def test_recovery_after_a_crash_between_rows_and_commit(tmp_path):
     # trial 2: its rows reach the files (one fully, one cut short), then the process dies
     recorder.start_trial(2, 1)
     events, beh = _rows(2)
-    from analysis.schema import format_row
+    from impep.analysis.schema import format_row
 
     append_durable(recorder.run_path(1, "events"), format_row(EVENTS_COLUMNS, events[0]))
     append_durable(recorder.run_path(1, "beh"), format_row(BEH_COLUMNS, beh)[:40])
@@ -445,7 +450,7 @@ def test_an_impossible_age_is_refused_before_it_reaches_the_file(tmp_path, age):
 
 _ADD_MANY = """
 import sys
-from experiments.data import Dataset
+from impep.experiments.data import Dataset
 dataset = Dataset(sys.argv[1])
 for i in range(int(sys.argv[3])):
     dataset.add_participant(f"{sys.argv[2]}{i:02d}", observer="human")
@@ -513,7 +518,7 @@ def test_the_dataset_passes_the_official_bids_validator(thesis_dataset):
         pytest.skip("bids-validator-deno is not installed (pip install bids-validator-deno)")
     root, _ = thesis_dataset
     # include an interrupted and resumed session: its journal and attempts must not upset BIDS
-    from experiments.backends import SimulatedBackend, register_backend
+    from impep.experiments.backends import SimulatedBackend, register_backend
 
     class Crashing(SimulatedBackend):
         name = "crash-once"
@@ -525,7 +530,7 @@ def test_the_dataset_passes_the_official_bids_validator(thesis_dataset):
                 raise RuntimeError("simulated crash")
             return super().present(trial, stimulus)
 
-    from experiments.backends import make_observer
+    from impep.experiments.backends import make_observer
 
     register_backend("crash-once", lambda context, options: Crashing(
         make_observer("bistable-coherence")), observer="human", replace=True)

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import json
 
-from experiments import demo
-from experiments.data import Dataset, SessionRecorder, read_journal
-from experiments.protocol import load_protocol
+from impep.experiments import demo
+from impep.experiments.data import Dataset, SessionRecorder, read_journal
+from impep.experiments.protocol import load_protocol
 
 
 def _journals(data):
@@ -57,8 +57,8 @@ def test_an_interrupted_study_is_completed_by_the_next_demo(tmp_path):
 def test_the_simulation_stage_replaces_its_run_folder_on_a_second_demo(tmp_path, monkeypatch):
     """The stage's own ``impep simulate`` command line, parsed by the real parser, checked
     against the run folder by the real check (the simulation itself is left out: minutes)."""
-    from experiments.active_perception import check_run_folder
-    from experiments.cli import build_parser
+    from impep.experiments.active_perception import check_run_folder
+    from impep.experiments.cli import build_parser
 
     calls = []
 

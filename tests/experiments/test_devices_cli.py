@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import json
 
-from experiments import cli
-from hardware.backends import DRIVERS
+from impep.experiments import cli
+from impep.hardware.backends import DRIVERS
 
 
 def test_devices_table_lists_every_driver_and_its_backend(capsys):

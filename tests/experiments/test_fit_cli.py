@@ -7,12 +7,12 @@ import json
 import pandas as pd
 import pytest
 
-from experiments.cli import main
+from impep.experiments.cli import main
 
 
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
-    from experiments.runner import run_study
+    from impep.experiments.runner import run_study
 
     root = tmp_path_factory.mktemp("study")
     run_study("prerun-ambiguity", dataset_root=root, n_participants=3, seed=8)
@@ -74,9 +74,9 @@ def test_fit_errors_exit_2(tmp_path, capsys):
 
 
 def test_fit_observer_audiovisual_writes_the_recovery_report(tmp_path):
-    from analysis.fit import read_recovery, recovery_population
-    from analysis.load import load_dataset
-    from experiments.runner import run_study
+    from impep.analysis.fit import read_recovery, recovery_population
+    from impep.analysis.load import load_dataset
+    from impep.experiments.runner import run_study
 
     data = tmp_path / "study"
     run_study("context-visual-on-auditory", dataset_root=data, n_participants=3, seed=2,
@@ -101,8 +101,7 @@ def test_fit_observer_audiovisual_writes_the_recovery_report(tmp_path):
 
 # ------------------------------------------------- a free-viewing session, then its fit
 def test_an_unfinished_refit_leaves_no_fit_json_behind(study, tmp_path, monkeypatch, capsys):
-    import analysis.fit
-
+    import impep.analysis.fit
     out = tmp_path / "fit"
     out.mkdir()
     (out / "fit.json").write_text('{"command": "fit observer", "files": ["subjects.csv"]}\n')
@@ -110,7 +109,7 @@ def test_an_unfinished_refit_leaves_no_fit_json_behind(study, tmp_path, monkeypa
     def crash(*args, **kwargs):
         raise RuntimeError("power cut")
 
-    monkeypatch.setattr(analysis.fit, "fit_observer", crash)
+    monkeypatch.setattr(impep.analysis.fit, "fit_observer", crash)
     with pytest.raises(RuntimeError):
         main(["fit", "observer", str(study), "--model", "bistable", "--out", str(out),
               "--params", "coherence_bias", "--scheduler", "serial"])

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 import scipy.io.wavfile
 
-from experiments.cli import main
-from experiments.commands.localise import localise, read_wav
-from hardware.binaural_calibration import virtual_calibration
-from models.bvm import BVMConfig
-from models.sensors.audition import BinauralCalibration
-from stimuli.spatial import HRIRSet, render_binaural
+from impep.experiments.cli import main
+from impep.experiments.commands.localise import localise, read_wav
+from impep.hardware.binaural_calibration import virtual_calibration
+from impep.models.bvm import BVMConfig
+from impep.models.sensors.audition import BinauralCalibration
+from impep.stimuli.spatial import HRIRSet, render_binaural
 
 FS = 16000
 

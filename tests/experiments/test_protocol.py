@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from experiments.protocol import (
+from impep.experiments.protocol import (
     format_orientation,
     load_protocol,
     parse_orientation,
@@ -16,7 +16,7 @@ from experiments.protocol import (
     resolve_protocol_path,
     shipped_protocols,
 )
-from models.errors import ConfigError, ProtocolError
+from impep.models.errors import ConfigError, ProtocolError
 
 THESIS_PROTOCOLS = ["exp1-aperture-coherence", "exp2-aperture-coherence", "exp3-plaid-coherence",
                     "prerun-ambiguity", "context-visual-on-auditory",
@@ -65,7 +65,7 @@ def test_thesis_designs():
 
 
 def test_protocols_are_installed_as_package_data():
-    folder = resources.files("experiments.protocols")
+    folder = resources.files("impep.experiments.protocols")
     for name in THESIS_PROTOCOLS:
         assert (folder / f"{name}.toml").is_file()
     path = resolve_protocol_path("prerun-ambiguity")
@@ -133,7 +133,8 @@ BAD = [
     ("unknown-display", PRERUN, 'display = "thesis-crt"', 'display = "my-monitor"',
      "stimulus.display", "unknown display preset 'my-monitor'"),
     ("unknown-grating-param", PRERUN, "spacing_deg = 6.5", "spacing = 6.5",
-     "stimulus.visual.params.spacing", "not a parameter of stimuli.gratings.ApertureArrayParams"),
+     "stimulus.visual.params.spacing",
+     "not a parameter of impep.stimuli.gratings.ApertureArrayParams"),
     ("reserved-grating-param", PRERUN, "spacing_deg = 6.5", 'direction = "up"',
      "stimulus.visual.params.direction", "set per trial"),
     ("invalid-grating-value", PRERUN, "spacing_deg = 6.5", "spacing_deg = 2.0",
@@ -155,7 +156,7 @@ BAD = [
     ("sweep-too-long", CONTEXT, "segment_s = 5.0", "segment_s = 40.0",
      "stimulus.audio.params", "theta0"),
     ("unknown-audio-param", CONTEXT, "noise = \"white\"", "colour = \"white\"",
-     "stimulus.audio.params.colour", "not a parameter of stimuli.audio.PannedNoiseParams"),
+     "stimulus.audio.params.colour", "not a parameter of impep.stimuli.audio.PannedNoiseParams"),
     ("bad-task-label", PRERUN, 'task = "prerunambiguity"', 'task = "pre-run"', "task",
      "letters and digits"),
     ("toml-syntax", PRERUN, "runs = 1", "runs = = 1", "TOML syntax", "line"),
@@ -196,7 +197,7 @@ def test_protocol_files_are_data_not_code():
 
 
 def test_protocol_kinds_are_listed_and_dispatched():
-    from experiments.protocol import PROTOCOL_KINDS, protocol_kind, shipped_protocols
+    from impep.experiments.protocol import PROTOCOL_KINDS, protocol_kind, shipped_protocols
 
     psychophysics = shipped_protocols(kind="psychophysics")
     assert "prerun-ambiguity" in psychophysics and "impep-session-1" not in psychophysics

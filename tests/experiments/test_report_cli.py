@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 
-from experiments import cli
-from reports import figures as F
+from impep.experiments import cli
+from impep.reports import figures as F
 
 _spec = importlib.util.spec_from_file_location(
     "_report_build_helpers", Path(__file__).parents[1] / "reports" / "test_build.py")
@@ -126,13 +126,12 @@ def test_thesis_seed_is_range_checked(capsys):
 def test_out_is_checked_before_any_work(kind, dataset, tmp_path, capsys, monkeypatch):
     """An --out that is a file, or lies under one, is refused in one line
     with exit status 2 before a figure is computed or a dataset loaded."""
-    import analysis.load
-
+    import impep.analysis.load
     def not_now(*args, **kwargs):
         raise AssertionError("work started before --out was checked")
 
     monkeypatch.setattr(F, "compute_direct_vision", not_now)
-    monkeypatch.setattr(analysis.load, "load_dataset", not_now)
+    monkeypatch.setattr(impep.analysis.load, "load_dataset", not_now)
     run = make_run_folder(tmp_path / "run")
     inputs = {"thesis": [], "session": [str(dataset), "--participant", "01"],
               "study": [str(dataset)], "simulation": [str(run)]}[kind]

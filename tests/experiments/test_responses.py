@@ -8,9 +8,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from experiments.responses import ResponseTimeline, summarise
-from hardware.interfaces import KeyEvent
-from models.errors import ConfigError
+from impep.experiments.responses import ResponseTimeline, summarise
+from impep.hardware.interfaces import KeyEvent
+from impep.models.errors import ConfigError
 
 
 def states(timeline):

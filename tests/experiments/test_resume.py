@@ -21,10 +21,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from analysis.schema import BEH_COLUMNS, EVENTS_COLUMNS, read_table
-from experiments.data import Dataset, SessionRecorder, read_journal
-from experiments.protocol import load_protocol
-from experiments.runner import run_session
+from impep.analysis.schema import BEH_COLUMNS, EVENTS_COLUMNS, read_table
+from impep.experiments.data import Dataset, SessionRecorder, read_journal
+from impep.experiments.protocol import load_protocol
+from impep.experiments.runner import run_session
 
 ROOT = Path(__file__).resolve().parents[2]
 PROTOCOL = "exp3-plaid-coherence"  # 24 trials in 2 runs
@@ -32,7 +32,7 @@ TIME_SCALE = "0.002"  # 62 ms of wall clock per 31 s trial
 
 
 def _command(data: Path) -> list[str]:
-    return [sys.executable, "-m", "experiments.cli", "run", PROTOCOL, "--participant", "01",
+    return [sys.executable, "-m", "impep.experiments.cli", "run", PROTOCOL, "--participant", "01",
             "--backend", "simulated", "--data", str(data), "--seed", "123", "--resume",
             "--no-progress", "--time-scale", TIME_SCALE, "--fsync"]
 

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from experiments import cli
-from experiments.data import Dataset
+from impep.experiments import cli
+from impep.experiments.data import Dataset
 
 
 def _run(capsys, *argv: str) -> tuple[int, str, str]:
@@ -33,8 +33,8 @@ def test_an_impossible_age_is_refused_before_anything_is_written(tmp_path, capsy
     assert exit_.value.code == 2 and message in capsys.readouterr().err
     assert _nothing_recorded(data)
     # the library refuses it as well (the boundary for callers other than the CLI)
-    from experiments.runner import run_session
-    from models.errors import ConfigError
+    from impep.experiments.runner import run_session
+    from impep.models.errors import ConfigError
 
     if age.lstrip("-").isdigit():
         with pytest.raises(ConfigError, match="age"):
@@ -126,8 +126,8 @@ def test_a_free_viewing_session_refuses_options_it_would_ignore(tmp_path, capsys
 @pytest.fixture(autouse=True)
 def _scripted_person():
     """A backend a person would use, without a window: answers A throughout."""
-    from experiments.backends import BackendBase, register_backend
-    from experiments.responses import ResponseTimeline
+    from impep.experiments.backends import BackendBase, register_backend
+    from impep.experiments.responses import ResponseTimeline
 
     class Scripted(BackendBase):
         name = "scripted-person"

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments import cli
-from experiments.backends import (
+from impep.experiments import cli
+from impep.experiments.backends import (
     BackendBase,
     SimulatedBackend,
     available_backends,
@@ -20,10 +20,10 @@ from experiments.backends import (
     make_observer,
     register_backend,
 )
-from experiments.data import Dataset, SessionRecorder, read_journal
-from experiments.protocol import load_protocol, parse_protocol, resolve_protocol_path
-from experiments.responses import ResponseTimeline
-from experiments.runner import (
+from impep.experiments.data import Dataset, SessionRecorder, read_journal
+from impep.experiments.protocol import load_protocol, parse_protocol, resolve_protocol_path
+from impep.experiments.responses import ResponseTimeline
+from impep.experiments.runner import (
     build_stimulus,
     derive_seed,
     make_trial_list,
@@ -33,8 +33,8 @@ from experiments.runner import (
     select_most_balanced,
     study_labels,
 )
-from models.errors import ConfigError, DataError, ProtocolError
-from models.observers import AudioVisualDirectionParams
+from impep.models.errors import ConfigError, DataError, ProtocolError
+from impep.models.observers import AudioVisualDirectionParams
 
 PRERUN = load_protocol("prerun-ambiguity")
 CONTEXT = load_protocol("context-visual-on-auditory")
@@ -435,7 +435,7 @@ def test_cli_session_study_and_errors(tmp_path, capsys):
 
 
 def test_without_a_backend_for_people_the_cli_says_how_to_simulate(monkeypatch, tmp_path, capsys):
-    import experiments.backends as backends
+    import impep.experiments.backends as backends
 
     registry = {k: v for k, v in backends._REGISTRY.items() if k not in ("window", "browser")}
     monkeypatch.setattr(backends, "_REGISTRY", registry)
@@ -447,12 +447,12 @@ def test_without_a_backend_for_people_the_cli_says_how_to_simulate(monkeypatch, 
 
 
 def test_a_broken_plugin_does_not_stop_the_simulated_backend(monkeypatch):
-    import experiments.backends as backends
+    import impep.experiments.backends as backends
 
     original = backends.importlib.import_module
 
     def broken(name, *args, **kwargs):
-        if name == "experiments.presentation":
+        if name == "impep.experiments.presentation":
             raise RuntimeError("no display")
         return original(name, *args, **kwargs)
 
@@ -462,6 +462,6 @@ def test_a_broken_plugin_does_not_stop_the_simulated_backend(monkeypatch):
     monkeypatch.setattr(backends, "PLUGIN_ERRORS", {})
     monkeypatch.setattr(backends.importlib, "import_module", broken)
     assert "simulated" in available_backends()
-    assert "RuntimeError: no display" in backends.PLUGIN_ERRORS["experiments.presentation"]
-    with pytest.raises(ConfigError, match="experiments.presentation failed to load"):
+    assert "RuntimeError: no display" in backends.PLUGIN_ERRORS["impep.experiments.presentation"]
+    with pytest.raises(ConfigError, match="impep.experiments.presentation failed to load"):
         create_backend("window", None)

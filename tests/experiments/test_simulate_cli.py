@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from experiments.cli import main
+from impep.experiments.cli import main
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -57,7 +57,7 @@ FAST = {"grid": {"n_distance": 6, "rho_min": 1.0, "rho_max": 2.5, "d_theta_deg":
 
 
 def _run(out, seconds, **kwargs):
-    from experiments.active_perception import (
+    from impep.experiments.active_perception import (
         load_session,
         perception_config,
         run_session,
@@ -75,8 +75,8 @@ def _files(folder):
 
 
 def test_a_run_folder_holds_one_run(tmp_path):
-    from experiments.active_perception import recorded_measurements
-    from models.errors import DataError
+    from impep.experiments.active_perception import recorded_measurements
+    from impep.models.errors import DataError
 
     out = tmp_path / "run"
     first = _run(out, 0.3, record=True)

@@ -9,14 +9,14 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from experiments import cli
-from experiments.commands import stimulus as stimulus_command
-from experiments.commands.stimulus import resolve_source
-from experiments.protocol import load_protocol
-from experiments.runner import build_stimulus, derive_seed, make_trial_list
-from models.errors import ConfigError
-from stimuli.audio import audio_preset, level_db_spl, panned_noise, read_wav
-from stimuli.gratings import aperture_array, visual_preset
+from impep.experiments import cli
+from impep.experiments.commands import stimulus as stimulus_command
+from impep.experiments.commands.stimulus import resolve_source
+from impep.experiments.protocol import load_protocol
+from impep.experiments.runner import build_stimulus, derive_seed, make_trial_list
+from impep.models.errors import ConfigError
+from impep.stimuli.audio import audio_preset, level_db_spl, panned_noise, read_wav
+from impep.stimuli.gratings import aperture_array, visual_preset
 
 
 def _run(capsys, *args):

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from experiments import cli
-from experiments.commands import view
-from models.bvm import BVMConfig
-from reports.rerun_log import RerunLogger
+from impep.experiments import cli
+from impep.experiments.commands import view
+from impep.models.bvm import BVMConfig
+from impep.reports.rerun_log import RerunLogger
 
 CFG = BVMConfig(n_distance=3, rho_min=1.0, rho_max=2.0, d_theta_deg=30, d_phi_deg=30)
 

@@ -10,9 +10,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from hardware.audio_input import SounddeviceInput, load_sounddevice
-from hardware.interfaces import AudioBuffer, AudioInput
-from models.errors import ConfigError, DeviceError
+from impep.hardware.audio_input import SounddeviceInput, load_sounddevice
+from impep.hardware.interfaces import AudioBuffer, AudioInput
+from impep.models.errors import ConfigError, DeviceError
 
 
 class PortAudioError(Exception):

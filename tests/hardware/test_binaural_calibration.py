@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from hardware.binaural_calibration import (
+from impep.hardware.binaural_calibration import (
     calibration_cells,
     cell_positions,
     collect_measurements,
@@ -14,11 +14,11 @@ from hardware.binaural_calibration import (
     processor_config,
     virtual_calibration,
 )
-from models.bvm import BVMConfig
-from models.errors import ConfigError, DataError
-from models.frontends.binaural import BinauralConfig
-from models.sensors.audition import BinauralCalibration
-from stimuli.spatial import HRIRSet, woodworth_itd
+from impep.models.bvm import BVMConfig
+from impep.models.errors import ConfigError, DataError
+from impep.models.frontends.binaural import BinauralConfig
+from impep.models.sensors.audition import BinauralCalibration
+from impep.stimuli.spatial import HRIRSet, woodworth_itd
 
 FS = 16000
 GRID = BVMConfig(n_distance=2, rho_min=0.5, rho_max=3.0, d_theta_deg=30, d_phi_deg=30,

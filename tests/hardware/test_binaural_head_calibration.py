@@ -9,23 +9,23 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from hardware.binaural_calibration import measurement_vectors
-from hardware.binaural_head_calibration import (
+from impep.hardware.binaural_calibration import measurement_vectors
+from impep.hardware.binaural_head_calibration import (
     head_angles_for_direction,
     head_calibration,
     operator_station,
     simulated_station,
     source_direction,
 )
-from hardware.interfaces import HeadLimits
-from hardware.sim import SimulatedHead
-from models.bvm import BVMConfig
-from models.errors import ConfigError
-from models.frontends.binaural import BinauralConfig
-from models.sensors.audition import BinauralCalibration
-from stimuli.vr.pose import HeadPose, head_rotation
-from stimuli.vr.scene import Acoustics, NoiseSignal, Room, Scene, SoundSource
-from stimuli.vr.sound import render_ears
+from impep.hardware.interfaces import HeadLimits
+from impep.hardware.sim import SimulatedHead
+from impep.models.bvm import BVMConfig
+from impep.models.errors import ConfigError
+from impep.models.frontends.binaural import BinauralConfig
+from impep.models.sensors.audition import BinauralCalibration
+from impep.stimuli.vr.pose import HeadPose, head_rotation
+from impep.stimuli.vr.scene import Acoustics, NoiseSignal, Room, Scene, SoundSource
+from impep.stimuli.vr.sound import render_ears
 
 FS = 16000.0
 GRID = BVMConfig(n_distance=2, rho_min=0.5, rho_max=2.5, d_theta_deg=45, d_phi_deg=30,

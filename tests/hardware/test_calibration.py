@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 import pytest
 
-from hardware.calibration import (
+from impep.hardware.calibration import (
     CALIBRATION_VERSION,
     ChessboardRenderer,
     ChessboardSpec,
@@ -30,8 +30,8 @@ from hardware.calibration import (
     split_side_by_side,
     vertical_from_corners,
 )
-from models.camera import StereoCameraModel
-from models.errors import ConfigError, DataError
+from impep.models.camera import StereoCameraModel
+from impep.models.errors import ConfigError, DataError
 
 SIZE = (640, 480)
 SPEC = ChessboardSpec(9, 6, 0.03)

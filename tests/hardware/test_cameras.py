@@ -11,10 +11,10 @@ import cv2
 import numpy as np
 import pytest
 
-from hardware.calibration import ChessboardSpec, calibrate_stereo_points
-from hardware.cameras import FrameListCapture, OpenCVStereoCamera
-from hardware.interfaces import StereoCamera, StereoFrame
-from models.errors import ConfigError, DeviceError
+from impep.hardware.calibration import ChessboardSpec, calibrate_stereo_points
+from impep.hardware.cameras import FrameListCapture, OpenCVStereoCamera
+from impep.hardware.interfaces import StereoCamera, StereoFrame
+from impep.models.errors import ConfigError, DeviceError
 
 
 def bgr_frames(n: int, width: int = 64, height: int = 48, base: int = 0):

@@ -8,8 +8,8 @@ from types import SimpleNamespace
 
 import pytest
 
-from hardware.backends import DRIVERS, BackendStatus, backend_status, driver_status
-from hardware.discovery import (
+from impep.hardware.backends import DRIVERS, BackendStatus, backend_status, driver_status
+from impep.hardware.discovery import (
     discover,
     format_report,
     list_hid,

@@ -13,14 +13,14 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from hardware.hid_keys import (
+from impep.hardware.hid_keys import (
     DEFAULT_USAGE_NAMES,
     BootKeyboardDecoder,
     HidResponseKeys,
     usage_names_for,
 )
-from hardware.interfaces import KeyEvent, ResponseKeys
-from models.errors import ConfigError, DeviceError
+from impep.hardware.interfaces import KeyEvent, ResponseKeys
+from impep.models.errors import ConfigError, DeviceError
 
 Q, P, ESC = 0x14, 0x13, 0x29
 
@@ -225,7 +225,7 @@ def test_open_failure_prints_the_udev_rule():
 
 
 def test_permission_denied_on_a_hidraw_node(monkeypatch):
-    import hardware.hid_keys as hid_keys
+    import impep.hardware.hid_keys as hid_keys
 
     # A node the user may not read (os.access is what the driver asks; this runs as root).
     monkeypatch.setattr(hid_keys.os, "access", lambda path, mode: False)

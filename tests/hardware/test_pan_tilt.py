@@ -12,8 +12,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from hardware.interfaces import HeadLimits, PanTiltHead
-from hardware.pan_tilt import (
+from impep.hardware.interfaces import HeadLimits, PanTiltHead
+from impep.hardware.pan_tilt import (
     BROADCAST_ID,
     HEADER,
     DynamixelPanTilt,
@@ -31,7 +31,7 @@ from hardware.pan_tilt import (
     unstuff,
     write_packet,
 )
-from models.errors import ConfigError, DeviceError
+from impep.models.errors import ConfigError, DeviceError
 
 # Example packets of the ROBOTIS e-Manual, Protocol 2.0 (instruction and status sections).
 MANUAL = {

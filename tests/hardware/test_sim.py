@@ -7,14 +7,14 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from hardware import interfaces
-from hardware.interfaces import HeadLimits
-from hardware.sim import AxisMove, SimulatedClock, SimulatedHead, SimulatedPanTiltHead
-from models.bvm import BVMConfig
-from models.camera import StereoCameraModel
-from models.errors import ConfigError, DeviceError
-from stimuli.vr import load_scenario, scene_from_dict
-from stimuli.vr.imu import GRAVITY_M_S2, ImuNoise
+from impep.hardware import interfaces
+from impep.hardware.interfaces import HeadLimits
+from impep.hardware.sim import AxisMove, SimulatedClock, SimulatedHead, SimulatedPanTiltHead
+from impep.models.bvm import BVMConfig
+from impep.models.camera import StereoCameraModel
+from impep.models.errors import ConfigError, DeviceError
+from impep.stimuli.vr import load_scenario, scene_from_dict
+from impep.stimuli.vr.imu import GRAVITY_M_S2, ImuNoise
 
 TINY = StereoCameraModel(width=48, height=36, focal_px=45.0, baseline_m=0.12)
 SPEED = np.radians(180.0)
@@ -133,7 +133,7 @@ def test_camera_frames_come_at_15_hz_flagged_and_blurred_while_the_head_moves(sc
     # the frame exposed at full speed (180 deg/s: 2.8 px of image motion in 20 ms)
     fastest = max((f for f in frames if f.moving),
                   key=lambda f: abs(sim.head.velocities(f.t - 0.01)[0]))
-    from stimuli.vr.render import render_stereo
+    from impep.stimuli.vr.render import render_stereo
 
     exposure_mid = fastest.t - sim.cameras.exposure_s / 2
     crisp = render_stereo(sim.world, sim.pose(exposure_mid), exposure_mid, TINY).left
@@ -161,7 +161,7 @@ def test_audio_buffers_are_contiguous_50_ms_and_join_into_one_signal(scene):
     np.testing.assert_allclose([b.t for b in buffers], [0.0, 0.05, 0.1, 0.15])
     assert sim.now() == pytest.approx(0.2)
     assert all(b.left.size == 2205 and b.left.dtype == np.float32 for b in buffers)
-    from stimuli.vr.sound import render_ears
+    from impep.stimuli.vr.sound import render_ears
 
     joined = np.concatenate([np.column_stack([b.left, b.right]) for b in buffers])
     whole = render_ears(sim.world, sim.head_path, 0.0, 4 * 2205, 44100.0)

@@ -19,9 +19,9 @@ import usb.core
 from hypothesis import given
 from hypothesis import strategies as st
 
-from hardware.interfaces import IMU, ImuSample
-from hardware.transports import SerialTransport, UsbBulkTransport
-from hardware.xsens import (
+from impep.hardware.interfaces import IMU, ImuSample
+from impep.hardware.transports import SerialTransport, UsbBulkTransport
+from impep.hardware.xsens import (
     MID,
     XDI,
     MTStreamParser,
@@ -34,7 +34,7 @@ from hardware.xsens import (
     parse_mtdata2,
     parse_output_configuration,
 )
-from models.errors import ConfigError, DeviceError
+from impep.models.errors import ConfigError, DeviceError
 
 
 # ------------------------------------------------------------------ spec-side builders

@@ -1,7 +1,7 @@
 """The BVM Bayesian filter (thesis sec. 2.3.2, Fig. 2.10, eqs 2.12-2.16).
 
 Hand-computed predictions, border semantics, normalisation, agreement with the NumPy
-reference of ``reports.benchmarks.bvm``, a static and a moving object observed by a
+reference of ``impep.reports.benchmarks.bvm``, a static and a moving object observed by a
 vision-like sensor, egomotion shifts against rotated maps, 100,000 steps of extreme
 evidence, and the API's checks. Grids are small so the whole file runs in about a minute.
 """
@@ -17,7 +17,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from models.bvm import (
+from impep.models.bvm import (
     VELOCITIES,
     BVMConfig,
     BVMState,
@@ -31,8 +31,8 @@ from models.bvm import (
     step_into,
     velocity,
 )
-from models.errors import ConfigError
-from reports.benchmarks.bvm import reference_step
+from impep.models.errors import ConfigError
+from impep.reports.benchmarks.bvm import reference_step
 
 EPS = 0.01
 

@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from models.bvm import BVMConfig
-from models.errors import ConfigError
+from impep.models.bvm import BVMConfig
+from impep.models.errors import ConfigError
 
 FIG_2_19 = dict(n_distance=40, rho_min=1.0, rho_max=11.0, d_theta_deg=1, d_phi_deg=2)
 

@@ -8,12 +8,12 @@ from hypothesis import given
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from models.calibration import (
+from impep.models.calibration import (
     quaternion_matrices,
     quaternion_to_rotation,
     rotation_from_verticals,
 )
-from models.errors import ConfigError
+from impep.models.errors import ConfigError
 
 
 def _quat_mul(p, q):

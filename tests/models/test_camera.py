@@ -7,9 +7,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from models.camera import StereoCameraModel
-from models.errors import ConfigError
-from models.frames import cartesian_to_spherical, spherical_to_cartesian, wrap_angle
+from impep.models.camera import StereoCameraModel
+from impep.models.errors import ConfigError
+from impep.models.frames import cartesian_to_spherical, spherical_to_cartesian, wrap_angle
 
 CAM = StereoCameraModel(width=640, height=480, focal_px=600.0, baseline_m=0.12)
 

@@ -11,16 +11,16 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from models.bvm import BVMConfig, from_joint, init_state, occupancy, step
-from models.errors import ConfigError
-from models.exploration import (
+from impep.models.bvm import BVMConfig, from_joint, init_state, occupancy, step
+from impep.models.errors import ConfigError
+from impep.models.exploration import (
     entropy,
     entropy_gradient,
     frontier,
     gaze_target,
     uncertainty_interest,
 )
-from reports.benchmarks.bvm import reference_interest
+from impep.reports.benchmarks.bvm import reference_interest
 
 CFG = BVMConfig(n_distance=5, rho_min=1.0, rho_max=3.0, d_theta_deg=30, d_phi_deg=30)
 PARTIAL = BVMConfig(n_distance=4, rho_min=1.0, rho_max=3.0, d_theta_deg=30, d_phi_deg=30,

@@ -13,9 +13,9 @@ from hypothesis.extra.numpy import arrays
 from scipy import stats
 from scipy.special import betaln, logsumexp
 
-from models.bvm import BVMConfig
-from models.errors import ConfigError
-from models.hierarchy import (
+from impep.models.bvm import BVMConfig
+from impep.models.errors import ConfigError
+from impep.models.hierarchy import (
     CLIP,
     PRESETS,
     UNIFORM,

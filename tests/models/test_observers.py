@@ -12,8 +12,8 @@ from scipy import stats
 from scipy.optimize import minimize_scalar
 from scipy.special import expit
 
-from models.errors import ConfigError, DataError
-from models.observers import (
+from impep.models.errors import ConfigError, DataError
+from impep.models.observers import (
     DIRECTIONS,
     INITIAL_PERCEPT_PROBABILITY,
     AudioVisualDirectionObserver,

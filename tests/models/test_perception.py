@@ -11,11 +11,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from models.bvm import BVMConfig, occupancy
-from models.camera import StereoCameraModel
-from models.errors import ConfigError
-from models.hierarchy import HierarchyParams, ior_map
-from models.perception import (
+from impep.models.bvm import BVMConfig, occupancy
+from impep.models.camera import StereoCameraModel
+from impep.models.errors import ConfigError
+from impep.models.hierarchy import HierarchyParams, ior_map
+from impep.models.perception import (
     HEAD_AXES_IMU,
     Measurements,
     PerceptionConfig,
@@ -24,7 +24,7 @@ from models.perception import (
     neck_cell,
     perceive,
 )
-from models.sensors.vestibular import synthetic_rotation_imu
+from impep.models.sensors.vestibular import synthetic_rotation_imu
 
 GRID = BVMConfig(n_distance=6, rho_min=1.0, rho_max=4.0, d_theta_deg=5.0, d_phi_deg=5.0,
                  epsilon=0.002)
@@ -252,7 +252,7 @@ def test_replaying_the_same_measurements_gives_the_same_gazes_and_maps():
 
 
 def test_the_fused_gaze_kernel_is_eq_5_5_of_the_hierarchy_module():
-    from models.hierarchy import dominant_level, gaze_log_posterior
+    from impep.models.hierarchy import dominant_level, gaze_log_posterior
 
     cfg = config(fixation_s=0.0, hierarchy=HierarchyParams())
     steps = [Measurements(t=0.05 * (n + 1), frames=[plane_frame(0.05 * n)], head=head())

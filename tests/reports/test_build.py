@@ -12,10 +12,10 @@ import pandas as pd
 import pytest
 from matplotlib.figure import Figure
 
-from experiments import cli
-from models.bvm import BVMConfig
-from models.errors import ConfigError, DataError
-from reports.build import (
+from impep.experiments import cli
+from impep.models.bvm import BVMConfig
+from impep.models.errors import ConfigError, DataError
+from impep.reports.build import (
     Report,
     check_output_file,
     check_output_folder,
@@ -148,7 +148,7 @@ def test_write_report_rejects_bad_names(tmp_path):
 
 # ---------------------------------------------------------------------- session report
 def test_session_report_per_task(dataset, tmp_path):
-    from analysis.load import load_dataset
+    from impep.analysis.load import load_dataset
 
     files = session_report(dataset, "01", tmp_path / "session")
     page = files.html.read_text()
@@ -281,12 +281,11 @@ def test_a_fit_json_files_list_is_followed_exactly(tmp_path):
 
 
 def test_bad_fit_folders_are_refused_before_the_analysis(dataset, tmp_path, monkeypatch):
-    import analysis.load
-
+    import impep.analysis.load
     def no_loading(*args, **kwargs):
         raise AssertionError("the dataset was loaded before the fit folders were checked")
 
-    monkeypatch.setattr(analysis.load, "load_dataset", no_loading)
+    monkeypatch.setattr(impep.analysis.load, "load_dataset", no_loading)
     unfinished = tmp_path / "unfinished"
     unfinished.mkdir()
     (unfinished / "subjects.csv").write_text("subject,parameter\n")

@@ -9,9 +9,9 @@ import pandas as pd
 import pytest
 from matplotlib.figure import Figure
 
-from models.bvm import BVMConfig
-from models.errors import ConfigError, DataError
-from reports import figures as F
+from impep.models.bvm import BVMConfig
+from impep.models.errors import ConfigError, DataError
+from impep.reports import figures as F
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

@@ -10,11 +10,11 @@ from hypothesis import given
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from models.bvm import VELOCITIES, BVMConfig
-from models.camera import StereoCameraModel
-from models.errors import ConfigError, DataError, ImpepError
-from models.frames import cartesian_to_spherical
-from reports.rerun_log import (
+from impep.models.bvm import VELOCITIES, BVMConfig
+from impep.models.camera import StereoCameraModel
+from impep.models.errors import ConfigError, DataError, ImpepError
+from impep.models.frames import cartesian_to_spherical
+from impep.reports.rerun_log import (
     UNSEEN_COLOUR,
     RerunLogger,
     alpha_from_probability,
@@ -25,7 +25,7 @@ from reports.rerun_log import (
     read_recording,
     velocity_arrows,
 )
-from reports.rerun_log import _yaw_pitch_quaternions as yaw_pitch_quaternions
+from impep.reports.rerun_log import _yaw_pitch_quaternions as yaw_pitch_quaternions
 
 CFG = BVMConfig(n_distance=5, rho_min=1.0, rho_max=3.0, d_theta_deg=10, d_phi_deg=10)
 CAMERA = StereoCameraModel(width=80, height=60, focal_px=70)
@@ -125,7 +125,7 @@ def test_max_cells_keeps_the_most_probable(tmp_path):
 
 
 def test_log_perception_from_a_real_perceive_step(tmp_path):
-    from models.perception import Measurements, PerceptionConfig, init_perception, perceive
+    from impep.models.perception import Measurements, PerceptionConfig, init_perception, perceive
 
     cfg = PerceptionConfig(bvm=BVMConfig(n_distance=2, rho_min=1.0, rho_max=2.0,
                                          d_theta_deg=30, d_phi_deg=30))

@@ -11,8 +11,8 @@ import scipy.signal
 from hypothesis import given
 from hypothesis import strategies as st
 
-from models.errors import ConfigError, DataError
-from stimuli.audio import (
+from impep.models.errors import ConfigError, DataError
+from impep.stimuli.audio import (
     FULL_SCALE_RMS,
     THESIS_LOUDSPEAKER_DISTANCE_M,
     THESIS_THETA0,
@@ -33,7 +33,7 @@ from stimuli.audio import (
     virtual_loudspeakers,
     write_wav,
 )
-from stimuli.spatial import HRIRSet, spherical_head_ild
+from impep.stimuli.spatial import HRIRSet, spherical_head_ild
 
 unit = st.floats(-1.0, 1.0, allow_nan=False)
 theta0s = st.floats(0.05, 1.5, allow_nan=False)

@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from models.errors import ConfigError
-from stimuli.display import DISPLAY_PRESETS, Display, LuminanceCalibration, frame_schedule
+from impep.models.errors import ConfigError
+from impep.stimuli.display import DISPLAY_PRESETS, Display, LuminanceCalibration, frame_schedule
 
 CRT = Display.preset("thesis-crt")
 

@@ -11,9 +11,9 @@ import scipy.optimize
 from hypothesis import given
 from hypothesis import strategies as st
 
-from models.errors import ConfigError
-from stimuli.display import Display
-from stimuli.gratings import (
+from impep.models.errors import ConfigError
+from impep.stimuli.display import Display
+from impep.stimuli.gratings import (
     DIRECTIONS_DEG,
     ORIENTATION_CONDITIONS,
     ApertureArrayParams,
@@ -413,7 +413,7 @@ def test_periods_below_two_pixels_are_refused():
 
 
 def test_benchmark_references_compute_the_same_frame():
-    from reports.benchmarks.stimuli import _per_pixel_frame, _psychopy_style_frame
+    from impep.reports.benchmarks.stimuli import _per_pixel_frame, _psychopy_style_frame
 
     coarse = CRT.replace(width_px=256, height_px=192)
     params = ApertureArrayParams(fixation_diameter_deg=0.0, angles_deg=(-68.0, 23.0))

@@ -8,8 +8,8 @@ import scipy.signal
 from hypothesis import given
 from hypothesis import strategies as st
 
-from models.errors import ConfigError, DataError
-from stimuli.spatial import (
+from impep.models.errors import ConfigError, DataError
+from impep.stimuli.spatial import (
     HEAD_RADIUS_M,
     SPEED_OF_SOUND_M_S,
     HRIRSet,

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from experiments.data import read_journal
+from impep.experiments.data import read_journal
 
 SHORT_PROTOCOL = """\
 schema_version = 1
@@ -146,7 +146,7 @@ def xvfb():
 
 def impep_command(*args: str) -> list[str]:
     """The ``impep`` command line in this interpreter."""
-    return [sys.executable, "-m", "experiments.cli", *args]
+    return [sys.executable, "-m", "impep.experiments.cli", *args]
 
 
 @pytest.fixture(scope="session")

@@ -18,17 +18,17 @@ import cv2
 import numpy as np
 import pytest
 
-from analysis.schema import BEH_COLUMNS, EVENTS_COLUMNS, read_table
-from experiments.presentation.browser import (
+from impep.analysis.schema import BEH_COLUMNS, EVENTS_COLUMNS, read_table
+from impep.experiments.presentation.browser import (
     SessionServer,
     encode_png,
     encode_wav,
     timeline_from_page,
 )
-from experiments.protocol import load_protocol
-from experiments.responses import ResponseTimeline
-from experiments.runner import build_stimulus, make_trial_list
-from models.errors import ConfigError, DeviceError
+from impep.experiments.protocol import load_protocol
+from impep.experiments.responses import ResponseTimeline
+from impep.experiments.runner import build_stimulus, make_trial_list
+from impep.models.errors import ConfigError, DeviceError
 
 CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -208,7 +208,7 @@ def test_a_whole_protocol_in_headless_chromium(tmp_path, helpers):
     outcome: dict = {}
 
     def session():
-        from experiments.runner import run_session
+        from impep.experiments.runner import run_session
 
         try:
             outcome["result"] = run_session(

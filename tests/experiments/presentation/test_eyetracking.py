@@ -15,23 +15,23 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from experiments.data import Dataset
-from experiments.presentation.eyetracking import (
+from impep.experiments.data import Dataset
+from impep.experiments.presentation.eyetracking import (
     EYE_COLUMNS,
     FreeViewingRecorder,
     ScreenInfo,
     TrialRecord,
     detect_trial_fixations,
 )
-from hardware.eyetrackers import (
+from impep.hardware.eyetrackers import (
     MouseEyeTracker,
     ReplayEyeTracker,
     load_gaze_log,
     x11_pointer,
 )
-from hardware.interfaces import EyeTracker
-from models.errors import DataError, DeviceError
-from stimuli.display import Display
+from impep.hardware.interfaces import EyeTracker
+from impep.models.errors import DataError, DeviceError
+from impep.stimuli.display import Display
 
 ROOT = Path(__file__).resolve().parents[3]
 

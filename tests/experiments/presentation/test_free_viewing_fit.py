@@ -11,8 +11,8 @@ import time
 import numpy as np
 import pandas as pd
 
-from analysis.gaze import load_sequences
-from experiments.cli import main
+from impep.analysis.gaze import load_sequences
+from impep.experiments.cli import main
 
 FREE_VIEWING = """\
 schema_version = 1

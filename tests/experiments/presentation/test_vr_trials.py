@@ -18,14 +18,14 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from experiments.presentation.vr_trials import (
+from impep.experiments.presentation.vr_trials import (
     follow_gaze,
     is_free_viewing_protocol,
     load_free_viewing_protocol,
     make_vr_trials,
     resolve_scene,
 )
-from models.errors import ConfigError, ProtocolError
+from impep.models.errors import ConfigError, ProtocolError
 
 ROOT = Path(__file__).resolve().parents[3]
 

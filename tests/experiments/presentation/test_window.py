@@ -11,9 +11,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from analysis.schema import BEH_COLUMNS, EVENTS_COLUMNS, read_table
-from experiments.presentation.timing import frame_statistics
-from experiments.responses import ResponseTimeline
+from impep.analysis.schema import BEH_COLUMNS, EVENTS_COLUMNS, read_table
+from impep.experiments.presentation.timing import frame_statistics
+from impep.experiments.responses import ResponseTimeline
 
 
 @pytest.fixture(autouse=True)
@@ -315,7 +315,7 @@ class FakeScreen:
 
 class FakeAudio:
     def __init__(self):
-        from experiments.presentation.audio import AudioStatus
+        from impep.experiments.presentation.audio import AudioStatus
 
         self.status = AudioStatus(True, "", "fake", 0.01)
         self.played = []
@@ -334,10 +334,10 @@ class FakeAudio:
 
 
 def _backend(tmp_path, helpers, *, late=(), audio=False):
-    from experiments.backends import SessionContext
-    from experiments.presentation.window import WindowBackend, WindowOptions
-    from experiments.protocol import load_protocol
-    from experiments.runner import build_stimulus, make_trial_list
+    from impep.experiments.backends import SessionContext
+    from impep.experiments.presentation.window import WindowBackend, WindowOptions
+    from impep.experiments.protocol import load_protocol
+    from impep.experiments.runner import build_stimulus, make_trial_list
 
     protocol = load_protocol(helpers.write_protocol(
         tmp_path, name="fake-window", display="crt-62.5hz", fixation_s=0.5, stimulus_s=2.0,
@@ -421,8 +421,8 @@ def test_sound_starts_with_the_first_stimulus_frame_or_is_logged_missing(tmp_pat
 
 
 def test_no_audio_output_and_require_audio():
-    from experiments.presentation.audio import NoAudio, open_audio_output
-    from models.errors import DeviceError
+    from impep.experiments.presentation.audio import NoAudio, open_audio_output
+    from impep.models.errors import DeviceError
 
     output = open_audio_output(44100.0)
     if not isinstance(output, NoAudio):
@@ -434,7 +434,7 @@ def test_no_audio_output_and_require_audio():
 
 
 def test_the_portaudio_callback_starts_at_the_scheduled_sample():
-    from experiments.presentation.audio import PortAudioOutput
+    from impep.experiments.presentation.audio import PortAudioOutput
 
     class Stream:
         def __init__(self, callback, **kwargs):
@@ -478,7 +478,7 @@ def test_the_portaudio_callback_starts_at_the_scheduled_sample():
 
 
 def test_the_software_pacer_keeps_its_grid_and_skips_missed_refreshes():
-    from experiments.presentation.timing import SoftwarePacer
+    from impep.experiments.presentation.timing import SoftwarePacer
 
     now = [0.0]
 
@@ -500,7 +500,7 @@ def test_the_software_pacer_keeps_its_grid_and_skips_missed_refreshes():
 
 
 def test_key_names_of_every_source():
-    from experiments.presentation.keys import KeyRecorder, normalise_key_name
+    from impep.experiments.presentation.keys import KeyRecorder, normalise_key_name
 
     assert [normalise_key_name(k) for k in ("Q", "KeyQ", "q", "SPACE", "Space", " ",
                                             "ArrowUp", "LSHIFT", "ShiftLeft", "_1")] == [
@@ -525,7 +525,7 @@ def test_rest_and_instruction_screens_wait_for_the_subject(tmp_path, helpers):
     assert texts[0].startswith("Rest a little.\n\n1 s") and "Press SPACE" in texts[-1]
     assert backend.shown[-1] == ("rest", "Rest a little.")
     # Escape on a screen: the confirm screen; Escape again quits
-    from experiments.presentation.window import QuitRequested
+    from impep.experiments.presentation.window import QuitRequested
 
     screen.at(0.1, "escape", True)
     screen.at(0.3, "escape", True)

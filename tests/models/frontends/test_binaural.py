@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from models.errors import ConfigError
-from models.frontends.binaural import (
+from impep.models.errors import ConfigError
+from impep.models.frontends.binaural import (
     BinauralConfig,
     BinauralProcessor,
     analyse,
@@ -174,7 +174,7 @@ def test_compiled_cochlea_equals_the_scipy_reference(fs, n_channels, compression
 
 
 def _kernels_nap(config, left, right, *, parallel):
-    from models.frontends.binaural import _check_buffers, _run_cochlea
+    from impep.models.frontends.binaural import _check_buffers, _run_cochlea
 
     nap, _, _, _ = _run_cochlea(config, init_state(config), _check_buffers(left, right),
                                 parallel, keep_bm=False)
@@ -183,7 +183,7 @@ def _kernels_nap(config, left, right, *, parallel):
 
 @given(st.floats(1e-30, 1e30), st.floats(-1.0, 0.0))
 def test_single_precision_power_is_accurate(value, exponent):
-    from models.frontends.binaural import _power32, _power_parts
+    from impep.models.frontends.binaural import _power32, _power_parts
 
     values = np.full(11, value, dtype=np.float32) * np.float32(1.0 + 1e-3 * np.arange(11))
     expected = values.astype(np.float64) ** exponent
@@ -197,7 +197,7 @@ def test_running_cross_correlation_equals_a_numpy_reference():
     # windowed correlation computed lag by lag with scipy.signal.lfilter
     import scipy.signal
 
-    from models.frontends.binaural import _run_binaural
+    from impep.models.frontends.binaural import _run_binaural
 
     config = BinauralConfig(fs=16000, n_channels=3)
     left, right = _delayed_pair(_noise(6000, seed=8), 3, 2.0)
@@ -232,7 +232,7 @@ def test_running_cross_correlation_equals_a_numpy_reference():
             assert tau == pytest.approx((best - lag_max + offset) / config.nap_fs, abs=1e-9)
 
 def test_histograms_equal_bincount():
-    from models.frontends.binaural import _histograms
+    from impep.models.frontends.binaural import _histograms
 
     rng = np.random.default_rng(5)
     n, m, n_bins = 5000, 7, 50

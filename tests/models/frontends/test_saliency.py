@@ -9,10 +9,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from models.bvm import BVMConfig
-from models.camera import StereoCameraModel
-from models.errors import ConfigError
-from models.frontends.saliency import (
+from impep.models.bvm import BVMConfig
+from impep.models.camera import StereoCameraModel
+from impep.models.errors import ConfigError
+from impep.models.frontends.saliency import (
     detect_faces,
     face_conspicuity,
     flow_conspicuity,

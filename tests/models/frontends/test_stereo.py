@@ -8,9 +8,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from models.camera import StereoCameraModel
-from models.errors import ConfigError
-from models.frontends.stereo import StereoMatcher, to_grey
+from impep.models.camera import StereoCameraModel
+from impep.models.errors import ConfigError
+from impep.models.frontends.stereo import StereoMatcher, to_grey
 
 
 def _texture(shape, seed):

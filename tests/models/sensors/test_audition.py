@@ -11,9 +11,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 from scipy.stats import norm
 
-from models.bvm import BVMConfig
-from models.errors import ConfigError, DataError
-from models.sensors.audition import (
+from impep.models.bvm import BVMConfig
+from impep.models.errors import ConfigError, DataError
+from impep.models.sensors.audition import (
     CALIBRATION_VERSION,
     BinauralCalibration,
     binaural_loglik,

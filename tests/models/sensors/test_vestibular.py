@@ -11,9 +11,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from models.bvm import BVMConfig
-from models.errors import ConfigError
-from models.sensors.vestibular import (
+from impep.models.bvm import BVMConfig
+from impep.models.errors import ConfigError
+from impep.models.sensors.vestibular import (
     SENSOR_TO_EGOCENTRIC,
     VestibularFilter,
     VestibularParams,

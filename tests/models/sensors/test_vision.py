@@ -13,11 +13,11 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from models.bvm import BVMConfig
-from models.camera import StereoCameraModel
-from models.errors import ConfigError
-from models.sensors import vision
-from models.sensors.vision import (
+from impep.models.bvm import BVMConfig
+from impep.models.camera import StereoCameraModel
+from impep.models.errors import ConfigError
+from impep.models.sensors import vision
+from impep.models.sensors.vision import (
     depth_to_loglik,
     depth_to_loglik_reference,
     direct_model,
@@ -438,7 +438,7 @@ def test_depth_to_loglik_rejects_bad_input(depth, confidence, kwargs, match):
 def test_fast_index_wrap_equals_the_modulo_over_all_atan_angles():
     # the wrapped azimuth index shifts by one period instead of jnp.mod: equal on the angles
     # _fast_atan2 returns (the whole float32 range [-pi, pi], both signed zeros included)
-    from models.sensors.vision import _fast_atan2, _fast_index
+    from impep.models.sensors.vision import _fast_atan2, _fast_index
 
     rng = np.random.default_rng(9)
     y, x = (jnp.asarray(rng.normal(0.0, 1.0, 200_000), jnp.float32) for _ in range(2))

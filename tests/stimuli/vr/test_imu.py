@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from models.errors import ConfigError
-from stimuli.vr.imu import (
+from impep.models.errors import ConfigError
+from impep.stimuli.vr.imu import (
     GRAVITY_M_S2,
     ImuNoise,
     ImuNoiseState,
@@ -18,7 +18,7 @@ from stimuli.vr.imu import (
     imu_from_poses,
     magnetometer,
 )
-from stimuli.vr.pose import head_rotation, rotation_z
+from impep.stimuli.vr.pose import head_rotation, rotation_z
 
 
 def _still(rotation, n=200):

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from models.bvm import BVMConfig
-from models.errors import ConfigError
-from models.frames import spherical_to_cartesian
-from stimuli.vr import HeadPose, ground_truth_occupancy, occupancy_fraction, scene_from_dict
+from impep.models.bvm import BVMConfig
+from impep.models.errors import ConfigError
+from impep.models.frames import spherical_to_cartesian
+from impep.stimuli.vr import HeadPose, ground_truth_occupancy, occupancy_fraction, scene_from_dict
 
 # 40 log-distance cells over the personal space: cells ~0.15 m deep at the box (1.6-1.9 m)
 CFG = BVMConfig(n_distance=40, rho_min=1.0, rho_max=2.5, d_theta_deg=2, d_phi_deg=2)

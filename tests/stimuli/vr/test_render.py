@@ -8,10 +8,10 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from models.camera import StereoCameraModel
-from stimuli.vr import HeadPose, camera_frames, render_stereo, render_view, scene_from_dict
-from stimuli.vr.primitives import Primitive, fast_atan2
-from stimuli.vr.render import motion_blur, to_grey
+from impep.models.camera import StereoCameraModel
+from impep.stimuli.vr import HeadPose, camera_frames, render_stereo, render_view, scene_from_dict
+from impep.stimuli.vr.primitives import Primitive, fast_atan2
+from impep.stimuli.vr.render import motion_blur, to_grey
 
 SMALL = StereoCameraModel(width=96, height=72, focal_px=90.0, baseline_m=0.12)
 ROOM = {"min_corner": [-2.0, 0.0, -1.0], "max_corner": [2.0, 3.0, 3.0]}
@@ -237,8 +237,8 @@ def _solid_columns(rng, n):
 
 
 def test_compiled_ray_interval_equals_local_intervals():
-    from stimuli.vr.primitives import local_intervals
-    from stimuli.vr.render import _interval
+    from impep.stimuli.vr.primitives import local_intervals
+    from impep.stimuli.vr.render import _interval
 
     origin, direction, quadric, slab = _solid_columns(np.random.default_rng(11), 3000)
     with np.errstate(all="ignore"):
@@ -251,8 +251,8 @@ def test_compiled_ray_interval_equals_local_intervals():
 
 
 def test_compiled_surface_attributes_equal_local_surface():
-    from stimuli.vr.primitives import local_intervals, local_surface
-    from stimuli.vr.render import _surface
+    from impep.stimuli.vr.primitives import local_intervals, local_surface
+    from impep.stimuli.vr.render import _surface
 
     origin, direction, quadric, slab = _solid_columns(np.random.default_rng(12), 3000)
     uv_radius = np.float32(0.5) * (1.0 / np.where(quadric[0] > 0, quadric[0], 4.0)).astype(
@@ -273,9 +273,9 @@ def test_compiled_surface_attributes_equal_local_surface():
 
 
 def test_compiled_shading_equals_textures_shade_and_the_lighting_model():
-    from stimuli.vr.render import Lighting, _shade_pixels
-    from stimuli.vr.scene import Material
-    from stimuli.vr.textures import MaterialTable, noise_stack, shade
+    from impep.stimuli.vr.render import Lighting, _shade_pixels
+    from impep.stimuli.vr.scene import Material
+    from impep.stimuli.vr.textures import MaterialTable, noise_stack, shade
 
     table = MaterialTable.from_materials([
         Material(), Material(pattern="checker", colour=(0.9, 0.2, 0.1), noise=0.3),

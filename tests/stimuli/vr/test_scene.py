@@ -7,12 +7,12 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from models.errors import ConfigError
-from stimuli.vr import load_scenario, load_scene, scenario_names, scene_from_dict
-from stimuli.vr.motion import Path, person_yaw
-from stimuli.vr.scenarios import speaker_azimuth_deg
-from stimuli.vr.scene import Trajectory
-from stimuli.vr.world import MOUTH_OFFSET, World
+from impep.models.errors import ConfigError
+from impep.stimuli.vr import load_scenario, load_scene, scenario_names, scene_from_dict
+from impep.stimuli.vr.motion import Path, person_yaw
+from impep.stimuli.vr.scenarios import speaker_azimuth_deg
+from impep.stimuli.vr.scene import Trajectory
+from impep.stimuli.vr.world import MOUTH_OFFSET, World
 
 SCENE_TOML = """
 name = "lab"
@@ -143,7 +143,7 @@ def test_session_1_left_speaker_walks_and_talks_the_right_one_stays():
 
 
 def test_cocktail_party_background_talkers_are_outside_the_cameras_field_of_view():
-    from models.camera import StereoCameraModel
+    from impep.models.camera import StereoCameraModel
 
     scene = load_scenario("cocktail-party")
     half_fov = np.degrees(StereoCameraModel().horizontal_fov) / 2
@@ -211,7 +211,7 @@ def test_a_speaker_facing_the_head_has_the_mouth_on_the_line_to_the_head(distanc
 
 @pytest.mark.parametrize("name", scenario_names())
 def test_every_scenario_round_trips_through_a_toml_file(name, tmp_path):
-    from stimuli.vr.scene import scene_to_toml
+    from impep.stimuli.vr.scene import scene_to_toml
 
     scene = load_scenario(name)
     path = tmp_path / f"{name}.toml"

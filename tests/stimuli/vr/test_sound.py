@@ -7,9 +7,9 @@ import pytest
 import scipy.signal
 from scipy.io import wavfile
 
-from stimuli.spatial import HEAD_RADIUS_M, SPEED_OF_SOUND_M_S, HRIRSet, woodworth_itd
-from stimuli.vr import HeadPose, render_ears, scene_from_dict, source_signal
-from stimuli.vr.sound import P_REF_PA, image_sources
+from impep.stimuli.spatial import HEAD_RADIUS_M, SPEED_OF_SOUND_M_S, HRIRSet, woodworth_itd
+from impep.stimuli.vr import HeadPose, render_ears, scene_from_dict, source_signal
+from impep.stimuli.vr.sound import P_REF_PA, image_sources
 
 FS = 44100.0
 HEAD = HeadPose(position=(0.0, 1.5, 0.0))
@@ -85,7 +85,7 @@ def test_consecutive_buffers_join_seamlessly_even_with_a_turning_head():
     scene = _scene([0.8, 1.5, 1.2])
 
     def turning(t):
-        from stimuli.vr.pose import head_rotation
+        from impep.stimuli.vr.pose import head_rotation
 
         pan = np.radians(90.0) * t  # 90 deg/s
         return (np.broadcast_to(HEAD.origin, (len(t), 3)),
@@ -169,7 +169,7 @@ def test_a_scene_can_name_a_sofa_file_of_hrirs(tmp_path):
         "[acoustics]\nhrir_file = \"head.sofa\"\nambient_noise_db_spl = 0.0\n\n[[sources]]\n"
         f"name = \"s\"\nposition = [{1.5 * np.sin(theta)}, 1.5, {1.5 * np.cos(theta)}]\n"
         "signal = { kind = \"noise\", colour = \"white\" }\n")
-    from stimuli.vr import load_scene
+    from impep.stimuli.vr import load_scene
 
     scene = load_scene(tmp_path / "room.toml")
     assert scene.acoustics.hrir_file == str((tmp_path / "head.sofa").resolve())
