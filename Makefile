@@ -1,6 +1,8 @@
 # The two set-up-and-go commands of impep: `make demo` and `make test`.
 # Each creates the virtual environment on first use (the stamp records that it is done and is
-# refreshed when pyproject.toml changes), then runs.
+# refreshed when pyproject.toml or the lock changes), then runs. The environment is installed
+# from the lock, constraints.txt (every distribution pinned), so a fresh machine next year gets
+# the versions the suite was run with; `make lock` re-resolves pyproject.toml and rewrites it.
 
 PYTHON ?= python3
 VENV   := .venv
@@ -8,12 +10,14 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.impep-installed
 DEMO_OUT ?= demo-output
 
-.PHONY: demo test lint bench clean-venv
+LOCK   := constraints.txt
 
-$(STAMP): pyproject.toml
+.PHONY: demo test lint bench clean-venv lock
+
+$(STAMP): pyproject.toml $(LOCK)
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --upgrade pip
-	$(BIN)/python -m pip install -e ".[dev]"
+	$(BIN)/python -m pip install -c $(LOCK) -e ".[dev]"
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -30,6 +34,23 @@ bench: $(STAMP)
 
 clean-venv:
 	rm -rf $(VENV)
+
+# Re-resolve pyproject.toml's ranges in a scratch venv (newest versions they allow) and write
+# the result as the lock. Run the suite on the new lock before committing it.
+LOCK_VENV := .lock-venv
+lock:
+	rm -rf $(LOCK_VENV)
+	$(PYTHON) -m venv $(LOCK_VENV)
+	$(LOCK_VENV)/bin/python -m pip install -q --upgrade pip
+	$(LOCK_VENV)/bin/python -m pip install -q -e ".[dev]"
+	{ echo "# The lock of impep's environment: every distribution \`make\` installs, pinned to the versions"; \
+	  echo "# the suite was last run with (Python 3.11, Linux x86_64). \`make\` installs with \`pip install -c"; \
+	  echo "# constraints.txt\`; \`make lock\` resolves pyproject.toml afresh in a scratch venv and rewrites it;"; \
+	  echo "# \`impep doctor\` reports any installed version that differs. Generated $$(date -u +%Y-%m-%d) by make lock."; \
+	  $(LOCK_VENV)/bin/python -m pip freeze --exclude-editable | grep -v '^impep\b' | sort -f; } > $(LOCK).new
+	mv $(LOCK).new $(LOCK)
+	rm -rf $(LOCK_VENV)
+	@echo "lock: $(LOCK) rewritten; run make test before committing it"
 
 # --- system tools of the presentation tests (tests/experiments/presentation) ----------------
 # The window backend is tested under Debian's Xvfb with keys from xdotool, the browser backend

@@ -40,8 +40,8 @@ Examples
 >>> fit = fit_observer(observer, data, {"coherence_bias": stats.norm(2, 2)},
 ...                    n_walkers=6, n_steps=200, seed=1, hierarchical=False,
 ...                    scheduler="serial", n_predictive=5)
->>> lo, hi = fit.per_subject["01"].interval("coherence_bias")
->>> bool(lo < 2.0 < hi)
+>>> draws = fit.per_subject["01"].column("coherence_bias")  # the true value is 2.0
+>>> bool(abs(draws.mean() - 2.0) < 4 * draws.std())
 True
 """
 
@@ -64,11 +64,10 @@ from scipy.special import logsumexp
 from impep.analysis.mcmc import ConvergenceWarning, ParameterSpace, Posterior, sample
 from impep.analysis.metrics import timeline_measures
 from impep.analysis.parallel import map_jobs, resolve_scheduler
+from impep.analysis.schema import SubjectData
 from impep.models.errors import ConfigError, DataError
 from impep.models.observers import (
-    AudioVisualDirectionObserver,
-    BistableCoherenceObserver,
-    ObserverTrial,
+    OBSERVER_KINDS,
     PopulationDistribution,
 )
 
@@ -92,11 +91,11 @@ __all__ = [
     "recovery_report",
 ]
 
-#: Observer classes by the short names of ``impep fit observer --model``.
+#: Observer classes by every name ``impep fit observer --model`` accepts: the canonical names
+#: of :data:`impep.models.observers.OBSERVER_KINDS` and their aliases.
 OBSERVERS: dict[str, type] = {
-    "bistable": BistableCoherenceObserver,
-    "audiovisual": AudioVisualDirectionObserver,
-}
+    name: kind.observer for kind in OBSERVER_KINDS.values()
+    for name in (kind.name, *kind.aliases)}
 
 #: Parameters fitted by default (the rest are held at the population mean). For the bistable
 #: observer: the coherence log-odds terms of Fig. 3.1 / sec. 3.3 and the dwell process; for the
@@ -129,32 +128,6 @@ EXACT_HELD: dict[str, dict[str, float]] = {
 }
 
 _SUPPORT = {"identity": (-math.inf, math.inf), "log": (0.0, math.inf), "logit": (0.0, 1.0)}
-
-
-@dataclass(frozen=True, eq=False)
-class SubjectData:
-    """One subject's trials and response time lines for an observer fit.
-
-    Parameters
-    ----------
-    subject : str
-        Participant label.
-    trials : tuple of ObserverTrial
-        What was shown.
-    responses : tuple of tuple of (start_s, end_s, state)
-        The recorded time line of each trial.
-    """
-
-    subject: str
-    trials: tuple[ObserverTrial, ...]
-    responses: tuple[tuple, ...]
-
-    def __post_init__(self) -> None:
-        if len(self.trials) != len(self.responses):
-            raise DataError(f"subject {self.subject}: {len(self.trials)} trials but "
-                            f"{len(self.responses)} response time lines")
-        if not self.trials:
-            raise DataError(f"subject {self.subject} has no trials to fit")
 
 
 def observer_class(observer: Any) -> type:

@@ -23,7 +23,8 @@ tracker's own fixations, saccades and blinks were written.
 * ``head`` -- head trajectories (physio recordings with ``head_pan``/``head_tilt`` columns, the
   viewpoint of the free-viewing trials, Fig. 6.1);
 * ``viewing`` -- ``_beh.tsv`` rows of tasks without the ch. 3 response columns (the
-  free-viewing VR trials of sec. 6.2.1: scene, stimulus file, how the trial ended, ...).
+  free-viewing VR trials of sec. 6.2.1: scene, stimulus file, how the trial ended, the task
+  text, ...), typed and decoded by :data:`impep.analysis.schema.VIEWING_BEH_COLUMNS`.
 
 Sidecars are found beside their file or, by BIDS inheritance, at the task level.
 
@@ -59,6 +60,7 @@ import numpy as np
 import pandas as pd
 
 from impep.analysis import schema
+from impep.analysis.fixations import ScreenGeometry, detect_fixations
 from impep.models.errors import ConfigError, DataError
 
 __all__ = [
@@ -103,9 +105,7 @@ class EyeRecording:
 
     @property
     def pixels_per_degree(self) -> float | None:
-        """From the screen geometry (:class:`impep.analysis.gaze.ScreenGeometry`), or None."""
-        from impep.analysis.gaze import ScreenGeometry
-
+        """From the screen geometry (:class:`impep.analysis.fixations.ScreenGeometry`), or None."""
         try:
             return ScreenGeometry.from_sidecar(self.sidecar).pixels_per_degree
         except DataError:
@@ -392,8 +392,6 @@ def _load_eyetracking(root: Path, beh_folder: Path, errors: list[DataError], str
                     "(ScreenSize, ScreenResolution, ScreenDistance) nor degree units",
                     path=str(sidecar_path)))
                 continue
-            from impep.analysis.gaze import detect_fixations  # imports JAX: only when needed
-
             table = detect_fixations(samples["time_s"].to_numpy(),
                                      samples["x_coordinate"].to_numpy(),
                                      samples["y_coordinate"].to_numpy(), pixels_per_degree=ppd)
@@ -455,7 +453,8 @@ def load_dataset(root: str | Path, strict: bool = True) -> Dataset:
             try:
                 first_line = schema.read_utf8(beh_path).split("\n", 1)[0]
                 if "report" not in first_line.split("\t"):  # not a ch. 3 response task
-                    other = schema.read_table(beh_path, schema.BEH_COLUMNS, required=["trial"])
+                    other = schema.read_table(beh_path, schema.VIEWING_BEH_COLUMNS,
+                                              required=["trial"])
                     viewing.append(other.assign(participant_id=f"sub-{sub}", session=ses,
                                                 task=task, run=int(match["run"])))
                     continue
@@ -501,7 +500,8 @@ def load_dataset(root: str | Path, strict: bool = True) -> Dataset:
 # ------------------------------------------------------------------ observer fit inputs
 def observer_data(dataset: Dataset, observer: Any = None, *,
                   reports: Sequence[str] | None = None, tasks: Sequence[str] | None = None):
-    """Each participant's trials and response time lines as :class:`impep.analysis.fit.SubjectData`.
+    """Each participant's trials and response time lines as
+    :class:`impep.analysis.schema.SubjectData`.
 
     Parameters
     ----------
@@ -517,8 +517,6 @@ def observer_data(dataset: Dataset, observer: Any = None, *,
         When no trial is left, a trial's stimulus cannot be rebuilt, or a trial has no
         response rows in its ``_events.tsv`` (named with the participant, task and trial).
     """
-    from impep.analysis.fit import SubjectData
-
     allowed = set(reports) if reports is not None else None
     if observer is not None:
         cls = observer if isinstance(observer, type) else type(observer)
@@ -555,6 +553,6 @@ def observer_data(dataset: Dataset, observer: Any = None, *,
                                 "rows (trial_type 'response') in its _events.tsv: a trial needs "
                                 "its recorded time line to be fitted", path=str(events))
             responses.append(tuple(lines[key]))
-        out.append(SubjectData(str(pid[4:] if pid.startswith("sub-") else pid), tuple(items),
+        out.append(schema.SubjectData(str(pid[4:] if pid.startswith("sub-") else pid), tuple(items),
                                tuple(responses)))
     return out

@@ -17,7 +17,11 @@ protocol copy ``..._protocol.toml``, the trial list ``..._trials.json``, the cra
 ``..._journal.jsonl`` and the experiment summary ``..._summary.json``.
 
 Missing values are written ``n/a`` (BIDS). Times are seconds; percentages are of the full
-trial length (sec. 3.2.2).
+trial length (sec. 3.2.2). Text cells are written by :func:`encode_text`: a tab, newline,
+carriage return or backslash in a value becomes the two characters ``\\t``, ``\\n``, ``\\r``
+or ``\\\\``, and :func:`decode_text` (every reader's :meth:`Column.parse`) turns them back, so a
+multi-line task text round-trips exactly; other control characters cannot be written
+(:func:`check_text`), and the protocol loaders refuse them before a session starts.
 
 The same module turns rows back into what the models need, exactly as the runner built them:
 :func:`observer_trial_from_row` (a ``_beh.tsv`` row and the protocol's audio parameters ->
@@ -55,9 +59,15 @@ __all__ = [
     "BIDS_VERSION",
     "NA",
     "Column",
+    "TEXT_ESCAPES",
+    "check_text",
+    "encode_text",
+    "decode_text",
     "EVENTS_COLUMNS",
     "BEH_COLUMNS",
     "PARTICIPANTS_COLUMNS",
+    "VIEWING_EVENTS_COLUMNS",
+    "VIEWING_BEH_COLUMNS",
     "CONDITION_COLUMNS",
     "VISUAL_DIRECTIONS",
     "AUDIO_MOTIONS",
@@ -82,6 +92,7 @@ __all__ = [
     "AUDIO_SAMPLE_STEP_S",
     "panned_ild_db",
     "observer_trial",
+    "SubjectData",
     "observer_trial_from_row",
     "protocol_audio_params",
     "response_intervals",
@@ -95,6 +106,83 @@ AUDIO_MOTIONS = ("none", "alternating-lr", "alternating-rl", "lr", "rl")
 REPORTS = ("visual_coherence", "audio_direction")
 
 _LABEL = re.compile(r"^[A-Za-z0-9]+$")
+
+#: The characters a TSV cell cannot hold verbatim and the two-character escapes written for
+#: them (the backslash itself is doubled, so that :func:`decode_text` undoes
+#: :func:`encode_text` exactly).
+TEXT_ESCAPES: Mapping[str, str] = MappingProxyType(
+    {"\\": "\\\\", "\t": "\\t", "\n": "\\n", "\r": "\\r"})
+_UNESCAPES = {escape[1]: char for char, escape in TEXT_ESCAPES.items()}
+_ESCAPE = re.compile(r"\\([\\tnr])")
+
+
+def check_text(name: str, text: str) -> str:
+    """Return ``text`` if every character can be written in a TSV cell by :func:`encode_text`.
+
+    Tabs, newlines, carriage returns and backslashes are escaped; what cannot be written is
+    refused: other control characters (U+0000-U+001F, U+007F-U+009F), the Unicode line and
+    paragraph separators (U+2028, U+2029: text readers split lines there) and lone surrogates
+    (not UTF-8).
+
+    Parameters
+    ----------
+    name : str
+        What the text is (``"column 'task_text'"``, ``"protocol.toml: task_text"``), for the
+        message.
+    text : str
+        The value.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``name``, the character (``U+000B``) and its position, and what is allowed.
+
+    Examples
+    --------
+    >>> check_text("task_text", "Look.\\nThen press SPACE.")
+    'Look.\\nThen press SPACE.'
+    >>> check_text("task_text", "Look.\\x0bThen")
+    Traceback (most recent call last):
+    ...
+    impep.models.errors.ConfigError: task_text may not contain U+000B (character 6 of ...
+    """
+    for index, char in enumerate(text):
+        if char in TEXT_ESCAPES:
+            continue
+        code = ord(char)
+        if code < 0x20 or 0x7F <= code <= 0x9F or code in (0x2028, 0x2029) \
+                or 0xD800 <= code <= 0xDFFF:
+            raise ConfigError(f"{name} may not contain U+{code:04X} (character {index + 1} of "
+                              f"{text!r}): a TSV cell holds printable text, tabs and line "
+                              "breaks")
+    return text
+
+
+def encode_text(text: str) -> str:
+    """The TSV cell of ``text``: backslash, tab, newline and carriage return as ``\\\\``,
+    ``\\t``, ``\\n`` and ``\\r`` (:data:`TEXT_ESCAPES`); everything else verbatim.
+
+    Examples
+    --------
+    >>> print(encode_text("two\\nlines\\tand C:\\\\data"))
+    two\\nlines\\tand C:\\\\data
+    >>> decode_text(encode_text("a\\\\n\\r\\n")) == "a\\\\n\\r\\n"
+    True
+    """
+    if not any(char in text for char in TEXT_ESCAPES):
+        return text
+    return "".join(TEXT_ESCAPES.get(char, char) for char in text)
+
+
+def decode_text(text: str) -> str:
+    """The text of a TSV cell written by :func:`encode_text` (the exact inverse).
+
+    A backslash followed by anything other than ``\\``, ``t``, ``n`` or ``r`` is kept as it
+    is (cells written before impep encoded its text).
+    """
+    if "\\" not in text:
+        return text
+    return _ESCAPE.sub(lambda match: _UNESCAPES[match.group(1)], text)
 
 
 @dataclass(frozen=True)
@@ -133,12 +221,13 @@ class Column:
             object.__setattr__(self, "levels", MappingProxyType(dict(self.levels)))
 
     def format(self, value: Any) -> str:
-        """The TSV text of ``value`` (``n/a`` for None/NaN).
+        """The TSV text of ``value`` (``n/a`` for None/NaN; text through :func:`encode_text`).
 
         Raises
         ------
         ConfigError
-            For a value of the wrong type, not among the levels, or missing where not nullable.
+            For a value of the wrong type, not among the levels, missing where not nullable,
+            or text that no TSV cell can hold (:func:`check_text`).
         """
         if value is None or (isinstance(value, float) and math.isnan(value)):
             if not self.nullable:
@@ -154,15 +243,13 @@ class Column:
                 raise ConfigError(f"column {self.name!r} must be finite, got {value!r}")
             return f"{number:.6f}"
         text = str(value)
-        if any(c in text for c in "\t\n\r"):
-            raise ConfigError(f"column {self.name!r} may not contain tabs or newlines: {text!r}")
         if self.levels is not None and text not in self.levels:
             raise ConfigError(f"column {self.name!r} must be one of {list(self.levels)}, "
                               f"got {text!r}")
-        return text
+        return encode_text(check_text(f"column {self.name!r}", text))
 
     def parse(self, text: str) -> Any:
-        """The value of a TSV field (None for ``n/a``).
+        """The value of a TSV field (None for ``n/a``; text through :func:`decode_text`).
 
         Raises
         ------
@@ -177,6 +264,7 @@ class Column:
             return int(text)
         if self.dtype == "float":
             return float(text)
+        text = decode_text(text)
         if self.levels is not None and text not in self.levels:
             raise ValueError(f"column {self.name!r} must be one of {list(self.levels)}, "
                              f"got {text!r}")
@@ -293,7 +381,8 @@ BEH_COLUMNS: tuple[Column, ...] = (
     Column("frame_timing", "str", "Whether the trial's dropped frames stayed within the "
            "protocol's presentation.max_dropped_frames.", levels={
                "ok": "dropped frames within the protocol's threshold",
-               "flagged": "more dropped frames than the protocol allows: check this trial"}),
+               "flagged": "more dropped frames than the protocol allows: check this trial",
+               "unknown": "the backend reported no frame times: not measured"}),
     Column("audio_onset_offset", "float", "Start of the sound minus the first stimulus frame, "
            "as the backend measured it (the audio driver's DAC time or the AudioContext "
            "clock); n/a without sound or without an audio device.", unit="s"),
@@ -326,12 +415,66 @@ PARTICIPANTS_COLUMNS: tuple[Column, ...] = (
            "(flat names of models.observers, e.g. visual.mean_dwell_s); n/a for people."),
 )
 
+#: The ``_events.tsv`` of a free-viewing run (sec. 6.2.1,
+#: :mod:`impep.experiments.presentation.eyetracking`): fixation, room and the ending key press.
+VIEWING_EVENTS_COLUMNS: tuple[Column, ...] = (
+    Column("onset", "float", "Start of the period, seconds on the run clock (0 = the "
+           "trial's fixation point; the clock of the eye-tracking timestamps).", unit="s",
+           nullable=False),
+    Column("duration", "float", "Length of the period (0 for a key press).", unit="s",
+           nullable=False),
+    Column("trial_type", "str", "Kind of period.", nullable=False, levels={
+        "fixation": "central fixation point before the room (gaze check)",
+        "scene": "the virtual room, explored freely until the subject's key press "
+                 "(thesis Fig. 6.2)",
+        "response": "the key press that ended the presentation",
+    }),
+    Column("trial", "int", "Trial number within the session (1-based).", nullable=False),
+    Column("scene", "str", "Name of the virtual room (stimuli.vr scene)."),
+    Column("stim_file", "str", "The scene file, relative to the dataset's stimuli folder."),
+    Column("key", "str", "The key pressed (response rows)."),
+)
+
+#: The ``_beh.tsv`` of a free-viewing run: the room presentation's summary row.
+VIEWING_BEH_COLUMNS: tuple[Column, ...] = (
+    Column("trial", "int", "Trial number within the session (1-based).", nullable=False),
+    Column("run", "int", "Recording run: one per room presentation (run n is trial n).",
+           nullable=False),
+    Column("attempt", "int", "1 at the first try; k > 1 after k - 1 interrupted attempts.",
+           nullable=False),
+    Column("scene", "str", "Name of the virtual room.", nullable=False),
+    Column("stim_file", "str", "The scene file, relative to the stimuli folder.",
+           nullable=False),
+    Column("scene_onset", "float", "When the room appeared, s on the run clock.", unit="s",
+           nullable=False),
+    Column("scene_duration", "float", "How long the subject explored the room.", unit="s",
+           nullable=False),
+    Column("ended_by", "str", "What ended the presentation.", nullable=False, levels={
+        "key": "the subject's key press (ready to describe the room)",
+        "time-limit": "the protocol's max_trial_s",
+    }),
+    Column("gaze_samples", "int", "Gaze samples recorded during the room.", nullable=False),
+    Column("gaze_valid_fraction", "float", "Fraction of those samples with a valid gaze."),
+    Column("fixations", "int", "Fixations detected (I-VT, analysis.gaze.detect_fixations).",
+           nullable=False),
+    Column("frames", "int", "Frames rendered and shown.", nullable=False),
+    Column("frame_interval_mean", "float", "Mean interval between shown frames.", unit="s"),
+    Column("frame_interval_sd", "float", "Standard deviation of those intervals.", unit="s"),
+    Column("dropped_frames", "int", "Intervals longer than 1.5 nominal render periods."),
+    Column("task_text", "str", "The exploratory task the subject was given (sec. 6.2.1). "
+           "Newlines, tabs, carriage returns and backslashes are written as the two "
+           "characters \\n, \\t, \\r and \\\\ (impep.analysis.schema.encode_text)."),
+    Column("trial_seed", "int", "Seed of the trial's randomness.", nullable=False),
+)
+
 #: The condition columns of _beh.tsv, i.e. the protocol factors they hold.
 CONDITION_COLUMNS = ("orientation", "visual_direction", "audio_motion")
 
-#: Patterns of the files impep keeps beside the BIDS data (written into ``.bidsignore``).
+#: Patterns of the files impep keeps beside the BIDS data (written into ``.bidsignore``): the
+#: protocol copy, trial list, journal, summary, locks, and the raw recording a free-viewing
+#: trial keeps until its formatted files are committed (``..._rawrecording.npz``).
 BIDSIGNORE = ("*_protocol.toml", "*_trials.json", "*_journal.jsonl", "*_summary.json",
-              "*.lock")
+              "*.lock", "*_rawrecording.npz")
 
 
 def names(columns: Sequence[Column]) -> tuple[str, ...]:
@@ -679,6 +822,35 @@ def observer_trial_from_row(row: Any, audio_params: Mapping[str, Any] | None = N
                           visual_stimulus=get("visual_stimulus"),
                           audio_motion=str(motion) if has_audio else None,
                           audio_params=audio_params)
+
+
+@dataclass(frozen=True, eq=False)
+class SubjectData:
+    """One subject's trials and response time lines for an observer fit.
+
+    Built from a dataset by :func:`impep.analysis.load.observer_data` and fitted by
+    :func:`impep.analysis.fit.fit_observer` (which re-exports it).
+
+    Parameters
+    ----------
+    subject : str
+        Participant label.
+    trials : tuple of ObserverTrial
+        What was shown.
+    responses : tuple of tuple of (start_s, end_s, state)
+        The recorded time line of each trial.
+    """
+
+    subject: str
+    trials: tuple[ObserverTrial, ...]
+    responses: tuple[tuple, ...]
+
+    def __post_init__(self) -> None:
+        if len(self.trials) != len(self.responses):
+            raise DataError(f"subject {self.subject}: {len(self.trials)} trials but "
+                            f"{len(self.responses)} response time lines")
+        if not self.trials:
+            raise DataError(f"subject {self.subject} has no trials to fit")
 
 
 def protocol_audio_params(protocol: Mapping[str, Any] | None) -> Mapping[str, Any] | None:

@@ -57,7 +57,6 @@ import os
 import re
 import tempfile
 import time
-import tomllib
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
@@ -65,8 +64,14 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 
+from impep.experiments.protocol import (
+    ProtocolModel,
+    read_protocol_file,
+    resolve_protocol_path,
+    validation_message,
+)
 from impep.hardware.interfaces import (
     IMU,
     AudioBuffer,
@@ -121,8 +126,7 @@ _SESSION_PREFIX = "impep-session-"
 
 
 # ================================================================================ protocol
-class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+_Model = ProtocolModel  # the one base of every protocol schema
 
 
 class HierarchySpec(_Model):
@@ -329,33 +333,24 @@ def load_session(name_or_path: str | Path, **overrides) -> SessionProtocol:
         Naming the file, the field and the reason, when the file is missing, not TOML, or
         invalid.
     """
-    path = Path(str(name_or_path))
-    if not path.is_file():
-        name = str(name_or_path)
-        if name.isdigit():
-            name = f"{_SESSION_PREFIX}{name}"
-        name = name[:-5] if name.endswith(".toml") else name
-        shipped = resources.files("impep.experiments.protocols") / f"{name}.toml"
-        if not shipped.is_file():
-            raise ProtocolError(f"{name_or_path}: no such session protocol file, and not a "
-                                f"shipped one (shipped: {', '.join(session_names())})")
-        path = Path(str(shipped))
+    name = str(name_or_path)
+    if not Path(name).is_file() and name.isdigit():
+        name = f"{_SESSION_PREFIX}{name}"  # impep simulate --protocol 2
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise ProtocolError(f"{path}: cannot be read ({exc.strerror or exc})") from None
-    except UnicodeDecodeError as exc:
-        raise ProtocolError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start}); a "
-                            "session protocol is TOML, saved as UTF-8") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ProtocolError(f"{path}: not valid TOML ({exc})") from None
+        path = resolve_protocol_path(name)
+    except ProtocolError:
+        raise ProtocolError(f"{name_or_path}: no such session protocol file, and not a "
+                            f"shipped one (shipped: {', '.join(session_names())})") from None
+    _, data = read_protocol_file(path)
+    kind = data.get("kind", "psychophysics")
+    if kind != "active-perception":
+        raise ProtocolError(f"{path}: kind: this is a protocol of kind {kind!r}, not an "
+                            "active-perception session (impep protocol check tells any kind)")
     data.update(overrides)
     try:
         return SessionProtocol.model_validate(data)
     except ValidationError as exc:
-        first = exc.errors()[0]
-        where = ".".join(str(p) for p in first["loc"]) or "(file)"
-        raise ProtocolError(f"{path}: field {where}: {first['msg']}") from None
+        raise ProtocolError(validation_message(str(path), exc, SessionProtocol)) from None
 
 
 # ================================================================================ devices

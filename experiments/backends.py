@@ -31,7 +31,6 @@ True
 
 from __future__ import annotations
 
-import importlib
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -41,12 +40,7 @@ from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 import numpy as np
 
 from impep.models.errors import ConfigError, DataError
-from impep.models.observers import (
-    AudioVisualDirectionObserver,
-    AudioVisualDirectionParams,
-    BistableCoherenceObserver,
-    BistableCoherenceParams,
-)
+from impep.models.observers import OBSERVER_KINDS
 
 if TYPE_CHECKING:
     from impep.experiments.protocol import Protocol as ExperimentProtocol
@@ -68,11 +62,10 @@ __all__ = [
     "PLUGIN_ERRORS",
 ]
 
-#: Simulated observer kinds: name -> (observer class, parameter class).
+#: Simulated observer kinds: canonical name -> (observer class, parameter class), a view of
+#: :data:`impep.models.observers.OBSERVER_KINDS`.
 OBSERVERS: dict[str, tuple[type, type]] = {
-    "bistable-coherence": (BistableCoherenceObserver, BistableCoherenceParams),
-    "audio-visual-direction": (AudioVisualDirectionObserver, AudioVisualDirectionParams),
-}
+    name: (kind.observer, kind.params) for name, kind in OBSERVER_KINDS.items()}
 
 
 def make_observer(kind: str, parameters: Mapping[str, float] | None = None):
@@ -335,26 +328,31 @@ def register_backend(name: str, factory: BackendFactory, *, description: str = "
 
 
 def _load_plugins() -> None:
+    """Register the backends of the ``impep.backends`` entry-point group, once.
+
+    impep's own window and browser backends arrive this way too (``pyproject.toml`` names
+    their factories in :mod:`impep.experiments.presentation`), so this module imports no
+    presentation code and the presentation package imports nothing of this one at run time.
+    A factory may carry ``description`` and ``observer`` attributes for
+    :func:`register_backend`. One that fails to load is recorded in :data:`PLUGIN_ERRORS`
+    under its entry point's value and named when its backend is asked for.
+    """
     global _PLUGINS_LOADED
     if _PLUGINS_LOADED:
         return
     _PLUGINS_LOADED = True
-    try:
-        importlib.import_module("impep.experiments.presentation")
-    except ModuleNotFoundError as exc:
-        if exc.name != "impep.experiments.presentation":
-            PLUGIN_ERRORS["impep.experiments.presentation"] = f"{type(exc).__name__}: {exc}"
-    except Exception as exc:  # noqa: BLE001 - reported, see PLUGIN_ERRORS
-        PLUGIN_ERRORS["impep.experiments.presentation"] = f"{type(exc).__name__}: {exc}"
     from importlib.metadata import entry_points
 
     for point in entry_points(group="impep.backends"):
         if point.name in _REGISTRY:
             continue
         try:
-            register_backend(point.name, point.load(), description=f"plugin {point.value}")
+            factory = point.load()
+            register_backend(point.name, factory,
+                             description=getattr(factory, "description", f"plugin {point.value}"),
+                             observer=getattr(factory, "observer", "human"))
         except Exception as exc:  # noqa: BLE001 - reported, see PLUGIN_ERRORS
-            PLUGIN_ERRORS[f"entry point {point.name}"] = f"{type(exc).__name__}: {exc}"
+            PLUGIN_ERRORS[point.value] = f"{type(exc).__name__}: {exc}"
 
 
 def available_backends() -> dict[str, str]:

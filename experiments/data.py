@@ -4,7 +4,9 @@ Every finished trial survives Ctrl-C, a crash, ``kill -9`` or a power cut:
 
 * before the first trial the session plan -- seed, protocol hash and the whole trial list -- is
   written to ``..._trials.json`` and the protocol file copied beside it (atomically: written to a
-  temporary file, fsync'ed, renamed, the folder fsync'ed);
+  temporary file, fsync'ed, renamed, the folder fsync'ed); the journal's ``begin`` record then
+  holds the number of trials, the seed and the SHA-256 of both files, so that a resume uses
+  the plan the session began with or refuses (:meth:`SessionRecorder.load_plan`);
 * each trial appends its rows to the run's ``_events.tsv`` and ``_beh.tsv`` in one write per
   file, flushed and fsync'ed, and only then commits itself with a ``done`` line in the journal
   ``..._journal.jsonl`` (fsync'ed) that records each file's size and the SHA-256 digest of its
@@ -22,8 +24,14 @@ file no trial committed) must belong to an attempt that started after the last c
 else -- a file edited or re-saved outside impep (a CRLF conversion), a missing or damaged
 journal, a missing plan beside recorded trials -- stops with a
 :class:`~impep.models.errors.DataError`
-that names the file and says what to do, and nothing is changed. Journals written before the
-digests existed stay readable (their prefixes are checked for ending at a line end).
+that names the file and says what to do, and nothing is changed. So does a journal record
+whose fields have the wrong type, naming its line (:func:`journal_state`), and a plan or
+protocol copy that is not the one the session began with. A finished session is checked the
+same way before it is reported (:meth:`SessionRecorder.check_committed`). Journals written
+before the digests existed stay readable: their run files' prefixes are checked for ending at
+a line end, and for a plan begun without digests its number of trials, seed and protocol hash
+are compared while its content cannot be (:meth:`SessionRecorder.plan_digested` says so, and
+``impep run --resume`` prints a note).
 
 A session is locked while it records (``fcntl.flock`` on ``..._trials.lock``, released by the
 kernel when the process dies), so two processes never write it at once; the dataset-level files
@@ -91,6 +99,7 @@ __all__ = [
     "journal_state",
     "run_number",
     "sha256_prefix",
+    "plan_trial_line",
     "MAX_AGE_YEARS",
 ]
 
@@ -161,6 +170,127 @@ def sha256_prefix(path: str | Path, size: int) -> str:
     return digest.hexdigest()
 
 
+def _file_sha256(path: Path) -> str | None:
+    """Hex SHA-256 of a whole file, or None when it does not exist."""
+    try:
+        return hashlib.sha256(path.read_bytes()).hexdigest()
+    except FileNotFoundError:
+        return None
+
+
+def _parse_plan(data: bytes, path: Path) -> dict[str, Any]:
+    """The plan JSON object in ``data`` (``..._trials.json``), its top-level shape checked.
+
+    Raises
+    ------
+    DataError
+        Naming ``path`` (and the line, for text that is not JSON).
+    """
+    try:
+        plan = json.loads(data.decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise DataError(f"unreadable session plan: not UTF-8 text ({exc.reason} at byte "
+                        f"{exc.start})", path=str(path)) from None
+    except json.JSONDecodeError as exc:
+        raise DataError(f"unreadable session plan: {exc.msg} (column {exc.colno})",
+                        path=str(path), line=exc.lineno) from None
+    except RecursionError:
+        raise DataError("unreadable session plan: nested too deeply", path=str(path)) from None
+
+    def refuse(what: str) -> None:
+        raise DataError(f"the session plan's {what}: it was changed outside impep; restore it "
+                        "from a backup, then resume", path=str(path))
+
+    if not isinstance(plan, dict):
+        refuse(f"content must be a JSON object, got {type(plan).__name__}")
+    seed = plan.get("seed")
+    if not (isinstance(seed, int) and not isinstance(seed, bool) and 0 <= seed < 2**63):
+        refuse(f"field 'seed' must be a whole number in [0, 2**63), got {_short(seed)}")
+    protocol = plan.get("protocol")
+    if not (isinstance(protocol, dict) and isinstance(protocol.get("hash"), str)):
+        refuse(f"field 'protocol' must be an object with the protocol's 'hash', got "
+               f"{_short(protocol)}")
+    trials = plan.get("trials")
+    if not isinstance(trials, list):
+        refuse(f"field 'trials' must be a list of trials, got {_short(trials)}")
+    for index, trial in enumerate(trials, start=1):
+        if not isinstance(trial, dict):
+            raise DataError(f"the session plan's trial entry {index} must be an object, got "
+                            f"{_short(trial)}: it was changed outside impep; restore it from a "
+                            "backup, then resume", path=str(path),
+                            line=plan_trial_line(path, index))
+    if "n_trials" in plan and plan["n_trials"] != len(trials):
+        refuse(f"field 'n_trials' is {_short(plan['n_trials'])} but it lists {len(trials)} "
+               "trials")
+    return plan
+
+
+def plan_trial_line(path: str | Path, index: int) -> int | None:
+    """The line of ``path`` (a plan, ``..._trials.json``) where trial entry ``index`` begins.
+
+    For error messages about one trial of a plan that is valid JSON: the file is walked with
+    :meth:`json.JSONDecoder.raw_decode`, whatever its layout.
+
+    Parameters
+    ----------
+    path : str or Path
+        The plan file.
+    index : int
+        The 1-based position of the entry in the plan's ``trials`` list.
+
+    Returns
+    -------
+    int or None
+        1-based line number; None when the file cannot be read, is not a JSON object with a
+        ``trials`` list, or the list is shorter.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> path = Path(tempfile.mkdtemp()) / "x_trials.json"
+    >>> _ = path.write_text('{"seed": 1,\\n "trials": [\\n  {"number": 1},\\n  {"number": 2}]}')
+    >>> plan_trial_line(path, 2)
+    4
+    """
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+        starts = _trial_starts(text)
+    except (OSError, ValueError, RecursionError, IndexError):
+        return None
+    if starts is None or not 1 <= index <= len(starts):
+        return None
+    return text.count("\n", 0, starts[index - 1]) + 1
+
+
+def _trial_starts(text: str) -> list[int] | None:
+    """Character offsets of the entries of the top-level ``trials`` list of JSON ``text``."""
+    decoder = json.JSONDecoder()
+
+    def skip(at: int, *allowed: str) -> int:
+        while at < len(text) and (text[at].isspace() or text[at] in allowed):
+            at += 1
+        return at
+
+    at = skip(0)
+    if text[at] != "{":
+        return None
+    at, found = skip(at + 1), None
+    while text[at] != "}":
+        key, at = decoder.raw_decode(text, at)
+        at = skip(at, ":")
+        value_at = at
+        value, at = decoder.raw_decode(text, at)
+        if key == "trials" and isinstance(value, list):
+            found = []
+            inner = skip(value_at + 1)
+            while text[inner] != "]":
+                found.append(inner)
+                _, inner = decoder.raw_decode(text, inner)
+                inner = skip(inner, ",")
+        at = skip(at, ",")
+    return found
+
+
 def read_journal(path: str | Path) -> tuple[list[dict[str, Any]], int]:
     """The journal's complete records and the byte length they occupy.
 
@@ -184,7 +314,7 @@ def read_journal(path: str | Path) -> tuple[list[dict[str, Any]], int]:
     for number, line in enumerate(lines, start=1):
         try:
             record = json.loads(line)
-        except (json.JSONDecodeError, UnicodeDecodeError):
+        except (ValueError, RecursionError):  # not JSON, not UTF-8, or nested past the stack
             record = None
         if not isinstance(record, dict):
             later = len(lines) - number
@@ -468,33 +598,114 @@ class RecoveryState:
         return None in self._pending_runs or int(run) in self._pending_runs
 
 
-def journal_state(records: Sequence[Mapping[str, Any]]) -> RecoveryState:
-    """The :class:`RecoveryState` that journal ``records`` describe (nothing is changed)."""
+def journal_state(records: Sequence[Mapping[str, Any]], *,
+                  path: str | Path | None = None) -> RecoveryState:
+    """The :class:`RecoveryState` that journal ``records`` describe (nothing is changed).
+
+    Parameters
+    ----------
+    records : sequence of mapping
+        The journal's records in file order (:func:`read_journal`: record ``i`` is line
+        ``i + 1``).
+    path : str or Path, optional
+        The journal, named in errors.
+
+    Raises
+    ------
+    DataError
+        Naming the journal and the line, for a record whose fields impep needs have the wrong
+        type (``"trial": "x"``, a ``start`` without its trial, ``sizes`` that are not a mapping
+        of file names to byte counts, a digest that is not 64 hex digits). Nothing is
+        repaired: the journal was edited or damaged outside impep.
+    """
     state = RecoveryState()
-    for record in records:
+    where = None if path is None else str(path)
+    for line, record in enumerate(records, start=1):
+        _check_record(record, where, line)
         event = record.get("event")
         if event == "begin":
             state.begun = True
         elif event == "start":
-            key = (int(record["trial"]), int(record["attempt"]))
+            key = (record["trial"], record["attempt"])
             state.attempts[key[0]] = max(state.attempts.get(key[0], 0), key[1])
             state._open[key] = True
-            run = record.get("run")
-            state._pending_runs.add(None if run is None else int(run))
+            state._pending_runs.add(record.get("run"))
         elif event == "done":
-            state.done[int(record["trial"])] = int(record["attempt"])
-            state._open.pop((int(record["trial"]), int(record["attempt"])), None)
+            state.done[record["trial"]] = record["attempt"]
+            state._open.pop((record["trial"], record["attempt"]), None)
             state.sizes.update(record.get("sizes", {}))
             for name in record.get("sizes", {}):
                 state.sha256.pop(name, None)
             state.sha256.update(record.get("sha256", {}))
             state._pending_runs = set()
         elif event == "interrupted":
-            state._open.pop((int(record["trial"]), int(record["attempt"])), None)
+            state._open.pop((record["trial"], record["attempt"]), None)
             state.interrupted.append({k: record[k] for k in ("trial", "attempt", "reason")})
         elif event == "finished":
             state.finished = True
     return state
+
+
+_HEX_DIGEST = re.compile(r"[0-9a-f]{64}")
+
+
+def _is_count(value: Any, low: int) -> bool:
+    """Whether ``value`` is a JSON whole number >= ``low`` (``true`` is not a number)."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= low
+
+
+def _is_run_file_name(name: Any) -> bool:
+    """Whether ``name`` can be a file of the dataset as the journal writes it (relative)."""
+    return (isinstance(name, str) and name != "" and "\x00" not in name
+            and not name.startswith("/") and ".." not in name.split("/"))
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _check_record(record: Mapping[str, Any], path: str | None, line: int) -> None:
+    """Raise a :class:`DataError` for a journal record whose fields impep reads are wrong."""
+
+    def refuse(name: str, what: str) -> None:
+        shown = "missing" if name not in record else f"{_short(record[name])}"
+        raise DataError(f"journal record field {name!r} must be {what}, got {shown}: the "
+                        "journal was changed outside impep; restore it from a backup",
+                        path=path, line=line)
+
+    event = record.get("event")
+    if event in ("start", "done", "interrupted"):
+        for name in ("trial", "attempt"):
+            if not _is_count(record.get(name), 1):
+                refuse(name, "a whole number >= 1")
+    if event in ("start", "done") and record.get("run") is not None \
+            and not _is_count(record["run"], 1):
+        refuse("run", "a whole number >= 1 or absent")
+    if event == "done":
+        sizes = record.get("sizes", {})
+        if not (isinstance(sizes, dict) and all(_is_run_file_name(k) and _is_count(v, 0)
+                                                for k, v in sizes.items())):
+            refuse("sizes", "an object of dataset-relative file names and byte counts >= 0")
+        digests = record.get("sha256", {})
+        if not (isinstance(digests, dict) and all(
+                _is_run_file_name(k) and isinstance(v, str) and _HEX_DIGEST.fullmatch(v)
+                for k, v in digests.items())):
+            refuse("sha256", "an object of dataset-relative file names and SHA-256 hex digests")
+    if event == "interrupted" and not isinstance(record.get("reason"), str):
+        refuse("reason", "a text")
+    if event == "begin":
+        if record.get("n_trials") is not None and not _is_count(record["n_trials"], 0):
+            refuse("n_trials", "a whole number >= 0")
+        if record.get("seed") is not None and not _is_count(record["seed"], 0):
+            refuse("seed", "a whole number >= 0")
+        for name in ("protocol_hash", "plan_sha256", "protocol_sha256"):
+            value = record.get(name)
+            if value is not None and not isinstance(value, str):
+                refuse(name, "a text")
+        for name in ("plan_sha256", "protocol_sha256"):
+            if record.get(name) is not None and not _HEX_DIGEST.fullmatch(record[name]):
+                refuse(name, "a SHA-256 hex digest")
 
 
 _RUN_NUMBER = re.compile(r"_run-(\d+)_")
@@ -592,15 +803,27 @@ class SessionRecorder:
                 or bool(self.run_files("*.tsv") or self.run_files("*.tsv.gz")))
 
     def load_plan(self) -> dict[str, Any]:
-        """The saved plan (seed, protocol hash, trial list, ...).
+        """The saved plan (seed, protocol hash, trial list, ...), checked before it is used.
+
+        The plan must be a JSON object with a whole-number ``seed``, a ``protocol`` object with
+        its ``hash`` and a ``trials`` list of objects (the fields of each trial are the
+        runner's to check). When the journal holds the session's ``begin`` record, the plan
+        must also be the one the session began with: its number of trials and seed equal the
+        record's, and the SHA-256 of the plan file and of the protocol copy
+        (``..._protocol.toml``) equal the digests the record holds. A journal written before
+        impep recorded those digests has none: the number of trials, the seed and the
+        protocol hash are still compared, the files' contents cannot be
+        (:meth:`plan_digested` says which).
 
         Raises
         ------
         DataError
-            When the plan is missing or unreadable.
+            Naming the plan or the protocol copy (and, for text that is not JSON, the line),
+            when the plan is missing or unreadable, has the wrong shape, or is not what the
+            session began with; or naming the journal when it is damaged. Nothing is changed.
         """
         try:
-            return json.loads(self.plan_path.read_text(encoding="utf-8"))
+            data = self.plan_path.read_bytes()
         except FileNotFoundError:
             if self.journal_path.exists() or self.run_files("*.tsv"):
                 raise DataError(
@@ -610,8 +833,68 @@ class SessionRecorder:
                     "away and start again", path=str(self.plan_path)) from None
             raise DataError("no session plan (the session never started)",
                             path=str(self.plan_path)) from None
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise DataError(f"unreadable session plan: {exc}", path=str(self.plan_path)) from None
+        plan = _parse_plan(data, self.plan_path)
+        begin = self.begin_record()
+        if begin is not None:
+            self._check_plan_against(begin, plan, data)
+        return plan
+
+    def begin_record(self) -> dict[str, Any] | None:
+        """The journal's (first) ``begin`` record, or None (no journal, or none yet).
+
+        Raises
+        ------
+        DataError
+            When the journal is damaged (:func:`read_journal`, :func:`journal_state`).
+        """
+        records, _ = read_journal(self.journal_path)
+        journal_state(records, path=self.journal_path)
+        return next((dict(r) for r in records if r.get("event") == "begin"), None)
+
+    def plan_digested(self) -> bool:
+        """Whether the journal's ``begin`` record holds the digests of the plan and the
+        protocol copy (journals written before impep recorded them do not)."""
+        begin = self.begin_record() or {}
+        return begin.get("plan_sha256") is not None and begin.get("protocol_sha256") is not None
+
+    def _check_plan_against(self, begin: Mapping[str, Any], plan: Mapping[str, Any],
+                            data: bytes) -> None:
+        """Refuse a plan or protocol copy that is not what the ``begin`` record saved."""
+        journal = self.journal_path.name
+        n_trials, seed = begin.get("n_trials"), begin.get("seed")
+        if n_trials is not None and len(plan["trials"]) != n_trials:
+            raise DataError(f"the trial list holds {len(plan['trials'])} trials but the "
+                            f"session began with {n_trials} ({journal}): it was changed outside "
+                            "impep; restore it from a backup, then resume",
+                            path=str(self.plan_path))
+        if seed is not None and plan["seed"] != seed:
+            raise DataError(f"the trial list's seed {plan['seed']} differs from the seed {seed} "
+                            f"the session began with ({journal}): it was changed outside impep; "
+                            "restore it from a backup, then resume", path=str(self.plan_path))
+        saved_hash = begin.get("protocol_hash")
+        if saved_hash is not None and plan["protocol"]["hash"] != saved_hash:
+            raise DataError(f"the trial list's protocol hash differs from the one the session "
+                            f"began with ({journal}): it was changed outside impep; restore it "
+                            "from a backup, then resume", path=str(self.plan_path))
+        digest = begin.get("plan_sha256")
+        if digest is not None and hashlib.sha256(data).hexdigest() != digest:
+            raise DataError(f"the trial list is no longer the one the session began with (its "
+                            f"SHA-256 differs from the digest in {journal}): a trial's "
+                            "condition, seed or order was changed outside impep; restore it "
+                            "from a backup, then resume", path=str(self.plan_path))
+        digest = begin.get("protocol_sha256")
+        if digest is not None:
+            try:
+                copy = self.protocol_path.read_bytes()
+            except FileNotFoundError:
+                raise DataError("the session's protocol copy is missing (the journal holds its "
+                                "digest); restore it from a backup, then resume",
+                                path=str(self.protocol_path)) from None
+            if hashlib.sha256(copy).hexdigest() != digest:
+                raise DataError(f"the session's protocol copy is no longer the one the session "
+                                f"began with (its SHA-256 differs from the digest in {journal}):"
+                                " it was changed outside impep; restore it from a backup, then "
+                                "resume", path=str(self.protocol_path))
 
     def read_state(self) -> RecoveryState:
         """What the journal says, without repairing or changing anything.
@@ -621,7 +904,7 @@ class SessionRecorder:
         DataError
             When the journal is damaged (:func:`read_journal`).
         """
-        return journal_state(read_journal(self.journal_path)[0])
+        return journal_state(read_journal(self.journal_path)[0], path=self.journal_path)
 
     @contextlib.contextmanager
     def lock(self) -> Iterator[None]:
@@ -696,9 +979,13 @@ class SessionRecorder:
         self._journal(self._begin_record(plan))
 
     def _begin_record(self, plan: Mapping[str, Any]) -> dict[str, Any]:
+        """The ``begin`` record of ``plan``, with the SHA-256 of the plan file and the protocol
+        copy as they are on disk (written just before)."""
         return {"event": "begin", "time": _now(), "n_trials": len(plan.get("trials", [])),
                 "seed": plan.get("seed"),
                 "protocol_hash": (plan.get("protocol") or {}).get("hash"),
+                "plan_sha256": _file_sha256(self.plan_path),
+                "protocol_sha256": _file_sha256(self.protocol_path),
                 "fsync_per_trial": self.durable}
 
     def recover(self) -> RecoveryState:
@@ -720,7 +1007,7 @@ class SessionRecorder:
             missing journal or one without its ``begin`` record; a damaged journal.
         """
         records, good = read_journal(self.journal_path)
-        state = journal_state(records)
+        state = journal_state(records, path=self.journal_path)
         files = self.run_files("*.tsv")
         if not state.begun:
             if records or files or self.run_files("*.tsv.gz"):
@@ -802,6 +1089,37 @@ class SessionRecorder:
             del state._open[key]
         return state
 
+    def check_committed(self, state: RecoveryState | None = None) -> None:
+        """Check, reading only, that every committed file still holds what was committed.
+
+        For each file of the journal's ``done`` records: it exists, it is at least the
+        committed size, and its committed prefix has the journalled SHA-256 (journals from
+        before the digests: the prefix ends at a line end). Bytes past the committed size are
+        not data and are not checked. This is what :meth:`recover` checks first; a finished
+        session, which is never recovered, is checked with it before it is reported.
+
+        Raises
+        ------
+        DataError
+            Naming the first file that is missing, shorter than committed or changed.
+        """
+        state = self.read_state() if state is None else state
+        for name, committed in sorted(state.sizes.items()):
+            path = self.dataset.root / name
+            if not path.exists():
+                if committed > 0:
+                    raise DataError(
+                        f"the journal committed {committed} bytes of this file, but it is "
+                        "missing: recorded trials were removed outside impep; impep changes "
+                        "nothing. Restore the file from a backup, then resume", path=str(path))
+                continue
+            actual = path.stat().st_size
+            if actual < committed:
+                raise DataError(f"file is {actual} bytes but the journal committed {committed}: "
+                                "data were lost outside impep; restore it from a backup",
+                                path=str(path))
+            self._check_prefix(path, name, committed, state)
+
     def _check_prefix(self, path: Path, name: str, committed: int,
                       state: RecoveryState) -> None:
         digest = state.sha256.get(name)
@@ -856,12 +1174,20 @@ class SessionRecorder:
         Raises
         ------
         ConfigError
-            When a row does not fit the schema (nothing is written then).
+            When a row does not fit the schema: nothing is written to the run files then, and
+            the rows are kept in an ``unwritten`` journal record (the trial is run again).
         DataError
             When a file was changed by someone else since this process last wrote it.
         """
-        events_text = "".join(format_row(EVENTS_COLUMNS, row) for row in events_rows)
-        beh_text = format_row(BEH_COLUMNS, beh_row)
+        try:
+            events_text = "".join(format_row(EVENTS_COLUMNS, row) for row in events_rows)
+            beh_text = format_row(BEH_COLUMNS, beh_row)
+        except ConfigError as exc:  # what the trial recorded stays in the journal
+            self._journal({"event": "unwritten", "time": _now(), "trial": trial,
+                           "attempt": attempt, "run": run, "reason": str(exc),
+                           "events_rows": [_plain_row(row) for row in events_rows],
+                           "beh_row": _plain_row(beh_row)})
+            raise
         sizes, digests = {}, {}
         for suffix, columns, text in (("events", EVENTS_COLUMNS, events_text),
                                       ("beh", BEH_COLUMNS, beh_text)):
@@ -938,6 +1264,21 @@ class SessionRecorder:
         self.folder.mkdir(parents=True, exist_ok=True)
         append_durable(self.journal_path, json.dumps(record, separators=(",", ":")) + "\n",
                        sync=self.durable)
+
+
+def _plain_row(row: Mapping[str, Any]) -> dict[str, Any]:
+    """``row`` as strict JSON values (NumPy scalars as numbers; NaN, infinities and other
+    objects as their ``repr``), for the journal."""
+    out: dict[str, Any] = {}
+    for key, value in row.items():
+        if type(value).__module__ == "numpy" and getattr(value, "ndim", None) == 0:
+            value = value.item()  # a NumPy scalar
+        if isinstance(value, float) and (value != value or abs(value) == float("inf")):
+            value = repr(value)
+        elif value is not None and not isinstance(value, (str, int, float)):
+            value = repr(value)
+        out[str(key)] = value
+    return out
 
 
 def _read_rows(path: Path, columns, limit: int | None = None) -> list[dict[str, Any]]:

@@ -200,9 +200,9 @@ STAGES: list[DemoStage] = [
 
 def run_demo(out: Path, *, quick: bool = False) -> int:
     """Run every demo stage, writing under ``out``; return the exit status (0 when all ran)."""
-    from rich.console import Console
+    from impep.experiments.commands._console import console as make_console
 
-    console = Console()
+    console = make_console()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     context: dict = {}

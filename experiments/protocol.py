@@ -72,6 +72,9 @@ from impep.analysis.schema import AUDIO_MOTIONS, VISUAL_DIRECTIONS, check_label
 from impep.models.errors import ConfigError, ProtocolError
 
 __all__ = [
+    "ProtocolModel",
+    "read_protocol_file",
+    "validation_message",
     "Protocol",
     "Timing",
     "Design",
@@ -101,8 +104,15 @@ _ORIENTATION = re.compile(r"^\s*([+-]?\d+(?:\.\d+)?)\s*/\s*([+-]?\d+(?:\.\d+)?)\
 _KEY = re.compile(r"^([a-z0-9]|space|left|right|up|down|lshift|rshift|lctrl|rctrl)$")
 
 
-class _Model(BaseModel):
+class ProtocolModel(BaseModel):
+    """The one base of every protocol schema (psychophysics, free-viewing-vr,
+    active-perception): unknown fields are refused, values are frozen once validated, and
+    surrounding whitespace is stripped from strings."""
+
     model_config = ConfigDict(extra="forbid", frozen=True, str_strip_whitespace=True)
+
+
+_Model = ProtocolModel
 
 
 class Timing(_Model):
@@ -385,12 +395,7 @@ def protocol_kind(name_or_path: str | Path) -> str:
         If the file cannot be found, read or parsed, or names an unknown kind.
     """
     path = resolve_protocol_path(name_or_path)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ProtocolError(f"{path}: cannot read: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ProtocolError(f"{path}: TOML syntax: {exc}") from None
+    _, data = read_protocol_file(path)
     kind = data.get("kind", "psychophysics")
     if kind not in PROTOCOL_KINDS:
         raise ProtocolError(f"{path}: kind: must be one of {sorted(PROTOCOL_KINDS)}, "
@@ -427,6 +432,52 @@ def resolve_protocol_path(name_or_path: str | Path, *, relative_to: Path | None 
                         f"(shipped: {', '.join(shipped_protocols())})")
 
 
+def read_protocol_file(path: str | Path) -> tuple[str, dict[str, Any]]:
+    """The text and the parsed TOML of a protocol file: the one reader of every kind.
+
+    Raises
+    ------
+    ProtocolError
+        ``"<file>: cannot be read (...)"``, ``"<file>: not UTF-8 text (...)"`` or
+        ``"<file>: TOML syntax: ... (at line L, column C)"``.
+    """
+    label = str(path)
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise ProtocolError(f"{label}: not UTF-8 text ({exc.reason} at byte {exc.start}); "
+                            "a protocol file is TOML, saved as UTF-8") from None
+    except OSError as exc:
+        raise ProtocolError(f"{label}: cannot be read ({exc.strerror or exc})") from None
+    try:
+        return text, tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ProtocolError(f"{label}: TOML syntax: {exc}") from None
+
+
+def validation_message(label: str, exc: ValidationError, model: type[BaseModel]) -> str:
+    """The one format of a schema error of any protocol kind: ``"<file>: <field>: <reason>"``.
+
+    ``<field>`` is dotted with ``[i]`` for array items (``trials[2].scene``); an unknown field
+    is reported first (it explains a missing one: a misspelt table) with the fields allowed in
+    its table, found by walking ``model``.
+    """
+    errors = sorted(exc.errors(), key=lambda e: e["type"] != "extra_forbidden")
+    error = errors[0]
+    loc = tuple(p for p in error["loc"] if p not in ("function-after",))
+    where = _location(loc)
+    kind = error["type"]
+    if kind == "extra_forbidden":
+        allowed = _allowed_fields(loc[:-1], model)
+        reason = "unknown field" + (f" (allowed: {', '.join(allowed)})" if allowed else "")
+    elif kind == "missing":
+        reason = "required field is missing"
+    else:
+        reason = f"{error['msg']} (got {error.get('input')!r})"
+    more = len(exc.errors()) - 1
+    return f"{label}: {where}: {reason}" + (f" [and {more} more problem(s)]" if more else "")
+
+
 def load_protocol(name_or_path: str | Path) -> Protocol:
     """Load and validate a protocol file (a path or a shipped protocol's name).
 
@@ -437,10 +488,7 @@ def load_protocol(name_or_path: str | Path) -> Protocol:
         unknown level, an impossible timing or an inconsistent design.
     """
     path = resolve_protocol_path(name_or_path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ProtocolError(f"{path}: cannot read: {exc}") from None
+    text, _ = read_protocol_file(path)
     return parse_protocol(text, source=path)
 
 
@@ -466,7 +514,7 @@ def parse_protocol(text: str, *, source: str | Path = "<protocol>") -> Protocol:
     try:
         protocol = Protocol.model_validate(data)
     except ValidationError as exc:
-        raise ProtocolError(_format_validation_error(label, exc)) from None
+        raise ProtocolError(validation_message(label, exc, Protocol)) from None
     protocol._source_text = text
     protocol._source_path = Path(source) if Path(source).exists() else None
     _check_semantics(protocol, label)
@@ -483,27 +531,9 @@ def _location(loc: tuple) -> str:
     return out or "(top level)"
 
 
-def _format_validation_error(label: str, exc: ValidationError) -> str:
-    # an unknown field explains a missing one (a misspelt table), so report it first
-    errors = sorted(exc.errors(), key=lambda e: e["type"] != "extra_forbidden")
-    error = errors[0]
-    loc = tuple(p for p in error["loc"] if p not in ("function-after",))
-    where = _location(loc)
-    kind = error["type"]
-    if kind == "extra_forbidden":
-        allowed = _allowed_fields(loc[:-1])
-        reason = "unknown field" + (f" (allowed: {', '.join(allowed)})" if allowed else "")
-    elif kind == "missing":
-        reason = "required field is missing"
-    else:
-        reason = f"{error['msg']} (got {error.get('input')!r})"
-    more = len(exc.errors()) - 1
-    return f"{label}: {where}: {reason}" + (f" [and {more} more problem(s)]" if more else "")
-
-
-def _allowed_fields(loc: tuple) -> list[str]:
+def _allowed_fields(loc: tuple, root: type[BaseModel]) -> list[str]:
     """Field names of the table at ``loc`` (for "unknown field" messages)."""
-    model: Any = Protocol
+    model: Any = root
     parts = list(loc)
     while parts:
         part = parts.pop(0)

@@ -43,15 +43,23 @@ from typing import Any
 import numpy as np
 
 from impep.analysis.schema import (
+    AUDIO_MOTIONS,
     AUDIO_SAMPLE_STEP_S,
     BEH_COLUMNS,
     EVENTS_COLUMNS,
+    VISUAL_DIRECTIONS,
     check_label,
     observer_trial,
     sidecar,
 )
 from impep.experiments.backends import SessionContext, backend_observer, create_backend
-from impep.experiments.data import MAX_AGE_YEARS, Dataset, SessionRecorder, read_journal
+from impep.experiments.data import (
+    MAX_AGE_YEARS,
+    Dataset,
+    SessionRecorder,
+    plan_trial_line,
+    read_journal,
+)
 from impep.experiments.protocol import (
     Protocol,
     format_orientation,
@@ -72,6 +80,8 @@ __all__ = [
     "derive_seed",
     "trial_seed",
     "make_trial_list",
+    "trials_from_plan",
+    "load_saved_plan",
     "build_stimulus",
     "select_most_balanced",
     "resolve_dependency",
@@ -165,6 +175,117 @@ class Trial:
     def from_dict(cls, data: Mapping[str, Any]) -> Trial:
         """Inverse of :meth:`to_dict`."""
         return cls(**{k: data[k] for k in cls.__dataclass_fields__})
+
+
+#: What each field of a saved trial must be: (check, description for the error message).
+_TRIAL_FIELDS: dict[str, tuple[Callable[[Any], bool], str]] = {
+    "number": (lambda v: _is_whole(v, 1), "a whole number >= 1"),
+    "run": (lambda v: _is_whole(v, 1), "a whole number >= 1"),
+    "block": (lambda v: _is_whole(v, 1), "a whole number >= 1"),
+    "trial_in_run": (lambda v: _is_whole(v, 1), "a whole number >= 1"),
+    "orientation": (lambda v: v is None or isinstance(v, str), "a text or null"),
+    "visual_direction": (lambda v: v in VISUAL_DIRECTIONS, f"one of {list(VISUAL_DIRECTIONS)}"),
+    "audio_motion": (lambda v: v in AUDIO_MOTIONS, f"one of {list(AUDIO_MOTIONS)}"),
+    "condition": (lambda v: isinstance(v, str), "a text"),
+    "onset_s": (lambda v: _is_real(v) and v >= 0, "a finite number of seconds >= 0"),
+    "seed": (lambda v: _is_whole(v, 0) and v < 2**63, "a whole number in [0, 2**63)"),
+}
+
+
+def _is_whole(value: Any, low: int) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= low
+
+
+def _is_real(value: Any) -> bool:
+    return (isinstance(value, int | float) and not isinstance(value, bool)
+            and math.isfinite(value))
+
+
+def trials_from_plan(plan: Mapping[str, Any], path: str | Path) -> list[Trial]:
+    """The :class:`Trial` list of a saved plan, each field's type checked.
+
+    Parameters
+    ----------
+    plan : mapping
+        The plan (:meth:`~impep.experiments.data.SessionRecorder.load_plan`: a ``trials`` list
+        of objects).
+    path : str or Path
+        The plan file, named in errors.
+
+    Raises
+    ------
+    DataError
+        Naming the file, the line where the entry begins and the entry (1-based), for a
+        missing field or one of the wrong type or level, or trial numbers that are not 1 to n
+        in presentation order.
+    """
+    trials = []
+    for index, entry in enumerate(plan["trials"], start=1):
+        for name, (valid, what) in _TRIAL_FIELDS.items():
+            if name not in entry:
+                raise DataError(f"trial entry {index}: field {name!r} is missing: the trial "
+                                "list was changed outside impep; restore it from a backup",
+                                path=str(path), line=plan_trial_line(path, index))
+            if not valid(entry[name]):
+                shown = repr(entry[name])
+                shown = shown if len(shown) <= 60 else shown[:57] + "..."
+                raise DataError(f"trial entry {index}: field {name!r} must be {what}, got "
+                                f"{shown}: the trial list was changed outside impep; restore "
+                                "it from a backup", path=str(path),
+                                line=plan_trial_line(path, index))
+        trials.append(Trial.from_dict(entry))
+    if [t.number for t in trials] != list(range(1, len(trials) + 1)):
+        index = next(i for i, t in enumerate(trials, start=1) if t.number != i)
+        raise DataError(f"trial numbers must be 1 to {len(trials)} in order, entry {index} is "
+                        f"trial {trials[index - 1].number}: the trial list was changed outside "
+                        "impep; restore it from a backup", path=str(path),
+                        line=plan_trial_line(path, index))
+    return trials
+
+
+def load_saved_plan(recorder: SessionRecorder) -> tuple[dict[str, Any], list[Trial]]:
+    """A session's saved plan and its trials, checked before a resume uses them.
+
+    The plan is read and compared with the journal's ``begin`` record by
+    :meth:`~impep.experiments.data.SessionRecorder.load_plan` (number of trials, seed, the
+    digests of the plan and of the protocol copy); then each trial's fields
+    (:func:`trials_from_plan`) and the simulated observer and dependency choice it saved.
+
+    Raises
+    ------
+    DataError
+        Naming the plan (or the protocol copy, or the journal) with what is wrong; nothing is
+        changed.
+    """
+    plan = recorder.load_plan()
+    trials = trials_from_plan(plan, recorder.plan_path)
+    observer = plan.get("observer")
+    if observer is not None and not _valid_observer(observer):
+        raise DataError("the session plan's field 'observer' must be null or an object with a "
+                        "'kind' text, 'parameters' (names -> finite numbers, or null) and a "
+                        "'seed' (whole number or null): the trial list was changed outside "
+                        "impep; restore it from a backup", path=str(recorder.plan_path))
+    dependency = plan.get("dependency")
+    if dependency is not None and not (
+            isinstance(dependency, dict)
+            and all(isinstance(dependency.get(k), str)
+                    for k in ("protocol", "factor", "level", "source"))
+            and set(dependency) <= {"protocol", "factor", "level", "source", "table"}
+            and isinstance(dependency.get("table", []), list)):
+        raise DataError("the session plan's field 'dependency' must be null or an object with "
+                        "the 'protocol', 'factor', 'level' and 'source' texts and a 'table' "
+                        "list: the trial list was changed outside impep; restore it from a "
+                        "backup", path=str(recorder.plan_path))
+    return plan, trials
+
+
+def _valid_observer(observer: Any) -> bool:
+    if not (isinstance(observer, dict) and isinstance(observer.get("kind"), str)):
+        return False
+    parameters, seed = observer.get("parameters"), observer.get("seed")
+    return ((parameters is None or (isinstance(parameters, dict)
+                                    and all(_is_real(v) for v in parameters.values())))
+            and (seed is None or _is_whole(seed, 0)))
 
 
 def make_trial_list(protocol: Protocol, seed: int, *,
@@ -478,7 +599,9 @@ def resolve_dependency(protocol: Protocol, dataset_root: str | Path, participant
     ------
     DataError
         When the earlier protocol was not run, or not finished, for this participant (the
-        message says which command to run), or when a journal is damaged.
+        message says which command to run), when a journal is damaged, or when the finished
+        session's committed trials were changed outside impep
+        (:meth:`~impep.experiments.data.SessionRecorder.check_committed`).
     """
     if protocol.depends_on is None:
         raise ConfigError(f"{protocol.name} has no depends_on")
@@ -507,6 +630,7 @@ def resolve_dependency(protocol: Protocol, dataset_root: str | Path, participant
         finished.append((times[-1], label, recorder))
     if finished:
         _, _, recorder = max(finished, key=lambda f: (f[0], _label_order(f[1])))
+        recorder.check_committed()  # its trials as recorded, not as edited since
         level, table = select_most_balanced(recorder.beh_rows(), protocol.depends_on.factor)
         return DependencyChoice(dependency.name, protocol.depends_on.factor, level,
                                 recorder.folder.relative_to(dataset.root).as_posix(), table)
@@ -564,6 +688,11 @@ class SessionResult:
         The level taken from an earlier protocol.
     observer : dict or None
         The simulated observer (kind, parameters, seed).
+    plan_checked : bool
+        Whether the saved trial list and protocol copy were compared with the digests of the
+        journal's ``begin`` record (always for a new session; False when a session recorded
+        by an impep from before those digests was resumed: its number of trials, seed and
+        protocol hash were still compared).
     """
 
     participant: str
@@ -580,6 +709,7 @@ class SessionResult:
     summary: ExperimentSummary
     dependency: DependencyChoice | None = None
     observer: Mapping[str, Any] | None = None
+    plan_checked: bool = True
 
 
 EventCallback = Callable[[str, Mapping[str, Any]], None]
@@ -691,10 +821,11 @@ def _sidecars(protocol: Protocol, backend: str) -> tuple[dict, dict]:
 def _plan(protocol: Protocol, participant: str, session: str, seed: int, seed_source: str,
           trials: list[Trial], backend: str, observer: Mapping[str, Any] | None,
           dependency: DependencyChoice | None, recorder: SessionRecorder) -> dict[str, Any]:
-    from impep import version
+    from impep import environment, version
 
     return {
         "impep_version": version(),
+        "environment": environment(),
         "protocol": {"name": protocol.name, "hash": protocol.canonical_hash(),
                      "file": recorder.protocol_path.name},
         "participant": participant, "session": session, "task": protocol.task,
@@ -828,8 +959,8 @@ def _check_resume(protocol: Protocol, plan: Mapping[str, Any], seed: int | None,
         except (OSError, ValueError, ProtocolError):
             changed = "content"
         raise DataError(f"refusing to resume: the protocol differs from the one this session "
-                        f"was started with ({saved['name']}; changed: {changed}); the saved "
-                        f"copy is {recorder.protocol_path.name}", path=str(recorder.folder))
+                        f"was started with ({saved.get('name')}; changed: {changed}); the "
+                        f"saved copy is {recorder.protocol_path.name}", path=str(recorder.folder))
     if seed is not None and int(plan["seed"]) != int(seed):
         raise DataError(f"refusing to resume: --seed {seed} differs from the seed "
                         f"{plan['seed']} this session was started with (pass the saved seed, "
@@ -894,17 +1025,18 @@ def _run_locked(protocol: Protocol, dataset: Dataset, recorder: SessionRecorder,
             raise DataError(f"sub-{participant} ses-{session} task-{protocol.task} already "
                             "exists: pass --resume to continue it, or choose another --session",
                             path=str(recorder.folder))
-        plan = recorder.load_plan()
+        plan, trials = load_saved_plan(recorder)  # compared with the journal's begin record
         _check_resume(protocol, plan, seed, seed_base, participant, session, observer,
                       recorder)
-        trials = [Trial.from_dict(t) for t in plan["trials"]]
         observer = plan.get("observer") or observer
         dependency = (DependencyChoice(**plan["dependency"]) if plan.get("dependency")
                       else dependency)
+        plan_checked = recorder.plan_digested()
         state = recorder.read_state()
-        if state.finished:  # reported and left alone
+        if state.finished:  # reported and left alone, once its recorded files are checked
+            recorder.check_committed(state)
             return _already_finished(protocol, recorder, plan, state, trials, dependency,
-                                     observer, emit)
+                                     observer, emit, plan_checked)
     else:
         if seed is None:
             base = protocol.seed if seed_base is None else seed_base
@@ -917,6 +1049,7 @@ def _run_locked(protocol: Protocol, dataset: Dataset, recorder: SessionRecorder,
                                  if dependency else None)
         plan = _plan(protocol, participant, session, seed, seed_source, trials, backend_name,
                      observer, dependency, recorder)
+        plan_checked = True
         from impep.experiments.data import RecoveryState
 
         state = RecoveryState()
@@ -930,7 +1063,7 @@ def _run_locked(protocol: Protocol, dataset: Dataset, recorder: SessionRecorder,
         if len(state.done) == len(trials):  # the last trial was committed, not the finish
             recorder.finish(_summary_record(protocol, recorder, plan, state, dependency))
             return _already_finished(protocol, recorder, plan, state, trials, dependency,
-                                     observer, emit)
+                                     observer, emit, plan_checked)
     remaining = [t for t in trials if t.number not in state.done]
     backend.start(context)
     try:
@@ -946,7 +1079,8 @@ def _run_locked(protocol: Protocol, dataset: Dataset, recorder: SessionRecorder,
         emit("session", {"protocol": protocol, "participant": participant, "session": session,
                          "n_trials": len(trials), "remaining": len(remaining),
                          "resumed": resumed, "interrupted": list(state.interrupted),
-                         "seed": plan["seed"], "folder": recorder.folder})
+                         "seed": plan["seed"], "folder": recorder.folder,
+                         "plan_checked": plan_checked})
         recorded = 0
         recorder.note({"event": "calibration", "result": dict(backend.calibrate())})
         backend.instruct(protocol.instructions.text)
@@ -993,17 +1127,18 @@ def _run_locked(protocol: Protocol, dataset: Dataset, recorder: SessionRecorder,
     emit("finished", {"already": False, "summary": summary})
     return SessionResult(participant, session, protocol.task, protocol.name, recorder.folder,
                          int(plan["seed"]), len(trials), recorded, resumed, False,
-                         list(state.interrupted), summary, dependency, observer)
+                         list(state.interrupted), summary, dependency, observer, plan_checked)
 
 
 def _already_finished(protocol: Protocol, recorder: SessionRecorder, plan: Mapping[str, Any],
                       state, trials: list[Trial], dependency: DependencyChoice | None,
-                      observer: Mapping[str, Any] | None, emit: Callable) -> SessionResult:
+                      observer: Mapping[str, Any] | None, emit: Callable,
+                      plan_checked: bool) -> SessionResult:
     summary = _summarise(protocol, recorder)
     emit("finished", {"already": True, "summary": summary})
     return SessionResult(recorder.participant, recorder.session, protocol.task, protocol.name,
                          recorder.folder, int(plan["seed"]), len(trials), 0, True, True,
-                         state.interrupted, summary, dependency, observer)
+                         state.interrupted, summary, dependency, observer, plan_checked)
 
 
 def _summarise(protocol: Protocol, recorder: SessionRecorder) -> ExperimentSummary:

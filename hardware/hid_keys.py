@@ -14,8 +14,10 @@ sends HID *boot-keyboard input reports* (USB HID 1.11, appendix B.1):
 
 Each report is the complete *state* of the keys, so events are the differences between
 consecutive reports (:class:`BootKeyboardDecoder`). When more keys are held than the report
-can carry, every slot holds ErrorRollOver (0x01): that report says nothing about which keys are
-down, so the previous state is kept and the report counted (``rollover_reports``).
+can carry, every slot holds ErrorRollOver (0x01): the key array of that report says nothing
+about which keys are down, so, as Linux's hid-core does, the held non-modifier keys are kept,
+the modifier byte (a bit field, valid in every report) is applied, and the report is counted
+(``rollover_reports``).
 
 :class:`HidResponseKeys` reads the reports through hidapi (``hid.device``), stamps each with
 the host clock at arrival, and implements :class:`impep.hardware.interfaces.ResponseKeys`. The
@@ -133,8 +135,9 @@ class BootKeyboardDecoder:
     pressed : tuple of int
         Usages currently held, in the order they went down.
     rollover_reports, ignored_reports, malformed_reports : int
-        Reports that carried no key state (ErrorRollOver/POSTFail/ErrorUndefined), had another
-        report id, or were too short.
+        Reports whose key array carried no key state (ErrorRollOver/POSTFail/ErrorUndefined:
+        the held keys are kept, the modifier byte is applied), had another report id, or were
+        too short.
 
     Notes
     -----
@@ -173,10 +176,11 @@ class BootKeyboardDecoder:
             self.malformed_reports += 1
             return []
         codes = report[2:BOOT_REPORT_LENGTH]
-        if any(c in (_ERROR_ROLL_OVER, _POST_FAIL, _ERROR_UNDEFINED) for c in codes):
-            self.rollover_reports += 1
-            return []
         now: list[int] = [_MODIFIER_BASE + bit for bit in range(8) if report[0] >> bit & 1]
+        if any(c in (_ERROR_ROLL_OVER, _POST_FAIL, _ERROR_UNDEFINED) for c in codes):
+            # hid-core ignores the key array of such a report but applies the modifier byte.
+            self.rollover_reports += 1
+            codes = bytes(u for u in self._pressed if not _is_modifier(u))
         for code in codes:
             if code and code not in now:
                 now.append(code)
@@ -196,6 +200,10 @@ class BootKeyboardDecoder:
                   for name in (self._name(u) for u in self._pressed) if name is not None]
         self._pressed = []
         return events
+
+
+def _is_modifier(usage: int) -> bool:
+    return _MODIFIER_BASE <= usage < _MODIFIER_BASE + len(MODIFIER_NAMES)
 
 
 class HidResponseKeys:

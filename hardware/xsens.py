@@ -19,12 +19,17 @@ Configuration
 MTData2 (0x36)
     A sequence of ``XDI (uint16) | size (uint8) | value`` packets, big-endian. The two low bits
     of a data identifier select the precision (0 float32, 1 fixed-point 12.20, 2 fixed-point
-    16.32, 3 float64), bits 2-3 the frame (ENU, NED, NWU). :func:`parse_mtdata2` decodes one
-    message; :func:`decode_mtdata2_batch` decodes many of one layout with one NumPy view.
+    16.32, 3 float64), bits 2-3 the frame (ENU, NED, NWU). Integer outputs (packet counter,
+    sample times, pressure, status) have one fixed encoding and are matched on the type part
+    too, whatever format bits the configuration set (MT Manager sends pressure as 0x3013).
+    :func:`parse_mtdata2` decodes one message; :func:`decode_mtdata2_batch` decodes many of
+    one layout with one NumPy view. NaN and garbage floats decode silently (no NumPy warning).
 Streaming
     :class:`MTStreamParser` reassembles messages split across reads, resynchronises after
     garbage on the next preamble, counts checksum failures and skipped bytes, and never waits
     forever: an incomplete candidate is resolved by more bytes or by :meth:`~MTStreamParser.flush`.
+    The driver keeps a half-received message across reads (a read that ends between two USB
+    or serial transfers loses nothing) and flushes only when the stream ends.
 
 :class:`XsensMTi` puts the device in configuration mode, sets the outputs (packet counter,
 sample time, acceleration, rate of turn, magnetic field, orientation quaternion) at ``rate_hz``,
@@ -52,7 +57,9 @@ Examples
 from __future__ import annotations
 
 import logging
+import math
 import struct
+import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field, replace
 from enum import IntEnum
@@ -292,7 +299,8 @@ class MTStreamParser:
     beyond 254 bytes) and waits for the whole message; a failed checksum drops the preamble
     byte and searches again, so a valid message that follows garbage is never lost. A false
     preamble announcing a long message delays the messages behind it until enough bytes
-    arrive; :meth:`flush` (called when a read times out or the stream ends) resolves it.
+    arrive (at most ``max_data_length + 7``); :meth:`flush` (called when the stream ends)
+    resolves it at once.
     """
 
     def __init__(self, *, bus_id: int | None = BUS_ID_MASTER,
@@ -466,9 +474,11 @@ class MTData2:
 
 def _decode_values(raw: bytes, precision: int, count: int) -> np.ndarray:
     if precision == 0:
-        return np.frombuffer(raw, dtype=">f4", count=count).astype(np.float64)
+        with np.errstate(invalid="ignore", over="ignore"):  # a signalling NaN stays a NaN
+            return np.frombuffer(raw, dtype=">f4", count=count).astype(np.float64)
     if precision == 3:
-        return np.frombuffer(raw, dtype=">f8", count=count).astype(np.float64)
+        with np.errstate(invalid="ignore", over="ignore"):
+            return np.frombuffer(raw, dtype=">f8", count=count).astype(np.float64)
     if precision == 1:  # signed 12.20 fixed point
         return np.frombuffer(raw, dtype=">i4", count=count) / float(1 << 20)
     # 16.32 fixed point: the 32-bit fraction word, then the signed 16-bit integer word
@@ -489,7 +499,8 @@ def _finish(name: str, values: np.ndarray) -> Any:
 def parse_mtdata2(payload: bytes) -> MTData2:
     """Decode the data of one MTData2 message.
 
-    Unknown data identifiers are skipped by their announced size and listed in ``unknown``.
+    Unknown data identifiers are skipped by their announced size and listed in ``unknown``;
+    an output present twice keeps its last value (and the frame of the last orientation).
 
     Raises
     ------
@@ -529,11 +540,11 @@ def parse_mtdata2(payload: bytes) -> MTData2:
             values[name] = _finish(name, _decode_values(raw, precision, count))
             if kind in (XDI.QUATERNION, XDI.ROTATION_MATRIX, XDI.EULER_ANGLES):
                 frame = _FRAMES.get(xdi & 0xC, "ENU")
-        elif xdi in _INT_FIELDS:
-            name, dtype = _INT_FIELDS[xdi]
+        elif kind in _INT_FIELDS:
+            name, dtype = _INT_FIELDS[kind]
             if size != np.dtype(dtype).itemsize:
-                raise DeviceError(f"corrupt MTData2: {name} has {size} bytes, expected "
-                                  f"{np.dtype(dtype).itemsize}")
+                raise DeviceError(f"corrupt MTData2: {name} (0x{xdi:04X}) has {size} bytes, "
+                                  f"expected {np.dtype(dtype).itemsize}")
             values[name] = int(np.frombuffer(raw, dtype=dtype)[0])
         else:
             unknown.append(xdi)
@@ -541,7 +552,12 @@ def parse_mtdata2(payload: bytes) -> MTData2:
 
 
 def _layout(payload: bytes) -> tuple[np.dtype, list[tuple[str, int, int]]] | None:
-    """Structured dtype of a payload's layout and, per field, (name, precision, count)."""
+    """Structured dtype of a payload's layout and, per field, (name, precision, count).
+
+    None when the payload cannot be viewed through one dtype: empty, truncated, a known
+    output of the wrong size, or an output present twice (temperature twice, quaternion in
+    ENU and NED), which :func:`parse_mtdata2` decodes as the last one.
+    """
     fields: list[tuple[str, Any]] = []
     decoded: list[tuple[str, int, int]] = []
     pos, n, k = 0, len(payload), 0
@@ -560,8 +576,8 @@ def _layout(payload: bytes) -> tuple[np.dtype, list[tuple[str, int, int]]] | Non
             wire = [">f4", ">i4", [("frac", ">u4"), ("int", ">i2")], ">f8"][precision]
             fields.append((name, wire, (count,)))
             decoded.append((name, precision, count))
-        elif xdi in _INT_FIELDS:
-            name, dtype = _INT_FIELDS[xdi]
+        elif kind in _INT_FIELDS:
+            name, dtype = _INT_FIELDS[kind]
             if size != np.dtype(dtype).itemsize:
                 return None
             fields.append((name, dtype))
@@ -570,8 +586,9 @@ def _layout(payload: bytes) -> tuple[np.dtype, list[tuple[str, int, int]]] | Non
             fields.append((f"_u{k}", f"V{size}"))
         pos += 3 + size
         k += 1
-    if pos != n:
-        return None
+    names = [name for name, _, _ in decoded]
+    if pos != n or not fields or len(set(names)) != len(names):
+        return None  # empty, truncated, or an output repeated: decoded one by one
     return np.dtype(fields), decoded
 
 
@@ -627,7 +644,8 @@ def decode_mtdata2_batch(payloads: Sequence[bytes]) -> dict[str, np.ndarray]:
             elif precision == 1:
                 values = column / float(1 << 20)
             else:
-                values = column.astype(np.float64)
+                with np.errstate(invalid="ignore", over="ignore"):  # signalling NaNs
+                    values = column.astype(np.float64)
             if precision >= 0:
                 values = values.reshape(len(idx), count)
                 if name == "temperature":
@@ -728,10 +746,14 @@ class XsensMTi:
     Attributes
     ----------
     stats : DeviceStats
-        ``samples`` delivered; ``checksum_errors`` (frames whose checksum failed);
-        ``skipped_packets`` = checksum failures + undecodable MTData2 + packets the device
-        numbered but that never arrived (packet-counter gaps, also logged in ``gaps`` as
-        ``(t_before, t_after)``); ``timeouts`` (reads that got no sample).
+        ``samples`` delivered; ``checksum_errors`` (candidate frames whose checksum failed,
+        garbage included); ``skipped_packets``: MTData2 messages the device sent that were
+        not delivered, i.e. packet-counter gaps (lost on the link, failed checksum, lost in a
+        resynchronisation, undecodable: each counted once, and logged in ``gaps`` as
+        ``(t_before, t_after)``), plus messages without acceleration or rate of turn, plus
+        one for a message cut off by a transport failure (and, only for messages without a
+        packet counter, checksum failures and undecodable messages); ``timeouts`` (reads
+        that got no sample).
 
     Notes
     -----
@@ -740,7 +762,8 @@ class XsensMTi:
     jitter does not enter the vestibular filter; without a sample time the arrival time is
     used. Faults: a read failure (unplugged device) after some samples were parsed in the same
     call returns those samples first and raises the :class:`DeviceError` on the next call, so
-    nothing received is lost.
+    nothing received is lost; the outage is logged in ``stats.gaps`` as ``(t_last, inf)`` and
+    closed by the first sample after :meth:`reconnect` (or ``close()`` then ``open()``).
     """
 
     def __init__(self, transport: ByteTransport, *, rate_hz: int = 100,
@@ -761,11 +784,15 @@ class XsensMTi:
         self.device_id: int | None = None
         self.product_code: str | None = None
         self._parser = MTStreamParser()
+        self._seen_checksum_errors = 0  # of this parser, already added to the stats
+        self._unnumbered_losses = 0  # checksum failures / undecodable since the last counter
+        self._backlog: list[Message] = []  # messages that arrived behind an acknowledgement
         self._sync = _ClockSync()
         self._last: tuple[int, float] | None = None  # (packet counter, t)
         self._fine_wraps = 0
         self._last_fine: int | None = None
         self._pending_error: DeviceError | None = None
+        self._outage_open = False  # stats.gaps[-1] is an outage waiting for its end
         self._open = False
 
     # -- construction helpers
@@ -791,6 +818,7 @@ class XsensMTi:
             If the transport cannot open, the device does not acknowledge a configuration
             message within ``ack_timeout`` (three tries), or it answers with an Error message.
         """
+        self._reset_stream()
         self.transport.open()
         try:
             self._request(MID.GO_TO_CONFIG, b"", MID.GO_TO_CONFIG_ACK)
@@ -822,19 +850,69 @@ class XsensMTi:
         self._open = False
         self.transport.close()
 
+    def reconnect(self, timeout: float = 5.0, *, interval: float = 0.05) -> None:
+        """Close the link and open it again until the device answers (after an unplug).
+
+        The port is opened by its path again, so a USB-serial adapter plugged back in (a
+        new tty behind the same udev symlink) is found. The outage stays in ``stats.gaps``
+        and ends at the first sample after the reconnection.
+
+        Parameters
+        ----------
+        timeout : float
+            Seconds to keep trying, >= 0 (one try at least).
+        interval : float
+            Seconds between tries, > 0.
+
+        Raises
+        ------
+        DeviceError
+            If the device did not come back within ``timeout`` (the last reason included).
+        """
+        check_range("timeout", timeout, low=0.0)
+        check_range("interval", interval, low=0.0, low_inclusive=False)
+        deadline = Deadline(timeout, clock=self.clock)
+        tries = int(math.ceil(timeout / interval)) + 1  # bounded even on a stopped clock
+        self.close()
+        for attempt in range(tries):
+            try:
+                self.open()
+                return
+            except DeviceError as error:
+                if deadline.expired() or attempt == tries - 1:
+                    raise DeviceError(f"the IMU did not come back within {timeout:g} s: "
+                                      f"{error}", code=error.code,
+                                      device=self._name()) from None
+            time.sleep(min(interval, deadline.remaining()))
+
+    def _reset_stream(self) -> None:
+        """Forget the state of the previous stream (a new connection starts a new one)."""
+        self._parser = MTStreamParser()
+        self._seen_checksum_errors = 0
+        self._unnumbered_losses = 0
+        self._backlog = []
+        self._sync = _ClockSync()
+        self._last = None
+        self._fine_wraps = 0
+        self._last_fine = None
+        self._pending_error = None
+
     def _name(self) -> str:
         return f"imu {self.transport.address}"
 
     def _request(self, mid: int, data: bytes, reply_mid: int, *,
                  required: bool = True) -> Message | None:
         frame = encode_message(mid, data)
+        self._backlog = []
         for _attempt in range(3):
             self.transport.write(frame, timeout=self.ack_timeout)
             deadline = Deadline(self.ack_timeout, clock=self.clock)
             while not deadline.expired():
                 chunk = self.transport.read(4096, timeout=min(0.05, deadline.remaining()))
-                for message in self._parser.feed(chunk):
+                messages = self._parser.feed(chunk)
+                for i, message in enumerate(messages):
                     if message.mid == reply_mid:
+                        self._backlog = messages[i + 1:]  # data behind the ack is kept
                         return message
                     if message.mid == MID.ERROR:
                         code = message.data[0] if message.data else None
@@ -854,6 +932,10 @@ class XsensMTi:
     def read(self, timeout: float) -> list[ImuSample]:
         """Samples that arrived since the last call, waiting at most ``timeout`` seconds.
 
+        A message still arriving when the call returns is kept and completed by the next
+        call, so any pattern of calls (``read(0)`` polling, short or long timeouts) delivers
+        every sample.
+
         Raises
         ------
         DeviceError
@@ -867,16 +949,18 @@ class XsensMTi:
             raise DeviceError("the IMU is not open; call open() first", device=self._name())
         check_range("timeout", timeout, low=0.0)
         deadline = Deadline(timeout, clock=self.clock)
-        samples: list[ImuSample] = []
+        backlog, self._backlog = self._backlog, []
+        samples = self._handle(backlog, self.clock.now())
         while True:
             wait = 0.0 if samples else deadline.remaining()
             try:
                 chunk = self.transport.read(8192, timeout=wait)
             except DeviceError as error:
-                samples += self._handle(self._parser.flush(), self.clock.now())
+                samples += self._stream_failed()
+                self.stats.samples += len(samples)
                 if samples:
                     self._pending_error = error
-                    break
+                    return samples
                 raise
             if chunk:
                 samples += self._handle(self._parser.feed(chunk), self.clock.now())
@@ -884,30 +968,36 @@ class XsensMTi:
                     not chunk and deadline.expired()):
                 break  # a stream faster than we read cannot keep us here past the deadline
         if not samples:
-            samples += self._handle(self._parser.flush(), self.clock.now())
-            if not samples:
-                self.stats.timeouts += 1
-        self.stats.checksum_errors = self._parser.checksum_errors
+            self.stats.timeouts += 1
         self.stats.samples += len(samples)
         return samples
 
+    def _stream_failed(self) -> list[ImuSample]:
+        """The link failed: flush the parser, count a cut-off message, open an outage gap."""
+        now = self.clock.now()
+        cut_off = self._parser.pending_bytes > 0
+        samples = self._handle(self._parser.flush(), now)
+        if cut_off:
+            self.stats.skipped_packets += 1
+        if not self._outage_open:
+            start = samples[-1].t if samples else (self._last[1] if self._last else now)
+            self.stats.gaps.append((start, math.inf))
+            self._outage_open = True
+        return samples
+
     def _handle(self, messages: list[Message], arrival: float) -> list[ImuSample]:
-        new_checksum_errors = self._parser.checksum_errors - self.stats.checksum_errors
-        self.stats.skipped_packets += max(0, new_checksum_errors)
-        self.stats.checksum_errors = self._parser.checksum_errors
+        new_checksum_errors = self._parser.checksum_errors - self._seen_checksum_errors
+        self._seen_checksum_errors = self._parser.checksum_errors
+        self.stats.checksum_errors += new_checksum_errors
+        self._unnumbered_losses += new_checksum_errors
         decoded: list[MTData2] = []
         for message in messages:
             if message.mid == MID.MT_DATA2:
                 try:
-                    data = parse_mtdata2(message.data)
+                    decoded.append(parse_mtdata2(message.data))
                 except DeviceError as exc:
-                    self.stats.skipped_packets += 1
+                    self._unnumbered_losses += 1  # its counter is lost: the gap counts it
                     log.warning("skipped a corrupt MTData2 message: %s", exc)
-                    continue
-                if data.acceleration is None or data.rate_of_turn is None:
-                    self.stats.skipped_packets += 1
-                else:
-                    decoded.append(data)
             elif message.mid == MID.ERROR:
                 code = message.data[0] if message.data else 0
                 log.warning("MTi error message 0x%02X: %s", code,
@@ -919,8 +1009,31 @@ class XsensMTi:
             # The newest message of a batch has the least latency: it updates the offset,
             # which then dates every message of the batch.
             self._sync.update(max(known), arrival)
-        return [self._sample(d, arrival if t is None else t + self._sync.offset)
-                for d, t in zip(decoded, device_times, strict=True)]
+        samples = []
+        for data, device_t in zip(decoded, device_times, strict=True):
+            t = arrival if device_t is None else device_t + self._sync.offset
+            self._account(data.packet_counter, t)
+            if data.acceleration is None or data.rate_of_turn is None:
+                self.stats.skipped_packets += 1
+            else:
+                samples.append(self._sample(data, t))
+        return samples
+
+    def _account(self, counter: int | None, t: float) -> None:
+        """Count the messages lost before one with packet ``counter`` at host time ``t``."""
+        if self._outage_open:
+            self.stats.gaps[-1] = (self.stats.gaps[-1][0], t)
+            self._outage_open = False
+        if counter is None:
+            self.stats.skipped_packets += self._unnumbered_losses
+        elif self._last is not None:
+            lost = (counter - self._last[0] - 1) % 65536
+            if lost:
+                self.stats.skipped_packets += lost
+                self.stats.gaps.append((self._last[1], t))
+        self._unnumbered_losses = 0
+        if counter is not None:
+            self._last = (counter, t)
 
     def _device_time(self, fine: int) -> float:
         if self._last_fine is not None and fine < self._last_fine:
@@ -928,14 +1041,8 @@ class XsensMTi:
         self._last_fine = fine
         return (fine + self._fine_wraps * (1 << 32)) * _FINE_TICK_S
 
-    def _sample(self, data: MTData2, t: float) -> ImuSample:
-        if data.packet_counter is not None:
-            if self._last is not None:
-                lost = (data.packet_counter - self._last[0] - 1) % 65536
-                if lost:
-                    self.stats.skipped_packets += lost
-                    self.stats.gaps.append((self._last[1], t))
-            self._last = (data.packet_counter, t)
+    @staticmethod
+    def _sample(data: MTData2, t: float) -> ImuSample:
         return ImuSample(t=t, gyro=data.rate_of_turn, accel=data.acceleration,
                          mag=data.magnetic_field, quaternion=data.quaternion,
                          counter=data.packet_counter)

@@ -12,11 +12,18 @@ or the new one, never a mixture), and an existing file is only replaced when the
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
 
-from impep.models.errors import DataError
+from impep.models.errors import ConfigError, DataError
 
-__all__ = ["atomic_write_bytes", "check_creatable", "check_writable"]
+__all__ = [
+    "atomic_write_bytes",
+    "check_creatable",
+    "check_output_file",
+    "check_output_folder",
+    "check_writable",
+]
 
 
 def check_writable(path: str | Path, *, overwrite: bool = False) -> Path:
@@ -137,3 +144,108 @@ def atomic_write_bytes(path: str | Path, data: bytes, *, overwrite: bool = False
     except OSError as exc:
         raise DataError(f"cannot write the file ({exc.strerror or exc})", path=str(path)) from None
     return path
+
+
+def check_output_folder(path: str | Path, *, field: str = "--out") -> Path:
+    """Refuse, before any work is done, an output folder that cannot be written.
+
+    Every command that computes for a while and then writes a folder (``impep report``,
+    ``impep analyze``, ``impep bench``) calls this first, so that a mistyped ``--out`` is
+    reported in one line before the work, not as an ``OSError`` after it. Nothing is
+    created: a missing folder is allowed when its nearest existing ancestor is a writable
+    folder (it is made when the results are written).
+
+    Parameters
+    ----------
+    path : str or Path
+        The output folder.
+    field : str
+        The option that named it, for the message.
+
+    Returns
+    -------
+    Path
+
+    Raises
+    ------
+    DataError
+        If ``path`` is a file (or a dangling link), lies under a file, or is (or would be
+        created in) a folder without write permission.
+
+    Examples
+    --------
+    >>> import tempfile
+    >>> root = Path(tempfile.mkdtemp())
+    >>> check_output_folder(root / "new" / "report").name
+    'report'
+    >>> _ = (root / "notes.txt").write_text("x")
+    >>> check_output_folder(root / "notes.txt" / "report")
+    Traceback (most recent call last):
+    ...
+    impep.models.errors.DataError: ...: --out: cannot create the folder: ... is a file, not a folder
+    """
+    path = Path(path)
+    if os.path.lexists(path):
+        if not path.exists():
+            raise DataError(f"{field} must be a folder, but this is a dangling link",
+                            path=str(path))
+        if not path.is_dir():
+            raise DataError(f"{field} must be a folder, but this is a file", path=str(path))
+        if not os.access(path, os.W_OK | os.X_OK):
+            raise DataError(f"{field}: no write permission in this folder", path=str(path))
+        return path
+    check_creatable(path, what="folder", field=field)
+    return path
+
+
+def check_output_file(path: str | Path, *, field: str = "--out",
+                      suffixes: Sequence[str] = ()) -> Path:
+    """Refuse, before any work is done, an output file that cannot be written.
+
+    An existing file may be replaced (previews and renderings can be made again).
+
+    Parameters
+    ----------
+    path : str or Path
+        The file to be written.
+    field : str
+        The option that named it, for the message.
+    suffixes : sequence of str
+        Allowed file name endings, lower case with the dot (``(".png",)``); empty: any.
+
+    Returns
+    -------
+    Path
+
+    Raises
+    ------
+    ConfigError
+        If the name does not end in one of ``suffixes``.
+    DataError
+        If ``path`` is a folder, lies under a file, or its folder is not writable.
+
+    Examples
+    --------
+    >>> check_output_file("frame.png", suffixes=(".png",)).name
+    'frame.png'
+    >>> check_output_file("frame.jpg", suffixes=(".png",))
+    Traceback (most recent call last):
+    ...
+    impep.models.errors.ConfigError: --out must be a .png file, got frame.jpg
+    """
+    path = Path(path)
+    if suffixes and path.suffix.lower() not in suffixes:
+        raise ConfigError(f"{field} must be a {' or '.join(suffixes)} file, got {path}")
+    if path.is_dir():
+        raise DataError(f"{field} must be a file, but this is a folder", path=str(path))
+    if os.path.lexists(path):
+        if not path.exists():
+            raise DataError(f"{field} is a dangling link", path=str(path))
+        if not os.access(path, os.W_OK):
+            raise DataError(f"{field}: no write permission for this file", path=str(path))
+        return path
+    check_creatable(path, what="file", field=field)
+    return path
+
+
+# ================================================================================ writer

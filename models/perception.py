@@ -126,6 +126,7 @@ __all__ = [
     "HEAD_AXES_IMU",
     "Measurements",
     "PerceptionConfig",
+    "PERCEPTION_STATE_STATIC",
     "PerceptionMaps",
     "PerceptionState",
     "SALIENCY_PROPERTIES",
@@ -437,7 +438,11 @@ class Measurements:
 # ----------------------------------------------------------------------------------- state
 @dataclass(frozen=True)
 class PerceptionState:
-    """Everything :func:`perceive` carries from one step to the next (immutable).
+    """Everything :func:`perceive` carries from one step to the next (immutable, a JAX pytree).
+
+    Registered with ``jax.tree_util``: its leaves are the map, the particles, the PRNG key and
+    the other carried values; ``binaural_config`` and ``phase`` are static
+    (:data:`PERCEPTION_STATE_STATIC`). ``state.replace(...)`` returns a new state.
 
     Attributes
     ----------
@@ -505,6 +510,19 @@ class PerceptionState:
     def replace(self, **changes) -> PerceptionState:
         """A copy with some fields replaced."""
         return dataclasses.replace(self, **changes)
+
+
+#: The fields of :class:`PerceptionState` that are static for JAX (a string and a
+#: configuration object): they go into the pytree's structure, not its leaves.
+PERCEPTION_STATE_STATIC = ("binaural_config", "phase")
+
+# A pytree in the flax/numpyro style: jax.tree_util maps over the arrays (map, particles, key,
+# held saliency maps), device_put moves them, and the static fields are compared as structure.
+jax.tree_util.register_dataclass(
+    PerceptionState,
+    data_fields=[f.name for f in dataclasses.fields(PerceptionState)
+                 if f.name not in PERCEPTION_STATE_STATIC],
+    meta_fields=list(PERCEPTION_STATE_STATIC))
 
 
 @dataclass(frozen=True)

@@ -231,7 +231,7 @@ def run_benchmarks(
         (:func:`impep.reports.build.check_output_folder`).
     """
     if out is not None:
-        from impep.reports.build import check_output_folder
+        from impep.models.files import check_output_folder
 
         out = check_output_folder(out)
     repeats, min_time = (3, 0.2) if quick else (10, 1.0)

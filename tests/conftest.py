@@ -38,6 +38,7 @@ settings.register_profile(
 )
 settings.register_profile(
     "impep-dev",
+    parent=settings.get_profile("default"),  # the database on, whatever CI variable is set
     max_examples=_EXAMPLES,
     derandomize=False,
     print_blob=True,

@@ -30,6 +30,7 @@ def test_hypothesis_builtin_ci_profile_is_not_replaced():
 def test_the_dev_profile_searches_at_random():
     dev = settings.get_profile("impep-dev")
     assert dev.derandomize is False and dev.print_blob is True
+    assert dev.database is not None  # past failures replayed first
 
 
 def test_the_profile_does_not_depend_on_the_ci_variable(tmp_path):

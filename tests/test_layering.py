@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import ast
 import importlib
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -98,3 +99,161 @@ def test_no_bare_folder_name_is_importable_from_outside_the_tree(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
                          text=True, timeout=120, check=True)
     assert out.stdout.strip() == "[]"
+
+
+# ----------------------------------------------------------------------------- import cycles
+def _module_name(path: Path, root: Path) -> str:
+    parts = list(path.relative_to(root).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts = parts[:-1]
+    return ".".join(["impep", *parts])
+
+
+def _type_checking_nodes(tree: ast.AST) -> set[int]:
+    """ids of the import nodes under ``if TYPE_CHECKING:`` (never executed: no run-time edge)."""
+    skipped = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.If) and ast.unparse(node.test) in {
+                "TYPE_CHECKING", "typing.TYPE_CHECKING"}:
+            skipped.update(id(child) for child in ast.walk(node))
+    return skipped
+
+
+def import_graph(root: Path = ROOT) -> dict[str, set[str]]:
+    """impep module -> the impep modules it imports, at module level or inside functions."""
+    paths = {_module_name(p, root): p for package in ORDER for p in (root / package).rglob("*.py")}
+
+    def resolve(name: str) -> str | None:
+        while name and name not in paths:
+            name = name.rpartition(".")[0]
+        return name or None
+
+    graph: dict[str, set[str]] = {}
+    for module, path in paths.items():
+        tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+        skipped = _type_checking_nodes(tree)
+        package = module.split(".") if path.name == "__init__.py" else module.split(".")[:-1]
+        edges = set()
+        for node in ast.walk(tree):
+            if id(node) in skipped:
+                continue
+            if isinstance(node, ast.Import):
+                targets = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    base = ".".join(package[: len(package) - node.level + 1]
+                                    + ([node.module] if node.module else []))
+                targets = [base, *(f"{base}.{alias.name}" for alias in node.names)]
+            else:
+                continue
+            for target in targets:
+                found = resolve(target)
+                # importing impep.a.b runs impep.a's __init__ first: not an edge of impep.a.b
+                if found and found != module and not module.startswith(found + "."):
+                    edges.add(found)
+        graph[module] = edges
+    return graph
+
+
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components with more than one module (Tarjan, iterative)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    found: list[list[str]] = []
+    for start in sorted(graph):
+        if start in index:
+            continue
+        work = [(start, iter(sorted(graph[start])))]
+        index[start] = low[start] = len(index)
+        stack.append(start)
+        on_stack.add(start)
+        while work:
+            node, children = work[-1]
+            child = next(children, None)
+            if child is not None:
+                if child not in index:
+                    index[child] = low[child] = len(index)
+                    stack.append(child)
+                    on_stack.add(child)
+                    work.append((child, iter(sorted(graph.get(child, ())))))
+                elif child in on_stack:
+                    low[node] = min(low[node], index[child])
+                continue
+            work.pop()
+            if work:
+                low[work[-1][0]] = min(low[work[-1][0]], low[node])
+            if low[node] == index[node]:
+                component = []
+                while True:
+                    member = stack.pop()
+                    on_stack.discard(member)
+                    component.append(member)
+                    if member == node:
+                        break
+                if len(component) > 1:
+                    found.append(sorted(component))
+    return found
+
+
+def test_no_module_imports_form_a_cycle_even_inside_functions():
+    """A function-level import that closes a loop is still a loop (STYLE.md, "Modules")."""
+    graph = import_graph()
+    assert len(graph) > 100
+    assert cycles(graph) == []
+
+
+def test_the_cycle_check_finds_a_loop_closed_inside_a_function(tmp_path):
+    (tmp_path / "analysis").mkdir()
+    (tmp_path / "analysis" / "__init__.py").write_text("")
+    (tmp_path / "analysis" / "fit.py").write_text("from impep.analysis.load import x\n")
+    (tmp_path / "analysis" / "load.py").write_text(
+        "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from impep.analysis import a\n"
+        "def f():\n    from impep.analysis.fit import y\n")
+    (tmp_path / "analysis" / "a.py").write_text("from . import load\n")
+    for package in set(ORDER) - {"analysis"}:
+        (tmp_path / package).mkdir()
+    graph = import_graph(tmp_path)
+    assert graph["impep.analysis.load"] == {"impep.analysis.fit"}  # the TYPE_CHECKING one skipped
+    assert graph["impep.analysis.a"] == {"impep.analysis.load"}  # relative import resolved
+    assert cycles(graph) == [["impep.analysis.fit", "impep.analysis.load"]]
+
+
+@pytest.mark.slow
+def test_a_wheel_of_the_tree_installs_impep_alone_and_runs(tmp_path):
+    """The wheel holds the one import name and its data; installed alone it runs the CLI."""
+    import zipfile
+
+    wheels = tmp_path / "wheels"
+    build = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", str(ROOT),
+                            "-w", str(wheels)], capture_output=True, text=True, timeout=600)
+    assert build.returncode == 0, build.stderr[-2000:]
+    (wheel,) = wheels.glob("impep-*.whl")
+    names = zipfile.ZipFile(wheel).namelist()
+    assert {n.split("/")[0] for n in names} == {"impep", wheel.name.split("-py3")[0] + ".dist-info"}
+    for needed in ("impep/__init__.py", "impep/constraints.txt", "impep/models/bvm.py",
+                   "impep/experiments/protocols/prerun-ambiguity.toml",
+                   "impep/experiments/protocols/schemas/impep-psychophysics.schema.json",
+                   "impep/experiments/presentation/static/index.html"):
+        assert needed in names
+    assert not any(n.startswith(("impep/tests/", "tests/")) for n in names)
+    target = tmp_path / "site"
+    install = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps",
+                              "--target", str(target), str(wheel)],
+                             capture_output=True, text=True, timeout=600)
+    assert install.returncode == 0, install.stderr[-2000:]
+    env = {**os.environ, "PYTHONPATH": str(target)}
+    probe = ("import impep, impep.experiments.protocol as p; "
+             "print(impep.__file__); print(len(p.shipped_protocols())); "
+             "print(len(impep.locked_versions()) > 100)")
+    out = subprocess.run([sys.executable, "-c", probe], cwd=tmp_path, env=env,
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    assert lines[0] == str(target / "impep" / "__init__.py") and lines[1:] == ["12", "True"]
+    cli = subprocess.run([sys.executable, "-m", "impep.experiments.cli", "protocol", "check",
+                          "prerun-ambiguity"], cwd=tmp_path, env=env, capture_output=True,
+                         text=True, timeout=300)
+    assert cli.returncode == 0 and cli.stdout.startswith("prerun-ambiguity: ok"), cli.stderr

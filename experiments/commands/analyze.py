@@ -24,13 +24,12 @@ _CONSOLE_HIDDEN = ("sphericity", "W_spher", "n_subjects", "hedges", "dof", "ddof
 
 
 def _run(args: argparse.Namespace) -> int:
-    from rich.console import Console
-    from rich.table import Table
-
     from impep.analysis.load import load_dataset
     from impep.analysis.tables import experiment_tables, write_tables
+    from impep.experiments.commands._console import console as make_console
+    from impep.experiments.commands._console import table as make_table
     from impep.models.errors import DataError
-    from impep.reports.build import check_output_folder
+    from impep.models.files import check_output_folder
 
     root = Path(args.dataset)
     if not root.is_dir():
@@ -38,7 +37,7 @@ def _run(args: argparse.Namespace) -> int:
                         + ("this is a file" if root.exists() else "it does not exist"),
                         path=str(root))
     out = check_output_folder(Path(args.out) if args.out else root / "derivatives" / "impep")
-    console = Console()
+    console = make_console()
     dataset = load_dataset(root, strict=not args.lenient)
     for error in dataset.errors:
         console.print(f"[yellow]skipped:[/yellow] {error}")
@@ -48,8 +47,8 @@ def _run(args: argparse.Namespace) -> int:
     tables = experiment_tables(dataset)
     for item in tables:
         frame = item.frame[[c for c in item.frame.columns if c not in _CONSOLE_HIDDEN]]
-        table = Table(*map(str, frame.columns), title=f"{item.task}: {item.title}",
-                      title_justify="left")
+        table = make_table(*map(str, frame.columns), title=f"{item.task}: {item.title}",
+                           title_justify="left")
         for row in frame.itertuples(index=False):
             table.add_row(*(f"{v:.4g}" if isinstance(v, float) else str(v) for v in row))
         console.print(table)

@@ -15,13 +15,12 @@ __all__ = ["register"]
 
 
 def _run(args: argparse.Namespace) -> int:
-    from rich.console import Console
-    from rich.table import Table
-
+    from impep.experiments.commands._console import console as make_console
+    from impep.experiments.commands._console import table as make_table
+    from impep.models.files import check_output_folder
     from impep.reports.bench import available_groups, machine_info, run_benchmarks
-    from impep.reports.build import check_output_folder
 
-    console = Console()
+    console = make_console()
     if args.list:
         for group in available_groups():
             console.print(group)
@@ -32,8 +31,8 @@ def _run(args: argparse.Namespace) -> int:
         f"[bold]impep bench[/bold] on {info.get('cpu_model', info['processor'])}, "
         f"{info['cpu_count']} cores, JAX {info.get('jax')} ({info.get('jax_backend')})"
     )
-    table = Table("group", "case", "median ms", "IQR ms", "compile s", "target ms",
-                  "reference", "ref ms", "ratio", "metrics")
+    table = make_table("group", "case", "median ms", "IQR ms", "compile s", "target ms",
+                       "reference", "ref ms", "ratio", "metrics")
 
     def progress(case, row):
         metrics = ", ".join(f"{k}={v:.3g}" for k, v in row.get("metrics", {}).items())

@@ -16,7 +16,9 @@ import sys
 import warnings
 from dataclasses import dataclass
 
-__all__ = ["Check", "run_checks", "register"]
+from impep import LOCK_FILE, environment, lock_mismatches, locked_versions, version
+
+__all__ = ["Check", "lock_check", "run_checks", "register"]
 
 # (import name, distribution name) of what impep needs to run.
 _REQUIRED = (
@@ -118,11 +120,26 @@ def run_checks() -> list[Check]:
     return checks
 
 
-def _run(args: argparse.Namespace) -> int:
-    from impep import version
+def lock_check() -> Check:
+    """Whether the installed versions are those of the lock (``constraints.txt``)."""
+    pins = locked_versions()
+    if not pins:
+        return Check("lock", False, f"no {LOCK_FILE} shipped with this installation",
+                     required=False)
+    off = lock_mismatches()
+    detail = f"{len(pins) - len(off)} of {len(pins)} pinned versions installed"
+    if off:
+        shown = ", ".join(f"{name} {installed} (locked {locked})"
+                          for name, locked, installed in off[:8])
+        detail += f"; differs: {shown}{' ...' if len(off) > 8 else ''} (`make` reinstalls)"
+    return Check("lock", not off, detail, required=False)
 
+
+def _run(args: argparse.Namespace) -> int:
     print(f"impep {version()}")
-    checks = run_checks()
+    env = environment()
+    print("environment: " + ", ".join(f"{name} {value}" for name, value in env.items()))
+    checks = run_checks() + [lock_check()]
     width = max(len(c.name) for c in checks)
     for check in checks:
         mark = "OK" if check.ok else "--"

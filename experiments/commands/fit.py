@@ -43,7 +43,9 @@ import math
 import warnings
 from pathlib import Path
 
+from impep import environment
 from impep.experiments.commands._types import positive_int, seed
+from impep.models.observers import OBSERVER_KINDS, observer_kind
 
 __all__ = ["register"]
 
@@ -65,11 +67,12 @@ def _print_table(console, frame, title: str, columns=None) -> None:
     """Print ``frame`` as a rich table. Every cell, header and the title are escaped: rich
     would read ``[exploration]`` in ``alpha[exploration]`` as a markup tag and drop it."""
     from rich.markup import escape
-    from rich.table import Table
+
+    from impep.experiments.commands._console import table as make_table
 
     frame = frame if columns is None else frame[[c for c in columns if c in frame.columns]]
-    table = Table(*(escape(str(c)) for c in frame.columns), title=escape(title),
-                  title_justify="left")
+    table = make_table(*(escape(str(c)) for c in frame.columns), title=escape(title),
+                       title_justify="left")
     for row in frame.itertuples(index=False):
         table.add_row(*(escape(f"{v:.4g}" if isinstance(v, float) else str(v)) for v in row))
     console.print(table)
@@ -134,7 +137,6 @@ def _trace_and_corner(posterior, names, out: Path, stem: str, title: str) -> lis
 
 
 def _observer(args: argparse.Namespace) -> int:
-    from rich.console import Console
     from rich.markup import escape
 
     from impep.analysis.fit import (
@@ -146,9 +148,10 @@ def _observer(args: argparse.Namespace) -> int:
         recovery_report,
     )
     from impep.analysis.load import load_dataset, observer_data
+    from impep.experiments.commands._console import console as make_console
     from impep.models.errors import ConfigError
 
-    console = Console()
+    console = make_console()
     cls = OBSERVERS[args.model]
     dataset = load_dataset(args.dataset)
     truth = dataset.observer_parameters()  # checked at load time: nothing fails after the fit
@@ -184,14 +187,14 @@ def _observer(args: argparse.Namespace) -> int:
     if not fit.posterior_predictive.empty:  # --predictive 0: no draws, no table
         fit.posterior_predictive.to_csv(out / "posterior_predictive.csv", index=False)
         files.append(out / "posterior_predictive.csv")
-    record = {"command": "fit observer", "dataset": str(dataset.root), "model": args.model,
+    record = {"command": "fit observer", "environment": environment(),
+              "dataset": str(dataset.root), "model": args.model,
               "observer": cls.__name__, "free": list(names), "seed": args.seed,
               "n_walkers": args.walkers, "n_steps": args.steps, "scheduler": fit.scheduler,
               "hierarchical": not args.no_hierarchical, "warnings": fit.warnings,
               "flat_likelihood": {name: list(who) for name, who in fit.flat.items()},
               "subjects": list(fit.subjects)}
-    kind = {"bistable": "bistable-coherence", "audiovisual": "audio-visual-direction"}[
-        args.model]
+    kind = observer_kind(args.model).name
     simulated = (not dataset.participants.empty and "observer" in dataset.participants
                  and (dataset.participants["observer"] == kind).all())
     report = None
@@ -256,8 +259,6 @@ def _observer(args: argparse.Namespace) -> int:
 
 
 def _hierarchy(args: argparse.Namespace) -> int:
-    from rich.console import Console
-
     from impep.analysis.compare import MODELS, fit_models, information_criteria
     from impep.analysis.gaze import (
         fit_hierarchy,
@@ -267,11 +268,12 @@ def _hierarchy(args: argparse.Namespace) -> int:
         sequence_path,
         simulate_gaze_sequence,
     )
+    from impep.experiments.commands._console import console as make_console
     from impep.models.bvm import BVMConfig
     from impep.models.errors import ConfigError, DataError
     from impep.models.hierarchy import PRESETS, HierarchyParams
 
-    console = Console()
+    console = make_console()
     out = Path(args.out)
     source = Path(args.source) if args.source else out / "sequences.npz"
     if args.simulate:
@@ -338,7 +340,8 @@ def _hierarchy(args: argparse.Namespace) -> int:
     group = next(iter(fit.posteriors))
     files += _trace_and_corner(fit.posteriors[group], fit.posteriors[group].names, out,
                                "hierarchy", f"hierarchy ({group})")
-    record = {"command": "fit hierarchy", "source": str(source), "model": args.model,
+    record = {"command": "fit hierarchy", "environment": environment(),
+              "source": str(source), "model": args.model,
               "levels": list(fit.levels), "seed": args.seed, "n_steps": args.steps,
               "scheduler": fit.scheduler, "metadata": metadata, "warnings": fit.warnings}
     if args.compare:
@@ -407,7 +410,9 @@ def register(subparsers) -> None:
     kinds = parser.add_subparsers(dest="what", metavar="observer|hierarchy", required=True)
     observer = kinds.add_parser("observer", help="fit a ch. 3 observer to a BIDS dataset")
     observer.add_argument("dataset", metavar="DATASET", help="BIDS dataset root")
-    observer.add_argument("--model", choices=("bistable", "audiovisual"), required=True)
+    observer.add_argument("--model", choices=[name for kind in OBSERVER_KINDS.values()
+                                              for name in (kind.name, *kind.aliases)],
+                          required=True, help="the observer: a canonical name or its alias")
     observer.add_argument("--out", metavar="DIR", required=True)
     observer.add_argument("--params", metavar="A,B,...",
                           help="parameters to fit (default: the observer's usual free set); "

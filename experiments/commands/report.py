@@ -39,42 +39,38 @@ def _done(console, files) -> int:
 
 
 def _thesis(args: argparse.Namespace) -> int:
-    from rich.console import Console
-
+    from impep.experiments.commands._console import console as make_console
     from impep.reports.build import thesis_report
 
-    console = Console()
+    console = make_console()
     files = thesis_report(args.out, quick=args.quick, seed=args.seed,
                           progress=lambda text: console.print(f"  {text}"))
     return _done(console, files)
 
 
 def _session(args: argparse.Namespace) -> int:
-    from rich.console import Console
-
+    from impep.experiments.commands._console import console as make_console
     from impep.reports.build import session_report
 
-    console = Console()
+    console = make_console()
     files = session_report(args.dataset, args.participant, args.out, session=args.session)
     return _done(console, files)
 
 
 def _study(args: argparse.Namespace) -> int:
-    from rich.console import Console
-
+    from impep.experiments.commands._console import console as make_console
     from impep.reports.build import study_report
 
-    console = Console()
+    console = make_console()
     files = study_report(args.dataset, args.out, fits=args.fit or ())
     return _done(console, files)
 
 
 def _simulation(args: argparse.Namespace) -> int:
-    from rich.console import Console
-
+    from impep.experiments.commands._console import console as make_console
     from impep.reports.build import simulation_report
 
-    console = Console()
+    console = make_console()
     files = simulation_report(args.run, args.out, threshold=args.threshold,
                               max_snapshots=args.max_snapshots)
     return _done(console, files)

@@ -9,7 +9,8 @@
 PROTOCOL is a protocol file or the name of a shipped protocol (``--list-protocols``). Every
 trial is written and fsync'ed when it ends; after Ctrl-C, a crash or ``kill -9``, the same
 command with ``--resume`` continues at the first unfinished trial with the saved trial list (a
-finished session is reported and left alone; a different protocol or seed is refused). The
+finished session is reported and left alone; a different protocol or seed is refused, and so
+is a trial list, protocol copy or recorded file changed since impep wrote it). The
 context experiments take each subject's most ambiguous orientation from their pre-run; with the
 simulated backend a missing pre-run is run first. A progress bar advances per trial, and a
 one-screen summary ends the run.
@@ -144,9 +145,9 @@ def _condition_table(title: str, rows, factors, count: str = "n", *, norm: str):
                   caption=f"{norm}; sw = A/B switches per trial", caption_justify="left")
     short = {"orientation": "orientation", "visual_direction": "visual", "audio_motion": "audio"}
     for name in factors:
-        table.add_column(short.get(name, name), no_wrap=True)
+        table.add_column(short.get(name, name), overflow="fold")
     for name in (count, "%A", "%B", "%both", "%none", "sw", "norm"):
-        table.add_column(name, justify="right", no_wrap=True)
+        table.add_column(name, justify="right", overflow="fold")
 
     def fmt(value, digits=1):
         return "n/a" if value is None or value != value else f"{value:.{digits}f}"
@@ -175,6 +176,10 @@ def _print_session(console, result, protocol, dataset_root: Path) -> None:
         console.print(f"{len(result.interrupted)} interrupted attempt(s) kept in the journal: "
                       + ", ".join(f"trial {i['trial']} attempt {i['attempt']}"
                                   for i in result.interrupted[:6]))
+    if not result.plan_checked:
+        console.print("note: this session was begun by an impep that did not digest its trial "
+                      "list and protocol copy; their number of trials, seed and protocol hash "
+                      "were checked, their contents could not be")
     factors = list(result.summary.factors)
     console.print(_condition_table("per condition", result.summary.by_condition, factors,
                                    norm=_norm_caption(response.report)))
@@ -194,7 +199,8 @@ def _print_study(console, results, protocol, dataset_root: Path) -> None:
     table = Table(title=f"{protocol.name}: {len(results)} simulated participants",
                   title_justify="left", box=box.SIMPLE_HEAD)
     for name in ("participant", "observer seed", "trials", "chosen", "% A", "% B", "% none"):
-        table.add_column(name, justify="left" if name in ("participant", "chosen") else "right")
+        table.add_column(name, justify="left" if name in ("participant", "chosen") else "right",
+                         overflow="fold")
     rows = []
     for r in results:
         overall = r.summary.overall
@@ -217,14 +223,13 @@ def _print_study(console, results, protocol, dataset_root: Path) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from rich.console import Console
-
     from impep.experiments.backends import available_backends
+    from impep.experiments.commands._console import console as make_console
     from impep.experiments.protocol import load_protocol, protocol_kind, shipped_protocols
     from impep.experiments.runner import run_session, run_study
     from impep.models.errors import ConfigError
 
-    console = Console()
+    console = make_console()
     from impep.experiments.presentation.vr_trials import (
         is_free_viewing_protocol,
         load_free_viewing_protocol,

@@ -29,7 +29,6 @@ COARSE_GRID = {"n_distance": 8, "rho_min": 1.0, "rho_max": 2.5, "d_theta_deg": 2
 
 
 def _run(args: argparse.Namespace) -> int:
-    from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from impep.experiments.active_perception import (
@@ -40,6 +39,7 @@ def _run(args: argparse.Namespace) -> int:
         simulated_rig,
         simulator_calibration,
     )
+    from impep.experiments.commands._console import console as make_console
     from impep.models.errors import ConfigError
     from impep.stimuli.vr import scenario_names
 
@@ -59,7 +59,7 @@ def _run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--seconds must be > 0, got {seconds}")
     out = args.out or Path("simulate-output") / f"{protocol.name}-{args.scenario}"
     check_run_folder(out, overwrite=args.overwrite)  # before the calibration, not after it
-    console = Console(stderr=True)
+    console = make_console(stderr=True)
     interactive = sys.stderr.isatty()
     console.print(f"[bold]{protocol.title}[/bold] in {args.scenario!r}, {seconds:g} simulated "
                   f"s, seed {protocol.seed}")

@@ -174,7 +174,7 @@ def _need_frames(resolved: ResolvedStimulus):
 def _check_out(path: Path, suffixes: tuple[str, ...]) -> Path:
     """Refuse a bad ``--out`` before anything is rendered (imported here: reports.build
     pulls in pandas, which every ``impep`` start-up would otherwise pay for)."""
-    from impep.reports.build import check_output_file
+    from impep.models.files import check_output_file
 
     return check_output_file(path, suffixes=suffixes)
 

@@ -1,9 +1,10 @@
 """On-screen presentation for real subjects: the ``window`` and ``browser`` backends and the
 free-viewing VR trials (thesis ch. 3, Fig. 3.3; sec. 6.2.1, Figs 6.1-6.2).
 
-Importing this package registers two backends with :mod:`impep.experiments.backends` (the runner
-imports it the first time a backend is looked up); neither imports its window or server
-library until a session starts, so ``impep`` works without a display:
+Its two backend factories are registered through the ``impep.backends`` entry points of
+``pyproject.toml`` (loaded by :mod:`impep.experiments.backends` the first time a backend is
+looked up); neither imports its window or server library until a session starts, so ``impep``
+works without a display:
 
 ``window``
     :mod:`impep.experiments.presentation.window` -- a vsync'ed full-screen pyglet window: frames as
@@ -30,9 +31,10 @@ themselves (``mouse``, log replay) are in :mod:`impep.hardware.eyetrackers`.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from impep.experiments.backends import Backend, SessionContext, register_backend
+if TYPE_CHECKING:
+    from impep.experiments.backends import Backend, SessionContext
 
 __all__ = ["window_backend", "browser_backend"]
 
@@ -51,9 +53,7 @@ def browser_backend(context: SessionContext, options: Mapping[str, Any]) -> Back
     return browser_factory(context, options)
 
 
-register_backend("window", window_backend, replace=True,
-                 description="native vsync'ed full-screen window (pyglet): flip timestamps, "
-                             "held keys on the flip clock, dropped frames")
-register_backend("browser", browser_backend, replace=True,
-                 description="local page on 127.0.0.1 with a session token (any browser): "
-                             "pre-rendered frames, WebAudio, performance.now() keys")
+window_backend.description = ("native vsync'ed full-screen window (pyglet): flip timestamps, "
+                              "held keys on the flip clock, dropped frames")
+browser_backend.description = ("local page on 127.0.0.1 with a session token (any browser): "
+                               "pre-rendered frames, WebAudio, performance.now() keys")

@@ -43,6 +43,16 @@ A closed tab or a lost connection therefore loses no finished trial: reopening t
 re-runs the trial that was interrupted (logged in the journal as restarted), and if the whole
 ``impep`` process dies, ``impep run ... --resume`` continues the session.
 
+One page owns the session: the first page to open the address holds it for as long as it is
+open (its ``api/hold`` response stays open). A second page opened meanwhile (another tab,
+another browser) is answered 409, shows "already open elsewhere" and records nothing; the
+journal notes ``page-refused`` with its time, the page that holds the session and the trial
+it was running. When the holding page goes (closed, reloaded, connection lost: journalled as
+``page-closed``), the next page to open the address takes the session over. Whatever a page
+posts is checked first (:mod:`~impep.experiments.presentation.page_results`): a malformed
+result is answered 400 with one line and changes nothing, and a connection that ends
+mid-request costs one log line, never a traceback.
+
 Options (``--backend-option NAME=VALUE``): ``open_browser`` (true), ``port`` (0: a free
 port), ``disconnect_timeout_s`` (600: how long a step waits for a page before the session is
 interrupted, resumable), ``allow_inexact_timing`` (false: a protocol with
@@ -52,12 +62,15 @@ frame rate), ``calibration_frames`` (120), ``on_ready`` (Python API only: called
 
 from __future__ import annotations
 
+import datetime as _dt
 import hmac
 import io
 import json
 import logging
 import re
 import secrets
+import select
+import sys
 import threading
 import time
 import wave
@@ -74,6 +87,7 @@ import numpy as np
 
 from impep.experiments.backends import BackendBase, SessionContext
 from impep.experiments.presentation.keys import KeyRecorder, normalise_key_name
+from impep.experiments.presentation.page_results import check_page_result, parse_post
 from impep.experiments.presentation.timing import frame_statistics, n_refreshes
 from impep.experiments.presentation.window import fixation_image, max_dropped_frames, parse_options
 from impep.models.errors import ConfigError, DataError, DeviceError, check_range
@@ -100,6 +114,15 @@ _CONTENT_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; 
                   ".wav": "audio/wav", ".json": "application/json"}
 _MAX_POST_BYTES = 16 * 1024 * 1024
 _ASSET = re.compile(r"^step/(\d+)/(?:frame/(\d+|fixation)\.png|(audio)\.wav)$")
+_CLIENT = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+#: How long a second page's ``api/hold`` waits for the holding page's connection to end (a
+#: reload closes the old page's connection a moment after the new page asks), s.
+TAKEOVER_GRACE_S = 1.5
+_HOLD_TICK_S = 0.5
+_REQUEST_TIMEOUT_S = 30.0
+ALREADY_OPEN = (b"already open elsewhere: this session is open in another tab or window. Use "
+                b"that page; nothing done on this one is recorded. To move the session here, "
+                b"close the other page, then reload this one.\n")
 
 
 @dataclass(frozen=True)
@@ -190,8 +213,12 @@ def timeline_from_page(result: Mapping[str, Any], *, duration_s: float, key_a: s
     Raises
     ------
     DataError
-        For a malformed result.
+        For a malformed result (:func:`~.page_results.check_page_result`).
     """
+    try:
+        check_page_result("trial", dict(result) if isinstance(result, Mapping) else result)
+    except DataError as exc:
+        raise DataError(f"malformed trial result from the page: {exc}") from None
     try:
         events = [(float(t) / 1000.0, 0, normalise_key_name(code), bool(down))
                   for t, code, down, *_ in result.get("keys", [])]
@@ -221,15 +248,27 @@ class SessionServer:
     (:meth:`wait_result`); the page long-polls ``api/next`` for the current step and posts
     ``api/done``. Thread-safe.
 
+    One page owns the session: the first page to open ``api/hold`` (a response that stays open
+    while the page lives) holds it, and only the holder's ``api/next`` and ``api/done`` are
+    answered. A second page asking while the first still holds it is answered 409 ("already
+    open elsewhere"; the page shows so) after :data:`TAKEOVER_GRACE_S`, and the refusal is kept
+    in :attr:`events`. When the holder's connection ends (the tab closed, reloaded or lost), the
+    next page to ask takes over; a trial it takes over runs again from its fixation
+    (``trial-restarted``). Results are checked (:func:`~.page_results.parse_post`) before they
+    are handed over: a malformed one is answered 400 and changes nothing.
+
     Parameters
     ----------
     port : int
         0 for a free port.
     static : mapping of str to bytes, optional
         The page's files (default: the package's ``static`` folder).
+    takeover_grace_s : float
+        How long a second page's ``api/hold`` waits for the holder to go, s.
     """
 
-    def __init__(self, port: int = 0, *, static: Mapping[str, bytes] | None = None):
+    def __init__(self, port: int = 0, *, static: Mapping[str, bytes] | None = None,
+                 takeover_grace_s: float = TAKEOVER_GRACE_S):
         self.token = secrets.token_urlsafe(24)
         self._static = dict(static) if static is not None else _load_static()
         self._lock = threading.Condition()
@@ -238,11 +277,16 @@ class SessionServer:
         self._assets: dict[str, tuple[bytes, str]] = {}
         self._results: dict[int, Any] = {}
         self._clients: dict[int, set[str]] = {}
+        self._owner: str | None = None
+        self._hold = 0
+        self._refused: set[str] = set()
+        self._closing = False
+        self.takeover_grace_s = float(takeover_grace_s)
         self.last_contact: float | None = None
         self.events: list[dict[str, Any]] = []
         handler = _handler_class(self)
         try:
-            self.httpd = ThreadingHTTPServer(("127.0.0.1", int(port)), handler)
+            self.httpd = _QuietHTTPServer(("127.0.0.1", int(port)), handler)
         except OSError as exc:
             raise DeviceError(f"cannot start the session server on 127.0.0.1:{port}: {exc}",
                               device="browser") from exc
@@ -258,9 +302,25 @@ class SessionServer:
         return f"http://127.0.0.1:{self.port}/s/{self.token}/"
 
     def close(self) -> None:
-        """Stop serving."""
+        """Stop serving (the held page's connection is closed too)."""
+        with self._lock:
+            self._closing = True
+            self._lock.notify_all()
         self.httpd.shutdown()
         self.httpd.server_close()
+
+    def take_events(self) -> list[dict[str, Any]]:
+        """The page events (``page-opened``, ``page-refused``, ``page-closed``,
+        ``trial-restarted``, ...) since the last call, oldest first; each has its ``time``."""
+        with self._lock:
+            events, self.events = self.events, []
+            return events
+
+    @property
+    def owner(self) -> str | None:
+        """The client id of the page that holds the session (None: no page holds it)."""
+        with self._lock:
+            return self._owner
 
     # -- the runner's side -------------------------------------------------------------------
 
@@ -305,20 +365,73 @@ class SessionServer:
 
     # -- the page's side ---------------------------------------------------------------------
 
+    def _event(self, event: str, **fields: Any) -> None:
+        """Keep a page event (the lock is held) with the wall-clock time it happened."""
+        step = self._step or {}
+        where = {"seq": step.get("seq"), "step": step.get("kind")}
+        if step.get("kind") == "trial":
+            where["trial"] = step.get("trial")
+        self.events.append({"event": event, "time": _utc_now(), **where, **fields})
+
+    def _acquire(self, client: str, user_agent: str) -> int | None:
+        """Make ``client`` the page that holds the session; its hold number, or None when
+        another page holds it still after the grace time (the refusal is an event)."""
+        with self._lock:
+            end = time.monotonic() + self.takeover_grace_s
+            while self._owner not in (None, client) and not self._closing:
+                left = end - time.monotonic()
+                if left <= 0:
+                    if client not in self._refused:
+                        self._refused.add(client)
+                        self._event("page-refused", client=client, owner=self._owner,
+                                    user_agent=user_agent,
+                                    reason="a second page opened the session address while "
+                                           "another page held the session: it was answered "
+                                           "409 and shows 'already open elsewhere'; nothing "
+                                           "it does is recorded")
+                    return None
+                self._lock.wait(left)
+            if self._closing:
+                return None
+            if self._owner != client:
+                self._event("page-opened", client=client, user_agent=user_agent)
+            self._owner = client
+            self._hold += 1
+            self.last_contact = time.monotonic()
+            self._lock.notify_all()
+            return self._hold
+
+    def _release(self, client: str, hold: int) -> None:
+        """The held connection ``hold`` of ``client`` ended."""
+        with self._lock:
+            if self._owner == client and self._hold == hold:
+                self._owner = None
+                if not self._closing:
+                    self._event("page-closed", client=client,
+                                reason="the page's connection ended (tab closed, reloaded or "
+                                       "connection lost)")
+                self._lock.notify_all()
+
+    def _holds(self, client: str) -> bool:
+        with self._lock:
+            return client == self._owner
+
     def _next(self, after: int, client: str, wait_s: float) -> dict[str, Any] | None:
         with self._lock:
             end = time.monotonic() + wait_s
             while True:
                 self.last_contact = time.monotonic()
+                if client != self._owner:
+                    return None
                 step = self._step
                 if step is not None and step["seq"] > after and step["seq"] not in self._results:
                     clients = self._clients.setdefault(step["seq"], set())
                     if clients and client not in clients and step.get("kind") == "trial":
-                        self.events.append({"event": "trial-restarted", "seq": step["seq"],
-                                            "trial": step.get("trial"),
-                                            "reason": "a new page (reloaded or reopened tab) "
-                                                      "took over the trial; it runs again "
-                                                      "from its fixation"})
+                        self._event("trial-restarted", client=client,
+                                    previous=sorted(clients),
+                                    reason="the page that ran the trial went away (closed, "
+                                           "reloaded or lost); the page that took the session "
+                                           "over runs it again from its fixation")
                     clients.add(client)
                     return step
                 left = end - time.monotonic()
@@ -327,12 +440,15 @@ class SessionServer:
                 self._lock.wait(left)
 
     def _done(self, seq: int, payload: Any) -> str:
+        """Take the result of step ``seq`` (checked against the step's kind); raise
+        :class:`DataError` for a malformed one, which changes nothing."""
         with self._lock:
             self.last_contact = time.monotonic()
             if seq in self._results:
                 return "duplicate"
             if self._step is None or seq != self._step["seq"]:
                 return "stale"
+            check_page_result(self._step.get("kind", ""), payload, trial=self._step.get("trial"))
             self._results[seq] = payload
             self._lock.notify_all()
             return "accepted"
@@ -356,13 +472,43 @@ def _load_static() -> dict[str, bytes]:
     return {name: (folder / name).read_bytes() for name in _STATIC}
 
 
+def _utc_now() -> str:
+    """The wall-clock time, as the session journal writes it (ISO 8601, UTC, ms)."""
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds")
+
+
+class _QuietHTTPServer(ThreadingHTTPServer):
+    """A threading HTTP server whose failed requests cost one log line, never a traceback on
+    the experimenter's terminal (a page that closes its connection mid-response is normal)."""
+
+    daemon_threads = True
+
+    def handle_error(self, request: Any, client_address: Any) -> None:
+        error = sys.exc_info()[1]
+        if isinstance(error, OSError):
+            log.info("browser: a page's connection ended mid-request (%s: %s)",
+                     type(error).__name__, error)
+        else:
+            log.error("browser: a request failed (%s: %s)", type(error).__name__, error)
+            log.debug("browser: the failed request's traceback", exc_info=error)
+
+
 def _handler_class(server: SessionServer):
     class Handler(BaseHTTPRequestHandler):
         protocol_version = "HTTP/1.1"
         server_version = "impep"
+        timeout = _REQUEST_TIMEOUT_S  # a page that stops sending mid-request is dropped
+        error_message_format = "%(code)d %(message)s\n"  # http.server's own answers: one line
+        error_content_type = "text/plain; charset=utf-8"
 
         def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - the base's name
             log.debug("page %s: " + format, self.address_string(), *args)
+
+        def send_error(self, code: int, message: str | None = None,
+                       explain: str | None = None) -> None:
+            if code == HTTPStatus.NOT_IMPLEMENTED:  # a method the page never uses
+                code, message = HTTPStatus.METHOD_NOT_ALLOWED, "only GET, HEAD and POST"
+            super().send_error(code, message, explain)
 
         def _send(self, status: int, body: bytes = b"", content_type: str = "text/plain",
                   cache: bool = False) -> None:
@@ -372,9 +518,16 @@ def _handler_class(server: SessionServer):
             self.send_header("Cache-Control", "max-age=3600, immutable" if cache else "no-store")
             self.send_header("X-Content-Type-Options", "nosniff")
             self.send_header("Referrer-Policy", "no-referrer")
+            if self.close_connection:
+                self.send_header("Connection", "close")
             self.end_headers()
             if self.command != "HEAD":
                 self.wfile.write(body)
+
+        def _refuse(self, status: int, reason: str) -> None:
+            """A 4xx answer with a one-line reason; the connection is not reused."""
+            self.close_connection = True
+            self._send(status, reason.encode("utf-8", "replace")[:300] + b"\n")
 
         def _route(self) -> str | None:
             """The path after ``/s/<token>/``, or None after answering 403."""
@@ -396,6 +549,24 @@ def _handler_class(server: SessionServer):
                 return None
             return parts[3]
 
+        def _client(self) -> str | None:
+            """The page's client id from the query, or None after answering 400."""
+            client = parse_qs(urlsplit(self.path).query).get("client", [""])[0]
+            if not _CLIENT.fullmatch(client):
+                self._refuse(HTTPStatus.BAD_REQUEST, "bad client: a page id of 1 to 64 "
+                                                     "letters, digits, '-' or '_'")
+                return None
+            return client
+
+        def _holder(self) -> str | None:
+            """The client id when it is the page holding the session, else None after
+            answering 400 or 409."""
+            client = self._client()
+            if client is not None and not server._holds(client):
+                self._refuse(HTTPStatus.CONFLICT, ALREADY_OPEN.decode().strip())
+                return None
+            return client
+
         def do_GET(self) -> None:  # noqa: N802 - http.server's name
             rest = self._route()
             if rest is None:
@@ -405,20 +576,10 @@ def _handler_class(server: SessionServer):
             elif rest in _STATIC:
                 self._send(HTTPStatus.OK, server._static[rest],
                            _CONTENT_TYPES["." + rest.rsplit(".", 1)[1]])
+            elif rest == "api/hold":
+                self._hold()
             elif rest == "api/next":
-                query = parse_qs(urlsplit(self.path).query)
-                try:
-                    after = int(query.get("after", ["0"])[0])
-                    wait_s = min(25.0, max(0.0, float(query.get("wait", ["20"])[0])))
-                except ValueError:
-                    self._send(HTTPStatus.BAD_REQUEST, b"bad query\n")
-                    return
-                client = query.get("client", [""])[0][:64]
-                step = server._next(after, client, wait_s)
-                if step is None:
-                    self._send(HTTPStatus.NO_CONTENT)
-                else:
-                    self._send(HTTPStatus.OK, json.dumps(step).encode(), _CONTENT_TYPES[".json"])
+                self._next()
             else:
                 match = _ASSET.fullmatch(rest)
                 asset = None
@@ -432,36 +593,108 @@ def _handler_class(server: SessionServer):
 
         do_HEAD = do_GET  # noqa: N815
 
+        def _next(self) -> None:
+            query = parse_qs(urlsplit(self.path).query)
+            try:
+                after = int(query.get("after", ["0"])[0])
+                wait_s = min(25.0, max(0.0, float(query.get("wait", ["20"])[0])))
+            except ValueError:
+                self._refuse(HTTPStatus.BAD_REQUEST, "bad query")
+                return
+            if wait_s != wait_s:  # NaN
+                wait_s = 0.0
+            client = self._holder()
+            if client is None:
+                return
+            step = server._next(after, client, wait_s)
+            if step is None:
+                self._send(HTTPStatus.NO_CONTENT)
+            else:
+                self._send(HTTPStatus.OK, json.dumps(step).encode(), _CONTENT_TYPES[".json"])
+
+        def _hold(self) -> None:
+            """``api/hold``: the page holds the session while this response stays open (a
+            line now, a newline each tick); 409 when another page holds it."""
+            if self.command != "GET":
+                self._refuse(HTTPStatus.METHOD_NOT_ALLOWED, "api/hold needs GET")
+                return
+            client = self._client()
+            if client is None:
+                return
+            hold = server._acquire(client, self.headers.get("User-Agent", "")[:200])
+            if hold is None:
+                self._refuse(HTTPStatus.CONFLICT, ALREADY_OPEN.decode().strip())
+                return
+            self.close_connection = True
+            try:
+                self.send_response(HTTPStatus.OK)
+                self.send_header("Content-Type", "text/plain; charset=utf-8")
+                self.send_header("Cache-Control", "no-store")
+                self.send_header("X-Content-Type-Options", "nosniff")
+                self.send_header("Connection", "close")
+                self.end_headers()
+                self.wfile.write(b"held\n")
+                self.wfile.flush()
+                while _connection_open(self.connection, _HOLD_TICK_S) and not server._closing:
+                    server.last_contact = time.monotonic()
+                    self.wfile.write(b"\n")
+                    self.wfile.flush()
+            except OSError:
+                pass  # the page went away: that is what the release records
+            finally:
+                server._release(client, hold)
+
         def do_POST(self) -> None:  # noqa: N802
             rest = self._route()
             if rest is None:
                 return
             if rest != "api/done":
-                self._send(HTTPStatus.NOT_FOUND, b"not found\n")
+                self._refuse(HTTPStatus.NOT_FOUND, "not found")
                 return
             origin = self.headers.get("Origin")
             if origin is not None and origin not in (f"http://127.0.0.1:{server.port}",
                                                      f"http://localhost:{server.port}"):
-                self._send(HTTPStatus.FORBIDDEN, b"forbidden: cross-origin post\n")
+                self._refuse(HTTPStatus.FORBIDDEN, "forbidden: cross-origin post")
                 return
             try:
                 length = int(self.headers.get("Content-Length", "0"))
             except ValueError:
                 length = -1
             if not 0 < length <= _MAX_POST_BYTES:
-                self._send(HTTPStatus.BAD_REQUEST, b"bad length\n")
+                self._refuse(HTTPStatus.BAD_REQUEST, "bad length: a result needs a "
+                             f"Content-Length of 1 to {_MAX_POST_BYTES} bytes")
+                return
+            body = self.rfile.read(length)
+            if len(body) != length:
+                self._refuse(HTTPStatus.BAD_REQUEST, f"bad length: the body has {len(body)} of "
+                                                     f"its {length} bytes")
+                return
+            client = self._holder()
+            if client is None:
                 return
             try:
-                message = json.loads(self.rfile.read(length))
-                seq, payload = int(message["seq"]), message["result"]
-            except (ValueError, KeyError, TypeError):
-                self._send(HTTPStatus.BAD_REQUEST, b"bad result\n")
+                seq, payload = parse_post(body, None)
+                status = server._done(seq, payload)
+            except DataError as exc:
+                log.warning("browser: refused a result from the page: %s", exc)
+                self._refuse(HTTPStatus.BAD_REQUEST, f"bad result: {exc}")
                 return
-            status = server._done(seq, payload)
             self._send(HTTPStatus.OK, json.dumps({"status": status}).encode(),
                        _CONTENT_TYPES[".json"])
 
     return Handler
+
+
+def _connection_open(connection: Any, wait_s: float) -> bool:
+    """Wait up to ``wait_s`` s; False when the peer has closed ``connection`` (or sent bytes
+    that a held response does not expect)."""
+    readable, _, _ = select.select([connection], [], [], wait_s)
+    if readable:
+        try:
+            connection.recv(1024)
+        except OSError:
+            pass
+    return not readable
 
 
 # --------------------------------------------------------------------------------------------
@@ -508,11 +741,16 @@ class BrowserBackend(BackendBase):
                   assets: Mapping[str, tuple[bytes, str]] | None = None) -> Any:
         server = self._need_server()
         seq = server.publish(step, assets)
-        result = server.wait_result(seq, self.options.disconnect_timeout_s)
-        for event in server.events:
-            self._note(event)
-        server.events.clear()
-        return result
+        try:
+            return server.wait_result(seq, self.options.disconnect_timeout_s)
+        finally:
+            self._note_page_events()
+
+    def _note_page_events(self) -> None:
+        """Journal what the pages did (opened, refused, closed, took a trial over)."""
+        if self.server is not None:
+            for event in self.server.take_events():
+                self._note(event)
 
     def _need_server(self) -> SessionServer:
         if self.server is None:
@@ -525,10 +763,11 @@ class BrowserBackend(BackendBase):
         result = self._run_step({"kind": "calibrate", "n_frames": self.options.calibration_frames,
                                  "width": self.display.width_px,
                                  "height": self.display.height_px})
-        try:
-            times = np.asarray(result["raf_ms"], dtype=float) / 1000.0
-        except (KeyError, TypeError, ValueError):
-            raise DataError("malformed calibration from the page") from None
+        try:  # frame times that do not advance would give a zero or negative refresh period
+            check_page_result("calibrate", result)
+        except DataError as exc:
+            raise DataError(f"malformed calibration from the page: {exc}") from None
+        times = np.asarray(result["raf_ms"], dtype=float) / 1000.0
         intervals = np.diff(times)
         if intervals.size < 5:
             raise DataError("the page measured too few animation frames")
@@ -575,6 +814,7 @@ class BrowserBackend(BackendBase):
             self.server.publish({"kind": "end", "text": "The session has ended. You may "
                                                         "close this page."})
             time.sleep(0.2)  # let a polling page see it
+            self._note_page_events()
             self.server.close()
             self.server = None
         super().stop()

@@ -37,12 +37,18 @@ geometry (``ScreenSize`` and ``ScreenDistance`` in metres, ``ScreenResolution``,
 ``StimulusPresentation``. Each scene is saved once, as JSON, under
 ``<dataset>/stimuli/free-viewing-vr/``.
 
-Crash safety follows :mod:`impep.experiments.data`: when a trial ends, each of its files is
+Crash safety follows :mod:`impep.experiments.data`: when a trial ends, its raw recording (the
+gaze samples, head trajectory, fixations and times, exactly as recorded) is first kept in the
+session folder as ``..._trial-<n>_attempt-<k>_rawrecording.npz`` (atomically, fsync'ed, and
+named with its SHA-256 in a ``recorded`` journal record); then each of the trial's files is
 written whole and atomically (a temporary file, fsync, rename, fsync of the folder), and only
 then is the trial committed by a ``done`` journal record holding the files' sizes and SHA-256
-digests; :meth:`FreeViewingRecorder.recover` deletes the files of a trial that was never
-committed, so its next attempt starts clean -- and refuses, deleting nothing, when a committed
-file was changed or when files are there that no journalled attempt wrote (a lost journal).
+digests, and the raw recording removed. :meth:`FreeViewingRecorder.recover` (``impep run ...
+--resume``) deletes the files of a trial that was never committed, so its next attempt starts
+clean, writes every kept recording whose trial was never committed (formatting or writing
+failed, or the process died in between) byte for byte as the trial would have, and refuses,
+deleting nothing, when a committed file was changed or when files are there that no
+journalled attempt wrote (a lost journal).
 (One run per trial also keeps every ``.tsv.gz`` a single gzip member: the official
 validator's gzip reader refuses the multi-member files that appending per trial would make.)
 """
@@ -60,7 +66,14 @@ from typing import Any
 
 import numpy as np
 
-from impep.analysis.schema import Column, format_row, header, sidecar
+from impep.analysis.schema import (
+    VIEWING_BEH_COLUMNS,
+    VIEWING_EVENTS_COLUMNS,
+    Column,
+    format_row,
+    header,
+    sidecar,
+)
 from impep.experiments.data import Dataset, SessionRecorder, atomic_write_text
 from impep.models.errors import DataError
 from impep.models.files import atomic_write_bytes
@@ -76,54 +89,15 @@ __all__ = [
     "FreeViewingRecorder",
     "gzip_rows",
     "detect_trial_fixations",
+    "format_trial",
+    "raw_recording_bytes",
+    "load_raw_recording",
 ]
 
-EVENTS_COLUMNS: tuple[Column, ...] = (
-    Column("onset", "float", "Start of the period, seconds on the run clock (0 = the "
-           "trial's fixation point; the clock of the eye-tracking timestamps).", unit="s",
-           nullable=False),
-    Column("duration", "float", "Length of the period (0 for a key press).", unit="s",
-           nullable=False),
-    Column("trial_type", "str", "Kind of period.", nullable=False, levels={
-        "fixation": "central fixation point before the room (gaze check)",
-        "scene": "the virtual room, explored freely until the subject's key press "
-                 "(thesis Fig. 6.2)",
-        "response": "the key press that ended the presentation",
-    }),
-    Column("trial", "int", "Trial number within the session (1-based).", nullable=False),
-    Column("scene", "str", "Name of the virtual room (stimuli.vr scene)."),
-    Column("stim_file", "str", "The scene file, relative to the dataset's stimuli folder."),
-    Column("key", "str", "The key pressed (response rows)."),
-)
-
-BEH_COLUMNS: tuple[Column, ...] = (
-    Column("trial", "int", "Trial number within the session (1-based).", nullable=False),
-    Column("run", "int", "Recording run: one per room presentation (run n is trial n).",
-           nullable=False),
-    Column("attempt", "int", "1 at the first try; k > 1 after k - 1 interrupted attempts.",
-           nullable=False),
-    Column("scene", "str", "Name of the virtual room.", nullable=False),
-    Column("stim_file", "str", "The scene file, relative to the stimuli folder.",
-           nullable=False),
-    Column("scene_onset", "float", "When the room appeared, s on the run clock.", unit="s",
-           nullable=False),
-    Column("scene_duration", "float", "How long the subject explored the room.", unit="s",
-           nullable=False),
-    Column("ended_by", "str", "What ended the presentation.", nullable=False, levels={
-        "key": "the subject's key press (ready to describe the room)",
-        "time-limit": "the protocol's max_trial_s",
-    }),
-    Column("gaze_samples", "int", "Gaze samples recorded during the room.", nullable=False),
-    Column("gaze_valid_fraction", "float", "Fraction of those samples with a valid gaze."),
-    Column("fixations", "int", "Fixations detected (I-VT, analysis.gaze.detect_fixations).",
-           nullable=False),
-    Column("frames", "int", "Frames rendered and shown.", nullable=False),
-    Column("frame_interval_mean", "float", "Mean interval between shown frames.", unit="s"),
-    Column("frame_interval_sd", "float", "Standard deviation of those intervals.", unit="s"),
-    Column("dropped_frames", "int", "Intervals longer than 1.5 nominal render periods."),
-    Column("task_text", "str", "The exploratory task the subject was given (sec. 6.2.1)."),
-    Column("trial_seed", "int", "Seed of the trial's randomness.", nullable=False),
-)
+#: The free-viewing ``_events.tsv`` and ``_beh.tsv`` columns (owned by
+#: :mod:`impep.analysis.schema`, which also reads them back).
+EVENTS_COLUMNS: tuple[Column, ...] = VIEWING_EVENTS_COLUMNS
+BEH_COLUMNS: tuple[Column, ...] = VIEWING_BEH_COLUMNS
 
 EYE_COLUMNS: tuple[Column, ...] = (
     Column("timestamp", "float", "Sample time on the run clock (0 = the trial's fixation "
@@ -371,22 +345,33 @@ class FreeViewingRecorder:
             atomic_write_text(path, text)
         return relative
 
+    def raw_recording_path(self, trial: int, attempt: int) -> Path:
+        """The raw recording of an attempt, kept until its formatted files are committed:
+        ``<session folder>/<stem>_trial-<n>_attempt-<k>_rawrecording.npz`` (in
+        ``.bidsignore``)."""
+        return self.session.folder / (f"{self.stem}_trial-{int(trial)}_attempt-{int(attempt)}"
+                                      "_rawrecording.npz")
+
     def recover(self):
-        """Repair what an interrupted trial left and return the session's state.
+        """Repair what an interrupted trial left, finish writing kept recordings, and return
+        the session's state.
 
         The ``.tsv`` files go through :meth:`SessionRecorder.recover`; the ``.tsv.gz`` files of
         a trial that was never committed are deleted here -- only when an attempt of their run
         started after the last commit (so impep wrote them), and after journalling their
-        names. Every check runs before anything is changed.
+        names. Then every raw recording that the journal names (a ``recorded`` record) and
+        whose trial was never committed -- the formatting or writing failed, or the process
+        died after the trial ended -- is written and committed as that attempt (its ``done``
+        record says ``from``) and removed. Every check runs before anything is changed.
 
         Raises
         ------
         DataError
-            When a committed file has another size or content than the journal says, or a
-            ``.tsv.gz`` file no attempt wrote is there (a missing journal included): nothing
-            is deleted then.
+            When a committed file has another size or content than the journal says, a
+            ``.tsv.gz`` file no attempt wrote is there (a missing journal included), or a raw
+            recording the journal names is missing or changed: nothing is deleted then.
         """
-        from impep.experiments.data import run_number, sha256_prefix
+        from impep.experiments.data import read_journal, run_number, sha256_prefix
 
         state = self.session.read_state()
         stray = []
@@ -410,69 +395,199 @@ class FreeViewingRecorder:
                 raise DataError("the file's content is not what impep committed: data were "
                                 "changed outside impep; restore it from a backup",
                                 path=str(path))
+        kept = self._kept_recordings(read_journal(self.session.journal_path)[0], state)
         state = self.session.recover()
         for path, name in stray:
             self.session.note({"event": "recovered", "file": name,
                                "reason": "written by a trial that was never committed"})
             path.unlink()
+        for path, pending in kept:
+            if pending:
+                record = load_raw_recording(path)
+                sizes, digests = self._write_run(record, origin=self.session.relative(path))
+                state.done[record.trial] = record.attempt
+                state.sizes.update(sizes)
+                state.sha256.update(digests)
+            path.unlink()  # committed: its trial's files hold what it recorded
         return state
 
+    def _kept_recordings(self, records, state) -> list[tuple[Path, bool]]:
+        """The journalled raw recordings still on disk, each with whether its trial still has
+        to be written (checked: the file has its journalled digest)."""
+        kept: list[tuple[Path, bool]] = []
+        for record in records:
+            if record.get("event") != "recorded":
+                continue
+            path = self.dataset.root / str(record["file"])
+            pending = state.done.get(int(record["trial"])) is None
+            if not path.exists():
+                if pending:
+                    raise DataError(
+                        f"the journal says trial {record['trial']} (attempt "
+                        f"{record['attempt']}) was recorded and kept in this file, but it is "
+                        "missing and the trial was never written: it was removed outside "
+                        "impep; impep changes nothing. Restore it from a backup, then resume",
+                        path=str(path))
+                continue
+            if pending and hashlib.sha256(path.read_bytes()).hexdigest() != record["sha256"]:
+                raise DataError("this raw recording is not what impep kept (changed outside "
+                                "impep); impep changes nothing. Restore it from a backup, "
+                                "then resume", path=str(path))
+            kept.append((path, pending))
+        return kept
+
     def write_trial(self, record: TrialRecord) -> None:
-        """Write the trial's run (every file atomically), then commit it in the journal."""
+        """Keep the raw recording, write the trial's run (every file atomically), commit it in
+        the journal, then remove the raw recording.
+
+        The raw recording (:func:`raw_recording_bytes`) is written atomically and fsync'ed
+        and named in the journal (a ``recorded`` record with its SHA-256) before anything is
+        formatted, so a failure while formatting or writing loses nothing: :meth:`recover`
+        (``impep run ... --resume``) writes it.
+
+        Raises
+        ------
+        DataError
+            When formatting or writing the run failed; the message names the kept recording.
+        """
+        raw = self.raw_recording_path(record.trial, record.attempt)
+        data = raw_recording_bytes(record)
+        atomic_write_bytes(raw, data)
+        self.session.note({"event": "recorded", "trial": record.trial,
+                           "attempt": record.attempt, "run": record.run,
+                           "file": self.session.relative(raw), "size": len(data),
+                           "sha256": hashlib.sha256(data).hexdigest()})
+        try:
+            self._write_run(record)
+        except Exception as exc:
+            raise DataError(f"writing trial {record.trial} failed ({type(exc).__name__}: "
+                            f"{exc}); what it recorded is kept in {raw.name}, and "
+                            "`impep run ... --resume` writes it", path=str(raw)) from exc
+        raw.unlink()
+
+    def _write_run(self, record: TrialRecord, origin: str | None = None
+                   ) -> tuple[dict[str, int], dict[str, str]]:
+        """Format and write the trial's run files atomically, then journal its ``done``
+        record (``from``: the raw recording it was written from, on recovery)."""
         files = self._files(record.run)
-        events_rows = [
-            {"onset": record.fixation_onset, "duration": record.scene_onset
-             - record.fixation_onset, "trial_type": "fixation", "trial": record.trial},
-            {"onset": record.scene_onset, "duration": record.scene_end - record.scene_onset,
-             "trial_type": "scene", "trial": record.trial, "scene": record.scene,
-             "stim_file": record.stim_file},
-        ]
-        if record.key is not None:
-            events_rows.append({"onset": record.scene_end, "duration": 0.0,
-                                "trial_type": "response", "trial": record.trial,
-                                "key": record.key})
-        gaze = np.asarray(record.gaze, dtype=float).reshape(-1, 4)
-        inside = (gaze[:, 0] >= record.scene_onset) & (gaze[:, 0] <= record.scene_end)
-        valid = np.isfinite(gaze[inside, 1]) & np.isfinite(gaze[inside, 2])
-        beh = {"trial": record.trial, "run": record.run, "attempt": record.attempt,
-               "scene": record.scene, "stim_file": record.stim_file,
-               "scene_onset": record.scene_onset,
-               "scene_duration": record.scene_end - record.scene_onset,
-               "ended_by": record.ended_by, "gaze_samples": int(inside.sum()),
-               "gaze_valid_fraction": float(valid.mean()) if valid.size else None,
-               "fixations": len(record.fixations), "task_text": record.task_text,
-               "trial_seed": record.seed, **dict(record.frame_stats)}
-        eye_rows = [{"timestamp": t, "x_coordinate": x, "y_coordinate": y, "pupil_size": p}
-                    for t, x, y, p in gaze]
-        marks = [{"onset": record.scene_onset, "duration": record.scene_end
-                  - record.scene_onset, "trial_type": "trial",
-                  "message": f"trial {record.trial} start scene {record.scene}"}]
-        marks += [{"onset": f["onset"], "duration": f["duration"], "trial_type": "fixation",
-                   "message": f"x={f['x']:.1f} y={f['y']:.1f} dispersion_deg="
-                              f"{f['dispersion_deg']:.2f}"} for f in record.fixations]
-        marks.append({"onset": record.scene_end, "duration": 0.0, "trial_type": "trial",
-                      "message": f"trial {record.trial} end by {record.ended_by}"})
-        marks.sort(key=lambda m: m["onset"])
-        head_rows = [dict(zip([c.name for c in HEAD_COLUMNS], row, strict=True))
-                     for row in np.asarray(record.head, dtype=float).reshape(-1, 11)]
-        for row in head_rows:
-            row["trial"] = int(row["trial"])
-        payloads = {
-            "events": (EVENTS_COLUMNS, "".join(format_row(EVENTS_COLUMNS, r)
-                                               for r in events_rows).encode()),
-            "beh": (BEH_COLUMNS, format_row(BEH_COLUMNS, beh).encode()),
-            "eye": (None, gzip_rows(EYE_COLUMNS, eye_rows)),
-            "eyeevents": (None, gzip_rows(PHYSIOEVENTS_COLUMNS, marks)),
-            "head": (None, gzip_rows(HEAD_COLUMNS, head_rows)),
-        }
+        payloads = format_trial(record)
         self.beh_folder.mkdir(parents=True, exist_ok=True)
         sizes, digests = {}, {}
-        for key, (columns, data) in payloads.items():
-            path = files[key]
-            if columns is not None:
-                data = header(columns).encode() + data
-            name = self.session.relative(path)
-            sizes[name] = _atomic_write_bytes(path, data)
+        for key, data in payloads.items():
+            name = self.session.relative(files[key])
+            sizes[name] = _atomic_write_bytes(files[key], data)
             digests[name] = hashlib.sha256(data).hexdigest()
-        self.session.note({"event": "done", "trial": record.trial, "attempt": record.attempt,
-                           "run": record.run, "sizes": sizes, "sha256": digests})
+        done = {"event": "done", "trial": record.trial, "attempt": record.attempt,
+                "run": record.run, "sizes": sizes, "sha256": digests}
+        if origin is not None:
+            done["from"] = origin
+        self.session.note(done)
+        return sizes, digests
+
+
+def format_trial(record: TrialRecord) -> dict[str, bytes]:
+    """The content of each run file of a finished trial (keys of the recorder's run files:
+    ``events``, ``beh`` with their header lines, ``eye``, ``eyeevents``, ``head`` gzip'ed).
+
+    Raises
+    ------
+    ConfigError
+        When a value does not fit its column (:func:`impep.analysis.schema.format_row`).
+    """
+    events_rows = [
+        {"onset": record.fixation_onset, "duration": record.scene_onset
+         - record.fixation_onset, "trial_type": "fixation", "trial": record.trial},
+        {"onset": record.scene_onset, "duration": record.scene_end - record.scene_onset,
+         "trial_type": "scene", "trial": record.trial, "scene": record.scene,
+         "stim_file": record.stim_file},
+    ]
+    if record.key is not None:
+        events_rows.append({"onset": record.scene_end, "duration": 0.0,
+                            "trial_type": "response", "trial": record.trial,
+                            "key": record.key})
+    gaze = np.asarray(record.gaze, dtype=float).reshape(-1, 4)
+    inside = (gaze[:, 0] >= record.scene_onset) & (gaze[:, 0] <= record.scene_end)
+    valid = np.isfinite(gaze[inside, 1]) & np.isfinite(gaze[inside, 2])
+    beh = {"trial": record.trial, "run": record.run, "attempt": record.attempt,
+           "scene": record.scene, "stim_file": record.stim_file,
+           "scene_onset": record.scene_onset,
+           "scene_duration": record.scene_end - record.scene_onset,
+           "ended_by": record.ended_by, "gaze_samples": int(inside.sum()),
+           "gaze_valid_fraction": float(valid.mean()) if valid.size else None,
+           "fixations": len(record.fixations), "task_text": record.task_text,
+           "trial_seed": record.seed, **dict(record.frame_stats)}
+    eye_rows = [{"timestamp": t, "x_coordinate": x, "y_coordinate": y, "pupil_size": p}
+                for t, x, y, p in gaze]
+    marks = [{"onset": record.scene_onset, "duration": record.scene_end
+              - record.scene_onset, "trial_type": "trial",
+              "message": f"trial {record.trial} start scene {record.scene}"}]
+    marks += [{"onset": f["onset"], "duration": f["duration"], "trial_type": "fixation",
+               "message": f"x={f['x']:.1f} y={f['y']:.1f} dispersion_deg="
+                          f"{f['dispersion_deg']:.2f}"} for f in record.fixations]
+    marks.append({"onset": record.scene_end, "duration": 0.0, "trial_type": "trial",
+                  "message": f"trial {record.trial} end by {record.ended_by}"})
+    marks.sort(key=lambda m: m["onset"])
+    head_rows = [dict(zip([c.name for c in HEAD_COLUMNS], row, strict=True))
+                 for row in np.asarray(record.head, dtype=float).reshape(-1, 11)]
+    for row in head_rows:
+        row["trial"] = int(row["trial"])
+    payloads = {
+        "events": (EVENTS_COLUMNS, "".join(format_row(EVENTS_COLUMNS, r)
+                                           for r in events_rows).encode()),
+        "beh": (BEH_COLUMNS, format_row(BEH_COLUMNS, beh).encode()),
+        "eye": (None, gzip_rows(EYE_COLUMNS, eye_rows)),
+        "eyeevents": (None, gzip_rows(PHYSIOEVENTS_COLUMNS, marks)),
+        "head": (None, gzip_rows(HEAD_COLUMNS, head_rows)),
+    }
+    out = {}
+    for key, (columns, data) in payloads.items():
+        out[key] = data if columns is None else header(columns).encode() + data
+    return out
+
+
+def raw_recording_bytes(record: TrialRecord) -> bytes:
+    """A trial's recording as an ``.npz`` archive: ``gaze`` and ``head`` (float64, exactly as
+    recorded) and ``meta`` (every other field, JSON; floats written exactly).
+
+    :func:`load_raw_recording` gives back an equal :class:`TrialRecord`, so the files written
+    from it are byte for byte those the trial would have written.
+    """
+    import io
+
+    meta = {name: getattr(record, name) for name in (
+        "trial", "attempt", "run", "scene", "stim_file", "fixation_onset", "scene_onset",
+        "scene_end", "ended_by", "key", "task_text", "seed")}
+    meta["fixations"] = [dict(f) for f in record.fixations]
+    meta["frame_stats"] = dict(record.frame_stats)
+    buffer = io.BytesIO()
+    np.savez(buffer, gaze=np.asarray(record.gaze, dtype=float),
+             head=np.asarray(record.head, dtype=float),
+             meta=np.array(json.dumps(meta, default=_plain)))
+    return buffer.getvalue()
+
+
+def load_raw_recording(path: str | Path) -> TrialRecord:
+    """The :class:`TrialRecord` kept in ``path`` by :func:`raw_recording_bytes`.
+
+    Raises
+    ------
+    DataError
+        When the file is not such an archive.
+    """
+    import zipfile
+
+    try:
+        with np.load(path, allow_pickle=False) as archive:
+            gaze, head = archive["gaze"], archive["head"]
+            meta = json.loads(str(archive["meta"]))
+        return TrialRecord(gaze=gaze, head=head, **meta)
+    except (OSError, ValueError, KeyError, TypeError, zipfile.BadZipFile) as exc:
+        raise DataError(f"not a raw trial recording ({type(exc).__name__}: {exc})",
+                        path=str(path)) from None
+
+
+def _plain(value: Any) -> Any:
+    """JSON form of the NumPy scalars a recording holds."""
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"{type(value).__name__} is not JSON serializable")

@@ -11,7 +11,9 @@ written into the trial's row of ``_beh.tsv``:
   refresh that came late because the previous frame was not ready in time, the definition of
   the issue and of PsychoPy's ``recordFrameIntervals``: every such interval counts once);
 * a flag, ``"flagged"``, when that number exceeds the protocol's
-  ``presentation.max_dropped_frames``, else ``"ok"``.
+  ``presentation.max_dropped_frames``, else ``"ok"``; ``"unknown"`` (and no dropped-frame
+  count) when fewer than two refreshes were reported, e.g. a page that logged no animation
+  frames: nothing was measured, so nothing is claimed to be fine.
 
 Which stimulus frame a refresh shows follows :func:`impep.stimuli.display.frame_schedule`: at
 31.25 frames/s each frame is held 4 refreshes at 125 Hz and 2 at 62.5 Hz (thesis sec. 3.2.2;
@@ -87,19 +89,37 @@ class FrameStatistics:
     dropped: int
     nominal_period_s: float
 
+    @property
+    def measured(self) -> bool:
+        """Whether any refresh interval was measured (at least two refreshes)."""
+        return self.n_intervals > 0
+
     def flag(self, max_dropped_frames: int) -> str:
-        """``"flagged"`` when more than ``max_dropped_frames`` frames were dropped, else
-        ``"ok"``."""
+        """``"flagged"`` when more than ``max_dropped_frames`` frames were dropped, ``"ok"``
+        when not, ``"unknown"`` when no interval was measured.
+
+        Examples
+        --------
+        >>> frame_statistics([], 0.016).flag(max_dropped_frames=0)
+        'unknown'
+        """
         check_range("max_dropped_frames", max_dropped_frames, low=0)
+        if not self.measured:
+            return "unknown"
         return "flagged" if self.dropped > max_dropped_frames else "ok"
 
     def meta(self, max_dropped_frames: int) -> dict[str, float | int | str | None]:
-        """The trial-row fields (``_beh.tsv`` columns) of these statistics."""
+        """The trial-row fields (``_beh.tsv`` columns) of these statistics.
+
+        Without a measured interval ``dropped_frames`` and the interval fields are None (n/a)
+        and ``frame_timing`` is ``"unknown"``.
+        """
 
         def clean(value: float) -> float | None:
             return None if math.isnan(value) else float(value)
 
-        return {"dropped_frames": self.dropped, "frame_interval_mean": clean(self.mean_s),
+        return {"dropped_frames": self.dropped if self.measured else None,
+                "frame_interval_mean": clean(self.mean_s),
                 "frame_interval_sd": clean(self.sd_s), "frame_interval_max": clean(self.max_s),
                 "frame_timing": self.flag(max_dropped_frames)}
 
@@ -191,10 +211,21 @@ class SoftwarePacer:
 
     Examples
     --------
-    >>> pacer = SoftwarePacer(0.01)
+    A simulated clock, so that the example does not depend on how busy the machine is:
+    sleeping advances it, and each reading takes 0.1 ms.
+
+    >>> class SimulatedClock:
+    ...     now_s = 0.0
+    ...     def __call__(self):
+    ...         self.now_s += 1e-4
+    ...         return self.now_s
+    ...     def sleep(self, duration_s):
+    ...         self.now_s += duration_s
+    >>> clock = SimulatedClock()
+    >>> pacer = SoftwarePacer(0.01, clock=clock, sleep=clock.sleep)
     >>> t0 = pacer.wait(); t1 = pacer.wait()
-    >>> 0.009 < t1 - t0 < 0.03
-    True
+    >>> round(t1 - t0, 3)
+    0.01
     """
 
     def __init__(self, period_s: float, *, clock: Callable[[], float] = time.monotonic,

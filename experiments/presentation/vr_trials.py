@@ -75,9 +75,16 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError
+from pydantic import Field, PrivateAttr, ValidationError
 
+from impep.analysis.schema import check_text
 from impep.experiments.presentation.eyetracking import FreeViewingRecorder, ScreenInfo, TrialRecord
+from impep.experiments.protocol import (
+    ProtocolModel,
+    read_protocol_file,
+    resolve_protocol_path,
+    validation_message,
+)
 from impep.models.errors import ConfigError, DataError, ImpepError, ProtocolError
 
 __all__ = [
@@ -100,8 +107,7 @@ KIND = "free-viewing-vr"
 # The protocol
 
 
-class _Model(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, str_strip_whitespace=True)
+_Model = ProtocolModel  # the one base of every protocol schema
 
 
 class VRTiming(_Model):
@@ -213,22 +219,7 @@ class FreeViewingProtocol(_Model):
         return hashlib.sha256(payload.encode()).hexdigest()
 
 
-def _error(label: str, exc: ValidationError) -> ProtocolError:
-    error = sorted(exc.errors(), key=lambda e: e["type"] != "extra_forbidden")[0]
-    where = ".".join(str(p) if not isinstance(p, int) else f"[{p}]" for p in error["loc"])
-    where = where.replace(".[", "[") or "(top level)"
-    if error["type"] == "extra_forbidden":
-        reason = "unknown field"
-    elif error["type"] == "missing":
-        reason = "required field is missing"
-    else:
-        reason = f"{error['msg']} (got {error.get('input')!r})"
-    return ProtocolError(f"{label}: {where}: {reason}")
-
-
 def _resolve_path(name_or_path: str | Path) -> Path:
-    from impep.experiments.protocol import resolve_protocol_path
-
     return resolve_protocol_path(name_or_path)
 
 
@@ -254,21 +245,11 @@ def load_free_viewing_protocol(name_or_path: str | Path) -> FreeViewingProtocol:
     """
     path = _resolve_path(name_or_path)
     label = str(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except UnicodeDecodeError as exc:
-        raise ProtocolError(f"{label}: not UTF-8 text ({exc.reason} at byte {exc.start}); "
-                            "a protocol file is TOML, saved as UTF-8") from None
-    except OSError as exc:
-        raise ProtocolError(f"{label}: cannot be read ({exc.strerror or exc})") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ProtocolError(f"{label}: TOML syntax: {exc}") from None
+    text, data = read_protocol_file(path)
     try:
         protocol = FreeViewingProtocol.model_validate(data)
     except ValidationError as exc:
-        raise _error(label, exc) from None
+        raise ProtocolError(validation_message(label, exc, FreeViewingProtocol)) from None
     protocol._source_path = path
     protocol._source_text = text
     _check(protocol, label)
@@ -300,11 +281,28 @@ def _check(p: FreeViewingProtocol, label: str) -> None:
                                 "log to replay")
         if not _relative(p, p.eye_tracker.file).exists():
             raise ProtocolError(f"{label}: eye_tracker.file: {p.eye_tracker.file} not found")
+    _check_cell_texts(p, label)
     for index, trial in enumerate(p.trials):
         try:
             resolve_scene(p, trial.scene)
         except ConfigError as exc:
             raise ProtocolError(f"{label}: trials[{index}].scene: {exc}") from None
+
+
+def _check_cell_texts(p: FreeViewingProtocol, label: str) -> None:
+    """Refuse, before a session starts, protocol text that a trial writes into a TSV cell
+    (task texts, scene names) and that no cell can hold (:func:`check_text`); line breaks and
+    tabs are fine, they are escaped when written."""
+    texts = [("task_text", p.task_text)]
+    for index, trial in enumerate(p.trials):
+        texts.append((f"trials[{index}].scene", trial.scene))
+        if trial.task_text is not None:
+            texts.append((f"trials[{index}].task_text", trial.task_text))
+    for where, text in texts:
+        try:
+            check_text(f"{label}: {where}", text)
+        except ConfigError as exc:
+            raise ProtocolError(str(exc)) from None
 
 
 def _relative(p: FreeViewingProtocol, name: str) -> Path:
@@ -697,7 +695,7 @@ def run_free_viewing(protocol: FreeViewingProtocol | str | Path, *, dataset_root
         When the session exists and ``resume`` is False, or was started with another protocol
         or seed.
     """
-    from impep import version
+    from impep import environment, version
     from impep.analysis.schema import check_label
     from impep.experiments.data import Dataset
     from impep.experiments.presentation.window import Screen, WindowOptions, parse_options
@@ -744,6 +742,8 @@ def run_free_viewing(protocol: FreeViewingProtocol | str | Path, *, dataset_root
                                           sex=info.get("sex"))
                 state = recorder.recover()
             if state.finished or len(state.done) == len(trials):
+                if not state.finished:  # the last trial was written from its kept recording
+                    _finish(recorder, protocol, int(seed), trials, [])
                 emit("finished", {"already": True})
                 return FreeViewingResult(participant, session, protocol.task,
                                          session_recorder.folder, int(seed), len(trials), 0,
@@ -755,7 +755,7 @@ def run_free_viewing(protocol: FreeViewingProtocol | str | Path, *, dataset_root
                 seed = derive_seed(protocol.seed, protocol.task, participant, session)
             state = RecoveryState()
             trials = make_vr_trials(protocol, seed)
-            plan = {"impep_version": version(), "kind": KIND,
+            plan = {"impep_version": version(), "environment": environment(), "kind": KIND,
                     "protocol": {"name": protocol.name, "hash": protocol.canonical_hash(),
                                  "file": session_recorder.protocol_path.name},
                     "participant": participant, "session": session, "task": protocol.task,
@@ -849,15 +849,22 @@ def run_free_viewing(protocol: FreeViewingProtocol | str | Path, *, dataset_root
                 tracker.close()
             screen.close()
         if len(state.done) == len(trials):
-            from impep.experiments.data import atomic_write_text
-
-            atomic_write_text(session_recorder.summary_path, json.dumps(
-                {"protocol": protocol.name, "task": protocol.task, "seed": int(seed),
-                 "n_trials": len(trials), "trials": recorded}, indent=2) + "\n")
-            session_recorder.note({"event": "finished"})
+            _finish(recorder, protocol, int(seed), trials, recorded)
         emit("finished", {"already": False})
         return FreeViewingResult(participant, session, protocol.task, session_recorder.folder,
                                  int(seed), len(trials), len(recorded), resumed, recorded)
+
+
+def _finish(recorder: FreeViewingRecorder, protocol: FreeViewingProtocol, seed: int,
+            trials: list[VRTrial], recorded: list[dict[str, Any]]) -> None:
+    """Write the session summary (``recorded``: the trials recorded by this process) and the
+    journal's ``finished`` record."""
+    from impep.experiments.data import atomic_write_text
+
+    atomic_write_text(recorder.session.summary_path, json.dumps(
+        {"protocol": protocol.name, "task": protocol.task, "seed": seed,
+         "n_trials": len(trials), "trials": recorded}, indent=2) + "\n")
+    recorder.session.note({"event": "finished"})
 
 
 def run_from_cli(args, console) -> int:

@@ -60,8 +60,9 @@ Examples
 >>> gyro = np.tile([0.0, 0.0, 0.5], (101, 1))           # 0.5 rad/s yaw to the left
 >>> accel = np.tile([0.0, 0.0, 9.81], (101, 1))          # level, at rest
 >>> track = f.run(gyro, accel, rate_hz=100.0)
->>> round(float(np.degrees(track.ypr[-1, 0])), 1), bool(abs(track.ypr[-1, 1]) < 0.01)
-(28.6, True)
+>>> yaw_deg = float(np.degrees(track.ypr[-1, 0]))           # 0.5 rad = 28.65 deg, +- 0.01
+>>> bool(abs(yaw_deg - 28.65) < 0.1), bool(abs(track.ypr[-1, 1]) < 0.01)
+(True, True)
 """
 
 from __future__ import annotations
@@ -85,6 +86,10 @@ __all__ = [
     "VestibularEstimate",
     "VestibularTrack",
     "VestibularFilter",
+    "FilterCarry",
+    "filter_init",
+    "filter_step",
+    "filter_run",
     "vestibular_init",
     "vestibular_step",
     "vestibular_run",
@@ -583,8 +588,146 @@ def _check_vector(field: str, value) -> np.ndarray:
     return v
 
 
+@dataclass(frozen=True)
+class FilterCarry:
+    """What the streaming filter carries between samples: the particles and the PRNG key.
+
+    A JAX pytree (numpyro's way: the key lives in the state, each step returns the next one).
+
+    Attributes
+    ----------
+    particles : VestibularState or None
+        None until the first sample has initialised them.
+    key : jax.Array
+        The PRNG key of the next step.
+    seed : int
+        The seed the key was made from (static; recorded in every :class:`VestibularTrack`).
+    """
+
+    particles: VestibularState | None
+    key: Any
+    seed: int
+
+    def replace(self, **changes) -> FilterCarry:
+        """A copy with some fields replaced."""
+        return replace(self, **changes)
+
+
+jax.tree_util.register_dataclass(FilterCarry, data_fields=["particles", "key"],
+                                 meta_fields=["seed"])
+
+
+def filter_init(seed: int = 0) -> FilterCarry:
+    """The carry of a filter that has seen no sample yet (the next sample initialises it).
+
+    Raises
+    ------
+    ConfigError
+        When ``seed`` is not an integer.
+    """
+    if isinstance(seed, bool) or int(seed) != seed:
+        raise ConfigError(f"seed must be an integer, got {seed!r}")
+    return FilterCarry(particles=None, key=jax.random.key(int(seed)), seed=int(seed))
+
+
+def filter_step(params: VestibularParams, carry: FilterCarry, gyro, accel, dt: float
+                ) -> tuple[FilterCarry, VestibularEstimate]:
+    """One IMU sample through the filter: a pure function of the carry (eqs 2.7-2.8).
+
+    The first sample (``carry.particles is None``) initialises the particles from its
+    accelerometer reading (:func:`vestibular_init`) and its estimate is that initial state;
+    every later sample integrates its gyro over the ``dt`` that ends at it.
+
+    Parameters
+    ----------
+    params : VestibularParams
+    carry : FilterCarry
+    gyro : array_like, shape (3,)
+        Body rates in rad/s.
+    accel : array_like, shape (3,)
+        Specific force in m/s^2.
+    dt : float
+        Seconds since the previous sample, > 0 (unused by the first sample).
+
+    Returns
+    -------
+    (FilterCarry, VestibularEstimate)
+        The next carry and the estimate as NumPy values.
+
+    Raises
+    ------
+    ConfigError
+        For a non-finite or wrongly shaped vector, a zero first accelerometer reading or
+        ``dt <= 0``.
+    """
+    gyro = _check_vector("gyro", gyro)
+    accel = _check_vector("accel", accel)
+    if carry.particles is None:
+        carry, estimate = _initialise(params, carry, accel)
+    else:
+        check_range("dt", dt, low=0.0, low_inclusive=False)
+        key, (particles, estimate) = _keyed_step(params, carry.key, carry.particles, gyro,
+                                                  accel, np.float32(dt))
+        carry = carry.replace(particles=particles, key=key)
+    return carry, jax.tree_util.tree_map(np.asarray, estimate)
+
+
+def filter_run(params: VestibularParams, carry: FilterCarry, gyro, accel, rate_hz: float
+               ) -> tuple[FilterCarry, VestibularTrack]:
+    """A whole recording at a constant rate through the filter, from ``carry`` (pure).
+
+    Parameters
+    ----------
+    params : VestibularParams
+    carry : FilterCarry
+    gyro, accel : array_like, shape (T, 3)
+        Body rates (rad/s) and specific force (m/s^2) in the sensor frame.
+    rate_hz : float
+        Sampling rate, > 0.
+
+    Returns
+    -------
+    (FilterCarry, VestibularTrack)
+    """
+    gyro = np.asarray(gyro, dtype=np.float32)
+    accel = np.asarray(accel, dtype=np.float32)
+    if gyro.ndim != 2 or gyro.shape[1] != 3 or gyro.shape != accel.shape or len(gyro) < 1:
+        raise ConfigError(f"gyro and accel must both have shape (T, 3) with T >= 1, got "
+                          f"{gyro.shape} and {accel.shape}")
+    if not (np.all(np.isfinite(gyro)) and np.all(np.isfinite(accel))):
+        raise ConfigError("gyro and accel must be finite")
+    check_range("rate_hz", rate_hz, low=0.0, low_inclusive=False)
+    parts = []
+    if carry.particles is None:
+        carry, first = _initialise(params, carry, accel[0])
+        parts.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[None], first))
+        gyro, accel = gyro[1:], accel[1:]
+    if len(gyro):
+        particles, key, estimates = _run_chunks(params, carry.particles, carry.key, gyro,
+                                                accel, 1.0 / rate_hz)
+        carry = carry.replace(particles=particles, key=key)
+        parts.append(jax.tree_util.tree_map(np.asarray, estimates))
+    joined = {name: np.concatenate([getattr(p, name) for p in parts]) for name in (
+        "rotation", "ypr", "omega", "ypr_std", "omega_std", "angle_spread", "ess",
+        "resampled")}
+    return carry, VestibularTrack(rate_hz=float(rate_hz), seed=carry.seed, **joined)
+
+
+def _initialise(params: VestibularParams, carry: FilterCarry, accel
+                ) -> tuple[FilterCarry, VestibularEstimate]:
+    if not np.linalg.norm(accel) > 0:
+        raise ConfigError("the first accel sample must be non-zero (gravity)")
+    key, (particles, estimate) = _keyed_init(params, carry.key,
+                                             jnp.asarray(accel, jnp.float32), jnp.float32(0.0))
+    return carry.replace(particles=particles, key=key), estimate
+
+
 class VestibularFilter:
     """Streaming and batch front of the vestibular particle filter (Fig. 2.13, Fig. 2.18).
+
+    A thin driver of the pure :func:`filter_step` / :func:`filter_run`: it holds the
+    parameters and the current :class:`FilterCarry` (:attr:`carry`), and each call replaces
+    the carry with the one the pure function returns.
 
     Parameters
     ----------
@@ -594,7 +737,7 @@ class VestibularFilter:
         Seed of the filter's JAX PRNG key; recorded in every :class:`VestibularTrack`.
     **options
         Other :class:`VestibularParams` fields (``resample_threshold``, ``proposal``,
-        ``sigma_init``, ``gravity``).
+        ``sigma_init``, ``gravity``, ``estimate_gyro_bias``).
 
     Notes
     -----
@@ -609,80 +752,32 @@ class VestibularFilter:
         self.params = VestibularParams(n_particles=n_particles, sigma_a=sigma_a,
                                        sigma_omega=sigma_omega, sigma_gyro=sigma_gyro,
                                        sigma_accel=sigma_accel, **options)
-        if isinstance(seed, bool) or int(seed) != seed:
-            raise ConfigError(f"seed must be an integer, got {seed!r}")
-        self.seed = int(seed)
-        self.reset()
+        self.carry = filter_init(seed)
+
+    @property
+    def seed(self) -> int:
+        """The seed of the filter's PRNG key."""
+        return self.carry.seed
+
+    @property
+    def state(self) -> VestibularState | None:
+        """The current particles (None before the first sample)."""
+        return self.carry.particles
 
     def reset(self) -> None:
         """Forget the particles; the next sample initialises them again."""
-        self._key = jax.random.key(self.seed)
-        self.state: VestibularState | None = None
-
-    def _initialise(self, accel) -> VestibularEstimate:
-        if not np.linalg.norm(accel) > 0:
-            raise ConfigError("the first accel sample must be non-zero (gravity)")
-        self._key, (self.state, estimate) = _keyed_init(
-            self.params, self._key, jnp.asarray(accel, jnp.float32), jnp.float32(0.0))
-        return estimate
+        self.carry = filter_init(self.carry.seed)
 
     def step(self, gyro, accel, dt: float) -> VestibularEstimate:
-        """Process one sample; returns the estimate as NumPy values.
-
-        Parameters
-        ----------
-        gyro : array_like, shape (3,)
-            Body rates in rad/s.
-        accel : array_like, shape (3,)
-            Specific force in m/s^2.
-        dt : float
-            Seconds since the previous sample, > 0 (unused by the first sample).
-        """
-        gyro = _check_vector("gyro", gyro)
-        accel = _check_vector("accel", accel)
-        if self.state is None:
-            estimate = self._initialise(accel)
-        else:
-            check_range("dt", dt, low=0.0, low_inclusive=False)
-            self._key, (self.state, estimate) = _keyed_step(
-                self.params, self._key, self.state, gyro, accel, np.float32(dt))
-        return jax.tree_util.tree_map(np.asarray, estimate)
+        """Process one sample (:func:`filter_step`); returns the estimate as NumPy values."""
+        self.carry, estimate = filter_step(self.params, self.carry, gyro, accel, dt)
+        return estimate
 
     def run(self, gyro, accel, rate_hz: float) -> VestibularTrack:
-        """Process a whole recording at a constant rate (continues from the current state).
-
-        Parameters
-        ----------
-        gyro, accel : array_like, shape (T, 3)
-            Body rates (rad/s) and specific force (m/s^2) in the sensor frame.
-        rate_hz : float
-            Sampling rate, > 0.
-
-        Returns
-        -------
-        VestibularTrack
-        """
-        gyro = np.asarray(gyro, dtype=np.float32)
-        accel = np.asarray(accel, dtype=np.float32)
-        if gyro.ndim != 2 or gyro.shape[1] != 3 or gyro.shape != accel.shape or len(gyro) < 1:
-            raise ConfigError(f"gyro and accel must both have shape (T, 3) with T >= 1, got "
-                              f"{gyro.shape} and {accel.shape}")
-        if not (np.all(np.isfinite(gyro)) and np.all(np.isfinite(accel))):
-            raise ConfigError("gyro and accel must be finite")
-        check_range("rate_hz", rate_hz, low=0.0, low_inclusive=False)
-        parts = []
-        if self.state is None:
-            first = self._initialise(accel[0])
-            parts.append(jax.tree_util.tree_map(lambda a: np.asarray(a)[None], first))
-            gyro, accel = gyro[1:], accel[1:]
-        if len(gyro):
-            self.state, self._key, estimates = _run_chunks(self.params, self.state, self._key,
-                                                           gyro, accel, 1.0 / rate_hz)
-            parts.append(jax.tree_util.tree_map(np.asarray, estimates))
-        joined = {name: np.concatenate([getattr(p, name) for p in parts]) for name in (
-            "rotation", "ypr", "omega", "ypr_std", "omega_std", "angle_spread", "ess",
-            "resampled")}
-        return VestibularTrack(rate_hz=float(rate_hz), seed=self.seed, **joined)
+        """Process a whole recording at a constant rate (:func:`filter_run`), continuing from
+        the current state."""
+        self.carry, track = filter_run(self.params, self.carry, gyro, accel, rate_hz)
+        return track
 
 
 # ------------------------------------------------------------------------ BVM egomotion

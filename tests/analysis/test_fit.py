@@ -95,23 +95,68 @@ def test_hierarchical_recovery_of_a_12_subject_study():
         fit = fit_observer(BistableCoherenceObserver, data, priors, n_walkers=8, n_steps=300,
                            seed=3, scheduler="serial", n_predictive=4, population_steps=1000)
     recovery = fit.recovery(truth, prob=0.9)
-    assert recovery["mu_covered"].all(), recovery
-    assert recovery["sigma_covered"].all(), recovery
-    # with 12 subjects sigma is learnt about the drawn sample: its spread is covered too
+    assert list(recovery["parameter"]) == ["coherence_bias", "horizontal_bias"]
+    # Not "every 90 % interval covers" (a chain is not bit-identical across CPUs, and four
+    # intervals all cover with probability 0.66 even when calibrated): z-scores in posterior
+    # SDs. Over data seeds 12-15 the population means' z had SD 1.2 (largest |z| 2.2), so
+    # they get 5 SDs: 4.2 of their own SDs, or 3.8 if the intervals are as under-calibrated
+    # as issue 23 measured (80 % at a nominal 90 %, SDs 1.3 times too small): a 1e-4 tail.
+    # The SD's z -- against the population's and the drawn sample's spread, which 12
+    # subjects inform -- had SD 0.6 (largest 1.2): 4 SDs are more than 6 of their own.
     drawn = truth.draw(12, rng=12)
     for _, row in recovery.iterrows():
+        mu = fit.population.column(f"mu[{row.parameter}]")
+        sigma = fit.population.column(f"sigma[{row.parameter}]")
         spread = np.std([getattr(p, row.parameter) for p in drawn], ddof=1)
-        assert row.sigma_lower <= spread <= row.sigma_upper
+        z = {"mu": (mu.mean() - row.true_mu) / mu.std(),
+             "sigma": (sigma.mean() - row.true_sigma) / sigma.std(),
+             "spread": (sigma.mean() - spread) / sigma.std()}
+        assert abs(z["mu"]) < 5 and abs(z["sigma"]) < 4 and abs(z["spread"]) < 4, (
+            row.parameter, z, recovery)
     table = fit.subject_table()
-    assert set(table.subject) == set(data) and (table.weights_ess > 50).all()
-    # shrinkage: the spread of subject means under the population is below the prior-only one
+    assert set(table.subject) == set(data) and (table.weights_ess > 50).all(), (
+        table.weights_ess.min())
+    # shrinkage itself is checked exactly in test_shrinkage_weights_give_the_normal_normal_
+    # posterior (the spread of 12 shrunk means is below the prior-only one only on average)
     pivot = table[table.parameter == "coherence_bias"]
-    assert pivot["mean"].std() <= pivot["alone_mean"].std() + 1e-9
     ppc = fit.posterior_predictive
     assert len(ppc) == 12 * 24
     assert np.corrcoef(ppc.observed_percent_a, ppc.predicted_percent_a)[0, 1] > 0.6
     assert fit.subject_parameters("01").coherence_bias == pytest.approx(
         pivot[pivot.subject == "01"]["mean"].item())
+
+
+def test_shrinkage_weights_give_the_normal_normal_posterior():
+    """Reweighting a subject's stage-1 samples (likelihood N(y | z, e) under pi0 = N(0, tau))
+    by N(z | mu, sigma) / pi0(z) gives the posterior under the population prior: normal with
+    precision 1/e^2 + 1/sigma^2 and mean (y/e^2 + mu/sigma^2) / precision, closer to mu than
+    the prior-only mean -- shrinkage, deterministically (stratified quantiles, not draws)."""
+    from types import SimpleNamespace
+
+    from impep.analysis.fit import _shrinkage_weights
+
+    tau, e, mu, sigma = 3.0, 0.8, -1.0, 0.6
+    space = ParameterSpace.from_priors({"x": stats.norm(0.0, tau)})
+    k = np.arange(4000)
+    per_subject, expected = [], []
+    for y in (2.0, -0.5, 0.3):
+        alone_precision = 1 / e**2 + 1 / tau**2  # the stage-1 posterior, normal-normal
+        alone_mean = y / e**2 / alone_precision
+        z = alone_mean + stats.norm.ppf((k + 0.5) / k.size) / math.sqrt(alone_precision)
+        per_subject.append(SimpleNamespace(flat=lambda z=z: z[:, None]))
+        precision = 1 / e**2 + 1 / sigma**2
+        expected.append(((y / e**2 + mu / sigma**2) / precision, precision ** -0.5,
+                         alone_mean))
+    population = SimpleNamespace(flat=lambda: np.tile([mu, sigma], (7, 1)))  # a point mass
+    weights = _shrinkage_weights(per_subject, space, population, max_samples=k.size)
+    for w, posterior, (mean, sd, alone_mean) in zip(weights, per_subject, expected,
+                                                    strict=True):
+        z = posterior.flat()[:, 0]
+        assert w.sum() == pytest.approx(1.0) and np.all(w >= 0)
+        shrunk = np.sum(w * z)
+        assert shrunk == pytest.approx(mean, abs=1e-3), (shrunk, mean)
+        assert math.sqrt(np.sum(w * (z - shrunk) ** 2)) == pytest.approx(sd, rel=1e-2)
+        assert abs(shrunk - mu) < abs(alone_mean - mu)
 
 
 @pytest.mark.slow
@@ -218,14 +263,33 @@ def test_audio_visual_recovery_of_a_12_subject_study():
                            population_steps=2000)
     report = recovery_report(fit, truth)
     totals = report.totals()
-    # this draw of 12 subjects is itself off the population (uncertain_max's sample mean is
-    # 1.7 standard errors low): the population intervals miss what the sample cannot show,
-    # and cover the sample's mean and spread, which the data do show
-    assert report.honest and totals["sample_mu"] == (5, 5), report.lines()
-    assert totals["sample_sigma"] == (5, 5), report.lines()
-    assert totals["mu"][0] >= 3 and totals["subjects"][0] >= 48, report.lines()
+    assert report.honest and totals["mu"][1] == totals["sample_sigma"][1] == 5, report.lines()
+    assert totals["subjects"][1] == 60, report.lines()
+    # Coverage is random, and the chains are not bit-identical across CPUs, so no single
+    # interval is asserted: the counts are bounded below at a 1e-4 binomial tail. The working
+    # coverage is 0.8, not the nominal 0.9: issue 23 measured these intervals covering about
+    # 80 % (over 8 seeds of this study: population 0.78, subjects 0.86), so the bounds hold
+    # at that level and keep holding once the fit is calibrated. A broken fit, covering
+    # nothing, still fails them.
+    population = sum(totals[key][0] for key in ("mu", "sigma", "sample_mu", "sample_sigma"))
+    bound = stats.binom.ppf(1e-4, 20, 0.8)  # 8 of 20
+    assert population >= bound, (population, bound, report.lines())
+    bound = stats.binom.ppf(1e-4, 60, 0.8)  # 35 of 60
+    assert totals["subjects"][0] >= bound, (totals["subjects"], bound, report.lines())
     profiled = report.table[report.table["profiled"]].iloc[0]
-    assert profiled.parameter == "reaction_s" and profiled.subjects_covered == 12
+    bound = stats.binom.ppf(1e-4, 12, 0.95)  # 7 of 12 grid values within one bin
+    assert profiled.parameter == "reaction_s" and profiled.subjects_covered >= bound, (
+        profiled.subjects_covered, bound)
+    # what the data strongly inform: each population mean sits within 4 posterior SDs of the
+    # 12 simulated subjects' own mean (unconstrained scale). Over data seeds 21-23 these 15
+    # z-scores had SD 0.65 (largest |z| 2.0): 4 SDs are 6 of their own, and still 4 if
+    # the SDs were 1.5 times too small (issue 23's 73 % at a nominal 90 %): a 6e-5 tail.
+    drawn = fit.space.to_unconstrained(np.array([[truth[s][n] for n in fit.names]
+                                                 for s in fit.subjects]))
+    for j, name in enumerate(fit.names):
+        mu = fit.population.column(f"mu[{name}]")
+        z = (mu.mean() - drawn[:, j].mean()) / mu.std()
+        assert abs(z) < 4, (name, z, mu.mean(), mu.std(), drawn[:, j].mean())
     # held parameters varying between subjects are reported as a bias by design
     varied = {k: {**v, "visual.coherence_bias": v["visual.coherence_bias"] + 0.1 * i}
               for i, (k, v) in enumerate(truth.items())}

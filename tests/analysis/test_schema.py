@@ -17,6 +17,8 @@ from impep.analysis.schema import (
     Column,
     check_label,
     column,
+    decode_text,
+    encode_text,
     format_row,
     header,
     names,
@@ -71,7 +73,10 @@ def test_format_and_parse_round_trip_with_na():
     ({"onset": math.inf, "duration": 1, "trial_type": "stimulus", "trial": 1}, "finite"),
     ({"duration": 1, "trial_type": "stimulus", "trial": 1}, "must have a value"),
     ({"onset": 0, "duration": 1, "trial_type": "stimulus", "trial": 1, "extra": 2}, "not columns"),
-    ({"onset": 0, "duration": 1, "trial_type": "stimulus", "trial": 1, "key": "a\tb"}, "tabs"),
+    ({"onset": 0, "duration": 1, "trial_type": "stimulus", "trial": 1, "key": "a\x0bb"},
+     r"column 'key' may not contain U\+000B \(character 2 of 'a\\x0bb'\)"),
+    ({"onset": 0, "duration": 1, "trial_type": "stimulus", "trial": 1, "key": "a\u2028b"},
+     r"U\+2028"),
 ])
 def test_format_rejects_values_the_schema_refuses(row, message):
     with pytest.raises(ConfigError, match=message):
@@ -89,6 +94,34 @@ def test_values_survive_the_tsv(number, integer, text):
     back = parse_row(columns, line.rstrip("\n").split("\t"), names(columns))
     assert back["x"] == pytest.approx(number, abs=1e-6) and back["k"] == integer
     assert back["t"] == text
+
+
+_CELL_TEXT = st.text(alphabet=st.one_of(
+    st.sampled_from("\t\n\r\\nrt"), st.characters(blacklist_categories=("Cc", "Cs", "Zl",
+                                                                       "Zp"))), max_size=30)
+
+
+@given(_CELL_TEXT)
+def test_tabs_newlines_and_backslashes_round_trip_through_one_cell(text):
+    """Text with tabs, newlines, carriage returns and backslashes is written as one cell of
+    one line (two-character escapes) and read back exactly."""
+    if text == NA:
+        text = "x"
+    columns = (Column("trial", "int", "t", nullable=False), Column("t", "str", "t"))
+    line = format_row(columns, {"trial": 1, "t": text})
+    assert line.count("\n") == 1 and line.count("\t") == 1 and "\r" not in line
+    assert parse_row(columns, line.rstrip("\n").split("\t"), names(columns))["t"] == text
+    assert decode_text(encode_text(text)) == text
+
+
+def test_escapes_are_the_documented_two_characters(tmp_path):
+    text = "Look at it;\nthen press\tSPACE (C:\\new\\ \\n\r)"
+    assert encode_text(text) == "Look at it;\\nthen press\\tSPACE (C:\\\\new\\\\ \\\\n\\r)"
+    assert decode_text("C:\\data") == "C:\\data"        # a backslash before another letter
+    path = tmp_path / "x_beh.tsv"
+    columns = (Column("trial", "int", "t", nullable=False), Column("t", "str", "t"))
+    path.write_text(header(columns) + format_row(columns, {"trial": 1, "t": text}))
+    assert read_table(path, columns)["t"].tolist() == [text]
 
 
 def test_read_table_types_and_errors(tmp_path):

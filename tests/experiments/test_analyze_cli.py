@@ -72,3 +72,30 @@ def test_analyze_lenient_skips_a_damaged_file(study, tmp_path, capsys):
     assert "events.tsv" in capsys.readouterr().err
     assert main(["analyze", str(root), "--lenient", "--out", str(tmp_path / "o")]) == 0
     assert "skipped:" in capsys.readouterr().out
+
+
+def test_analyze_prints_every_table_whole_into_a_log_file(study, tmp_path, capsys):
+    """Output that is not a terminal (a log file, a pipe; here pytest's capture) gets every
+    table at its full width: each row of each CSV is one printed line with every cell whole,
+    and no cell is cut with an ellipsis (they were squeezed to 80 columns: "8.734e…")."""
+    from impep.experiments.commands.analyze import _CONSOLE_HIDDEN
+
+    out = tmp_path / "tables"
+    assert main(["analyze", str(study), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "…" not in printed
+    lines = {tuple(cell.strip() for cell in line.split("│")[1:-1])
+             for line in printed.splitlines() if line.startswith("│")}
+    checked = 0
+    for path in sorted(out.glob("*.csv")):
+        frame = pd.read_csv(path)
+        frame = frame[[c for c in frame.columns if c not in _CONSOLE_HIDDEN]]
+        assert tuple(map(str, frame.columns)) in {
+            tuple(cell.strip() for cell in line.split("┃")[1:-1])
+            for line in printed.splitlines() if line.startswith("┃")}, path.name
+        for row in frame.itertuples(index=False):
+            cells = tuple("nan" if isinstance(v, float) and v != v else
+                          f"{v:.4g}" if isinstance(v, float) else str(v) for v in row)
+            assert cells in lines, (path.name, cells)
+            checked += 1
+    assert checked >= 20, checked

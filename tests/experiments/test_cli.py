@@ -86,7 +86,8 @@ def test_doctor_reports_every_check_on_this_machine():
     assert result.returncode == 0, result.stderr
     lines = result.stdout.splitlines()
     assert lines[0].startswith("impep ")
-    body = lines[1:]
+    assert lines[1].startswith("environment: python ")  # the provenance every dataset records
+    body = lines[2:]
     assert all(line[:2] in ("OK", "--") for line in body)
     names = " ".join(body)
     for needed in ("python", "numpy", "jax backend", "opencv build", "backend hidapi",

@@ -3,15 +3,20 @@ of every shipped protocol that passes the official BIDS validator."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from impep.analysis.schema import BEH_COLUMNS, EVENTS_COLUMNS, read_table
 from impep.experiments.backends import (
@@ -25,12 +30,14 @@ from impep.experiments.data import (
     SessionRecorder,
     append_durable,
     atomic_write_text,
+    plan_trial_line,
     read_journal,
     sha256_prefix,
 )
 from impep.experiments.protocol import load_protocol
-from impep.experiments.runner import run_session, run_study
+from impep.experiments.runner import load_saved_plan, run_session, run_study
 from impep.models.errors import ConfigError, DataError
+from impep.models.observers import AudioVisualDirectionParams
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -582,3 +589,402 @@ def test_a_participants_tsv_saved_in_latin_1_is_a_data_error(tmp_path):
     with pytest.raises(DataError, match="not UTF-8") as error:
         dataset.add_participant("02", observer="human")
     assert str(path) in str(error.value)
+
+
+# ------------------------------------------------------------------------------------------
+# the saved plan and protocol copy are checked against the journal's begin record on resume
+
+
+def _file_sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_the_begin_record_digests_the_plan_and_the_protocol_copy(tmp_path):
+    recorder = _recorder(tmp_path)
+    begin = read_journal(recorder.journal_path)[0][0]
+    assert begin["event"] == "begin"
+    assert begin["plan_sha256"] == _file_sha256(recorder.plan_path)
+    assert begin["protocol_sha256"] == _file_sha256(recorder.protocol_path)
+    assert begin["n_trials"] == 3 and begin["seed"] == 5
+
+
+def _edit_plan(recorder: SessionRecorder, change) -> None:
+    plan = json.loads(recorder.plan_path.read_text())
+    change(plan)
+    recorder.plan_path.write_text(json.dumps(plan, indent=1) + "\n")
+
+
+def _set_trial(number: int, key: str, value):
+    def change(plan):
+        plan["trials"][number - 1][key] = value
+    return change
+
+
+def _cut_to(n: int):
+    def change(plan):
+        plan["trials"] = plan["trials"][:n]
+        plan["n_trials"] = n
+    return change
+
+
+def _new_seed(plan):
+    plan["seed"] += 1
+
+
+@pytest.mark.parametrize("change, message", [
+    (_set_trial(6, "condition", "orientation=+90/-90"), "SHA-256 differs"),  # a later trial
+    (_set_trial(6, "seed", 12345), "SHA-256 differs"),
+    (_cut_to(4), "holds 4 trials but the session began with 8"),    # 4 done: "finished"?
+    (_new_seed, "differs from the seed"),
+], ids=["condition", "trial-seed", "cut", "plan-seed"])
+def test_resume_refuses_an_edited_trial_list_and_changes_nothing(tmp_path, change, message):
+    recorder = _interrupted(tmp_path)  # trials 1-4 committed
+    original = recorder.plan_path.read_bytes()
+    _edit_plan(recorder, change)
+    before = _files(tmp_path)
+    with pytest.raises(DataError, match=message) as error:
+        _resume(tmp_path)
+    assert str(error.value).startswith(f"{recorder.plan_path}: ")
+    assert "\n" not in str(error.value)
+    assert _files(tmp_path) == before
+    recorder.plan_path.write_bytes(original)  # restored from a backup: the session goes on
+    result = _resume(tmp_path)
+    assert result.recorded_now == 4 and result.plan_checked
+    assert [r["trial"] for r in recorder.beh_rows()] == list(range(1, 9))
+
+
+def test_resume_refuses_an_edited_protocol_copy(tmp_path):
+    recorder = _interrupted(tmp_path)
+    original = recorder.protocol_path.read_bytes()
+    recorder.protocol_path.write_bytes(original.replace(b"repetitions", b"repetitions", 1)
+                                       + b"# edited\n")
+    before = _files(tmp_path)
+    with pytest.raises(DataError, match="protocol copy .* SHA-256 differs") as error:
+        _resume(tmp_path)
+    assert str(error.value).startswith(f"{recorder.protocol_path}: ")
+    assert _files(tmp_path) == before
+    recorder.protocol_path.unlink()
+    with pytest.raises(DataError, match="protocol copy is missing"):
+        _resume(tmp_path)
+    recorder.protocol_path.write_bytes(original)
+    assert _resume(tmp_path).recorded_now == 4
+
+
+def _same_length_edit(data: bytes) -> bytes:
+    """Trial 3's percentage of A time, one digit changed (the file keeps its length)."""
+    lines = data.split(b"\n")
+    fields = lines[3].split(b"\t")
+    index = BEH_COLUMNS.index(next(c for c in BEH_COLUMNS if c.name == "percent_a"))
+    fields[index] = fields[index][:-1] + (b"1" if fields[index][-1:] != b"1" else b"2")
+    lines[3] = b"\t".join(fields)
+    return b"\n".join(lines)
+
+
+def test_a_finished_session_whose_files_were_edited_is_refused(tmp_path):
+    run_session(PRERUN, dataset_root=tmp_path, participant="01")
+    recorder = _session(tmp_path)
+    beh = recorder.run_path(1, "beh")
+    original = beh.read_bytes()
+    beh.write_bytes(_same_length_edit(original))
+    before = _files(tmp_path)
+    with pytest.raises(DataError, match="no longer what impep committed") as error:
+        _resume(tmp_path)
+    assert str(error.value).startswith(f"{beh}: ")
+    assert _files(tmp_path) == before
+    beh.write_bytes(original)
+    plan = recorder.plan_path.read_bytes()
+    _edit_plan(recorder, _set_trial(2, "condition", "orientation=+90/-90"))
+    with pytest.raises(DataError, match="SHA-256 differs"):
+        _resume(tmp_path)
+    recorder.plan_path.write_bytes(plan)
+    result = _resume(tmp_path)
+    assert result.already_finished and result.summary.n_trials == 8
+
+
+def _strip_begin(recorder: SessionRecorder, *keys: str) -> None:
+    records, _ = read_journal(recorder.journal_path)
+    recorder.journal_path.write_text("".join(
+        json.dumps({k: v for k, v in r.items() if not (r["event"] == "begin" and k in keys)})
+        + "\n" for r in records))
+
+
+def test_journals_without_plan_digests_resume_unchecked_and_say_so(tmp_path):
+    recorder = _interrupted(tmp_path)
+    _strip_begin(recorder, "plan_sha256", "protocol_sha256")  # a journal of an older impep
+    original = recorder.plan_path.read_bytes()
+    _edit_plan(recorder, _cut_to(4))
+    with pytest.raises(DataError, match="holds 4 trials but the session began with 8"):
+        _resume(tmp_path)  # what the old begin record holds is still compared
+    recorder.plan_path.write_bytes(original)
+    result = _resume(tmp_path)
+    assert result.recorded_now == 4 and not result.plan_checked
+
+
+# ------------------------------------------------------------------------------------------
+# journal records and trial lists of the wrong shape: a DataError naming the file and line
+
+_JSON_LEAF = (st.none() | st.booleans() | st.integers(-10**20, 10**20)
+              | st.floats(allow_nan=True, allow_infinity=True) | st.text(max_size=12))
+
+
+@pytest.mark.parametrize("record, field", [
+    ({"event": "start", "trial": "x", "attempt": 1}, "trial"),
+    ({"event": "start", "attempt": 1}, "trial"),                      # a start without a trial
+    ({"event": "start", "trial": True, "attempt": 1}, "trial"),
+    ({"event": "start", "trial": 5, "attempt": 0}, "attempt"),
+    ({"event": "start", "trial": 5, "attempt": 1, "run": "one"}, "run"),
+    ({"event": "done", "trial": 5, "attempt": 1, "run": 1, "sizes": [1, 2]}, "sizes"),
+    ({"event": "done", "trial": 5, "attempt": 1, "run": 1, "sizes": {"a.tsv": -1}}, "sizes"),
+    ({"event": "done", "trial": 5, "attempt": 1, "run": 1, "sizes": {"/etc/passwd": 1}},
+     "sizes"),
+    ({"event": "done", "trial": 5, "attempt": 1, "run": 1, "sizes": {"a\u0000.tsv": 1}},
+     "sizes"),
+    ({"event": "done", "trial": 5, "attempt": 1, "run": 1, "sizes": {}, "sha256": "ab"},
+     "sha256"),
+    ({"event": "done", "trial": 5, "attempt": 1, "run": 1, "sizes": {"a.tsv": 1},
+      "sha256": {"a.tsv": "not hex"}}, "sha256"),
+    ({"event": "interrupted", "trial": 5, "attempt": 1}, "reason"),
+    ({"event": "interrupted", "trial": 5.5, "attempt": 1, "reason": "r"}, "trial"),
+])
+def test_a_journal_record_with_wrong_fields_is_an_error_naming_the_line(tmp_path, record,
+                                                                        field):
+    recorder = _interrupted(tmp_path)
+    lines = recorder.journal_path.read_bytes().count(b"\n")
+    with open(recorder.journal_path, "a") as handle:
+        handle.write(json.dumps(record) + "\n")
+    before = _files(tmp_path)
+    with pytest.raises(DataError, match=f"field '{field}'") as error:
+        _resume(tmp_path)
+    assert str(error.value).startswith(f"{recorder.journal_path}:{lines + 1}: ")
+    assert "\n" not in str(error.value)
+    assert _files(tmp_path) == before
+    with pytest.raises(DataError, match=f"field '{field}'"):
+        recorder.read_state()
+
+
+def _plan_change(path: list, value=None, *, delete: bool = False):
+    def change(plan):
+        target = plan
+        for key in path[:-1]:
+            target = target[key]
+        if delete:
+            del target[path[-1]]
+        else:
+            target[path[-1]] = value
+    return change
+
+
+def _entry_line(text: str, entry: int, indent: int = 1) -> int:
+    """The line where trial ``entry`` (1-based) of a plan written with ``indent`` begins."""
+    lines = text.splitlines()
+    starts, inside = [], False
+    for number, line in enumerate(lines, start=1):
+        if line == " " * indent + '"trials": [':
+            inside = True
+        elif inside and line.startswith(" " * indent + "]"):
+            break
+        elif inside and line.startswith(" " * 2 * indent) and line[2 * indent] not in " }]":
+            starts.append(number)  # an entry's first line, not a field or a closing brace
+    return starts[entry - 1]
+
+
+@pytest.mark.parametrize("change, what, entry", [
+    (_plan_change(["trials"], {}), "'trials' must be a list", None),
+    (_plan_change(["trials", 2], "trial"), "trial entry 3 must be an object", 3),
+    (_plan_change(["trials", 2, "seed"], delete=True), "trial entry 3: field 'seed' is missing",
+     3),
+    (_plan_change(["trials", 2, "number"], "x"), "trial entry 3: field 'number' must be", 3),
+    (_plan_change(["trials", 2, "onset_s"], "soon"), "trial entry 3: field 'onset_s' must be",
+     3),
+    (_plan_change(["trials", 2, "condition"], 7), "trial entry 3: field 'condition' must be", 3),
+    (_plan_change(["trials", 2, "number"], 2), "trial numbers must be 1 to 8 in order, entry 3",
+     3),
+    (_plan_change(["seed"], "123"), "'seed' must be", None),
+    (_plan_change(["protocol"], "prerun"), "'protocol' must be", None),
+    (_plan_change(["observer"], [1]), "'observer' must be", None),
+    (_plan_change(["observer"], {"kind": "bistable-coherence", "parameters": {"p": "high"}}),
+     "'observer' must be", None),
+], ids=["trials-object", "entry-string", "no-seed", "number", "onset", "condition",
+        "numbering", "seed", "protocol", "observer", "observer-parameters"])
+def test_a_trial_list_of_the_wrong_shape_is_an_error_naming_the_file(tmp_path, change, what,
+                                                                     entry):
+    recorder = _interrupted(tmp_path)
+    _strip_begin(recorder, "plan_sha256")  # else the digest refuses any edit first
+    _edit_plan(recorder, change)
+    before = _files(tmp_path)
+    with pytest.raises(DataError, match=what) as error:
+        _resume(tmp_path)
+    where = (f"{recorder.plan_path}: " if entry is None else
+             f"{recorder.plan_path}:{_entry_line(recorder.plan_path.read_text(), entry)}: ")
+    assert str(error.value).startswith(where)
+    assert "\n" not in str(error.value)
+    assert _files(tmp_path) == before
+
+
+@settings(max_examples=100)
+@given(entries=st.lists(st.dictionaries(st.text(max_size=5), _JSON_LEAF, max_size=3),
+                        min_size=1, max_size=5),
+       before=st.dictionaries(st.sampled_from(["seed", "protocol", "n"]), _JSON_LEAF),
+       indent=st.sampled_from([None, 1, 2, 4]), data=st.data())
+def test_plan_trial_line_finds_each_entry_whatever_the_layout(entries, before, indent, data):
+    plan = {**before, "trials": entries, "after": [{"x": [1, {"y": 2}]}]}
+    text = json.dumps(plan, indent=indent)
+    entry = data.draw(st.integers(1, len(entries)))
+    with tempfile.TemporaryDirectory() as root:
+        path = Path(root) / "x_trials.json"
+        path.write_text(text)
+        expected = 1 if indent is None else _entry_line(text, entry, indent)
+        assert plan_trial_line(path, entry) == expected
+        assert plan_trial_line(path, len(entries) + 1) is None
+
+
+def test_a_trial_list_that_is_not_json_names_the_line(tmp_path):
+    recorder = _interrupted(tmp_path)
+    text = recorder.plan_path.read_text().splitlines()
+    text.insert(5, " stray text")  # a line typed into the file: line 6
+    recorder.plan_path.write_text("\n".join(text) + "\n")
+    before = _files(tmp_path)
+    with pytest.raises(DataError, match="unreadable session plan") as error:
+        _resume(tmp_path)
+    assert re.match(rf"{re.escape(str(recorder.plan_path))}:6: unreadable session plan: "
+                    r".+ \(column 2\)$", str(error.value))
+    assert _files(tmp_path) == before
+
+
+def test_json_nested_past_the_stack_is_a_data_error_not_a_recursion_error(tmp_path):
+    recorder = _interrupted(tmp_path)
+    deep = "[" * 100_000 + "]" * 100_000
+    plan = recorder.plan_path.read_bytes()
+    recorder.plan_path.write_text(deep)
+    with pytest.raises(DataError, match="unreadable session plan: nested too deeply"):
+        _resume(tmp_path)
+    recorder.plan_path.write_bytes(plan)
+    lines = recorder.journal_path.read_bytes().count(b"\n")
+    with open(recorder.journal_path, "a") as handle:
+        handle.write(deep + "\n")
+    with pytest.raises(DataError, match=f"journal.jsonl:{lines + 1}: the session journal is "
+                                        "damaged"):
+        _resume(tmp_path)
+
+
+# ------------------------------------------------------------------------------------------
+# fuzzing: the journal and trial-list readers give a parse or a DataError, nothing else
+
+_JSON = st.recursive(
+    _JSON_LEAF,
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner,
+                                                               max_size=4),
+    max_leaves=12)
+_FIELDS = ("event", "trial", "attempt", "run", "sizes", "sha256", "reason", "n_trials", "seed",
+           "protocol_hash", "plan_sha256", "protocol_sha256")
+_EVENTS = st.sampled_from(["begin", "start", "done", "interrupted", "finished", "recovered"])
+
+
+@st.composite
+def _journal_record(draw):
+    """A record impep writes, with fields replaced by arbitrary JSON or removed."""
+    event = draw(_EVENTS)
+    record = {"event": event, "trial": 1, "attempt": 1, "run": 1, "reason": "r",
+              "sizes": {"sub-01/x.tsv": 10}, "sha256": {"sub-01/x.tsv": "0" * 64},
+              "n_trials": 3, "seed": 5}
+    for name in draw(st.lists(st.sampled_from(_FIELDS), max_size=3)):
+        if draw(st.booleans()):
+            record[name] = draw(_JSON)
+        else:
+            record.pop(name, None)
+    return record
+
+
+_LINES = st.lists(
+    st.one_of(_journal_record().map(lambda r: json.dumps(r).encode()),
+              _JSON.map(lambda v: json.dumps(v).encode()),
+              st.binary(max_size=30).filter(lambda b: b"\n" not in b)),
+    max_size=6)
+
+
+@settings(max_examples=300)
+@given(lines=_LINES, torn=st.binary(max_size=10).filter(lambda b: b"\n" not in b))
+def test_fuzz_the_journal_reader_parses_or_raises_a_data_error(lines, torn):
+    with tempfile.TemporaryDirectory() as root:
+        dataset = Dataset(root)
+        recorder = SessionRecorder(dataset, "01", "1", "demo")
+        recorder.folder.mkdir(parents=True)
+        data = b"".join(line + b"\n" for line in lines) + torn
+        recorder.journal_path.write_bytes(data)
+        try:
+            state = recorder.read_state()
+        except DataError as error:
+            assert str(error).startswith(str(recorder.journal_path))
+            assert "\n" not in str(error)
+        else:
+            assert all(isinstance(k, int) and isinstance(v, int) for k, v in state.done.items())
+            assert all(isinstance(v, int) and v >= 0 for v in state.sizes.values())
+        assert recorder.journal_path.read_bytes() == data  # reading changes nothing
+
+
+def _valid_plan() -> dict:
+    trial = {"number": 1, "run": 1, "block": 1, "trial_in_run": 1, "orientation": "-45/+45",
+             "visual_direction": "left", "audio_motion": "none",
+             "condition": "orientation=-45/+45", "onset_s": 0.0, "seed": 7}
+    return {"protocol": {"name": "demo", "hash": "h", "file": "x"}, "seed": 5, "n_trials": 2,
+            "observer": None, "dependency": None,
+            "trials": [trial, {**trial, "number": 2, "trial_in_run": 2, "onset_s": 31.0}]}
+
+
+@st.composite
+def _plan(draw):
+    """impep's plan with parts replaced by arbitrary JSON or removed; or any JSON at all."""
+    if draw(st.integers(0, 9)) == 0:
+        return draw(_JSON)
+    plan = _valid_plan()
+    for _ in range(draw(st.integers(1, 3))):
+        target = plan
+        if draw(st.booleans()) and isinstance(plan.get("trials"), list) and plan["trials"]:
+            target = plan["trials"][draw(st.integers(0, len(plan["trials"]) - 1))]
+            if not isinstance(target, dict):
+                continue
+        key = draw(st.sampled_from(sorted(target) + ["extra"]))
+        if draw(st.booleans()):
+            target[key] = draw(_JSON)
+        else:
+            target.pop(key, None)
+    return plan
+
+
+@settings(max_examples=300)
+@given(plan=_plan())
+def test_fuzz_the_trial_list_reader_parses_or_raises_a_data_error(plan):
+    with tempfile.TemporaryDirectory() as root:
+        recorder = SessionRecorder(Dataset(root), "01", "1", "demo")
+        recorder.beh_folder.mkdir(parents=True)
+        recorder.protocol_path.write_text("# protocol\n")
+        text = json.dumps(plan, indent=1) + "\n"
+        recorder.plan_path.write_text(text)
+        recorder.journal_path.write_text(json.dumps(
+            {"event": "begin", "n_trials": 2, "seed": 5, "protocol_hash": "h"}) + "\n")
+        try:
+            saved, trials = load_saved_plan(recorder)
+        except DataError as error:
+            assert str(error).startswith(str(recorder.plan_path))
+            assert "\n" not in str(error)
+        else:
+            assert [t.number for t in trials] == [1, 2] and saved["seed"] == 5
+            assert all(isinstance(t.seed, int) and isinstance(t.condition, str) for t in trials)
+        assert recorder.plan_path.read_text() == text
+
+
+def test_a_context_experiment_refuses_a_prerun_edited_after_it_finished(tmp_path):
+    observer = {"kind": "audio-visual-direction",
+                "parameters": AudioVisualDirectionParams().flat(), "seed": None}
+    run_session(PRERUN, dataset_root=tmp_path, participant="01", observer=observer)
+    beh = _session(tmp_path).run_path(1, "beh")
+    original = beh.read_bytes()
+    beh.write_bytes(_same_length_edit(original))  # another orientation made to look ambiguous
+    before = _files(tmp_path)
+    with pytest.raises(DataError, match="no longer what impep committed") as error:
+        run_session("context-visual-on-auditory", dataset_root=tmp_path, participant="01")
+    assert str(error.value).startswith(f"{beh}: ")
+    assert _files(tmp_path) == before
+    beh.write_bytes(original)
+    result = run_session("context-visual-on-auditory", dataset_root=tmp_path, participant="01")
+    assert result.dependency is not None and result.recorded_now == result.n_trials

@@ -10,6 +10,7 @@ with every interrupted attempt marked in the journal and in the ``attempt`` colu
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -156,3 +157,79 @@ def test_resume_with_another_seed_is_refused(tmp_path):
     assert result.returncode == 2
     assert "refusing to resume: --seed 124 differs from the seed 123" in result.stderr
     assert result.stderr.count("\n") == 1  # one line, no traceback
+
+
+def _stamps(data: Path) -> dict[Path, bytes]:
+    """Every file's content (the lock files hold a pid: not session data)."""
+    return {p: p.read_bytes() for p in data.rglob("*") if p.is_file() and p.suffix != ".lock"}
+
+
+def _edit_trial_20(plan: dict) -> None:
+    trial = plan["trials"][19]
+    trial["condition"] = next(t["condition"] for t in plan["trials"]
+                              if t["condition"] != trial["condition"])
+
+
+def _cut_to_12(plan: dict) -> None:
+    plan["trials"] = plan["trials"][:12]
+    plan["n_trials"] = 12
+
+
+def _other_seed(plan: dict) -> None:
+    plan["seed"] = 124
+
+
+@pytest.mark.parametrize("change, message", [
+    (_edit_trial_20, "no longer the one the session began with"),
+    (_cut_to_12, "holds 12 trials but the session began with 24"),
+    (_other_seed, "seed 124 differs from the seed 123"),
+], ids=["trial-20-condition", "cut-to-12", "plan-seed"])
+def test_resume_with_an_edited_trial_list_exits_2_with_one_line(tmp_path, change, message):
+    data = tmp_path / "edited"
+    run_session(PROTOCOL, dataset_root=data, participant="01", seed=123)
+    recorder = _session(data)
+    plan = json.loads(recorder.plan_path.read_text())
+    change(plan)
+    recorder.plan_path.write_text(json.dumps(plan, indent=1) + "\n")
+    before = _stamps(data)
+    result = _run_to_completion(data)
+    assert result.returncode == 2
+    assert result.stderr.count("\n") == 1 and "Traceback" not in result.stderr
+    assert message in result.stderr and recorder.plan_path.name in result.stderr
+    assert "already finished" not in result.stdout
+    assert _stamps(data) == before
+
+
+def test_resume_with_a_journal_record_of_the_wrong_type_exits_2_with_one_line(tmp_path):
+    data = tmp_path / "journal"
+    run_session(PROTOCOL, dataset_root=data, participant="01", seed=123)
+    recorder = _session(data)
+    lines = recorder.journal_path.read_text().splitlines(keepends=True)
+    number = next(i for i, line in enumerate(lines) if '"event":"start"' in line)
+    record = json.loads(lines[number])
+    record["trial"] = "x"
+    lines[number] = json.dumps(record) + "\n"
+    recorder.journal_path.write_text("".join(lines))
+    before = _stamps(data)
+    result = _run_to_completion(data)
+    assert result.returncode == 2
+    assert result.stderr.count("\n") == 1 and "Traceback" not in result.stderr
+    assert f"{recorder.journal_path.name}:{number + 1}: journal record field 'trial'" \
+        in result.stderr
+    assert _stamps(data) == before
+
+
+def test_a_session_begun_without_plan_digests_resumes_with_a_note(tmp_path):
+    data = tmp_path / "old"
+    run_session(PROTOCOL, dataset_root=data, participant="01", seed=123)
+    recorder = _session(data)
+    records, _ = read_journal(recorder.journal_path)
+    for record in records:  # the begin record of an impep from before the digests
+        if record["event"] == "begin":
+            del record["plan_sha256"], record["protocol_sha256"]
+    recorder.journal_path.write_text("".join(json.dumps(r) + "\n" for r in records))
+    result = _run_to_completion(data)
+    assert result.returncode == 0 and "already finished" in result.stdout
+    assert "did not digest its trial list and protocol copy" in " ".join(result.stdout.split())
+    fresh = _run_to_completion(tmp_path / "new")  # a session begun now has no such note
+    assert fresh.returncode == 0 and "did not digest" not in fresh.stdout

@@ -447,21 +447,32 @@ def test_without_a_backend_for_people_the_cli_says_how_to_simulate(monkeypatch, 
 
 
 def test_a_broken_plugin_does_not_stop_the_simulated_backend(monkeypatch):
+    """A backend entry point that fails to load is recorded and named; the others still work."""
+    import importlib.metadata
+
     import impep.experiments.backends as backends
 
-    original = backends.importlib.import_module
-
-    def broken(name, *args, **kwargs):
-        if name == "impep.experiments.presentation":
-            raise RuntimeError("no display")
-        return original(name, *args, **kwargs)
-
+    broken = importlib.metadata.EntryPoint(
+        name="window", value="impep.experiments.presentation:no_such_factory",
+        group="impep.backends")
+    monkeypatch.setattr(importlib.metadata, "entry_points", lambda group: [broken])
     registry = {k: v for k, v in backends._REGISTRY.items() if k not in ("window", "browser")}
     monkeypatch.setattr(backends, "_REGISTRY", registry)
     monkeypatch.setattr(backends, "_PLUGINS_LOADED", False)
     monkeypatch.setattr(backends, "PLUGIN_ERRORS", {})
-    monkeypatch.setattr(backends.importlib, "import_module", broken)
-    assert "simulated" in available_backends()
-    assert "RuntimeError: no display" in backends.PLUGIN_ERRORS["impep.experiments.presentation"]
-    with pytest.raises(ConfigError, match="impep.experiments.presentation failed to load"):
+    assert "simulated" in available_backends() and "window" not in available_backends()
+    key = "impep.experiments.presentation:no_such_factory"
+    assert backends.PLUGIN_ERRORS[key].startswith("AttributeError: ")
+    with pytest.raises(ConfigError, match=f"{key} failed to load"):
         create_backend("window", None)
+
+
+def test_the_presentation_backends_arrive_through_the_entry_points():
+    from importlib.metadata import entry_points
+
+    points = {p.name: p.value for p in entry_points(group="impep.backends")}
+    assert points == {"window": "impep.experiments.presentation:window_backend",
+                      "browser": "impep.experiments.presentation:browser_backend"}
+    listed = available_backends()
+    assert {"window", "browser", "simulated", "replay"} <= set(listed)
+    assert listed["window"].startswith("native vsync'ed full-screen window")

@@ -72,20 +72,30 @@ def test_virtual_calibration_learns_lateral_cues(calibration, head):
     assert meta["distance_informative"] is False and meta["seed"] == 1
     assert meta["processor"]["n_channels"] == 8 and meta["processor_fs_hz"] == FS
     k, i, j = (int(c) for c in GRID.cell_index(1.0, np.radians(45.0), 0.0))
-    left_tau = calibration.mean_source[k, i, j, 0]
     right = tuple(int(c) for c in GRID.cell_index(1.0, np.radians(-45.0), 0.0))
-    assert left_tau > 2e-4 and calibration.mean_source[right][0] == pytest.approx(-left_tau,
-                                                                                   rel=0.15)
-    # low-frequency ITD of a spherical head: between Woodworth's value and 1.5 times it
-    woodworth = float(woodworth_itd(np.radians(45.0)))
-    assert woodworth * 0.9 < left_tau < woodworth * 1.6
-    high_ild = calibration.mean_source[k, i, j, -1]
-    assert high_ild > 3.0  # the left ear is louder at high frequencies
+    back = tuple(int(c) for c in GRID.cell_index(1.0, np.radians(135.0), 0.0))
+    # two random positions per cell: their mean ITD lies between the cell edges' (30-60 deg),
+    # whatever positions are drawn, so only its sign and size are checked here
+    assert calibration.mean_source[k, i, j, 0] > 2e-4, calibration.mean_source[k, i, j, 0]
+    assert calibration.mean_source[right][0] < -2e-4, calibration.mean_source[right][0]
     # one HRIR distance: every distance cell has the same statistics
     np.testing.assert_array_equal(calibration.mean_source[0], calibration.mean_source[1])
+    # the symmetries, at the cell centres (the thesis's loudspeaker placement): the cues then
+    # differ between cells by the noise only -- over seeds 1-4, by at most 0.1 % in ITD and
+    # 0.4 % in ILD (0.1 dB), so a 2 % tolerance holds whatever the noise and still fails on a
+    # half-sample (30 us of 550 us) asymmetry
+    centre = virtual_calibration(head, GRID, duration_s=0.3, positions="centre", per_cell=1,
+                                 rng=1, n_channels=8).mean_source
+    left_tau, high_ild = centre[k, i, j, 0], centre[k, i, j, -1]
+    assert centre[right][0] == pytest.approx(-left_tau, rel=0.02), (left_tau, centre[right])
+    assert centre[right][-1] == pytest.approx(-high_ild, rel=0.02), (high_ild, centre[right])
+    # low-frequency ITD of a spherical head: between Woodworth's value and 1.5 times it
+    # (1.45 times it at the centre, 45 deg)
+    woodworth = float(woodworth_itd(np.radians(45.0)))
+    assert woodworth * 0.9 < left_tau < woodworth * 1.6, (left_tau, woodworth)
+    assert high_ild > 3.0, high_ild  # the left ear is louder at high frequencies
     # front-back symmetry of a spherical head
-    back = tuple(int(c) for c in GRID.cell_index(1.0, np.radians(135.0), 0.0))
-    assert calibration.mean_source[back][0] == pytest.approx(left_tau, rel=0.15)
+    assert centre[back][0] == pytest.approx(left_tau, rel=0.02), (left_tau, centre[back])
 
 
 def test_sofa_round_trip_and_processor_at_another_rate(tmp_path, head, calibration):

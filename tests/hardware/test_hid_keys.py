@@ -80,6 +80,21 @@ def test_rollover_report_keeps_the_previous_state():
     assert d.rollover_reports == 1
 
 
+def test_rollover_report_applies_its_modifier_byte():
+    """As Linux hid-core: the key array of ErrorRollOver is ignored, the modifiers are not."""
+    d = BootKeyboardDecoder()
+    shift = 0b0000_0010
+    rollover_no_shift = bytes([0, 0] + [0x01] * 6)
+    rollover_right_alt = bytes([0b0100_0000, 0] + [0x01] * 6)
+    got = events(d, [(1.0, report(Q, P, modifiers=shift)), (1.1, rollover_no_shift),
+                     (1.2, rollover_right_alt), (1.3, report(Q, P)), (2.0, report())])
+    assert got == [(1.0, "left-shift", True), (1.0, "q", True), (1.0, "p", True),
+                   (1.1, "left-shift", False), (1.2, "right-alt", True),
+                   (1.3, "right-alt", False), (2.0, "q", False), (2.0, "p", False)]
+    assert d.rollover_reports == 2
+    assert d.pressed == ()
+
+
 def test_modifiers_are_keys():
     d = BootKeyboardDecoder()
     got = events(d, [(1.0, report(modifiers=0b0000_0010)), (2.0, report(Q, modifiers=0b0010_0010)),

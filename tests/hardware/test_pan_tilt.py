@@ -1,17 +1,21 @@
 """Dynamixel Protocol 2.0: packets and CRC against the ROBOTIS e-Manual examples, byte
 stuffing, the status parser, and the pan-tilt driver on an emulated servo bus (limits,
-emergency stop, timeouts, corrupt replies, hardware errors, unplugging)."""
+emergency stop, timeouts, corrupt replies, hardware errors, unplugging); the last section runs
+the unchanged driver through pyserial over a pseudo-terminal to the servo emulator of
+:mod:`impep.hardware.emulators` (bytes paced at 57600 baud, split at random points)."""
 
 from __future__ import annotations
 
 import errno
 import math
+import time
 
 import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from impep.hardware.emulators import DynamixelEmulator
 from impep.hardware.interfaces import HeadLimits, PanTiltHead
 from impep.hardware.pan_tilt import (
     BROADCAST_ID,
@@ -449,3 +453,117 @@ def test_state_values_round_trip_the_encoder(head):
     state = head.state()
     assert state.pan == pytest.approx(np.pi / 4)
     assert state.tilt == pytest.approx(np.pi / 8)  # reversed joint: fewer ticks = up
+
+
+# ----------------------------------------------------------- over a pseudo-terminal
+TICK = 2 * math.pi / 4096  # one encoder tick, rad
+
+
+@pytest.fixture
+def bus(tmp_path):
+    with DynamixelEmulator((1, 2), link=tmp_path / "ttyU2D2", rng=2) as emulator:
+        yield emulator
+
+
+def _pty_head(bus: DynamixelEmulator, **kwargs) -> DynamixelPanTilt:
+    head = DynamixelPanTilt.serial(bus.port, 57600, limits=LIMITS,
+                                   tilt=JointConfig(2, direction=-1), **kwargs)
+    head.open()
+    return head
+
+
+def test_pty_open_writes_the_eeprom_limits_and_enables_torque(bus):
+    head = _pty_head(bus)
+    assert head.model_numbers == {1: 1020, 2: 1020}
+    assert [(1, Instruction.PING), (2, Instruction.PING)] == bus.instructions[:2]
+    assert (bus.register(1, 52, 4), bus.register(1, 48, 4)) == (1024, 3072)
+    assert (bus.register(2, 52, 4), bus.register(2, 48, 4)) == (2048 - 512, 2048 + 341)
+    assert bus.register(1, 44, 4) == int(20.0 / 0.229)
+    assert bus.register(1, 64, 1) == bus.register(2, 64, 1) == 1
+    head.close()
+
+
+def test_pty_open_while_torque_is_on_switches_it_off_before_the_eeprom(bus):
+    """The servo refuses EEPROM writes with torque on (access error): open() orders them."""
+    bus.set_register(1, 64, 1, 1)
+    bus.set_register(2, 64, 1, 1)
+    head = _pty_head(bus)
+    assert bus.register(1, 48, 4) == 3072 and bus.register(1, 64, 1) == 1
+    head.close()
+
+
+def test_pty_command_moves_the_head_and_state_follows(bus):
+    head = _pty_head(bus)
+    head.command(math.radians(30), math.radians(-20), speed=math.radians(90))
+    states = []
+    end = time.monotonic() + 10.0
+    while time.monotonic() < end:
+        states.append(head.state())
+        if not states[-1].moving and len(states) > 1:
+            break
+    assert any(s.moving for s in states[:-1]) and not states[-1].moving
+    assert states[-1].pan == pytest.approx(math.radians(30), abs=TICK)
+    assert states[-1].tilt == pytest.approx(math.radians(-20), abs=TICK)
+    moving = [s for s in states if s.moving]
+    assert all(0 <= s.pan_velocity <= math.radians(90) for s in moving)
+    assert any(s.pan_velocity > math.radians(80) for s in moving)  # the profile velocity
+    head.close()
+
+
+def test_pty_command_beyond_the_limits_is_clipped_within_the_servo_limits(bus):
+    head = _pty_head(bus)
+    head.command(math.radians(170), math.radians(80))
+    assert head.clipped_commands == 1
+    goal_pan, goal_tilt = bus.register(1, 116, 4), bus.register(2, 116, 4)
+    assert (goal_pan, goal_tilt) == (3072, 2048 - 512)  # +90 deg; tilt +45 deg, reversed
+    assert bus.register(1, 52, 4) <= goal_pan <= bus.register(1, 48, 4)
+    head.close()
+
+
+def test_pty_hardware_error_bits_are_reported(bus):
+    head = _pty_head(bus)
+    bus.set_hardware_error(2, 0b0010_0001)  # overload + input voltage
+    with pytest.raises(DeviceError, match="id 2 reports a hardware error: input voltage "
+                                          "error, overload") as info:
+        head.state()
+    assert info.value.code & 0x80
+    head.close()
+
+
+def test_pty_slow_replies_within_the_timeout_are_fine(bus):
+    head = _pty_head(bus, timeout=0.2)
+    bus.set_reply_delay(0.05)
+    head.command(0.1, 0.0)
+    assert head.state().t > 0 and head.stats.timeouts == 0
+    head.close()
+
+
+def test_pty_stop_without_answers_switches_torque_off(bus):
+    """Replies slower than the timeout: stop() cannot hold, so it broadcasts torque off."""
+    head = _pty_head(bus, timeout=0.1)
+    head.command(math.radians(60), 0.0, speed=math.radians(10))
+    bus.set_reply_delay(1.0)
+    t0 = time.monotonic()
+    with pytest.raises(DeviceError, match="no status packet"):
+        head.stop()
+    assert time.monotonic() - t0 < 2.0
+    assert bus.register(1, 64, 1) == bus.register(2, 64, 1) == 0
+    assert head.stopped
+    with pytest.raises(DeviceError, match="emergency stop"):
+        head.command(0.0, 0.0)
+    head.close()
+
+
+def test_pty_unplug_is_a_device_error_and_open_again_reconnects(bus):
+    head = _pty_head(bus)
+    head.state()
+    unplugged_at = bus.unplug()
+    with pytest.raises(DeviceError, match="unplugged"):
+        head.state()
+    assert time.monotonic() - unplugged_at < 2.0
+    bus.replug()
+    head.close()
+    head.open()  # the reconnect path: the same path, a new tty
+    assert head.model_numbers == {1: 1020, 2: 1020}
+    assert bus.register(1, 64, 1) == 1
+    head.close()

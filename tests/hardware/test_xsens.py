@@ -4,7 +4,9 @@ Byte streams are built here from the MT Low-Level Communication Protocol specifi
 (preamble 0xFA, bus id 0xFF, message id, length / extended length, data, checksum making the
 byte sum from the bus id on 0 mod 256; MTData2 = XDI uint16 | size uint8 | big-endian value),
 plus messages recorded from an MTi-300 with Xsens MT Manager (published as reference
-material), so the tests do not just replay the implementation's own encoder.
+material), so the tests do not just replay the implementation's own encoder. The last section
+runs the unchanged driver through pyserial over a pseudo-terminal to the emulated MTi of
+:mod:`impep.hardware.emulators` (bytes paced at the line rate, split at random points).
 """
 
 from __future__ import annotations
@@ -15,10 +17,12 @@ import time
 
 import numpy as np
 import pytest
+import serial
 import usb.core
 from hypothesis import given
 from hypothesis import strategies as st
 
+from impep.hardware.emulators import XsensEmulator
 from impep.hardware.interfaces import IMU, ImuSample
 from impep.hardware.transports import SerialTransport, UsbBulkTransport
 from impep.hardware.xsens import (
@@ -189,6 +193,53 @@ def test_unknown_outputs_are_skipped_by_size():
 def test_corrupt_mtdata2_raises(payload, message):
     with pytest.raises(DeviceError, match=message):
         parse_mtdata2(payload)
+
+
+def test_integer_output_with_format_bits_is_decoded():
+    """MT Manager configures pressure as 0x3013 (uint32 whatever the format bits): 101669 Pa."""
+    payload = (item(0x1020, "H", 18050) + item(0x3013, "I", 101669)
+               + item(0x1062, "I", 29686846))
+    data = parse_mtdata2(payload)
+    assert (data.baro_pressure, data.packet_counter, data.sample_time_fine) == (
+        101669, 18050, 29686846)
+    assert data.unknown == ()
+    columns = decode_mtdata2_batch([payload, payload])
+    assert columns["baro_pressure"].tolist() == [101669, 101669]
+
+
+@pytest.mark.parametrize("payloads", [
+    [b""],
+    [b"", item(0x0810, "f", 20.0)],
+    [item(0x0810, "f", 20.0) + item(0x0810, "f", 21.5)] * 2,  # temperature twice
+    [item(0x2010, "4f", 1, 0, 0, 0) + item(0x2014, "4f", 0, 1, 0, 0)] * 2,  # ENU and NED
+])
+def test_batch_decode_of_empty_or_repeated_outputs_matches_single_decodes(payloads):
+    columns = decode_mtdata2_batch(payloads)
+    for k, payload in enumerate(payloads):
+        single = parse_mtdata2(payload)
+        for name, column in columns.items():
+            value = getattr(single, name)
+            if value is None:
+                assert np.isnan(column[k]).all()
+            else:
+                np.testing.assert_array_equal(column[k], value)
+        for name in ("temperature", "quaternion"):
+            assert (getattr(single, name) is None) == (name not in columns
+                                                       or np.isnan(columns[name][k]).all())
+
+
+@pytest.mark.parametrize("precision", [0, 1, 2, 3])
+def test_nan_and_garbage_floats_decode_without_warnings(precision, recwarn):
+    size = 3 * (4, 4, 6, 8)[precision]
+    signalling_nan = {0: b"\x7f\x80\x00\x01", 3: b"\x7f\xf0\x00\x00\x00\x00\x00\x01"}
+    raw = (signalling_nan.get(precision, b"\xff") * size)[:size]
+    payload = struct.pack(">HB", XDI.ACCELERATION | precision, size) + raw
+    data = parse_mtdata2(payload)
+    columns = decode_mtdata2_batch([payload, payload])
+    assert data.acceleration.shape == (3,) and columns["acceleration"].shape == (2, 3)
+    if precision in signalling_nan:
+        assert np.isnan(data.acceleration).all() and np.isnan(columns["acceleration"]).all()
+    assert not [w for w in recwarn.list if issubclass(w.category, RuntimeWarning)]
 
 
 def test_batch_decode_equals_single_decodes_and_handles_mixed_layouts():
@@ -483,9 +534,24 @@ def test_corrupt_packet_is_counted_and_skipped():
     samples = imu.read(timeout=0.1)
     assert [s.counter for s in samples[:4]] == [1, 2, 4, 5]
     assert imu.stats.checksum_errors >= 1
-    # the corrupted one is skipped by its checksum and shows again as a counter gap
-    assert imu.stats.skipped_packets >= 2
+    # the corrupted one is skipped by its checksum and counted once, by its counter gap
+    assert imu.stats.skipped_packets == 1
     assert len(imu.stats.gaps) == 1
+
+
+def test_garbage_between_messages_is_no_lost_packet():
+    """False preambles in line noise fail their checksum but lose no message: not counted."""
+    clock = FakeClock()
+    fake = FakeMTi(clock, chunk=7)
+    imu = _open(fake, clock)
+    fake.emit(1)
+    fake.outbox += bytes.fromhex("fa ff 36 02 00 00 fa ff 36 01")  # noise with preambles
+    fake.emit(2)
+    got = []
+    for _ in range(100):
+        got += imu.read(timeout=0.01)
+    assert [s.counter for s in got] == [1, 2, 3]
+    assert imu.stats.checksum_errors >= 1 and imu.stats.skipped_packets == 0
 
 
 def test_counter_gap_records_lost_packets():
@@ -558,6 +624,76 @@ def test_read_timeout_is_bounded_in_real_time():
     elapsed = time.monotonic() - t0
     assert 0.09 <= elapsed < 0.5
     assert imu.stats.timeouts == 1
+
+
+class PacedLine:
+    """Bytes arriving at known host times (on a FakeClock), read like a serial port."""
+
+    def __init__(self, clock: FakeClock, arrivals: list[tuple[float, bytes]]) -> None:
+        self.clock = clock
+        self.arrivals = sorted(arrivals, key=lambda a: a[0])
+
+    def read(self, max_bytes: int, timeout: float) -> bytes:
+        if not self.arrivals:
+            self.clock.t += timeout
+            return b""
+        first = self.arrivals[0][0]
+        if first > self.clock.t:  # wait for the first byte, at most the timeout
+            self.clock.t = min(first, self.clock.t + timeout)
+        out = bytearray()
+        while self.arrivals and self.arrivals[0][0] <= self.clock.t and len(out) < max_bytes:
+            out += self.arrivals.pop(0)[1]
+        return bytes(out)
+
+
+def test_message_split_across_two_short_reads_is_delivered():
+    """An 88-byte MTData2 frame split 40/48 over two read(timeout=0.01) calls: one sample."""
+    clock = FakeClock()
+    fake = FakeMTi(clock)
+    imu = _open(fake, clock)
+    message = frame(MID.MT_DATA2, imu_payload(1, 5100))
+    assert len(message) == 88
+    fake.read = PacedLine(clock, [(clock.t + 0.005, message[:40]),
+                                  (clock.t + 0.015, message[40:])]).read
+    first, second = imu.read(timeout=0.01), imu.read(timeout=0.01)
+    assert (len(first), [s.counter for s in second]) == (0, [1])
+    assert imu.stats.skipped_packets == 0 and imu.stats.checksum_errors == 0
+
+
+def _line_rate_stream(clock: FakeClock, n: int, rate_hz: float, baud: int,
+                      rng: np.random.Generator) -> list[tuple[float, bytes]]:
+    """n MTData2 frames at rate_hz, each byte arriving at the line rate of 8N1 at baud."""
+    byte_s = 10.0 / baud
+    arrivals, line_free = [], clock.t
+    for k in range(n):
+        message = frame(MID.MT_DATA2, imu_payload(k + 1, 5000 + 100 * (k + 1)))
+        t = max(clock.t + k / rate_hz, line_free)
+        cuts = np.sort(rng.choice(np.arange(1, len(message)), size=3, replace=False))
+        for lo, hi in zip([0, *cuts], [*cuts, len(message)], strict=True):
+            t += (hi - lo) * byte_s
+            arrivals.append((t, message[lo:hi]))
+        line_free = t
+    return arrivals
+
+
+@pytest.mark.parametrize("timeout, poll_s", [(0.0, 0.001), (0.0, 0.002), (0.002, 0.0),
+                                             (0.005, 0.0), (0.008, 0.0), (0.1, 0.0)])
+def test_every_read_pattern_delivers_every_sample(timeout, poll_s):
+    """100 Hz at 115200 baud, transfers split at random points: no read pattern loses data."""
+    clock = FakeClock()
+    fake = FakeMTi(clock)
+    imu = _open(fake, clock)
+    n = 300
+    fake.read = PacedLine(clock, _line_rate_stream(clock, n, 100.0, 115200,
+                                                   np.random.default_rng(18))).read
+    got = []
+    for _ in range(20000):
+        got += imu.read(timeout=timeout)
+        clock.t += poll_s
+        if len(got) >= n:
+            break
+    assert [s.counter for s in got] == list(range(1, n + 1))
+    assert imu.stats.skipped_packets == 0 and imu.stats.checksum_errors == 0
 
 
 def test_read_before_open_is_an_error():
@@ -696,3 +832,111 @@ def test_usb_without_libusb_says_why():
         pytest.skip("libusb-1.0 is installed here; the missing-library message cannot occur")
     with pytest.raises(DeviceError, match="libusb-1.0"):
         XsensMTi.usb().open()
+
+
+# ----------------------------------------------------------- over a pseudo-terminal
+#: (rate_hz, baud): 100 Hz fits 115200 baud (88-byte messages: 8.8 of 11.5 kB/s); 400 Hz
+#: needs 921600 (35 of 92 kB/s), as on the real MTi.
+PTY_RATES = [(100, 115200), (400, 921600)]
+#: (read timeout s, sleep between reads s): read(0) polling, short and long timeouts.
+READ_PATTERNS = [(0.0, 0.001), (0.0, 0.002), (0.002, 0.0), (0.005, 0.0), (0.01, 0.0),
+                 (0.1, 0.0), (1.0, 0.0)]
+
+
+def _read_until(imu: XsensMTi, n: int, timeout: float, poll_s: float,
+                limit_s: float) -> list[ImuSample]:
+    got: list[ImuSample] = []
+    end = time.monotonic() + limit_s
+    while len(got) < n and time.monotonic() < end:
+        got += imu.read(timeout=timeout)
+        if poll_s:
+            time.sleep(poll_s)
+    return got
+
+
+@pytest.mark.parametrize("rate_hz, baud", PTY_RATES)
+@pytest.mark.parametrize("timeout, poll_s", READ_PATTERNS)
+def test_pty_every_read_pattern_delivers_every_sample(rate_hz, baud, timeout, poll_s):
+    """One second of stream over a real tty: every sample the MTi sent, in order, none lost."""
+    n = rate_hz  # one second
+    with XsensEmulator(stop_after=n, rng=rate_hz + int(timeout * 1000)) as mti:
+        imu = XsensMTi.serial(mti.port, baud, rate_hz=rate_hz)
+        imu.open()
+        got = _read_until(imu, n, timeout, poll_s, limit_s=n / rate_hz + 10.0)
+        mti.drain()
+        got += imu.read(timeout=0.05)  # nothing more may come
+        imu.close()
+        assert mti.sent == list(range(1, n + 1))
+    assert [s.counter for s in got] == mti.sent
+    assert (imu.stats.samples, imu.stats.skipped_packets, imu.stats.checksum_errors) == (n, 0, 0)
+    np.testing.assert_allclose(got[-1].accel, [0, 0, 9.81], rtol=1e-6)
+
+
+def test_pty_open_while_the_mti_streams_keeps_the_first_samples():
+    """Powered up measuring: the acks hide among MTData2, and the data behind the last ack
+    (possibly in the same transfer) is delivered."""
+    with XsensEmulator(measuring=True, stop_after=100, rng=5) as mti:
+        port = serial.Serial(mti.port, 115200)
+        while port.in_waiting < 1000:  # the MTi streams before the driver opens the port
+            time.sleep(0.01)
+        imu = XsensMTi(SerialTransport(mti.port, 115200))
+        imu.open()
+        port.close()
+        assert imu.product_code == "MTi-300-2A5G4" and imu.device_id == 0x037003F8
+        got = _read_until(imu, 100, 0.05, 0.0, limit_s=10.0)
+        mti.drain()
+        imu.close()
+    assert mti.received[:2] == [MID.GO_TO_CONFIG, MID.REQ_DID]
+    first = mti.sent[0]
+    assert first > 10  # the counter ran on from power-up
+    assert [s.counter for s in got] == mti.sent == list(range(first, first + 100))
+
+
+@pytest.mark.parametrize("timeout, poll_s", [(0.0, 0.001), (0.01, 0.0), (1.0, 0.0)])
+def test_pty_unplug_mid_stream_is_a_device_error_within_bounded_time(timeout, poll_s,
+                                                                      tmp_path):
+    """The pty closed mid-stream: a DeviceError soon after (100 ms target), never a hang;
+    what arrived before is kept; the outage is an open gap."""
+    with XsensEmulator(unplug_after=30, link=tmp_path / "ttyMTi", rng=7) as mti:
+        imu = XsensMTi.serial(mti.port, 115200)
+        imu.open()
+        got: list[ImuSample] = []
+        end = time.monotonic() + 30.0
+        with pytest.raises(DeviceError, match="unplugged") as info:
+            while time.monotonic() < end:
+                got += imu.read(timeout=timeout)
+                if poll_s:
+                    time.sleep(poll_s)
+        detected_s = time.monotonic() - mti.unplugged_at
+        sent = list(mti.sent)
+        imu.close()
+    assert detected_s < 2.0, f"the unplug was noticed after {detected_s:.3f} s"
+    assert info.value.device == f"serial {tmp_path / 'ttyMTi'}"
+    assert 1 <= len(got) <= 30 and [s.counter for s in got] == sent[:len(got)]
+    assert imu.stats.gaps[-1][1] == float("inf")
+    with pytest.raises(DeviceError):  # the port stays failed until reconnected
+        imu.read(timeout=0.0)
+
+
+def test_pty_plugged_back_the_driver_reconnects(tmp_path):
+    """A new pty behind the same path (udev's by-id link): reconnect() resumes the stream and
+    closes the outage gap."""
+    with XsensEmulator(unplug_after=20, link=tmp_path / "ttyMTi", rng=9) as mti:
+        imu = XsensMTi.serial(mti.port, 115200)
+        imu.open()
+        before: list[ImuSample] = []
+        with pytest.raises(DeviceError):
+            for _ in range(10000):
+                before += imu.read(timeout=0.05)
+        with pytest.raises(DeviceError, match="did not come back within 0.2 s"):
+            imu.reconnect(timeout=0.2)  # still unplugged: a bounded, clear failure
+        mti.replug()
+        imu.reconnect(timeout=5.0)
+        after = _read_until(imu, 10, 0.05, 0.0, limit_s=10.0)
+        imu.close()
+    assert before and [s.counter for s in after[:10]] == list(range(1, 11))
+    start, end = imu.stats.gaps[-1]
+    assert (start, end) == (before[-1].t, after[0].t)
+    # the counter restarting at 1 is no loss (a gap of 65516 otherwise); at most the message
+    # cut off by the unplug counts
+    assert imu.stats.skipped_packets <= 1

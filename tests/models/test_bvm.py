@@ -391,3 +391,69 @@ def test_bad_inputs_raise_config_errors():
         from_joint(FULL, np.ones(FULL.shape + (7, 2)))
     with pytest.raises(ConfigError, match="n_steps"):
         run(FULL, state, zeros, zeros)
+
+
+# ------------------------------------------------------- an independent, cell-by-cell reference
+# Written from eqs 2.12-2.16 and Fig. 2.10 alone, sharing nothing with impep.models.bvm or the
+# bench's NumPy reference (no offsets, clip or floor imported): the velocity of each name moves
+# the cell by one index along its axis, the antecedent of cell c for velocity v is c - v,
+# P(A) = 1/7, beyond the distance and elevation borders the antecedent is unknown (P(O) = 1/2,
+# P(V) = 1/7), azimuth wraps on a full circle.
+_THESIS_OFFSETS = {"stay": (0, 0, 0), "+rho": (1, 0, 0), "-rho": (-1, 0, 0),
+                   "+theta": (0, 1, 0), "-theta": (0, -1, 0), "+phi": (0, 0, 1),
+                   "-phi": (0, 0, -1)}
+_CLIP_NATS = 30.0
+_FLOOR = 1e-20
+
+
+def _cell_by_cell_step(cfg, previous, l1, l0, wraps):
+    n, t, q = cfg.shape
+    out = np.zeros_like(previous, dtype=np.float64)
+    eps = cfg.epsilon
+    for k in range(n):
+        for i in range(t):
+            for j in range(q):
+                alpha = np.zeros((2, 7))
+                for v, name in enumerate(VELOCITIES):
+                    dk, di, dj = _THESIS_OFFSETS[name]
+                    a_k, a_i, a_j = k - dk, i - di, j - dj
+                    if wraps:
+                        a_i %= t
+                    if 0 <= a_k < n and 0 <= a_i < t and 0 <= a_j < q:
+                        cell = previous[a_k, a_i, a_j].astype(np.float64)
+                        p_v, p_o = cell.sum(axis=0)[v], cell.sum(axis=1)
+                    else:
+                        p_v, p_o = 1 / 7, np.array([0.5, 0.5])
+                    for o in (0, 1):
+                        stay = p_o[o] * (1 - eps) + p_o[1 - o] * eps
+                        alpha[o, v] = max(p_v, _FLOOR) * stay / 7
+                d = min(max(float(l1[k, i, j]) - float(l0[k, i, j]), -_CLIP_NATS), _CLIP_NATS)
+                beta = alpha * np.array([[1.0], [math.exp(d)]])
+                out[k, i, j] = beta / beta.sum()
+    return out
+
+
+def test_the_constants_that_shape_every_map_are_pinned():
+    from impep.models import bvm
+
+    assert bvm.EVIDENCE_CLIP_NATS == 30.0
+    assert bvm.VELOCITY_FLOOR == 1e-20
+    assert dict(zip(bvm.VELOCITIES, bvm.VELOCITY_OFFSETS, strict=True)) == _THESIS_OFFSETS
+
+
+@given(seed=st.integers(0, 2**31 - 1), wrap=st.booleans(),
+       evidence=st.floats(0.1, 60.0))
+def test_step_equals_a_cell_by_cell_reference_written_from_the_equations(seed, wrap, evidence):
+    cfg = BVMConfig(n_distance=3, rho_min=1.0, rho_max=2.0,
+                    d_theta_deg=90.0 if wrap else 30.0, d_phi_deg=60.0,
+                    theta_range_deg=(-180.0, 180.0) if wrap else (-45.0, 45.0), epsilon=0.01)
+    rng = np.random.default_rng(seed)
+    previous = rng.random(cfg.shape + (2, 7)) ** 3 + 1e-6
+    previous /= previous.sum(axis=(-2, -1), keepdims=True)
+    l1 = rng.normal(0, evidence, cfg.shape).astype(np.float32)
+    l0 = rng.normal(0, evidence, cfg.shape).astype(np.float32)
+    state = from_joint(cfg, previous.astype(np.float32))
+    ours = np.asarray(joint(step(cfg, state, l1, l0)), np.float64)
+    expected = _cell_by_cell_step(cfg, np.asarray(joint(state)), l1, l0, cfg.wraps_azimuth)
+    assert cfg.wraps_azimuth == wrap
+    np.testing.assert_allclose(ours, expected, rtol=2e-4, atol=1e-6)

@@ -200,25 +200,44 @@ def test_bistable_simulation_is_a_valid_seeded_timeline():
 
 
 def test_bistable_coherent_share_and_dwells_match_the_parameters():
-    """Share of coherent among answered time -> sigmoid(eta); dwell means and gamma shape."""
+    """Share of coherent among answered time -> the chain's stationary share (sigmoid(eta)
+    without pauses); dwell means and gamma shape; the pause probability after a percept.
+
+    Every bound is in standard errors computed from the simulated runs, not a fixed margin on
+    one seed's draw."""
     params = BistableCoherenceParams(mean_dwell_s=2.0)
     observer = BistableCoherenceObserver(params, seed=2)
     trial = ObserverTrial(duration_s=300.0, orientation_deg=(-45, 45), visual_direction="right")
     eta = coherence_log_odds(params, trial)
     runs = [observer.simulate(trial) for _ in range(20)]
-    a = sum(i.end_s - i.start_s for r in runs for i in r if i.state == "A")
-    b = sum(i.end_s - i.start_s for r in runs for i in r if i.state == "B")
-    assert a / (a + b) == pytest.approx(expit(eta), abs=0.02)
+    # after a pause the next percept is A with probability p, not the other one, so A percepts
+    # are more than half (pi_a of the embedded chain) and the share is above sigmoid(eta):
+    # 0.615, not 0.599, here
+    p = expit(eta)
+    pause = params.uncertain_max * 4 * p * (1 - p)
+    pi_a = (1 - pause + pause * p) / (2 - pause)
+    share = pi_a * math.exp(eta) / (pi_a * math.exp(eta) + 1 - pi_a)  # mean dwells e^(+-eta/2)
+    a = np.array([sum(i.end_s - i.start_s for i in r if i.state == "A") for r in runs])
+    b = np.array([sum(i.end_s - i.start_s for i in r if i.state == "B") for r in runs])
+    # standard error from the 20 runs' shares; 5 of them since it is estimated from 20 values
+    # (t with 19 df: P(|t| > 5) = 8e-5; over 40 seeds the largest |z| was 3.1)
+    se = np.std(a / (a + b), ddof=1) / math.sqrt(len(runs))
+    measured = a.sum() / (a.sum() + b.sum())
+    assert abs(measured - share) < 5 * se, (measured, share, se)
     inner = [i for r in runs for i in r[1:-1]]  # neither the latency nor the censored last
     dwell_a = np.array([i.end_s - i.start_s for i in inner if i.state == "A"])
-    assert dwell_a.mean() == pytest.approx(2.0 * math.exp(eta / 2), rel=0.05)
-    cv = dwell_a.std() / dwell_a.mean()
+    se = dwell_a.std(ddof=1) / math.sqrt(dwell_a.size)  # about 1300 dwells: 4 SE is 5 %
+    assert abs(dwell_a.mean() - 2.0 * math.exp(eta / 2)) < 4 * se, (dwell_a.mean(), se)
+    cv = dwell_a.std() / dwell_a.mean()  # SE of the CV about 0.01 (2 %): 10 % is 5 SE
     assert cv == pytest.approx(1 / math.sqrt(params.dwell_shape), rel=0.1)
     gaps = np.array([i.end_s - i.start_s for i in inner if i.state == "none"])
-    assert gaps.mean() == pytest.approx(params.none_dwell_s, rel=0.1)
-    # the gap probability after a percept is uncertain_max * 4 p (1 - p)
-    percepts = sum(1 for r in runs for i in r[1:-1] if i.state in "AB")
-    assert len(gaps) / percepts == pytest.approx(0.3 * 4 * expit(eta) * expit(-eta), abs=0.03)
+    se = gaps.std(ddof=1) / math.sqrt(gaps.size)
+    assert abs(gaps.mean() - params.none_dwell_s) < 4 * se, (gaps.mean(), se)
+    # the gap probability after a percept is uncertain_max * 4 p (1 - p): within 4 binomial
+    # standard errors over the percepts (over 40 seeds the largest |z| was 3.3)
+    percepts = sum(1 for i in inner if i.state in "AB")
+    se = math.sqrt(pause * (1 - pause) / percepts)
+    assert abs(len(gaps) / percepts - pause) < 4 * se, (len(gaps) / percepts, pause, se)
 
 
 def test_bistable_simulated_groups_show_the_thesis_effects():
@@ -334,11 +353,17 @@ def test_visual_context_biases_auditory_direction_and_not_the_reverse():
                 r = observer.simulate(trial)
                 left, right = percent(r, "A"), percent(r, "B")
                 values.append((left - right) / (left + right))
-        return np.mean(values)
+        return np.array(values)
 
-    left, none, right = index("left"), index(None), index("right")
-    assert left > none + 0.05 and right < none - 0.05
-    assert abs(none) < 0.05
+    indices = {v: index(v) for v in ("left", None, "right")}
+    left, none, right = (indices[v].mean() for v in ("left", None, "right"))
+    # over observer seeds 1-5 and 8 the 12 shifts toward the visual side were 0.165 +- 0.03
+    # (least 0.12): 0.05 is 3.8 of their SDs below (a 6e-5 tail each)
+    assert left > none + 0.05 and right < none - 0.05, (left, none, right)
+    # no context, no bias: within 4 standard errors of the 50 trials' indices (about 0.02;
+    # over those seeds the largest |z| was 2.3)
+    se = indices[None].std(ddof=1) / math.sqrt(indices[None].size)
+    assert abs(none) < 4 * se, (none, se)
     t, ild = one_direction_ild("rl")
     with_sound = ObserverTrial(orientation_deg=(-45, 45), visual_direction="left",
                                audio_times_s=t, audio_ild_db=ild)
@@ -380,7 +405,14 @@ def test_audio_direction_loglik_recovers_the_visual_weight():
             return -observer.loglik_prepared(truth.replace(**{name: x}), data)
 
         best = minimize_scalar(nll, bounds=(low, high), method="bounded").x
-        assert best == pytest.approx(getattr(truth, name), rel=0.2, abs=0.25), name
+        # the standard error from the curvature of the negative log-likelihood at its
+        # minimum (0.24, 0.19 and 0.15 here): within 4 of them (over observer seeds 1-7 and
+        # 13 the largest |z| was 1.6)
+        h = 1e-2 * max(1.0, abs(best))
+        curvature = (nll(best + h) - 2 * nll(best) + nll(best - h)) / h**2
+        assert curvature > 0 and low + h < best < high - h, (name, best, curvature)
+        se = curvature ** -0.5
+        assert abs(best - getattr(truth, name)) < 4 * se, (name, best, se)
 
 
 def test_audio_visual_loglik_mixes_both_reports():
@@ -633,3 +665,26 @@ def test_auditory_parameters_need_audio_direction_trials():
     assert "(0.8 dB/s)" in gaps["leftward_bias"]
     assert AudioVisualDirectionObserver.uninformed_parameters(
         trials, _lines(observer, trials), ["leftward_bias", "uncertain_max"]) == {}
+
+
+def test_one_registry_names_every_observer_once_with_its_cli_aliases():
+    """Protocols, participants.tsv, the simulated backend and `impep fit observer` share it."""
+    from impep.analysis.fit import OBSERVERS as FIT_OBSERVERS
+    from impep.experiments.backends import OBSERVERS as SIMULATED
+    from impep.models.errors import ConfigError
+    from impep.models.observers import (
+        OBSERVER_KINDS,
+        AudioVisualDirectionObserver,
+        BistableCoherenceObserver,
+        observer_kind,
+    )
+
+    assert set(OBSERVER_KINDS) == {"bistable-coherence", "audio-visual-direction"}
+    assert SIMULATED == {name: (k.observer, k.params) for name, k in OBSERVER_KINDS.items()}
+    assert FIT_OBSERVERS == {"bistable-coherence": BistableCoherenceObserver,
+                             "bistable": BistableCoherenceObserver,
+                             "audio-visual-direction": AudioVisualDirectionObserver,
+                             "audiovisual": AudioVisualDirectionObserver}
+    assert observer_kind(AudioVisualDirectionObserver()).name == "audio-visual-direction"
+    with pytest.raises(ConfigError, match="unknown observer 'ideal'.*bistable-coherence"):
+        observer_kind("ideal")

@@ -268,3 +268,33 @@ def test_the_fused_gaze_kernel_is_eq_5_5_of_the_hierarchy_module():
         assert m.gaze_value >= ours[reachable].max() - 1e-4
         if m.decision:
             assert m.dominant == dominant_level(cfg.hierarchy, m.U, m.Q, m.R, m.gaze_cell)
+
+
+def test_the_perception_state_is_a_pytree_with_static_config_and_phase():
+    """flax/numpyro style: tree_map rebuilds an equal state; static fields are structure."""
+    import jax
+
+    from impep.models.perception import PERCEPTION_STATE_STATIC
+
+    cfg = config(fixation_s=5.0)
+    state, _ = run(cfg, [Measurements(t=0.05, frames=[plane_frame(0.0)], head=head())])
+    leaves, tree = jax.tree_util.tree_flatten(state)
+    assert any(leaf is state.bvm.occupied_planes for leaf in leaves)
+    assert any(leaf is state.key for leaf in leaves)
+    again = jax.tree_util.tree_unflatten(tree, leaves)
+    assert type(again) is type(state) and again.step == state.step == 1
+    assert np.array_equal(np.asarray(again.bvm.occupied_planes),
+                          np.asarray(state.bvm.occupied_planes))
+    # doubling every float leaf doubles the map and leaves the static fields alone
+    doubled = jax.tree_util.tree_map(
+        lambda x: x * 2 if isinstance(x, jax.Array) and jax.numpy.issubdtype(
+            x.dtype, jax.numpy.floating) else x, state)
+    assert np.allclose(np.asarray(doubled.bvm.occupied_planes),
+                       2 * np.asarray(state.bvm.occupied_planes))
+    assert doubled.phase == state.phase and doubled.binaural_config is state.binaural_config
+    assert set(PERCEPTION_STATE_STATIC) == {"binaural_config", "phase"}
+    shifting = state.replace(phase="shifting")
+    assert jax.tree_util.tree_structure(shifting) != tree  # a static field is structure
+    # the state goes through a jitted function whole
+    step_plus_one = jax.jit(lambda s: s.replace(step=s.step + 1))(state)
+    assert int(step_plus_one.step) == 2

@@ -4,6 +4,8 @@
 // "text" and "rest" screens, "trial" (fixation, then the stimulus frames drawn 1:1 from
 // lossless PNGs on requestAnimationFrame, sound on the AudioContext clock, keydown/keyup with
 // event.timeStamp) and "end". Every result is kept in localStorage until the server has it.
+// One page owns the session: the page holds api/hold open while it lives; a second page opening
+// the address is answered 409 and says "already open elsewhere" (its keys are never recorded).
 "use strict";
 
 (() => {
@@ -16,7 +18,8 @@
   const ctx = canvas.getContext("2d", { alpha: false });
   const pendingPrefix = `impep:${base}:`;
 
-  const state = { keys: [], focus: [], held: new Set(), waiters: [], audio: null };
+  const state = { keys: [], focus: [], held: new Set(), waiters: [], audio: null,
+                  refused: false };
   // what tests (and a curious experimenter, in the console) can look at
   window.impep = { client, phase: "idle", trial: null, shownFrame: -1, lastResult: null };
 
@@ -284,22 +287,61 @@
   }
 
   // -- talking to the server --------------------------------------------------------------
+  class Refused extends Error {}
+
+  function refused(text) {
+    // another page holds the session: say so, and stop (nothing here is recorded)
+    state.refused = true;
+    window.impep.phase = "refused";
+    canvas.hidden = true;
+    showText(text);
+    throw new Refused(text);
+  }
+  const elsewhere = "This session is already open elsewhere (in another tab or window).\n\n"
+    + "Use that page: nothing done on this one is recorded.\nTo move the session here, close "
+    + "the other page, then reload this one.";
+
+  async function hold() {
+    // hold the session while this page lives: the server keeps this response open
+    const response = await fetch(`${base}api/hold?client=${client}`, { cache: "no-store" });
+    if (response.status === 409) refused(elsewhere);
+    if (!response.ok) throw new Error(`server answered ${response.status}`);
+    const reader = response.body.getReader();
+    (async () => {
+      try {
+        for (;;) { if ((await reader.read()).done) break; }
+      } catch (error) { /* the connection ended */ }
+      // held again after a lost connection (unless another page took the session meanwhile)
+      while (!state.refused && window.impep.phase !== "end") {
+        await sleep(1000);
+        try { await hold(); return; } catch (error) { if (error instanceof Refused) return; }
+      }
+    })();
+  }
+
   async function post(seq, result) {
     const key = pendingPrefix + seq;
     const body = JSON.stringify({ seq, result });
     try { localStorage.setItem(key, body); } catch (error) { /* storage full: post anyway */ }
     for (let attempt = 0; ; attempt += 1) {
+      let response = null;
       try {
-        const response = await fetch(`${base}api/done`, {
+        response = await fetch(`${base}api/done?client=${client}`, {
           method: "POST", headers: { "Content-Type": "application/json" }, body });
-        if (response.ok) {
-          localStorage.removeItem(key);
-          setStatus("");
-          return await response.json();
-        }
-        if (response.status === 403) throw new Error("forbidden");
-      } catch (error) {
-        if (String(error).includes("forbidden")) { localStorage.removeItem(key); return null; }
+      } catch (error) { /* connection lost: retry */ }
+      if (response && response.ok) {
+        localStorage.removeItem(key);
+        setStatus("");
+        return await response.json();
+      }
+      if (response && response.status === 403) { localStorage.removeItem(key); return null; }
+      if (response && response.status === 409) {
+        localStorage.removeItem(key); // another page holds the session and reruns this step
+        refused("This session continued in another page; this one is no longer used.");
+      }
+      if (response && response.status === 400) {
+        localStorage.removeItem(key);
+        throw new Error(`the session refused this page's result (${await response.text()})`);
       }
       setStatus("connection lost: keeping the result, retrying...");
       await sleep(Math.min(5000, 250 * (attempt + 1)));
@@ -322,6 +364,9 @@
     const response = await fetch(`${base}api/next?after=${after}&client=${client}&wait=20`,
                                  { cache: "no-store" });
     if (response.status === 204) return null;
+    if (response.status === 409) {
+      refused("This session continued in another page; this one is no longer used.");
+    }
     if (!response.ok) throw new Error(`server answered ${response.status}`);
     return response.json();
   }
@@ -329,6 +374,13 @@
   const runners = { calibrate: runCalibrate, text: runText, rest: runRest, trial: runTrial };
 
   async function main() {
+    for (;;) { // hold the session first (a refused page stops here and says why)
+      try { await hold(); break; } catch (error) {
+        if (error instanceof Refused) return;
+        setStatus(`waiting for the session (${error.message})...`);
+        await sleep(1000);
+      }
+    }
     await flushPending();
     let after = 0;
     for (;;) {
@@ -337,6 +389,7 @@
         step = await nextStep(after);
         setStatus("");
       } catch (error) {
+        if (error instanceof Refused) return;
         setStatus(`waiting for the session (${error.message})...`);
         await sleep(1000);
         continue;
@@ -356,5 +409,9 @@
     }
   }
 
-  main().catch((error) => { setStatus(`error: ${error}`); throw error; });
+  main().catch((error) => {
+    if (error instanceof Refused) return;
+    setStatus(`error: ${error}`);
+    throw error;
+  });
 })();

@@ -1,11 +1,13 @@
 """The ``browser`` backend: the session server's security (token, loopback, assets only), the
 page hand-over, and a whole short protocol in headless Chromium driven by Playwright -- keys
 injected on the page clock give the expected time line and BIDS files, the canvas shows the
-Python frames to the grey level, a closed tab resumes the interrupted trial."""
+Python frames to the grey level, a closed tab resumes the interrupted trial, a second page is
+refused while the first holds the session (and the journal says so, with its time)."""
 
 from __future__ import annotations
 
 import base64
+import datetime
 import http.client
 import json
 import shutil
@@ -50,10 +52,24 @@ def _get(server, path, host=None, method="GET", body=None, headers=None):
     return response.status, data
 
 
+def _hold(server, client):
+    """Open ``api/hold`` as page ``client``: the status and, when held, the open response
+    (closing it is the page going away), else the body."""
+    connection = http.client.HTTPConnection("127.0.0.1", server.port, timeout=10)
+    connection.request("GET", f"/s/{server.token}/api/hold?client={client}")
+    response = connection.getresponse()
+    if response.status != 200:
+        body = response.read()
+        connection.close()
+        return response.status, body
+    assert response.fp.readline() == b"held\n"
+    return response.status, response
+
+
 @pytest.fixture()
 def server():
     srv = SessionServer(static={"index.html": b"<html>page</html>", "impep.js": b"js",
-                                "style.css": b"css"})
+                                "style.css": b"css"}, takeover_grace_s=0.3)
     yield srv
     srv.close()
 
@@ -87,26 +103,71 @@ def test_the_server_needs_its_token_and_serves_nothing_else(server):
 def test_steps_results_and_assets_hand_over(server):
     prefix = f"/s/{server.token}/"
     seq = server.publish({"kind": "trial", "trial": 3}, {"frame/0": (b"PNG", "image/png")})
+    status, holder = _hold(server, "a")
+    assert status == 200 and server.owner == "a"
     status, body = _get(server, prefix + "api/next?after=0&client=a&wait=0")
     assert status == 200 and json.loads(body) == {"kind": "trial", "trial": 3, "seq": seq}
     assert _get(server, prefix + f"step/{seq}/frame/0.png") == (200, b"PNG")
     assert _get(server, prefix + f"step/{seq + 1}/frame/0.png")[0] == 404  # not this step's
-    # a second page taking the same trial over is logged (the trial runs again)
-    _get(server, prefix + "api/next?after=0&client=b&wait=0")
-    assert server.events and server.events[0]["event"] == "trial-restarted"
-    post = json.dumps({"seq": seq, "result": {"x": 1}}).encode()
-    answers = [json.loads(_get(server, prefix + "api/done", method="POST", body=post,
+    # page a goes away (tab closed); page b takes over: the trial runs again, and it is logged
+    holder.close()
+    wait_for_owner = time.monotonic() + 5
+    while server.owner is not None and time.monotonic() < wait_for_owner:
+        time.sleep(0.02)
+    status, holder = _hold(server, "b")
+    assert status == 200 and server.owner == "b"
+    assert _get(server, prefix + "api/next?after=0&client=b&wait=0")[0] == 200
+    events = [e["event"] for e in server.take_events()]
+    assert events == ["page-opened", "page-closed", "page-opened", "trial-restarted"], events
+    post = json.dumps({"seq": seq, "result": {"onset_ms": 5.0}}).encode()
+    answers = [json.loads(_get(server, prefix + "api/done?client=b", method="POST", body=post,
                                headers={"Content-Type": "application/json"})[1])["status"]
                for _ in range(2)]
     assert answers == ["accepted", "duplicate"]                 # re-posted results are ignored
-    assert server.wait_result(seq, 1.0) == {"x": 1}
-    assert _get(server, prefix + "api/next?after=0&client=a&wait=0")[0] == 204  # done: none
+    assert server.wait_result(seq, 1.0) == {"onset_ms": 5.0}
+    assert _get(server, prefix + "api/next?after=0&client=b&wait=0")[0] == 204  # done: none
     stale = json.dumps({"seq": seq + 5, "result": {}}).encode()
-    assert json.loads(_get(server, prefix + "api/done", method="POST", body=stale,
+    assert json.loads(_get(server, prefix + "api/done?client=b", method="POST", body=stale,
                            headers={"Content-Type": "application/json"})[1])["status"] == "stale"
+    holder.close()
     later = server.publish({"kind": "text"})
     with pytest.raises(DeviceError, match="no browser page"):
         server.wait_result(later, 0.3)
+
+
+def test_a_second_page_is_refused_while_the_first_holds_the_session(server):
+    """One rule: the first page holds the session; a second page opening the address while
+    it lives gets 409 'already open elsewhere', cannot take the step or post a result, and the
+    refusal is an event with its time. The first page's result is the one recorded."""
+    prefix = f"/s/{server.token}/"
+    seq = server.publish({"kind": "trial", "trial": 1})
+    _, first = _hold(server, "first")
+    assert _get(server, prefix + "api/next?after=0&client=first&wait=0")[0] == 200
+    before = time.time()
+    status, body = _hold(server, "second")
+    assert status == 409 and body.startswith(b"already open elsewhere") and body.count(b"\n") == 1
+    # the second page gets no step and cannot post; the first keeps the session
+    assert _get(server, prefix + "api/next?after=0&client=second&wait=0")[0] == 409
+    post = json.dumps({"seq": seq, "result": {"onset_ms": 1.0, "keys": []}}).encode()
+    assert _get(server, prefix + "api/done?client=second", method="POST", body=post)[0] == 409
+    assert _get(server, prefix + "api/done", method="POST", body=post)[0] == 400  # no client id
+    assert server.owner == "first"
+    events = server.take_events()
+    refused = [e for e in events if e["event"] == "page-refused"]
+    assert len(refused) == 1 and not any(e["event"] == "trial-restarted" for e in events)
+    record = refused[0]
+    assert (record["client"], record["owner"], record["trial"], record["seq"]) == (
+        "second", "first", 1, seq)
+    when = datetime.datetime.fromisoformat(record["time"]).timestamp()
+    assert before - 0.01 <= when <= time.time() and "409" in record["reason"]
+    mine = json.dumps({"seq": seq, "result": {"onset_ms": 2.0, "keys": [[2500.0, "KeyP", 1, 0]]}})
+    status, body = _get(server, prefix + "api/done?client=first", method="POST",
+                        body=mine.encode())
+    assert (status, json.loads(body)["status"]) == (200, "accepted")
+    assert server.wait_result(seq, 1.0)["keys"] == [[2500.0, "KeyP", 1, 0]]
+    # the same second page asking again is refused again, but journalled once
+    assert _hold(server, "second")[0] == 409 and server.take_events() == []
+    first.close()
 
 
 def test_page_results_become_time_lines():
@@ -339,3 +400,96 @@ def test_urllib_without_token_is_refused(server):
     with pytest.raises(urllib.error.HTTPError) as error:
         urllib.request.urlopen(f"http://127.0.0.1:{server.port}/index.html", timeout=5)
     assert error.value.code == 403
+
+
+@pytest.mark.skipif(shutil.which("chromium") is None and not __import__("os").path.exists(
+    CHROMIUM), reason="Debian's chromium is not installed (`make system-deps` installs it)")
+def test_a_second_chromium_page_is_refused_and_the_first_keeps_the_trial(tmp_path, helpers):
+    """Two Chromium pages on the session address during a trial: the first keeps the session
+    (its 1.2 s of P is recorded as %B), the second shows 'already open elsewhere' and posts
+    nothing (its keys are not recorded), and the journal says a second page was refused, when,
+    and that no trial was restarted. Reloading the first page (trial 2) is not a second page:
+    the reloaded page takes the session over and reruns the trial."""
+    from playwright.sync_api import sync_playwright
+
+    protocol_path = helpers.write_protocol(tmp_path, name="browser-two-pages",
+                                           display="thesis-crt", fixation_s=0.5,
+                                           stimulus_s=5.0, exact=False)
+    data = tmp_path / "data"
+    urls: list[str] = []
+    ready = threading.Event()
+    outcome: dict = {}
+
+    def session():
+        from impep.experiments.runner import run_session
+
+        try:
+            outcome["result"] = run_session(
+                protocol_path, dataset_root=data, participant="01", backend="browser",
+                backend_options={"open_browser": False, "disconnect_timeout_s": 60,
+                                 "on_ready": lambda url: (urls.append(url), ready.set())})
+        except BaseException as exc:  # noqa: BLE001 - reported by the test below
+            outcome["error"] = exc
+            ready.set()
+
+    runner = threading.Thread(target=session, daemon=True)
+    runner.start()
+    assert ready.wait(60) and urls, outcome
+    with sync_playwright() as playwright:
+        context = _launch(playwright, tempfile.mkdtemp(dir=tmp_path))
+        try:
+            first = context.pages[0] if context.pages else context.new_page()
+            first.goto(urls[0])
+            _wait_page(first, "document.getElementById('text').textContent.startsWith('Hold')")
+            first.keyboard.press("Space")
+            _wait_page(first, "window.impep.phase === 'stimulus' && window.impep.trial === 1")
+            opened = time.time()
+            second = context.new_page()
+            second.goto(urls[0])
+            _wait_page(second, "window.impep.phase === 'refused'", timeout=20)
+            refused_text = second.evaluate("document.getElementById('text').textContent")
+            second.keyboard.down("q")                        # on the refused page: not recorded
+            assert first.evaluate("window.impep.phase === 'stimulus' && "
+                                  "window.impep.trial === 1")
+            log: list = []
+            _key(first, "p", True, log)
+            time.sleep(1.2)
+            _key(first, "p", False, log)
+            second.keyboard.up("q")
+            first_client = first.evaluate("window.impep.client")
+            second_client = second.evaluate("window.impep.client")
+            _wait_page(first, "window.impep.phase === 'stimulus' && window.impep.trial === 2")
+            first.reload()
+            _wait_page(first, "window.impep.phase === 'stimulus' && window.impep.trial === 2")
+            reloaded_client = first.evaluate("window.impep.client")
+            _wait_page(first, "document.getElementById('text').textContent.includes('over')")
+            first.keyboard.press("Space")
+            runner.join(30)
+            assert second.evaluate("window.impep.phase") == "refused"
+        finally:
+            context.close()
+    assert not runner.is_alive() and "error" not in outcome, outcome.get("error")
+    assert "already open elsewhere" in refused_text and "nothing done on this one is recorded" \
+        in refused_text
+    beh = read_table(data / "sub-01" / "ses-1" / "beh" /
+                     "sub-01_ses-1_task-browsertwopages_run-1_beh.tsv", BEH_COLUMNS)
+    row = beh[beh.trial == 1].iloc[0]
+    assert 100 * 1.0 / 5.0 <= row.percent_b <= 100 * 1.6 / 5.0, row.percent_b  # 1.2 s of 5 s
+    assert row.percent_a == 0.0
+    journal = data / "sub-01" / "ses-1" / "sub-01_ses-1_task-browsertwopages_journal.jsonl"
+    records = helpers.journal_records(journal)
+    refused = [r for r in records if r.get("event") == "page-refused"]
+    assert len(refused) == 1, refused
+    assert (refused[0]["client"], refused[0]["owner"], refused[0]["trial"]) == (
+        second_client, first_client, 1)
+    when = datetime.datetime.fromisoformat(refused[0]["time"]).timestamp()
+    assert opened <= when <= opened + 20
+    restarted = [r for r in records if r.get("event") == "trial-restarted"]
+    assert [(r["trial"], r["client"]) for r in restarted] == [(2, reloaded_client)]
+    presented = [r for r in records if r.get("event") == "presentation"]
+    assert [r["client"] for r in presented] == [first_client, reloaded_client]
+    assert beh.attempt.tolist() == [1, 1] and reloaded_client != first_client
+    # the refusal is journalled before trial 1's rows are committed
+    index = {id(r): i for i, r in enumerate(records)}
+    done_1 = next(r for r in records if r.get("event") == "done" and r.get("trial") == 1)
+    assert index[id(refused[0])] < index[id(done_1)]

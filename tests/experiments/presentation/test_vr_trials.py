@@ -177,6 +177,27 @@ def test_bad_protocol_files_name_the_field(tmp_path, change, field):
         resolve_scene(load_free_viewing_protocol("free-viewing-vr"), "nowhere")
 
 
+@pytest.mark.parametrize("old, new, field", [
+    ('task_text = "Count the objects."', 'task_text = "Count\\u000Bthe objects."',
+     r"trials\[1\].task_text may not contain U\+000B \(character 6 of 'Count\\x0bthe"),
+    ('title = "two small rooms"', 'title = "two"\ntask_text = "Look\\u2028now"',
+     r"bad.toml: task_text may not contain U\+2028"),
+])
+def test_protocol_text_no_tsv_cell_can_hold_is_refused_when_it_loads(tmp_path, old, new, field):
+    """Text that a trial writes into a TSV cell is checked when the protocol loads: line
+    breaks and tabs are fine (escaped when written), other control characters are refused."""
+    _gaze_log(tmp_path / "gaze.tsv", duration_s=1.0)
+    path = tmp_path / "bad.toml"
+    text = PROTOCOL.format(max_trial_s=2.0)
+    path.write_text(text.replace('task_text = "Count the objects."',
+                                 'task_text = """Count\n\tthe objects\\\\."""'))
+    assert load_free_viewing_protocol(path).trials[1].task_text == "Count\n\tthe objects\\."
+    assert old in text
+    path.write_text(text.replace(old, new))
+    with pytest.raises(ProtocolError, match=field):
+        load_free_viewing_protocol(path)
+
+
 # -------------------------------------------------------------------------- a session
 
 
@@ -270,3 +291,80 @@ def test_a_free_viewing_session_under_xvfb(tmp_path, xvfb, helpers):
     issues = json.loads(out.stdout)["issues"]["issues"]
     errors = [(i["code"], i.get("location")) for i in issues if i["severity"] == "error"]
     assert errors == [], errors
+
+
+# ------------------------------------------------------------ the shipped protocol file
+
+
+def _shipped_copy(folder: Path) -> Path:
+    """``protocols/free-viewing-vr.toml`` with only the room durations shortened (``[timing]``
+    ``min_trial_s`` 5 -> 0.5 s and ``max_trial_s`` 180 -> 1.5 s: free viewing has no option
+    that scales time); everything else -- the two-line task texts, the four rooms, the mouse
+    as the eye tracker -- is the shipped file's."""
+    text = (ROOT / "protocols" / "free-viewing-vr.toml").read_text()
+    short = text.replace("min_trial_s = 5.0", "min_trial_s = 0.5").replace(
+        "max_trial_s = 180.0", "max_trial_s = 1.5")
+    assert short.count("_trial_s = ") == 2 and short != text
+    path = folder / "free-viewing-vr.toml"
+    path.write_text(short)
+    return path
+
+
+def _drive_session(process, journal, xvfb, helpers, log: Path, trials: list[int]) -> None:
+    """Press SPACE at the instructions, before each of ``trials`` (their rooms end at the time
+    limit) and at the end screen."""
+    def record(predicate, what, timeout=90.0):
+        def found():
+            assert process.poll() is None, log.read_text()[-3000:]
+            return next((r for r in helpers.journal_records(journal) if predicate(r)), None)
+
+        return helpers.wait_for(found, timeout, what)
+
+    record(lambda r: r.get("event") == "calibration", "calibration")
+    time.sleep(0.3)
+    xvfb.xdotool("key", "space")                                   # instructions
+    for trial in trials:
+        time.sleep(0.4)
+        xvfb.xdotool("key", "space")                               # the trial's task text
+        record(lambda r, n=trial: r.get("event") in ("done", "interrupted")
+               and r.get("trial") == n, f"trial {trial} written")
+    time.sleep(0.4)
+    xvfb.xdotool("key", "space")                                   # the end screen
+
+
+def test_the_shipped_free_viewing_protocol_runs_end_to_end_under_xvfb(tmp_path, xvfb, helpers):
+    """The README's command (``impep run free-viewing-vr --participant 01 --data data``, the
+    window backend, the mouse as the tracker) on the shipped file, durations shortened: every
+    room is written, with its two-line task text read back exactly."""
+    from impep.analysis.load import load_dataset
+
+    protocol = _shipped_copy(tmp_path)
+    shipped = load_free_viewing_protocol(protocol)
+    data = tmp_path / "data"
+    journal = data / "sub-01" / "ses-1" / "sub-01_ses-1_task-freeviewingvr_journal.jsonl"
+    log = tmp_path / "impep.log"
+    xvfb.xdotool("mousemove", "700", "300")                        # gaze right of centre
+    with open(log, "w") as out:
+        process = subprocess.Popen(helpers.impep_command(
+            "run", str(protocol), "--participant", "01", "--data", str(data)), env=xvfb.env,
+            stdout=out, stderr=subprocess.STDOUT)
+        try:
+            _drive_session(process, journal, xvfb, helpers, log, [1, 2, 3, 4])
+            assert process.wait(60) == 0, log.read_text()[-3000:]
+        finally:
+            if process.poll() is None:
+                process.kill()
+    records = helpers.journal_records(journal)
+    assert sorted(r["trial"] for r in records if r.get("event") == "done") == [1, 2, 3, 4]
+    assert not any(r.get("event") == "interrupted" for r in records)
+    assert records[-1]["event"] == "finished"
+    viewing = load_dataset(data).viewing.sort_values("trial")
+    expected = {t.scene: t.task_text for t in make_vr_trials(shipped, 0)}
+    assert "\n" in expected["office"] and "\n" in expected["walker"]
+    assert dict(zip(viewing["scene"], viewing["task_text"], strict=True)) == expected
+    assert viewing["ended_by"].tolist() == ["time-limit"] * 4
+    beh = data / "sub-01" / "ses-1" / "beh"
+    for run in (1, 2, 3, 4):
+        for suffix in ("recording-eye1_physio", "recording-eye1_physioevents",
+                       "recording-head_physio"):
+            assert (beh / f"sub-01_ses-1_task-freeviewingvr_run-{run}_{suffix}.tsv.gz").exists()

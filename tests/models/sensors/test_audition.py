@@ -358,7 +358,10 @@ def test_fig_2_16_ilds_sharpen_the_localisation(calibration, source):
     z = _z(*source)
     h_itd, _ = _source_entropy(GRID, calibration, z, use_ild=False)
     h_both, _ = _source_entropy(GRID, calibration, z, use_ild=True)
-    assert h_both < h_itd - 0.5
+    # the calibration's positions are random: over its seeds 0-99 the entropy fell by
+    # 0.66 +- 0.055 (least 0.53) and 1.08 +- 0.13 (least 0.87) for these two sources, so
+    # 0.3 is more than 6 SDs below either; without ILDs the fall is 0
+    assert h_both < h_itd - 0.3, (h_itd, h_both)
 
 
 def test_fig_2_16_itds_leave_distance_open_while_near_field_ilds_resolve_it(calibration):
@@ -368,8 +371,14 @@ def test_fig_2_16_itds_leave_distance_open_while_near_field_ilds_resolve_it(cali
     _, both = _source_entropy(GRID, calibration, _z(rho, theta, phi), use_ild=True)
     profile_itd = itd[:, i, j]
     profile_both = both[:, i, j]
-    assert int(np.argmax(profile_both)) == k
-    assert np.ptp(profile_both) > 3.0 * np.ptp(profile_itd)
+    # over the calibration's seeds 0-99 the distance profile peaked in the true cell 90 times
+    # and in a neighbour otherwise, the true cell at most 0.7 below the peak (in the
+    # profile's log-likelihood-ratio units)
+    assert abs(int(np.argmax(profile_both)) - k) <= 1, (k, profile_both)
+    assert profile_both[k] >= profile_both.max() - 1.5, (k, profile_both)
+    # ILDs spread the profile 17 times more than ITDs (geometric mean over 100 seeds, log SD
+    # 0.52, least 5.2): a factor 2 is 4.1 log SDs below, where 3 was 3.3 (a 5e-4 tail)
+    assert np.ptp(profile_both) > 2.0 * np.ptp(profile_itd), (profile_both, profile_itd)
 
 
 def test_two_sources_keep_both_directions_in_the_source_map(calibration):

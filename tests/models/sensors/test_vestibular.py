@@ -262,3 +262,39 @@ def test_sub_cell_rotations_accumulate_through_the_residual():
 def test_egomotion_shift_validates_matrices():
     with pytest.raises(ConfigError, match="rotation_before"):
         egomotion_shift(CFG, np.eye(2), np.eye(3))
+
+
+def test_the_filter_is_a_carry_and_a_pure_step_driven_by_a_thin_class():
+    """numpyro's shape: the key lives in the carry; the same carry gives the same step twice,
+    and the class gives exactly what the pure functions give."""
+    import jax
+
+    from impep.models.sensors.vestibular import (
+        FilterCarry,
+        VestibularParams,
+        filter_init,
+        filter_run,
+        filter_step,
+    )
+
+    gyro, accel, _ = synthetic_rotation_imu(_motion(10.0)[:40], RATE)
+    params = VestibularParams()
+    carry = filter_init(5)
+    assert carry.particles is None and carry.seed == 5
+    first, estimate = filter_step(params, carry, gyro[0], accel[0], 1 / RATE)
+    assert carry.particles is None  # the carry passed in is not changed
+    again, estimate_again = filter_step(params, carry, gyro[0], accel[0], 1 / RATE)
+    np.testing.assert_array_equal(estimate.rotation, estimate_again.rotation)
+    second, _ = filter_step(params, first, gyro[1], accel[1], 1 / RATE)
+    assert not np.array_equal(np.asarray(jax.random.key_data(second.key)),
+                              np.asarray(jax.random.key_data(first.key)))
+    leaves, tree = jax.tree_util.tree_flatten(second)
+    assert isinstance(jax.tree_util.tree_unflatten(tree, leaves), FilterCarry)
+    _, track = filter_run(params, filter_init(5), gyro, accel, RATE)
+    driven = VestibularFilter(seed=5)
+    np.testing.assert_array_equal(driven.run(gyro, accel, RATE).ypr, track.ypr)
+    assert driven.seed == 5 and driven.state is driven.carry.particles is not None
+    driven.reset()
+    assert driven.state is None
+    with pytest.raises(ConfigError, match="seed must be an integer"):
+        filter_init(1.5)
