@@ -23,8 +23,10 @@ $(STAMP): pyproject.toml $(LOCK)
 demo: $(STAMP)
 	$(BIN)/impep demo --out $(DEMO_OUT)
 
+# The suite runs on every core (pytest-xdist; each file on one worker, so a file's module-scoped
+# fixtures are built once) with a per-test time limit, so a hang fails instead of stalling CI.
 test: $(STAMP) system-deps
-	$(BIN)/python -m pytest
+	$(BIN)/python -m pytest -n auto --dist loadfile --timeout 900
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

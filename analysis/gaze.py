@@ -35,13 +35,9 @@ from ``beta = 0.1`` but barely from ``beta = 0.001``, which the credible interva
 
 Examples
 --------
->>> import numpy as np
->>> t = np.arange(0, 1.0, 0.004)                         # 250 Hz
->>> x = np.where(t < 0.5, 100.0, 400.0); y = np.full_like(t, 300.0)
->>> x[(t >= 0.5) & (t < 0.52)] = np.linspace(100, 400, 5)  # a 20 ms saccade
->>> fix = detect_fixations(t, x, y, pixels_per_degree=30.0)
->>> fix[["x", "y"]].round().to_numpy().tolist()
-[[100.0, 300.0], [400.0, 300.0]]
+>>> from impep.analysis import gaze, fixations
+>>> gaze.detect_fixations is fixations.detect_fixations  # the chain's names, re-exported
+True
 """
 
 from __future__ import annotations

@@ -1152,6 +1152,12 @@ class SessionRecorder:
         """Append a free record (resume, calibration, rest) to the journal."""
         self._journal({"time": _now(), **record})
 
+    def note_begin(self, plan: Mapping[str, Any]) -> None:
+        """Journal the ``begin`` record of a plan and protocol copy already written to disk
+        (for session kinds that write them themselves, such as free viewing): the same record,
+        with the same digests, as :meth:`begin` writes, so that resuming checks them."""
+        self._journal(self._begin_record(plan))
+
     def start_trial(self, trial: int, attempt: int, run: int | None = None) -> None:
         """Journal that an attempt of ``trial`` (1-based) of ``run`` starts."""
         record = {"event": "start", "time": _now(), "trial": trial, "attempt": attempt}

@@ -15,7 +15,8 @@ and changes nothing that is recorded. The result's shape per step kind:
     >= 0); ``audio`` (an object or null whose ``onset_offset_ms`` and ``onset_ms``, when given,
     are page times); ``trial`` (the step's trial number); ``client`` (a string).
 ``calibrate``
-    ``raf_ms``: at least 6 page times (ms) that never go back and do advance; the display
+    ``raf_ms``: at least 6 page times (ms) that never go back, with a positive median
+    interval (the refresh period the backend measures); the display
     measurements (``canvas_device_px`` etc.) are optional.
 ``text``, ``rest``
     ``key_ms`` (a page time, optional) and ``audio``.
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import json
 import math
+import statistics
 from collections.abc import Mapping
 from typing import Any
 
@@ -189,9 +191,10 @@ def _check_calibration(result: Mapping[str, Any]) -> None:
     if len(times) < _MIN_CALIBRATION_FRAMES:
         raise DataError(f"the calibration needs at least {_MIN_CALIBRATION_FRAMES} frame times, "
                         f"got {len(times)}")
-    if any(b < a for a, b in zip(times, times[1:], strict=False)) or times[-1] <= times[0]:
-        raise DataError("the calibration's frame times (raf_ms) must not go back and must "
-                        "advance (a browser may stamp two frames alike, never all)")
+    intervals = [b - a for a, b in zip(times, times[1:], strict=False)]
+    if min(intervals) < 0 or statistics.median(intervals) <= 0:
+        raise DataError("the calibration's frame times (raf_ms) must never go back, and most "
+                        "must advance (a browser may stamp two frames alike, not most)")
 
 
 def _check_audio(audio: Any) -> None:

@@ -741,6 +741,8 @@ def run_free_viewing(protocol: FreeViewingProtocol | str | Path, *, dataset_root
                 dataset.check_participant(participant, observer="human", age=info.get("age"),
                                           sex=info.get("sex"))
                 state = recorder.recover()
+            if state.finished:  # its recorded files must still be what was committed
+                session_recorder.check_committed(state)
             if state.finished or len(state.done) == len(trials):
                 if not state.finished:  # the last trial was written from its kept recording
                     _finish(recorder, protocol, int(seed), trials, [])
@@ -777,8 +779,7 @@ def run_free_viewing(protocol: FreeViewingProtocol | str | Path, *, dataset_root
             session_recorder.beh_folder.mkdir(parents=True, exist_ok=True)
             atomic_write_text(session_recorder.protocol_path, protocol.source_text)
             atomic_write_text(session_recorder.plan_path, json.dumps(plan, indent=1) + "\n")
-            session_recorder.note({"event": "begin", "n_trials": len(trials), "seed": seed,
-                                   "protocol_hash": protocol.canonical_hash()})
+            session_recorder.note_begin(plan)  # with the digests --resume checks
 
         own_tracker = tracker is None
         holder: dict[str, Any] = {}

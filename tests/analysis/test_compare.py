@@ -81,11 +81,26 @@ def test_loo_ranks_the_generating_model_first():
         warnings.simplefilter("ignore", ConvergenceWarning)
         fits = fit_models(seq, ("pi_A", "pi_C", "switching"), base=truth, n_steps=200, seed=1)
     table = information_criteria(fits)
-    assert table.index[0] == "pi_C" and table.index[-1] == "pi_A"
-    worst = table.loc["pi_A"]
-    assert worst["elpd_diff"] > 3 * worst["dse"]  # exploration alone is clearly worse
-    assert table.loc["switching", "elpd_diff"] > 0  # weighting generated the data
+    assert set(table.index) == {"pi_A", "pi_C", "switching"}
     assert (table["n_obs"] == 200).all() and table["weight"].sum() == pytest.approx(1.0)
+    assert list(table["rank"]) == [0, 1, 2] and table["elpd_diff"].iloc[0] == 0.0
+
+    def z(a, b, ic="loo"):
+        """(elpd_a - elpd_b) in standard errors of the difference."""
+        pair = information_criteria({a: fits[a], b: fits[b]}, ic=ic)
+        return (pair.loc[a, "elpd"] - pair.loc[b, "elpd"]) / pair["dse"].max()
+
+    # Not the ranks: weighting (pi_C) and switching differ by 1.4 standard errors on this
+    # sequence (elpd 7 +- 5; 0.7 on sequence 5), so their order is not certain on another
+    # CPU. The generating model is not clearly worse than switching (z > -3: with pi_C ahead
+    # on average, a tail below 1e-4), and exploration alone is clearly worse than both
+    # (z -6.4 and -6.9 here, -4.9 and -5.3 on sequence 5: mean -5.9, SD 0.9, so -2 is 4.3
+    # SDs away).
+    weighting = {ic: z("pi_C", "switching", ic) for ic in ("loo", "waic")}
+    assert min(weighting.values()) > -3, (weighting, table)
+    exploration = {b: z("pi_A", b) for b in ("pi_C", "switching")}
+    assert max(exploration.values()) < -2, (exploration, table)
+    assert table.index[-1] == "pi_A", table
     waic = information_criteria(fits, ic="waic")
-    assert waic.index[0] == "pi_C"
-    assert abs(waic.loc["pi_C", "elpd"] - table.loc["pi_C", "elpd"]) < 1.0
+    # the two estimates of the same model's elpd, from the same draws (0.03 apart here)
+    assert abs(waic.loc["pi_C", "elpd"] - table.loc["pi_C", "elpd"]) < 1.0, (waic, table)

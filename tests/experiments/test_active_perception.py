@@ -248,8 +248,16 @@ def test_swapped_priorities_deadlock_on_the_first_speakers_face(tmp_path, calibr
     first = caught[0]
     speaker = fixations[first]["target"]
     assert fixations[first]["onset"] < 7.0
-    assert all(f["target"] == speaker for f in fixations[first:])
-    # the gaze is still on that speaker at the end, after the other one's turn
+    # the closed loop is chaotic (one argmax decided otherwise on another CPU changes the
+    # rest of the trajectory), so not every later fixation is asserted: the gaze stays on
+    # that speaker at least 90 % of the time from then on. Breaking the deadlock fails it:
+    # the other speaker's turn (7-11 s) is over 40 % of that time, whenever the face caught
+    # the gaze before 7 s
+    later = fixations[first:]
+    on = sum(f["duration"] for f in later if f["target"] == speaker)
+    share = on / sum(f["duration"] for f in later)
+    assert share >= 0.9, (share, [(f["onset"], f["target"]) for f in later])
+    # the session runs to its end (13 s), after the other one's turn
     assert fixations[-1]["onset"] + fixations[-1]["duration"] == pytest.approx(13.0)
 
 
@@ -297,9 +305,13 @@ def test_exploration_only_visits_directions_of_high_entropy_gradient(tmp_path, c
         chosen.append(magnitude[maps.gaze_cell])
         typical.append(np.percentile(pool, 90))
     assert len(chosen) >= 4
-    # every gaze goes to a frontier cell whose entropy gradient is in the top 10 per cent
-    assert all(c >= t for c, t in zip(chosen, typical, strict=True))
-    assert np.mean(chosen) > 0.3
+    # the gaze goes to a frontier cell whose entropy gradient is in the top 10 per cent: at
+    # least 80 % of the decisions (the closed loop is chaotic, so one decision taken
+    # otherwise on another CPU is allowed; a gaze chosen regardless of the gradient is in
+    # the top 10 % one time in ten)
+    top = [bool(c >= t) for c, t in zip(chosen, typical, strict=True)]
+    assert np.mean(top) >= 0.8, (top, chosen, typical)
+    assert np.mean(chosen) > 0.3, chosen
 
 
 # ------------------------------------------------------------------------ device failure

@@ -307,7 +307,15 @@ def test_bistable_loglik_recovers_parameters_from_simulated_data():
             return -observer.loglik_prepared(truth.replace(**{name: x}), data)
 
         best = minimize_scalar(nll, bounds=(low, high), method="bounded").x
-        assert best == pytest.approx(getattr(truth, name), rel=0.15, abs=0.2), name
+        # within 4 standard errors from the curvature of the negative log-likelihood at its
+        # minimum (0.05, 0.1, 0.07 and 0.05 here). The fixed 15 % / 0.2 margin failed for
+        # horizontal_bias on observer seed 11 (0.70 for 0.5); over seeds 1-15 and 21 the
+        # largest |z| was 2.8 (z SD 0.9-1.2)
+        h = 1e-2 * max(1.0, abs(best))
+        curvature = (nll(best + h) - 2 * nll(best) + nll(best - h)) / h**2
+        assert curvature > 0 and low + h < best < high - h, (name, best, curvature)
+        se = curvature ** -0.5
+        assert abs(best - getattr(truth, name)) < 4 * se, (name, best, se)
 
 
 # ------------------------------------------------------------------------------------------

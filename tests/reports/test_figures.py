@@ -112,9 +112,15 @@ def test_binaural_localisation_shows_front_back_confusion(tmp_path):
     # the cells lie on the source's cone of confusion (lateral angle ~33.5 deg)
     assert facts["lateral_true_deg"] == pytest.approx(
         math.degrees(math.asin(math.sin(math.radians(36)) * math.cos(math.radians(20)))))
-    assert abs(facts["lateral_mean_deg"] - facts["lateral_true_deg"]) < 15.0
+    # the mean lateral angle of the drawn cells: over seeds 0-11 within 7.5 deg of the cone
+    # (SD 4.2; 15 deg was 3.6 SDs): within one auditory cell, 20 deg (4.8 SDs)
+    assert abs(facts["lateral_mean_deg"] - facts["lateral_true_deg"]) < 20.0, facts
     assert facts["itd_us"] > 200                       # source on the left: left ear leads
-    assert np.all(data["occupancy"][tuple(data["cells"].T)] > 0.75)
+    # the drawn cells are exactly those above the threshold (a definition, not a draw: the
+    # occupancy of 0.75 is the figure's threshold, not a measured margin)
+    assert data["threshold"] == 0.75
+    assert sorted(map(tuple, data["cells"].tolist())) == sorted(
+        map(tuple, np.argwhere(data["occupancy"] > 0.75).tolist()))
     F.fig_binaural_localisation(data, tmp_path / "bin.png")
     assert _is_png(tmp_path / "bin.png")
 

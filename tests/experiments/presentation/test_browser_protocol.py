@@ -229,8 +229,8 @@ def test_deeply_nested_json_is_refused(page, quiet, depth):
 
 
 @pytest.mark.parametrize("raf_ms", [[0.0] * 10, [5.0] * 10, [16.7 * k for k in range(10, 0, -1)],
-                                    [0.0, 16.7, 33.4]], ids=["zeros", "frozen", "backwards",
-                                                             "too few"])
+                                    [0.0, 16.7, 33.4], [16.7 * k for k in range(4)] + [50.1] * 6],
+                         ids=["zeros", "frozen", "backwards", "too few", "mostly stuck"])
 def test_a_calibration_whose_frame_times_do_not_advance_is_refused(page, quiet, raf_ms):
     """Frame times all alike would make a zero refresh period (a division by zero)."""
     seq = page.server.publish({"kind": "calibrate", "n_frames": 10})

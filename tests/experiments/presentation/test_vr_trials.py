@@ -363,6 +363,21 @@ def test_the_shipped_free_viewing_protocol_runs_end_to_end_under_xvfb(tmp_path, 
     assert "\n" in expected["office"] and "\n" in expected["walker"]
     assert dict(zip(viewing["scene"], viewing["task_text"], strict=True)) == expected
     assert viewing["ended_by"].tolist() == ["time-limit"] * 4
+    begin = next(r for r in records if r.get("event") == "begin")
+    assert len(begin["plan_sha256"]) == len(begin["protocol_sha256"]) == 64
+    # the finished session's files are checked on --resume: an edited trial list is refused
+    plan_path = journal.with_name("sub-01_ses-1_task-freeviewingvr_trials.json")
+    plan_path.write_text(plan_path.read_text().replace('"office"', '"walker"', 1))
+    def recorded() -> dict:  # every file but the lock files (they hold the holder's pid)
+        return {p: p.read_bytes() for p in data.rglob("*") if p.is_file() and p.suffix != ".lock"}
+
+    before = recorded()
+    again = subprocess.run(helpers.impep_command(
+        "run", str(protocol), "--participant", "01", "--data", str(data), "--resume"),
+        env=xvfb.env, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 2, again.stdout + again.stderr
+    assert "trials.json" in again.stderr and "Traceback" not in again.stderr
+    assert recorded() == before
     beh = data / "sub-01" / "ses-1" / "beh"
     for run in (1, 2, 3, 4):
         for suffix in ("recording-eye1_physio", "recording-eye1_physioevents",
