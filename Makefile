@@ -59,8 +59,9 @@ lock:
 # in Debian's chromium (driven by Playwright). `make test` installs them with apt-get when one
 # is missing (CI runs as root on a fresh machine): a no-op when all are there; when apt-get is
 # not available (or fails) it says so and the tests that need them are skipped with the reason.
-SYSTEM_TOOLS    := Xvfb xdotool chromium
-SYSTEM_PACKAGES := xvfb xauth xdotool chromium libgl1-mesa-dri libglx-mesa0 fonts-dejavu-core
+SYSTEM_TOOLS    := Xvfb xdotool chromium pulseaudio
+SYSTEM_PACKAGES := xvfb xauth xdotool chromium libgl1-mesa-dri libglx-mesa0 fonts-dejavu-core \
+                   libportaudio2 pulseaudio libasound2-plugins libusb-1.0-0
 
 .PHONY: system-deps
 system-deps:

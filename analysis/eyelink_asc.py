@@ -74,12 +74,12 @@ class _Layout:
     input: bool
     rate: float
     line: int
+    n_numbers: int = field(init=False, compare=False)
 
-    @property
-    def n_numbers(self) -> int:
+    def __post_init__(self) -> None:
         n = len(self.eyes)
-        return 1 + 3 * n + (2 * n if self.velocity else 0) + (2 if self.resolution else 0) \
-            + (1 if self.input else 0)
+        self.n_numbers = 1 + 3 * n + (2 * n if self.velocity else 0) \
+            + (2 if self.resolution else 0) + (1 if self.input else 0)
 
 
 @dataclass
@@ -95,7 +95,9 @@ class _State:
     prescaler: float = 1.0
     vprescaler: float = 1.0
     times: list = field(default_factory=list)
-    columns: dict[str, list] = field(default_factory=dict)
+    segment: list = field(default_factory=list)  # the rows of the open block's samples
+    segment_lines: list = field(default_factory=list)
+    segments: list = field(default_factory=list)  # (layout, prescaler, vprescaler, rows)
     events: list = field(default_factory=list)
     unknown: dict[str, int] = field(default_factory=dict)
     unknown_first: dict[str, int] = field(default_factory=dict)
@@ -176,43 +178,28 @@ def _set_rate(layout: _Layout, state: _State, line: int, word: str) -> None:
 
 
 def _sample(words: list[str], state: _State, line: int) -> None:
+    """One sample line: its time and its numbers (``.`` -> NaN) onto the block's segment."""
     layout = state.layout
-    if state.block_start is None:
-        raise state.fail("sample outside a START ... END recording block", line)
     if layout is None:
+        if state.block_start is None:
+            raise state.fail("sample outside a START ... END recording block", line)
         raise state.fail("sample before the block's SAMPLES line (eyes and rate unknown)", line)
     need = layout.n_numbers
     if len(words) < need:
         raise state.fail(f"sample has {len(words)} fields, the SAMPLES line (line "
                          f"{layout.line}) announces {need}: a line cut short (truncated "
                          "file?)", line)
-    stamp = _time(words[0], state, line)
-    if state.times and stamp <= state.times[-1]:
-        raise state.fail(f"sample time {words[0]} does not increase (previous "
-                         f"{state.times[-1]})", line)
-    state.times.append(stamp)
-    values = [_NAN if w == "." else _value(w, state, line) for w in words[1:need]]
-    columns = state.columns
-    n = len(layout.eyes)
-    for index, eye in enumerate(layout.eyes):
-        x, y, pupil = values[3 * index:3 * index + 3]
-        columns[f"{eye}:x"].append(x / state.prescaler)
-        columns[f"{eye}:y"].append(y / state.prescaler)
-        columns[f"{eye}:pupil"].append(pupil)
-    at = 3 * n
-    if layout.velocity:
-        for index, eye in enumerate(layout.eyes):
-            columns[f"{eye}:x_velocity"].append(values[at + 2 * index] / state.vprescaler)
-            columns[f"{eye}:y_velocity"].append(values[at + 2 * index + 1] / state.vprescaler)
-        at += 2 * n
-    if layout.resolution:
-        for eye in layout.eyes:
-            columns[f"{eye}:x_resolution"].append(values[at])
-            columns[f"{eye}:y_resolution"].append(values[at + 1])
-        at += 2
-    if layout.input:
-        for eye in layout.eyes:
-            columns[f"{eye}:input_port"].append(values[at])
+    text = words[0]
+    try:
+        stamp = int(text)
+    except ValueError:
+        stamp = _time(text, state, line)
+    times = state.times
+    if times and stamp <= times[-1]:
+        raise state.fail(f"sample time {text} does not increase (previous {times[-1]})", line)
+    times.append(stamp)
+    state.segment.append(words[1:need])  # converted by NumPy when the segment closes
+    state.segment_lines.append(line)
 
 
 def _event(words: list[str], state: _State, line: int) -> None:
@@ -274,6 +261,55 @@ def _unknown(word: str, state: _State, line: int) -> None:
     state.unknown_first.setdefault(word, line)
 
 
+def _close_segment(state: _State) -> None:
+    """Keep the samples read under the current SAMPLES line (with its prescalers)."""
+    if state.segment:
+        state.segments.append((state.layout, state.prescaler, state.vprescaler,
+                               _numbers(state)))
+    state.segment, state.segment_lines = [], []
+
+
+def _numbers(state: _State) -> np.ndarray:
+    """The open segment's sample fields as floats (``.`` -> NaN), converted in bulk; a field
+    that is not a number is reported with its line."""
+    table = np.asarray(state.segment, dtype=str)
+    table[table == "."] = "nan"
+    try:
+        return table.astype(float)
+    except ValueError:
+        for row, line in zip(state.segment, state.segment_lines, strict=True):
+            for w in row:
+                _value(w, state, line)  # raises, naming the field and its line
+        raise
+
+
+def _segment_columns(layout: _Layout, prescaler: float, vprescaler: float,
+                     table: np.ndarray) -> dict[str, np.ndarray]:
+    """``eye:name`` -> values of one segment (module docstring's column order)."""
+    table = table.reshape(len(table), layout.n_numbers - 1)
+    out: dict[str, np.ndarray] = {}
+    n = len(layout.eyes)
+    for index, eye in enumerate(layout.eyes):
+        out[f"{eye}:x"] = table[:, 3 * index] / prescaler
+        out[f"{eye}:y"] = table[:, 3 * index + 1] / prescaler
+        out[f"{eye}:pupil"] = table[:, 3 * index + 2]
+    at = 3 * n
+    if layout.velocity:
+        for index, eye in enumerate(layout.eyes):
+            out[f"{eye}:x_velocity"] = table[:, at + 2 * index] / vprescaler
+            out[f"{eye}:y_velocity"] = table[:, at + 2 * index + 1] / vprescaler
+        at += 2 * n
+    if layout.resolution:
+        for eye in layout.eyes:
+            out[f"{eye}:x_resolution"] = table[:, at]
+            out[f"{eye}:y_resolution"] = table[:, at + 1]
+        at += 2
+    if layout.input:
+        for eye in layout.eyes:
+            out[f"{eye}:input_port"] = table[:, at]
+    return out
+
+
 def _decode(path: Path) -> tuple[str, str]:
     try:
         data = path.read_bytes()
@@ -305,13 +341,15 @@ def read_eyelink_asc(path: str | Path) -> TrackerLog:
     if lines and lines[-1] == "":
         lines.pop()
     for number, raw in enumerate(lines, start=1):
+        if raw[:1].isdigit():  # most lines: a sample
+            _sample(raw.split(), state, number)
+            continue
         line_text = raw.rstrip("\r")
         words = line_text.split()
         if not words:
             continue
         first = words[0]
-        head = first[0]
-        if head.isdigit():
+        if first[0].isdigit():
             _sample(words, state, number)
         elif first in ("EFIX", "ESACC", "EBLINK"):
             _event(words, state, number)
@@ -336,19 +374,17 @@ def read_eyelink_asc(path: str | Path) -> TrackerLog:
         elif first == "END":
             if state.block_start is None:
                 raise state.fail("END without START", number)
+            _close_segment(state)
             state.block_start, state.layout = None, None
         elif first in ("SAMPLES", "EVENTS"):
             layout = _layout(words, state, number)
             _set_rate(layout, state, number, first)
             if first == "SAMPLES":
-                if state.layout is not None and state.times and state.layout != layout:
+                if state.layout is not None and state.segment and state.layout != layout:
                     raise state.fail("a second SAMPLES line with other columns inside the "
                                      f"block that starts at line {state.block_start}", number)
+                _close_segment(state)
                 state.layout = layout
-                for eye in layout.eyes:
-                    for name in ("x", "y", "pupil", "x_velocity", "y_velocity",
-                                 "x_resolution", "y_resolution", "input_port"):
-                        state.columns.setdefault(f"{eye}:{name}", [])
         elif first in ("PRESCALER", "VPRESCALER"):
             try:
                 value = float(words[1])
@@ -356,6 +392,7 @@ def read_eyelink_asc(path: str | Path) -> TrackerLog:
                 raise state.fail(f"{first} needs a number", number) from None
             if value <= 0:
                 raise state.fail(f"{first} must be > 0, got {value:g}", number)
+            _close_segment(state)  # the samples before it keep the old factor
             if first == "PRESCALER":
                 state.prescaler = value
             else:
@@ -391,23 +428,24 @@ def _log(state: _State, encoding: str) -> TrackerLog:
                    "x_resolution": ("Angular resolution, x (EDF2ASC RES).", "pixel/deg"),
                    "y_resolution": ("Angular resolution, y (EDF2ASC RES).", "pixel/deg"),
                    "input_port": ("Digital input port value (EDF2ASC INPUT).", None)}
+    parts = [_segment_columns(*segment) for segment in state.segments]
+    names = set(parts[0])
+    for part, segment in zip(parts, state.segments, strict=True):
+        if set(part) != names:
+            raise DataError("the blocks' SAMPLES lines announce different sample columns (VEL, "
+                            "RES, INPUT in some only): split the file at its blocks",
+                            path=str(path), line=segment[0].line)
+    column = {name: np.concatenate([part[name] for part in parts]) for name in names}
     recordings = []
     used: dict[str, tuple[str, str | None]] = {}
     for eye in eyes:
-        column = state.columns
         extra = {}
         for name, described in extra_names.items():
-            values = column.get(f"{eye}:{name}", [])
-            if values:
-                if len(values) != len(times):
-                    raise DataError(f"the blocks announce different sample columns ({name} "
-                                    "only in some): split the file at its blocks",
-                                    path=str(path))
-                extra[name] = np.asarray(values, float)
+            if f"{eye}:{name}" in column:
+                extra[name] = column[f"{eye}:{name}"]
                 used[name] = described
-        recordings.append(EyeSamples(eye, times, np.asarray(column[f"{eye}:x"], float),
-                                     np.asarray(column[f"{eye}:y"], float),
-                                     np.asarray(column[f"{eye}:pupil"], float), extra))
+        recordings.append(EyeSamples(eye, times, column[f"{eye}:x"], column[f"{eye}:y"],
+                                     column[f"{eye}:pupil"], extra))
     resolution = source = None
     if state.display is not None:
         resolution, line = state.display

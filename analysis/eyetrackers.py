@@ -16,12 +16,13 @@ Formats (``fmt``):
     numbers samples at the sampling rate), and event times mapped onto that axis: those are
     the timestamps written.
 ``tobii-tsv``
-    Tobii Pro Lab "Data export" TSV (columns ``Recording timestamp [μs]`` -- ``[ms]`` or no
-    unit in older versions --, ``Sensor``, ``Gaze point X/Y``, ``Gaze point left/right X/Y``,
+    Tobii Pro Lab "Data export" TSV, with the columns of the *Tobii Pro Lab User Manual*
+    ("Data export"): ``Recording timestamp [μs]`` (``[ms]`` or no unit in older versions),
+    ``Sensor``, ``Gaze point X/Y``, ``Gaze point left/right X/Y``,
     ``Pupil diameter left/right``, ``Validity left/right``, ``Eye movement type``,
     ``Gaze event duration``, ``Eye movement type index``, ``Fixation point X/Y``,
     ``Event``, ``Event value``, ``Recording resolution width/height``, ``Recording software
-    version``, ``Eyetracker timestamp``...), as Titta's TSV export also writes them.
+    version``, ``Eyetracker timestamp``...).
 ``pupil-csv``
     A Pupil Labs export folder: Pupil Core (Pupil Player: ``gaze_positions.csv``,
     ``fixations.csv``, ``blinks.csv``, ``info.player.json``) or Neon (Pupil Cloud / Neon
@@ -186,7 +187,9 @@ def read_eyelink_edf(path: str | Path) -> TrackerLog:
         screen_resolution=(int(resolution[0]), int(resolution[1]))
         if resolution is not None else None,
         screen_resolution_source=f"{path.name} preamble (GAZE_COORDS)",
-        pupil_description=f"Pupil size ({units}, EyeLink arbitrary units).", method="P-CR",
+        pupil_description=(f"Pupil {'diameter' if 'DIAMETER' in units else 'area'} "
+                           f"(EyeLink {units or 'PUPIL_AREA'}), arbitrary units."),
+        method="P-CR",
         notes={"eyelinkio": getattr(eyelinkio, "__version__", ""),
                "timestamps": "eyelinkio's: seconds from the first sample, gaps between "
                              "recording blocks closed"})
@@ -233,7 +236,7 @@ def _tobii_columns(header: Sequence[str]) -> dict[str, tuple[int, str | None]]:
 
 
 def read_tobii_tsv(path: str | Path) -> TrackerLog:
-    """A Tobii Pro Lab (or Titta) TSV data export.
+    """A Tobii Pro Lab TSV data export.
 
     Rows of the eye tracker (``Sensor`` ``Eye Tracker``, or every row with a timestamp and
     gaze columns when there is no ``Sensor`` column) are samples; rows with an ``Event`` are
@@ -257,15 +260,13 @@ def read_tobii_tsv(path: str | Path) -> TrackerLog:
         raise DataError("empty file (no header line)", path=str(path), line=1)
     header = lines[0].lstrip("\ufeff").rstrip("\r").split("\t")
     cols = _tobii_columns(header)
-    stamp_key = next((k for k in ("recording timestamp", "eyetracker timestamp",
-                                  "system_time_stamp") if k in cols), None)
+    stamp_key = next((k for k in ("recording timestamp", "eyetracker timestamp")
+                      if k in cols), None)
     if stamp_key is None:
-        raise DataError("no 'Recording timestamp' column: not a Tobii Pro Lab / Titta data "
-                        "export", path=str(path), line=1)
+        raise DataError("no 'Recording timestamp' column: not a Tobii Pro Lab data export",
+                        path=str(path), line=1)
     stamp_index, stamp_unit = cols[stamp_key]
-    unit = {"μs": "us", "µs": "us", "us": "us", "ms": "ms", None: "ms"}.get(stamp_unit)
-    if stamp_key == "system_time_stamp":
-        unit = "us"
+    unit = {"μs": "us", "µs": "us", "us": "us", "ms": "ms", None: "?"}.get(stamp_unit)
     if unit is None:
         raise DataError(f"timestamp unit [{stamp_unit}] is not μs or ms", path=str(path),
                         line=1)
@@ -348,6 +349,8 @@ def read_tobii_tsv(path: str | Path) -> TrackerLog:
     if not stamps:
         raise DataError("no eye-tracker samples (rows with Sensor 'Eye Tracker')",
                         path=str(path))
+    if unit == "?":
+        unit = _tobii_stamp_unit(stamps, _first_value(lines, header, "recording duration"))
     labels = {"Fixation": "fixation", "Saccade": "saccade", "EyesNotFound": "eyes-not-found",
               "Unclassified": "unclassified"}
     scale = {"us": 1000.0, "ms": 1.0}[unit]  # Gaze event duration is in ms
@@ -385,6 +388,19 @@ def read_tobii_tsv(path: str | Path) -> TrackerLog:
                    lines, header, "recording fixation filter name") or "unknown"})
 
 
+def _tobii_stamp_unit(stamps: Sequence[int | float], duration_ms: str | None) -> str:
+    """The unit of a ``Recording timestamp`` column exported without one: μs when the
+    timestamps span more than twice the ``Recording duration`` (ms) would in ms -- Pro Lab's
+    clock --, ms otherwise; μs without a duration."""
+    try:
+        duration = float(duration_ms) if duration_ms else None
+    except ValueError:
+        duration = None
+    if duration is None or duration <= 0:
+        return "us"
+    return "us" if stamps[-1] - stamps[0] > 2 * duration else "ms"
+
+
 def _first_value(lines: Sequence[str], header: Sequence[str], name: str) -> str | None:
     """The first non-empty cell of a Tobii column (by its name without unit), or None."""
     cols = _tobii_columns(header)
@@ -401,13 +417,24 @@ def _first_value(lines: Sequence[str], header: Sequence[str], name: str) -> str 
 _SCALE = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
 
 
+#: Sampling rates trackers are sold with (Tobii Pro, Pupil Labs), Hz: an estimate within 1 % of
+#: one is that rate (timestamps are quantised and jitter).
+NOMINAL_RATES_HZ = (30.0, 33.0, 40.0, 50.0, 60.0, 90.0, 100.0, 120.0, 150.0, 200.0, 240.0,
+                    250.0, 300.0, 500.0, 600.0, 1000.0, 1200.0, 2000.0)
+
+
 def _rate_from_stamps(times: np.ndarray, unit: str, path: Path) -> float:
-    """The sampling rate (Hz) of the median timestamp interval, rounded to 0.1 Hz."""
+    """The sampling rate (Hz) of the median timestamp interval: the nominal rate within 1 %
+    of it (:data:`NOMINAL_RATES_HZ`), else rounded to 0.1 Hz."""
     if len(times) < 2:
         raise DataError("fewer than two samples: the sampling rate cannot be known",
                         path=str(path))
     step = statistics.median(np.diff(times).tolist()) * _SCALE[unit]
-    return round(1.0 / step, 1)
+    rate = 1.0 / step
+    for nominal in NOMINAL_RATES_HZ:
+        if abs(rate - nominal) <= 0.01 * nominal:
+            return nominal
+    return round(rate, 1)
 
 
 # ---------------------------------------------------------------------------- Pupil Labs
@@ -587,11 +614,6 @@ def _read_pupil_neon(folder: Path) -> TrackerLog:
     events.sort(key=lambda e: e.onset)
     info = _json_or_empty(folder / "info.json")
     times = np.asarray(stamps, dtype=np.int64)
-    resolution = None
-    if "scene_camera" in info and isinstance(info["scene_camera"], dict):
-        size = info["scene_camera"].get("resolution")
-        if isinstance(size, list) and len(size) == 2:
-            resolution = (int(size[0]), int(size[1]))
     return TrackerLog(
         path=folder, fmt="pupil-csv", timestamp_unit="ns",
         sampling_frequency_hz=_rate_from_stamps(times, "ns", path),
@@ -601,8 +623,6 @@ def _read_pupil_neon(folder: Path) -> TrackerLog:
         else "Pupil Cloud export",
         serial_number=str(info["module_serial_number"]) if "module_serial_number" in info
         else None,
-        screen_resolution=resolution,
-        screen_resolution_source=f"{folder.name}/info.json" if resolution else None,
         coordinate_system="gaze-in-world", coordinate_units="pixel",
         environment_coordinates="top-left", needs_screen=False,
         pupil_description="Not exported in gaze.csv.", method="neural network (NeonNet)",

@@ -33,10 +33,11 @@ Examples
 >>> import numpy as np
 >>> from scipy import stats
 >>> from impep.models.observers import BistableCoherenceObserver, ObserverTrial
->>> observer = BistableCoherenceObserver(seed=0)
+>>> rng = np.random.default_rng(0)
+>>> observer = BistableCoherenceObserver()
 >>> trials = [ObserverTrial(orientation_deg=(-45, 45), visual_direction=d)
 ...           for d in ("left", "right", "up")] * 20
->>> data = {"01": (trials, [observer.simulate(t) for t in trials])}
+>>> data = {"01": (trials, [observer.simulate(t, rng) for t in trials])}
 >>> fit = fit_observer(observer, data, {"coherence_bias": stats.norm(2, 2)},
 ...                    n_walkers=6, n_steps=200, seed=1, hierarchical=False,
 ...                    scheduler="serial", n_predictive=5)
@@ -887,11 +888,12 @@ def informed_parameters(observer: Any, dataset: Any) -> tuple[str, ...]:
 
     Examples
     --------
-    >>> from impep.models.observers import ObserverTrial
+    >>> from impep.models.observers import BistableCoherenceObserver, ObserverTrial
     >>> trials = [ObserverTrial(orientation_deg=(-45, 45), visual_direction=d)
     ...           for d in ("left", "right")]
-    >>> observer = BistableCoherenceObserver(seed=2)
-    >>> names = informed_parameters(observer, {"01": (trials, [observer.simulate(t)
+    >>> rng = np.random.default_rng(2)
+    >>> observer = BistableCoherenceObserver()
+    >>> names = informed_parameters(observer, {"01": (trials, [observer.simulate(t, rng)
     ...                                                      for t in trials])})
     >>> names[:3], "separation_slope" in names, "horizontal_bias" in names
     (('coherence_bias', 'rightward_bias', 'mean_dwell_s'), False, False)

@@ -88,6 +88,7 @@ from impep.analysis.sequences import (
 from impep.models.errors import ConfigError
 from impep.models.hierarchy import (
     HierarchyParams,
+    beta_log_density,
     gaze_log_posterior,
     gaze_sequence_loglik,
     level_log_densities,
@@ -109,7 +110,9 @@ __all__ = [
     "fixation_targets",
     "free_viewing_runs",
     "gaze_directions",
+    "AT_CAP_SHARE",
     "informative_levels",
+    "levels_at_cap",
     "load_sequences",
     "map_cell",
     "posterior_maps",
@@ -506,6 +509,61 @@ def fit_hierarchy(data: Any, levels: Sequence[str] | None = None,
     return HierarchyFit(model, levels, base, dict(zip(labels, posteriors, strict=True)),
                         {g: j.data.n_fixations for g, j in zip(labels, jobs, strict=True)},
                         int(seed), how, messages)
+
+
+#: A fitted level is reported as sitting at its cap when at least this share of the fixated
+#: cells has its value at the level's clip, where its Beta density is capped.
+AT_CAP_SHARE = 0.5
+
+
+def levels_at_cap(fit: HierarchyFit, data: Any, group: str | None = None
+                  ) -> dict[str, dict[str, Any]]:
+    """Which fitted levels sit at their cap (:meth:`HierarchyParams.cap_nats`).
+
+    Each level's variable is clipped to ``[clip, 1 - clip]`` before its Beta density
+    (:attr:`impep.models.hierarchy.HierarchyParams.clip`). Where the fixated cells' values sit
+    at the clip on the side where the fitted density is largest (``Q = 1`` for a saliency
+    level with ``beta < 1``, ``R`` beyond the IoR's reach), the likelihood sees only the capped
+    value: the level's pull there is set by the clip, not by the data, and its fitted
+    parameters are shaped by that cap.
+
+    Parameters
+    ----------
+    fit : HierarchyFit
+    data : as for :func:`fit_hierarchy`
+        The sequences the fit was made on.
+    group : str or None
+        The posterior group (the only one by default).
+
+    Returns
+    -------
+    dict of level name to dict
+        ``cap_nats`` (at the posterior-mean parameters), ``clip``, ``share`` (of fixations
+        whose fixated cell is at the capped clip) and ``at_cap`` (``share >=``
+        :data:`AT_CAP_SHARE`).
+    """
+    params = fit.params(group)
+    data = concatenate(_as_sequences(data))
+    values_of = {"exploration": data.U, "ior": data.R, **dict(data.Q)}
+    out: dict[str, dict[str, Any]] = {}
+    for name in fit.levels:
+        if name not in values_of:
+            continue
+        dist, clip = params.level(name), params.clip_of(name)
+        cap = params.cap_nats(name)
+        fixated = np.asarray(values_of[name]).reshape(data.n_fixations, -1)[
+            np.arange(data.n_fixations), np.asarray(data.cells)]
+        low = np.asarray(beta_log_density(0.0, dist, clip), dtype=float)
+        high = np.asarray(beta_log_density(1.0, dist, clip), dtype=float)
+        capped = np.zeros(fixated.shape, bool)
+        if cap > 0.0 and abs(float(low) - cap) < 1e-3:
+            capped |= fixated <= clip
+        if cap > 0.0 and abs(float(high) - cap) < 1e-3:
+            capped |= fixated >= 1.0 - clip
+        share = float(capped.mean()) if capped.size else 0.0
+        out[name] = {"cap_nats": round(cap, 4), "clip": clip, "share": round(share, 4),
+                     "at_cap": bool(share >= AT_CAP_SHARE)}
+    return out
 
 
 def posterior_maps(params: HierarchyParams, data: GazeSequence) -> np.ndarray:

@@ -246,6 +246,14 @@ def _intervals(events: pd.DataFrame, beh: pd.DataFrame, path: Path) -> pd.DataFr
         if "key" in responses else pd.array([pd.NA] * len(responses), dtype="string"),
     })
     out["end_s"] = out["start_s"] + out["duration"]
+    durations = beh.set_index("trial")["stimulus_duration"].astype(float).to_dict()
+    out = out.sort_values(["trial", "start_s"], kind="stable").reset_index(drop=True)
+    for trial, rows in out.groupby("trial", sort=False):  # the one rebuild, with snapping
+        snapped = schema.snap_intervals(
+            list(zip(rows["start_s"], rows["end_s"], rows["state"], strict=True)),
+            durations[int(trial)])
+        out.loc[rows.index, "start_s"] = [s for s, _, _ in snapped]
+        out.loc[rows.index, "end_s"] = [e for _, e, _ in snapped]
     return out
 
 

@@ -79,6 +79,7 @@ __all__ = [
     "header",
     "format_row",
     "parse_row",
+    "read_rows",
     "read_table",
     "read_utf8",
     "check_label",
@@ -96,6 +97,11 @@ __all__ = [
     "observer_trial_from_row",
     "protocol_audio_params",
     "response_intervals",
+    "trial_rows",
+    "task_sidecars",
+    "parse_orientation",
+    "format_orientation",
+    "snap_intervals",
 ]
 
 BIDS_VERSION = "1.10.0"
@@ -105,6 +111,7 @@ VISUAL_DIRECTIONS = ("left", "right", "up", "down", "none")
 AUDIO_MOTIONS = ("none", "alternating-lr", "alternating-rl", "lr", "rl")
 REPORTS = ("visual_coherence", "audio_direction")
 
+_ORIENTATION = re.compile(r"^\s*([+-]?\d+(?:\.\d+)?)\s*/\s*([+-]?\d+(?:\.\d+)?)\s*$")
 _LABEL = re.compile(r"^[A-Za-z0-9]+$")
 
 #: The characters a TSV cell cannot hold verbatim and the two-character escapes written for
@@ -598,9 +605,87 @@ def read_utf8(path: str | Path) -> str:
                         path=str(path), line=line) from None
 
 
+def read_rows(path: str | Path, columns: Sequence[Column], *, limit: int | None = None,
+              required: Iterable[str] | None = None, strict_end: bool = True,
+              accept_crlf: bool = False) -> tuple[list[str], list[dict[str, Any]]]:
+    """The header and the typed rows of a TSV file of this schema: the one TSV reader.
+
+    Every reader of impep's tables goes through here: :func:`read_table` (the analysis), the
+    session writer reading back its committed rows (:mod:`impep.experiments.data`) and the
+    participants table.
+
+    Parameters
+    ----------
+    path : str or Path
+        The TSV file.
+    columns : sequence of Column
+        Its schema; cells of schema columns are parsed (:func:`parse_row`), others stay text.
+    limit : int, optional
+        Read only the first ``limit`` bytes (a session's committed prefix); an empty prefix
+        has no rows.
+    required : iterable of str, optional
+        Columns that must be in the header (default: none).
+    strict_end : bool
+        Refuse a last line without its newline (a write cut short by a crash); with False it
+        is parsed like the others.
+    accept_crlf : bool
+        Read ``\\r\\n`` line ends as ``\\n`` (a table people edit, such as
+        ``participants.tsv`` saved by a spreadsheet); recorded data is read byte-exact.
+
+    Returns
+    -------
+    (list of str, list of dict)
+        The header's column names and one dict per row.
+
+    Raises
+    ------
+    DataError
+        Naming the file and line: a missing or unreadable file (:func:`read_utf8`), an empty
+        file (without ``limit``), a missing required column, a wrong field count or a
+        malformed value.
+    """
+    path = Path(path)
+    if limit is None:
+        text = read_utf8(path)
+        if not text:
+            raise DataError("empty file (no header line)", path=str(path), line=1)
+    else:
+        try:
+            with open(path, "rb") as handle:
+                data = handle.read(limit)
+        except OSError as exc:
+            raise DataError(f"cannot read: {exc.strerror or exc}", path=str(path)) from None
+        try:
+            text = data.decode("utf-8")
+        except UnicodeDecodeError as exc:
+            raise DataError(f"not UTF-8 text ({exc})", path=str(path),
+                            line=data[:exc.start].count(b"\n") + 1) from None
+        if not text:
+            return [], []
+    if accept_crlf:
+        text = text.replace("\r\n", "\n")
+    lines = text.split("\n")
+    if lines[-1] == "":
+        lines.pop()
+    elif strict_end and len(lines) > 1:
+        raise DataError("the last line has no newline (a write cut short?)", path=str(path),
+                        line=len(lines))
+    header_names = lines[0].split("\t")
+    missing = [n for n in (required or ()) if n not in header_names]
+    if missing:
+        raise DataError(f"missing columns {missing}", path=str(path), line=1)
+    rows = []
+    for number, line in enumerate(lines[1:], start=2):
+        try:
+            rows.append(parse_row(columns, line.split("\t"), header_names))
+        except ValueError as exc:
+            raise DataError(str(exc), path=str(path), line=number) from None
+    return header_names, rows
+
+
 def read_table(path: str | Path, columns: Sequence[Column], *,
                required: Iterable[str] | None = None):
-    """Read a TSV file of this schema into a typed pandas DataFrame.
+    """Read a TSV file of this schema into a typed pandas DataFrame (:func:`read_rows`).
 
     Parameters
     ----------
@@ -614,33 +699,12 @@ def read_table(path: str | Path, columns: Sequence[Column], *,
     Raises
     ------
     DataError
-        Naming the file and line: a missing or unreadable file (:func:`read_utf8`), a missing
-        required column, a wrong field count or a malformed value. A last line without its
-        newline (a write cut short by a crash) is reported as such.
+        As :func:`read_rows`.
     """
     import pandas as pd
 
-    path = Path(path)
-    text = read_utf8(path)
-    if not text:
-        raise DataError("empty file (no header line)", path=str(path), line=1)
-    lines = text.split("\n")
-    if lines[-1] == "":
-        lines.pop()
-    elif len(lines) > 1:
-        raise DataError("the last line has no newline (a write cut short?)", path=str(path),
-                        line=len(lines))
-    header_names = lines[0].split("\t")
     required = [c.name for c in columns if not c.nullable] if required is None else list(required)
-    missing = [n for n in required if n not in header_names]
-    if missing:
-        raise DataError(f"missing columns {missing}", path=str(path), line=1)
-    rows = []
-    for number, line in enumerate(lines[1:], start=2):
-        try:
-            rows.append(parse_row(columns, line.split("\t"), header_names))
-        except ValueError as exc:
-            raise DataError(str(exc), path=str(path), line=number) from None
+    header_names, rows = read_rows(path, columns, required=required)
     frame = pd.DataFrame(rows, columns=header_names)
     known = {c.name: c for c in columns}
     for name in header_names:
@@ -858,19 +922,167 @@ def protocol_audio_params(protocol: Mapping[str, Any] | None) -> Mapping[str, An
     return (((protocol or {}).get("stimulus") or {}).get("audio") or {}).get("params")
 
 
+def parse_orientation(level: str) -> tuple[float, float]:
+    """The two grating orientations of a level ``"a/b"``, deg.
+
+    Raises
+    ------
+    ConfigError
+        When the level is not two numbers in [-90, 90] separated by ``/``.
+
+    Examples
+    --------
+    >>> parse_orientation("-45/+45"), parse_orientation("-23/+45")
+    ((-45.0, 45.0), (-23.0, 45.0))
+    """
+    match = _ORIENTATION.match(str(level))
+    if not match:
+        raise ConfigError(f"orientation level must be 'a/b' with two angles in degrees "
+                          f"(e.g. '-45/+45', '-23/+45'), got {level!r}")
+    a, b = float(match.group(1)), float(match.group(2))
+    for angle in (a, b):
+        if not -90.0 <= angle <= 90.0:
+            raise ConfigError(f"orientation angles must be in [-90, 90] deg, got {level!r}")
+    return a, b
+
+
+def format_orientation(a: float, b: float) -> str:
+    """The level text of an orientation pair (``format_orientation(-45, 45) == "-45/+45"``)."""
+    def one(x: float) -> str:
+        text = f"{x:+.1f}".rstrip("0").rstrip(".")
+        return "0" if text in ("+0", "-0") else text
+
+    return f"{one(a)}/{one(b)}"
+
+
+def _key(state: str, key_a: str, key_b: str) -> str | None:
+    return {"A": key_a, "B": key_b, "both": f"{key_a}+{key_b}"}.get(state)
+
+
+def trial_rows(protocol: Any, trial: Any, attempt: int, timeline: Any, backend: str,
+               stimulus: Any) -> tuple[list[dict], dict]:
+    """The ``_events.tsv`` rows and the ``_beh.tsv`` row of one finished trial attempt.
+
+    The one place a trial's recorded values become rows of :data:`EVENTS_COLUMNS` and
+    :data:`BEH_COLUMNS` (fixation, stimulus and one response row per interval of the time
+    line; the per-trial percentages of sec. 3.2.2), so that the runner writes and
+    :func:`impep.analysis.load.load_dataset` reads one layout.
+
+    Parameters
+    ----------
+    protocol : impep.experiments.protocol.Protocol
+        Its ``timing`` and ``response`` tables.
+    trial : impep.experiments.trials.Trial
+        The planned trial (number, run, block, onset, condition, factors, seed).
+    attempt : int
+        1 for the first attempt, 2 after an interrupted one, ...
+    timeline : impep.experiments.responses.ResponseTimeline
+        The recorded response intervals, their summary and the backend's measurements.
+    backend : str
+        The backend that presented it.
+    stimulus : impep.experiments.trials.TrialStimulus
+        What was shown (orientation pair, visual generator).
+
+    Returns
+    -------
+    (list of dict, dict)
+        The events rows and the beh row (dicts keyed by column name).
+    """
+    timing, response = protocol.timing, protocol.response
+    stimulus_onset = trial.onset_s + timing.fixation_s
+    events: list[dict] = []
+    if timing.fixation_s > 0:
+        events.append({"onset": trial.onset_s, "duration": timing.fixation_s,
+                       "trial_type": "fixation", "trial": trial.number})
+    events.append({"onset": stimulus_onset, "duration": timing.stimulus_s,
+                   "trial_type": "stimulus", "trial": trial.number})
+    for interval in timeline.intervals:
+        events.append({"onset": stimulus_onset + interval.start_s,
+                       "duration": interval.end_s - interval.start_s,
+                       "trial_type": "response", "trial": trial.number,
+                       "response": interval.state,
+                       "key": _key(interval.state, response.key_a, response.key_b)})
+    measures = timeline.summary()
+    angles = stimulus.orientation_deg
+    beh = {
+        "trial": trial.number, "run": trial.run, "block": trial.block,
+        "trial_in_run": trial.trial_in_run, "attempt": attempt, "trial_onset": trial.onset_s,
+        "trial_duration": timing.fixation_s + timing.stimulus_s,
+        "stimulus_onset": stimulus_onset,
+        "stimulus_duration": timing.stimulus_s, "condition": trial.condition,
+        "orientation": None if angles is None else format_orientation(*angles),
+        "orientation_a_deg": None if angles is None else angles[0],
+        "orientation_b_deg": None if angles is None else angles[1],
+        "visual_direction": trial.visual_direction, "audio_motion": trial.audio_motion,
+        "visual_stimulus": stimulus.visual_generator or "none", "report": response.report,
+        "percent_a": measures["percent_a"], "percent_b": measures["percent_b"],
+        "percent_both": measures["percent_both"], "percent_none": measures["percent_none"],
+        "switches": measures["switches"], "first_response": measures["first_response_s"],
+        "dropped_frames": timeline.meta.get("dropped_frames"), "backend": backend,
+        "trial_seed": trial.seed,
+    }
+    # what the backend measured, where the schema has a column (frame intervals, audio offset)
+    beh.update({k: v for k, v in timeline.meta.items() if k in _BEH_NAMES and k not in beh})
+    return events, beh
+
+
+_BEH_NAMES = frozenset(c.name for c in BEH_COLUMNS)
+
+
+def task_sidecars(protocol: Any, backend: str) -> tuple[dict, dict]:
+    """The task-level JSON sidecars of ``_events.tsv`` and ``_beh.tsv`` (BIDS): column
+    descriptions and levels, task name, description, instructions, and how it was presented.
+    """
+    import platform
+
+    from impep import version
+
+    r = protocol.response
+    meaning = {"A": f"{r.meaning_a} (key {r.key_a.upper()} held)",
+               "B": f"{r.meaning_b} (key {r.key_b.upper()} held)",
+               "both": "both keys held at once", "none": "no key held: unsure"}
+    common = {"TaskName": protocol.task, "TaskDescription": protocol.title,
+              "Instructions": protocol.instructions.text}
+    presentation = {"OperatingSystem": f"{platform.system()} {platform.release()}",
+                    "SoftwareName": "impep", "SoftwareVersion": version(),
+                    "Code": f"impep.experiments.runner with the {backend} backend at the start of "
+                            "the session (each trial's backend is in _beh.tsv)"}
+    events = sidecar(EVENTS_COLUMNS, levels={"response": meaning},
+                     extra={**common, "StimulusPresentation": presentation})
+    beh = sidecar(BEH_COLUMNS, extra={
+        **common, "ProtocolName": protocol.name, "ProtocolReference": protocol.reference})
+    return events, beh
+
+
 def response_intervals(events_rows: Iterable[Mapping[str, Any]], trial: int,
                        stimulus_onset: float, stimulus_duration: float,
                        tolerance: float = 5e-6) -> list[tuple[float, float, str]]:
     """A trial's response time line from its ``_events.tsv`` rows.
 
-    Response rows of ``trial`` become ``(start_s, end_s, state)`` from stimulus onset, sorted;
-    the microsecond rounding of the TSV is undone by joining neighbours closer than
-    ``tolerance`` and snapping to 0 and to the stimulus end.
+    Response rows of ``trial`` become ``(start_s, end_s, state)`` from stimulus onset, sorted,
+    then :func:`snap_intervals` undoes the microsecond rounding of the TSV.
     """
     items = sorted((float(r["onset"]) - stimulus_onset,
                     float(r["onset"]) - stimulus_onset + float(r["duration"]), r["response"])
                    for r in events_rows
                    if r["trial_type"] == "response" and int(r["trial"]) == int(trial))
+    return snap_intervals(items, stimulus_duration, tolerance)
+
+
+def snap_intervals(items: Sequence[tuple[float, float, str]], stimulus_duration: float,
+                   tolerance: float = 5e-6) -> list[tuple[float, float, str]]:
+    """Undo the microsecond rounding of recorded interval times: the one rebuild of a time line.
+
+    ``items`` are one trial's ``(start_s, end_s, state)`` in time order. A start closer than
+    ``tolerance`` to the previous end is joined to it, a first start that close to 0 becomes
+    0, and a last end that close to ``stimulus_duration`` becomes it; every reader of recorded
+    intervals (the replay backend, the analysis tables, the fits) goes through here.
+
+    Examples
+    --------
+    >>> snap_intervals([(0.000001, 10.000002, "A"), (10.000003, 29.999999, "B")], 30.0)
+    [(0.0, 10.000002, 'A'), (10.000002, 30.0, 'B')]
+    """
     out: list[tuple[float, float, str]] = []
     for start, end, state in items:
         if out and abs(start - out[-1][1]) < tolerance:

@@ -45,7 +45,7 @@ from impep.models.observers import OBSERVER_KINDS
 if TYPE_CHECKING:
     from impep.experiments.protocol import Protocol as ExperimentProtocol
     from impep.experiments.responses import ResponseTimeline
-    from impep.experiments.runner import Trial, TrialStimulus
+    from impep.experiments.trials import Trial, TrialStimulus
 
 __all__ = [
     "Backend",
@@ -243,10 +243,10 @@ class ReplayBackend(BackendBase):
 
     def __init__(self, source_root: str | Path, participant: str, session: str, task: str):
         super().__init__()
-        from impep.experiments.data import Dataset, SessionRecorder
+        from impep.experiments.data import DatasetWriter, SessionRecorder
 
         self.source_root = Path(source_root)
-        recorder = SessionRecorder(Dataset(self.source_root), participant, session, task)
+        recorder = SessionRecorder(DatasetWriter(self.source_root), participant, session, task)
         rows = recorder.beh_rows()
         if not rows:
             raise DataError(f"no recorded trials of sub-{participant} ses-{session} "

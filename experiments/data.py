@@ -42,9 +42,9 @@ rows.
 Examples
 --------
 >>> import tempfile
->>> from impep.experiments.data import Dataset
+>>> from impep.experiments.data import DatasetWriter
 >>> root = tempfile.mkdtemp()
->>> dataset = Dataset(root)
+>>> dataset = DatasetWriter(root)
 >>> dataset.ensure()
 >>> dataset.add_participant("01", observer="bistable-coherence", observer_seed=7)
 >>> [row["participant_id"] for row in dataset.participants()]
@@ -78,7 +78,7 @@ from impep.analysis.schema import (
     format_row,
     header,
     names,
-    parse_row,
+    read_rows,
     read_utf8,
     run_file,
     session_dir,
@@ -90,7 +90,7 @@ from impep.models.errors import ConfigError, DataError, check_range
 from impep.models.files import atomic_write_bytes
 
 __all__ = [
-    "Dataset",
+    "DatasetWriter",
     "SessionRecorder",
     "RecoveryState",
     "atomic_write_text",
@@ -361,8 +361,9 @@ observer of models.observers with its parameters.
 """
 
 
-class Dataset:
-    """A BIDS dataset root that impep writes into.
+class DatasetWriter:
+    """A BIDS dataset root that impep writes into (read it with
+    :class:`impep.analysis.load.Dataset`, via :func:`impep.analysis.load.load_dataset`).
 
     Parameters
     ----------
@@ -448,17 +449,10 @@ class Dataset:
     def _read_participants(self) -> tuple[list[str], list[dict[str, Any]]]:
         if not self.participants_tsv.exists():
             return list(names(PARTICIPANTS_COLUMNS)), []
-        lines = read_utf8(self.participants_tsv).splitlines()
-        if not lines:
+        if self.participants_tsv.stat().st_size == 0:
             return list(names(PARTICIPANTS_COLUMNS)), []
-        header_names = lines[0].split("\t")
-        out = []
-        for number, line in enumerate(lines[1:], start=2):
-            try:
-                out.append(parse_row(PARTICIPANTS_COLUMNS, line.split("\t"), header_names))
-            except ValueError as exc:
-                raise DataError(str(exc), path=str(self.participants_tsv), line=number) from None
-        return header_names, out
+        return read_rows(self.participants_tsv, PARTICIPANTS_COLUMNS, strict_end=False,
+                         accept_crlf=True)
 
     def participant(self, label: str) -> dict[str, Any] | None:
         """The row of ``sub-<label>``, or None."""
@@ -736,7 +730,7 @@ class SessionRecorder:
 
     Parameters
     ----------
-    dataset : Dataset
+    dataset : DatasetWriter
         Where.
     participant, session, task : str
         BIDS labels (letters and digits).
@@ -752,7 +746,7 @@ class SessionRecorder:
         For an invalid label.
     """
 
-    def __init__(self, dataset: Dataset, participant: str, session: str, task: str, *,
+    def __init__(self, dataset: DatasetWriter, participant: str, session: str, task: str, *,
                  durable: bool = True):
         self.durable = bool(durable)
         self.dataset = dataset
@@ -1246,7 +1240,8 @@ class SessionRecorder:
         committed = self._committed_sizes()
         rows = []
         for path in sorted(self.run_files("beh.tsv"), key=run_number):
-            rows += _read_rows(path, BEH_COLUMNS, self._limit(path, committed))
+            rows += read_rows(path, BEH_COLUMNS, limit=self._limit(path, committed),
+                              strict_end=False)[1]
         return rows
 
     def events_rows(self, run: int) -> list[dict[str, Any]]:
@@ -1254,7 +1249,8 @@ class SessionRecorder:
         path = self.run_path(run, "events")
         if not path.exists():
             return []
-        return _read_rows(path, EVENTS_COLUMNS, self._limit(path, self._committed_sizes()))
+        return read_rows(path, EVENTS_COLUMNS, limit=self._limit(path, self._committed_sizes()),
+                         strict_end=False)[1]
 
     def _committed_sizes(self) -> dict[str, int] | None:
         if not self.journal_path.exists():
@@ -1284,26 +1280,4 @@ def _plain_row(row: Mapping[str, Any]) -> dict[str, Any]:
         elif value is not None and not isinstance(value, (str, int, float)):
             value = repr(value)
         out[str(key)] = value
-    return out
-
-
-def _read_rows(path: Path, columns, limit: int | None = None) -> list[dict[str, Any]]:
-    with open(path, "rb") as handle:
-        data = handle.read() if limit is None else handle.read(limit)
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise DataError(f"not UTF-8 text ({exc})", path=str(path)) from None
-    lines = text.split("\n")
-    if lines and lines[-1] == "":
-        lines.pop()
-    if not lines:
-        return []
-    header_names = lines[0].split("\t")
-    out = []
-    for number, line in enumerate(lines[1:], start=2):
-        try:
-            out.append(parse_row(columns, line.split("\t"), header_names))
-        except ValueError as exc:
-            raise DataError(str(exc), path=str(path), line=number) from None
     return out

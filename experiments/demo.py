@@ -83,12 +83,12 @@ STUDY_PROTOCOL = "context-visual-on-auditory"
 
 def _finished_sessions(data: Path) -> list[str]:
     """Labels of the participants whose demo-study session is finished (journal record)."""
-    from impep.experiments.data import Dataset, SessionRecorder
+    from impep.experiments.data import DatasetWriter, SessionRecorder
     from impep.experiments.protocol import load_protocol
 
     if not (data / "participants.tsv").is_file():
         return []
-    dataset, task = Dataset(data), load_protocol(STUDY_PROTOCOL).task
+    dataset, task = DatasetWriter(data), load_protocol(STUDY_PROTOCOL).task
     labels = [row["participant_id"][4:] for row in dataset.participants()]
     return [label for label in labels
             if SessionRecorder(dataset, label, "1", task).read_state().finished]

@@ -29,6 +29,14 @@ beside the free-viewing recordings of :mod:`impep.experiments.presentation.eyetr
     and the fixation's mean position ``x_coordinate``, ``y_coordinate``. Messages belong to
     every eye and are written into each eye's file.
 
+``..._run-<n>_events.tsv`` and ``..._run-<n>_events.json``
+    Only when the run has no events file yet (an import of a session impep did not run): the
+    tracker's messages as ``onset`` (s from the first sample), ``duration`` (n/a),
+    ``trial_type`` (``message``) and ``message``, with the screen in the sidecar's
+    ``StimulusPresentation`` -- the BIDS validator requires an events file with the screen
+    geometry beside on-screen gaze. :func:`impep.analysis.load.load_dataset` reads events only
+    with a ``_beh.tsv``, so this file changes nothing it loads.
+
 ``StartTime`` is 0 (the run clock starts at the first sample), or, with ``clock_offset_s``,
 the first sample's time on the session clock (``tracker time in s + offset``), which
 :func:`impep.analysis.load.load_dataset` adds to every ``time_s``.
@@ -49,7 +57,7 @@ import numpy as np
 
 from impep.analysis.schema import Column, beh_dir, check_label, encode_text, sidecar, stem
 from impep.analysis.tracker_log import EVENT_TYPES, EyeSamples, TrackerLog
-from impep.experiments.data import Dataset, atomic_write_text
+from impep.experiments.data import DatasetWriter, atomic_write_text
 from impep.models.errors import ConfigError, DataError
 from impep.models.files import atomic_write_bytes
 
@@ -148,6 +156,16 @@ def screen_fields(log: TrackerLog, options: ScreenOptions) -> dict[str, Any]:
                 raise ConfigError("ScreenSize needs the height: give --screen-height-cm H "
                                   "or --screen-resolution WIDTHxHEIGHT")
             height = options.width_cm * resolution[1] / resolution[0]
+        elif resolution is not None:
+            size_aspect = options.width_cm / height
+            pixel_aspect = resolution[0] / resolution[1]
+            if abs(size_aspect / pixel_aspect - 1.0) > 0.02:
+                where = log.screen_resolution_source or "--screen-resolution"
+                raise ConfigError(
+                    f"mismatched screen geometry: --screen-width-cm {options.width_cm:g} x "
+                    f"--screen-height-cm {height:g} is {size_aspect:.3f}:1 but the "
+                    f"ScreenResolution {resolution[0]}x{resolution[1]} ({where}) is "
+                    f"{pixel_aspect:.3f}:1 (square pixels); correct one of them")
         out["ScreenSize"] = [options.width_cm / 100.0, height / 100.0]
     if options.distance_cm is not None:
         out["ScreenDistance"] = options.distance_cm / 100.0
@@ -192,13 +210,19 @@ def import_tracker_log(log: TrackerLog, root: str | Path, participant: str, sess
                                 path=str(path))
             targets.append(path)
     payloads = _payloads(log, task, labels, screen_info, clock_offset_s)
-    Dataset(root).add_participant(participant)
+    events_path = folder / f"{base}_events.tsv"
+    if not events_path.exists():
+        targets += [events_path, folder / f"{base}_events.json"]
+        payloads.update(_run_events(log, task, screen_info))
+    DatasetWriter(root).add_participant(participant)
     result = ImportResult(events=log.event_counts(), unknown_lines=dict(log.unknown_lines))
     for label, recording in zip(labels, log.recordings, strict=True):
         result.samples[label] = recording.n_samples
         result.invalid[label] = recording.n_invalid
     for path in targets:
         data = payloads[path.name.removeprefix(base + "_")]
+        if path.suffix == ".tsv":
+            data = data.encode("utf-8")
         if path.suffix == ".json":
             atomic_write_text(path, data)
         else:
@@ -211,20 +235,56 @@ def _labels(recordings: Sequence[EyeSamples]) -> list[str]:
     return [f"eye{index}" for index in range(1, len(recordings) + 1)]
 
 
-def _cells(values: np.ndarray) -> list[str]:
-    """The shortest exact text of each value (``n/a`` for NaN); integers as integers."""
+def _cells(values: np.ndarray) -> np.ndarray:
+    """The shortest exact text of each value (``n/a`` for NaN); integers as integers.
+
+    Values with at most three decimals (the trackers' own precision: EyeLink's 0.1 px, Tobii's
+    integer μs) are formatted by NumPy from their scaled integers -- ``float(text)`` is then
+    the value itself, as the decimal was parsed -- and others by ``repr`` (the shortest text
+    that reads back to the same float).
+    """
     values = np.asarray(values)
     if values.dtype.kind in "iu":
-        return [str(v) for v in values.tolist()]
-    out = []
-    for v in values.tolist():
-        if v != v:
-            out.append("n/a")
-        elif v.is_integer() and abs(v) < 1e15:
-            out.append(str(int(v)))
-        else:
-            out.append(repr(v))
-    return out
+        return values.astype(str)
+    v = values.astype(float)
+    finite = np.isfinite(v)
+    text = None
+    if not finite.any():
+        text = np.full(len(v), "n/a", dtype="<U3")
+    elif np.abs(v[finite]).max() < 1e15:
+        for decimals in range(4):
+            scale = 10.0 ** decimals
+            scaled = np.round(v[finite] * scale)
+            if np.abs(scaled).max() < 2 ** 53 and np.array_equal(scaled / scale, v[finite]):
+                ints = np.zeros(len(v), dtype=np.int64)
+                ints[finite] = scaled.astype(np.int64)
+                text = _decimal_text(ints, decimals)
+                break
+    if text is None:
+        text = np.array([repr(x) for x in v.tolist()])
+    return np.where(finite, text, "n/a")
+
+
+def _decimal_text(ints: np.ndarray, decimals: int) -> np.ndarray:
+    """``ints / 10**decimals`` as decimal text (``-12.5`` from -125 and 1)."""
+    if decimals == 0:
+        return ints.astype(str)
+    magnitude = np.abs(ints)
+    unit = 10 ** decimals
+    whole = (magnitude // unit).astype(str)
+    fraction = np.strings.zfill((magnitude % unit).astype(str), decimals)
+    text = np.strings.add(np.strings.add(whole, "."), fraction)
+    return np.where(ints < 0, np.strings.add("-", text), text)
+
+
+def _rows(columns: Sequence[np.ndarray]) -> str:
+    """Tab-separated lines of the columns' texts (each line with its newline)."""
+    if not len(columns[0]):
+        return ""
+    joined = np.asarray(columns[0], dtype=str)
+    for column in columns[1:]:
+        joined = np.strings.add(np.strings.add(joined, "\t"), np.asarray(column, dtype=str))
+    return "\n".join(joined.tolist()) + "\n"
 
 
 def _cell(value: Any) -> str:
@@ -246,7 +306,9 @@ def _text(value: str | None) -> str:
 
 
 def _gzip(text: str) -> bytes:
-    return gzip.compress(text.encode("utf-8"), compresslevel=6, mtime=0)
+    """One gzip member (the validator refuses multi-member files); level 1: an hour at
+    1000 Hz compresses in seconds, about a quarter larger than at level 6."""
+    return gzip.compress(text.encode("utf-8"), compresslevel=1, mtime=0)
 
 
 def _sample_columns(log: TrackerLog, recording: EyeSamples) -> list[Column]:
@@ -308,6 +370,36 @@ def _imported_from(log: TrackerLog, clock_offset_s: float | None) -> dict[str, A
     return out
 
 
+_RUN_EVENTS_COLUMNS = (
+    Column("onset", "float", "Time of the tracker's message, s from the recording's first "
+           "sample.", unit="s", nullable=False),
+    Column("duration", "float", "n/a: messages are points in time.", unit="s"),
+    Column("trial_type", "str", "Kind of event.", levels={"message": EVENT_TYPES["message"]}),
+    Column("message", "str", "The message's text."),
+)
+
+
+def _run_events(log: TrackerLog, task: str, screen_info: dict[str, Any]) -> dict[str, Any]:
+    """``events.tsv`` / ``events.json`` of the run (module docstring)."""
+    first = log.recordings[0].timestamp[0] if log.recordings[0].n_samples else 0
+    scale = _SCALE[log.timestamp_unit]
+    rows = []
+    for event in log.events:
+        if event.trial_type == "message":
+            onset = (event.onset - first) * scale
+            rows.append(f"{onset:.6f}\tn/a\tmessage\t{_text(event.message)}\n")
+    presentation = {key: screen_info[key] for key in ("ScreenDistance", "ScreenOrigin",
+                                                      "ScreenResolution", "ScreenSize")
+                    if key in screen_info}
+    extra: dict[str, Any] = {"TaskName": task}
+    if presentation:
+        extra["StimulusPresentation"] = presentation
+    header = "\t".join(c.name for c in _RUN_EVENTS_COLUMNS) + "\n"
+    return {"events.tsv": header + "".join(rows),
+            "events.json": json.dumps(sidecar(_RUN_EVENTS_COLUMNS, extra=extra), indent=2)
+            + "\n"}
+
+
 def _payloads(log: TrackerLog, task: str, labels: Sequence[str],
               screen_info: dict[str, Any], clock_offset_s: float | None) -> dict[str, Any]:
     """File suffix (``recording-eye1_physio.tsv.gz``...) -> its bytes or JSON text."""
@@ -320,9 +412,7 @@ def _payloads(log: TrackerLog, task: str, labels: Sequence[str],
         if recording.pupil is not None:
             series.append(recording.pupil)
         series.extend(recording.extra.values())
-        cells = [_cells(s) for s in series]
-        text = "".join("\t".join(row) + "\n" for row in zip(*cells, strict=True))
-        out[f"recording-{label}_physio.tsv.gz"] = _gzip(text)
+        out[f"recording-{label}_physio.tsv.gz"] = _gzip(_rows([_cells(s) for s in series]))
         start = 0.0
         if clock_offset_s is not None and recording.n_samples:
             start = float(recording.timestamp[0]) * _SCALE[log.timestamp_unit] + clock_offset_s

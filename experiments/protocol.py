@@ -68,7 +68,13 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError
 
-from impep.analysis.schema import AUDIO_MOTIONS, VISUAL_DIRECTIONS, check_label
+from impep.analysis.schema import (
+    AUDIO_MOTIONS,
+    VISUAL_DIRECTIONS,
+    check_label,
+    format_orientation,
+    parse_orientation,
+)
 from impep.models.errors import ConfigError, ProtocolError
 
 __all__ = [
@@ -100,7 +106,6 @@ __all__ = [
 ]
 
 FACTOR_NAMES = ("orientation", "visual_direction", "audio_motion")
-_ORIENTATION = re.compile(r"^\s*([+-]?\d+(?:\.\d+)?)\s*/\s*([+-]?\d+(?:\.\d+)?)\s*$")
 _KEY = re.compile(r"^([a-z0-9]|space|left|right|up|down|lshift|rshift|lctrl|rctrl)$")
 
 
@@ -323,39 +328,6 @@ class Protocol(_Model):
 
 # --------------------------------------------------------------------------------------------
 # Orientation levels
-
-
-def parse_orientation(level: str) -> tuple[float, float]:
-    """The two grating orientations of a level ``"a/b"``, deg.
-
-    Raises
-    ------
-    ConfigError
-        When the level is not two numbers in [-90, 90] separated by ``/``.
-
-    Examples
-    --------
-    >>> parse_orientation("-45/+45"), parse_orientation("-23/+45")
-    ((-45.0, 45.0), (-23.0, 45.0))
-    """
-    match = _ORIENTATION.match(str(level))
-    if not match:
-        raise ConfigError(f"orientation level must be 'a/b' with two angles in degrees "
-                          f"(e.g. '-45/+45', '-23/+45'), got {level!r}")
-    a, b = float(match.group(1)), float(match.group(2))
-    for angle in (a, b):
-        if not -90.0 <= angle <= 90.0:
-            raise ConfigError(f"orientation angles must be in [-90, 90] deg, got {level!r}")
-    return a, b
-
-
-def format_orientation(a: float, b: float) -> str:
-    """The level text of an orientation pair (``format_orientation(-45, 45) == "-45/+45"``)."""
-    def one(x: float) -> str:
-        text = f"{x:+.1f}".rstrip("0").rstrip(".")
-        return "0" if text in ("+0", "-0") else text
-
-    return f"{one(a)}/{one(b)}"
 
 
 # --------------------------------------------------------------------------------------------

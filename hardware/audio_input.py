@@ -11,16 +11,22 @@ so nothing is lost while the consumer is busy.
 
 Timestamps: each buffer's ``t`` is the host (monotonic) time of its first sample, from
 PortAudio's ADC time of the buffer mapped onto the host clock (the offset between the
-stream's clock and the host's is measured when the stream starts); where the host API reports
-no ADC time, the callback's arrival time minus the buffer duration is used.
+stream's clock and the host's is measured when the stream starts, from a bracketed reading);
+where the host API reports no ADC time, the callback's arrival time minus the buffer duration is
+used. Through PulseAudio (ALSA's ``pulse`` device) the ADC times are PulseAudio's latency
+estimates: they settle during the first second of a stream and then agree with the
+output's DAC times to within a few ms (``tests/hardware/test_audio_input.py`` measures it on
+a null sink's monitor).
 
 Faults: PortAudio not installed (``OSError`` when :mod:`sounddevice` is imported), no such
 device, or an unsupported rate give a clear :class:`impep.models.errors.DeviceError` (PortAudio's
 error code kept). Input overflows reported by PortAudio are counted per buffer
 (``AudioBuffer.overflows``) and in ``stats.overflows``; a queue that fills up (the consumer
 stopped reading for longer than ``max_queue_s``) drops the oldest buffer and counts it as
-skipped. A stream that ends (device unplugged) makes :meth:`~SounddeviceInput.read` return
-the buffers still queued, then raise.
+skipped. PulseAudio buffers seconds of input for a stalled client and does not report an
+overrun to PortAudio, so there a stall shows as late buffers, not as overflows. A stream that
+ends (device unplugged) makes :meth:`~SounddeviceInput.read` return the buffers still queued,
+then raise.
 
 Examples
 --------
@@ -156,7 +162,9 @@ class SounddeviceInput:
         except (ValueError, sd.PortAudioError) as exc:
             raise as_device_error(exc, device=self._name(), action=(
                 f"record {n_channels} channels at {self.fs:g} Hz")) from None
-        self._offset = self.clock.now() - float(stream.time)
+        before = self.clock.now()
+        stream_now = float(stream.time)
+        self._offset = (before + self.clock.now()) / 2 - stream_now
         self._stream = stream
         self._ended = None
         name = info.get("name", "") if isinstance(info, dict) else getattr(info, "name", "")

@@ -2,7 +2,8 @@
 
 The joint entropy ``H(c)`` of each cell's state ``(O_C, V_C)`` (eq. 4.1), its first-order
 gradient (eq. 4.2), the frontier cells (the last non-occluded, close-to-empty cell of every
-direction), the uncertainty-based interest ``U_C`` (eq. 4.3) and the gaze direction that it
+direction, close-to-empty meaning below 0.5 by :data:`FRONTIER_TOLERANCE`), the uncertainty-based
+interest ``U_C`` (eq. 4.3) and the gaze direction that it
 selects, with ties broken toward the current heading.
 
 Every function is pure and ``jax.jit``-compiled (``cfg`` is static); inputs may be traced, so
@@ -44,12 +45,25 @@ __all__ = [
     "frontier",
     "gaze_target",
     "uncertainty_interest",
+    "FRONTIER_TOLERANCE",
     "TIE_TOLERANCE",
 ]
 
 #: Relative tolerance under which two values of ``U_C`` count as the same maximum in
 #: :func:`gaze_target` (float32 sums of equal terms can differ in the last bits).
 TIE_TOLERANCE = 1e-6
+
+#: How far below 0.5 ``P(O = 1)`` must be for a cell to count as "close-to-empty" in the
+#: frontier rule (sec. 4.1, step 1: ``P([O_C = 1] | [C = c]) < .5``): ``P < 0.5 - tolerance``.
+#: A cell nothing has been observed about keeps ``P = 0.5`` only in exact arithmetic: the weak
+#: evidence of every binaural look (a source's likelihood lowers ``P(O)`` slightly in every
+#: other direction) and the prediction move unobserved cells to 0.4996-0.49998 within 30
+#: steps and by up to about 4e-3 in a 20-s session, which the strict ``< .5`` reads as "seen
+#: empty", putting a frontier at the far end of every unexplored direction. A frontier is
+#: where known-empty space meets the unknown (Rocha et al. 2005), so cells within this
+#: tolerance of 0.5 are unknown; vision's free-space evidence (``P_Empty = 0.9``) takes a cell
+#: seen empty below 0.3 in one frame. 0 restores the strict rule.
+FRONTIER_TOLERANCE = 0.01
 
 
 def entropy(state: BVMState) -> jax.Array:
@@ -110,13 +124,23 @@ def entropy_gradient(cfg: BVMConfig, entropy_map) -> tuple[jax.Array, jax.Array]
     return _gradient_jit(cfg, jnp.asarray(entropy_map, jnp.float32))
 
 
-def frontier(cfg: BVMConfig, state: BVMState) -> jax.Array:
+def frontier(cfg: BVMConfig, state: BVMState,
+             tolerance: float = FRONTIER_TOLERANCE) -> jax.Array:
     """Frontier cells ``F`` (sec. 4.1, step 1; Rocha et al. 2005).
 
-    Along each direction ``(i, j)``, walking outward from ``k = 0``: the last cell with
-    ``P(O = 1) < 0.5`` before the first cell with ``P(O = 1) >= 0.5`` (the last
-    non-occluded, close-to-empty cell), or the farthest cell when no cell of that direction
-    is occupied. A direction whose nearest cell is occupied has no frontier cell.
+    Along each direction ``(i, j)``, walking outward from ``k = 0``: the last close-to-empty
+    cell (``P(O = 1) < 0.5 - tolerance``) before the first cell that is not (occupied, or
+    unknown: within ``tolerance`` of 0.5) -- the last non-occluded, close-to-empty cell, where
+    known-empty space meets the occupied or the unknown -- or the farthest cell when every
+    cell of that direction is close-to-empty. A direction whose nearest cell is not
+    close-to-empty (occupied, or never observed) has no frontier cell.
+
+    Parameters
+    ----------
+    cfg : BVMConfig
+    state : BVMState
+    tolerance : float
+        :data:`FRONTIER_TOLERANCE` by default; in [0, 0.5[.
 
     Returns
     -------
@@ -124,17 +148,19 @@ def frontier(cfg: BVMConfig, state: BVMState) -> jax.Array:
         At most one True per direction.
     """
     _check_state(state, cfg)
-    return _frontier_jit(cfg, state)
+    return _frontier_jit(cfg, state, _check_tolerance(tolerance))
 
 
-def uncertainty_interest(cfg: BVMConfig, state: BVMState) -> jax.Array:
+def uncertainty_interest(cfg: BVMConfig, state: BVMState,
+                         tolerance: float = FRONTIER_TOLERANCE) -> jax.Array:
     """Uncertainty-based interest ``U_C`` (eq. 4.3).
 
     ``U_C = (1 - P(O_C = 1)) ||grad H(C)|| / max ||grad H||`` on frontier cells, 0 elsewhere.
     The thesis leaves the set of the maximum open; here it is the frontier (the only cells
     where ``U_C`` is defined), so the most interesting frontier cell of an empty map scores
     ``1 - P(O = 1)`` and a steep entropy step behind an occupied surface cannot shrink it.
-    All zeros (never NaN) when no frontier cell has a non-zero gradient.
+    All zeros (never NaN) when no frontier cell has a non-zero gradient. ``tolerance`` is the
+    frontier's (:func:`frontier`).
 
     Returns
     -------
@@ -145,10 +171,11 @@ def uncertainty_interest(cfg: BVMConfig, state: BVMState) -> jax.Array:
     Ferreira (2010), sec. 4.1, eqs 4.1-4.3; Rocha, Dias and Carvalho (2005).
     """
     _check_state(state, cfg)
-    return _interest_jit(cfg, state)
+    return _interest_jit(cfg, state, _check_tolerance(tolerance))
 
 
-def gaze_target(cfg: BVMConfig, state: BVMState, heading) -> tuple[jax.Array, jax.Array]:
+def gaze_target(cfg: BVMConfig, state: BVMState, heading,
+                tolerance: float = FRONTIER_TOLERANCE) -> tuple[jax.Array, jax.Array]:
     """Gaze direction of active exploration (sec. 4.1, steps 2-3, Fig. 4.1).
 
     The cell ``c_s = argmax U_C`` (:func:`uncertainty_interest`); when several cells share
@@ -164,6 +191,8 @@ def gaze_target(cfg: BVMConfig, state: BVMState, heading) -> tuple[jax.Array, ja
         The current BVM estimate.
     heading : pair of float
         Current gaze direction ``(theta, phi)``, radians, egocentric frame. May be traced.
+    tolerance : float
+        The frontier's (:func:`frontier`).
 
     Returns
     -------
@@ -181,7 +210,7 @@ def gaze_target(cfg: BVMConfig, state: BVMState, heading) -> tuple[jax.Array, ja
         if values is None or values.shape != (2,) or not np.all(np.isfinite(values)):
             raise ConfigError(f"heading must be a pair of finite angles (theta, phi) in "
                               f"radians, got {heading!r}")
-    return _gaze_jit(cfg, state, jnp.asarray(heading, jnp.float32))
+    return _gaze_jit(cfg, state, jnp.asarray(heading, jnp.float32), _check_tolerance(tolerance))
 
 
 # --------------------------------------------------------------------------- checking
@@ -200,6 +229,18 @@ def _check_state(state, cfg: BVMConfig | None = None) -> None:
             raise ConfigError(f"cfg must be a BVMConfig, got {type(cfg).__name__}")
         if state.shape != cfg.shape:
             raise ConfigError(f"state has grid shape {state.shape}, but cfg has {cfg.shape}")
+
+
+def _check_tolerance(tolerance):
+    if isinstance(tolerance, jax.core.Tracer):
+        return tolerance
+    try:
+        value = float(tolerance)
+    except (TypeError, ValueError):
+        raise ConfigError(f"tolerance must be a number in [0, 0.5[, got {tolerance!r}") from None
+    if not 0.0 <= value < 0.5:
+        raise ConfigError(f"tolerance must be in [0, 0.5[, got {tolerance!r}")
+    return jnp.float32(value)
 
 
 def _check_map(cfg: BVMConfig, value, name: str) -> None:
@@ -244,22 +285,22 @@ def _occupancy(state: BVMState) -> jax.Array:
     return _from_planes(state.occupied_planes[-1:], state.shape)[..., 0]
 
 
-def _frontier_from_occupancy(p_occupied: jax.Array) -> jax.Array:
+def _frontier_from_occupancy(p_occupied: jax.Array, tolerance) -> jax.Array:
     n = p_occupied.shape[0]
-    occupied = p_occupied >= 0.5
-    first_occupied = jnp.where(occupied.any(axis=0), jnp.argmax(occupied, axis=0), n)
-    last_free = first_occupied - 1                                  # -1: no frontier cell
+    ends = p_occupied >= 0.5 - tolerance          # occupied or unknown: not close-to-empty
+    first_end = jnp.where(ends.any(axis=0), jnp.argmax(ends, axis=0), n)
+    last_free = first_end - 1                                       # -1: no frontier cell
     return jnp.arange(n)[:, None, None] == last_free[None]
 
 
-def _frontier(cfg: BVMConfig, state: BVMState) -> jax.Array:
+def _frontier(cfg: BVMConfig, state: BVMState, tolerance) -> jax.Array:
     del cfg
-    return _frontier_from_occupancy(_occupancy(state))
+    return _frontier_from_occupancy(_occupancy(state), tolerance)
 
 
-def _interest(cfg: BVMConfig, state: BVMState) -> jax.Array:
+def _interest(cfg: BVMConfig, state: BVMState, tolerance) -> jax.Array:
     p_occupied = _occupancy(state)
-    cells = _frontier_from_occupancy(p_occupied)
+    cells = _frontier_from_occupancy(p_occupied, tolerance)
     _, magnitude = _gradient(cfg, _entropy(state))
     on_frontier = jnp.where(cells, magnitude, 0.0)
     largest = jnp.max(on_frontier)
@@ -267,8 +308,8 @@ def _interest(cfg: BVMConfig, state: BVMState) -> jax.Array:
     return jnp.where(cells, (1.0 - p_occupied) * on_frontier * scale, 0.0)
 
 
-def _gaze(cfg: BVMConfig, state: BVMState, heading: jax.Array):
-    interest = _interest(cfg, state)
+def _gaze(cfg: BVMConfig, state: BVMState, heading: jax.Array, tolerance):
+    interest = _interest(cfg, state, tolerance)
     best = jnp.max(interest)
     tied = interest >= best - TIE_TOLERANCE * best
     n, t, p = cfg.shape

@@ -29,6 +29,7 @@ Examples
 
 from __future__ import annotations
 
+import math
 import types
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -48,19 +49,35 @@ __all__ = [
     "HierarchyParams",
     "PRESETS",
     "CLIP",
+    "IOR_UNIT_DEG",
     "UNIFORM",
     "beta_log_density",
     "dominant_level",
     "gaze_from_posterior",
     "gaze_log_posterior",
     "gaze_sequence_loglik",
+    "ior_active_distance",
     "ior_distance",
     "ior_map",
+    "level_cap_nats",
     "level_log_densities",
+    "random_tie_break",
 ]
 
-#: Values of U, Q and R are clipped to ``[CLIP, 1 - CLIP]`` so Beta(1, 0.01) stays finite.
+#: Default clip of every level: its variable (U, Q or R) is clipped to ``[CLIP, 1 - CLIP]``
+#: before its Beta density, so Beta(1, 0.01) stays finite. The clip caps how hard a level can
+#: pull (:func:`level_cap_nats`: auditory saliency at 9.07 nats at ``Q = 1``, exploration at
+#: 1.02 nats at ``U = 1``, 1.1 nats above ``U = 0``) and, for the inhibition of return, how far
+#: its effect reaches (:func:`ior_active_distance`: 19.9 units of :data:`IOR_UNIT_DEG`).
+#: Per level it is :attr:`HierarchyParams.clip`. The thesis gives no value; it says only that
+#: ``R_C`` ranges "from 1 to values close to 0" (sec. 5.3.3).
 CLIP = 1e-6
+
+#: The unit of ``d_IoR`` (eq. 5.4), degrees of arc between two gaze directions: one azimuth
+#: cell of the thesis's map (sec. 5.3.4: N = 10, ``Delta theta = 1 deg``, ``Delta phi = 2 deg``),
+#: so that ``R_C`` halves with every degree away from the previous fixation whatever the
+#: map's resolution.
+IOR_UNIT_DEG = 1.0
 
 #: Built-in saliency properties of sec. 5.3 and their Fig. 5.7 baseline parameters.
 _BASELINE_SALIENCY = {"auditory": (1.0, 0.01), "face": (1.0, 0.6), "optical_flow": (1.0, 0.85)}
@@ -131,6 +148,13 @@ class HierarchyParams:
         properties can be added by name (scalability).
     ior : Beta
         Likelihood of the inhibition of return ``R_C`` (``pi_C``); baseline ``Beta(0.8, 1)``.
+    clip : mapping of str to float
+        Per-level clip ``eps`` in ]0, 0.5[: the level's variable is clipped to
+        ``[eps, 1 - eps]`` before its Beta density, which caps the level's pull
+        (:meth:`cap_nats`) and, for ``"ior"``, the reach of the inhibition
+        (:func:`ior_active_distance`). Levels not named use :data:`CLIP` (1e-6, the
+        thesis-faithful default that every session of sec. 5.4 runs with). Static: part of the
+        pytree's structure, not a fitted leaf.
 
     Examples
     --------
@@ -141,11 +165,16 @@ class HierarchyParams:
     True
     >>> sorted(p.with_saliency("colour", 1.0, 0.5).saliency)
     ['auditory', 'colour', 'face', 'optical_flow']
+    >>> round(p.cap_nats("auditory"), 2), round(p.cap_nats("exploration"), 2)
+    (9.07, 1.02)
+    >>> p.with_clip(ior=1e-3).clip_of("ior"), p.clip_of("ior")
+    (0.001, 1e-06)
     """
 
     exploration: Beta = field(default_factory=lambda: Beta(1.0, 0.92))
     saliency: Mapping[str, Beta] = field(default_factory=_baseline_saliency)
     ior: Beta = field(default_factory=lambda: Beta(0.8, 1.0))
+    clip: Mapping[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         for name in ("exploration", "ior"):
@@ -160,6 +189,21 @@ class HierarchyParams:
             if not isinstance(value, Beta):
                 raise ConfigError(f"saliency[{name!r}] must be a Beta(alpha, beta), got {value!r}")
         object.__setattr__(self, "saliency", types.MappingProxyType(dict(sorted(items.items()))))
+        clips = {}
+        for name, value in dict(self.clip).items():
+            if name not in self.levels:
+                raise ConfigError(f"clip names an unknown level {name!r}; known: "
+                                  f"{list(self.levels)}")
+            try:
+                value = float(value)
+            except (TypeError, ValueError):
+                raise ConfigError(f"clip[{name!r}] must be a number in ]0, 0.5[, got "
+                                  f"{value!r}") from None
+            if not 0.0 < value < 0.5:
+                raise ConfigError(f"clip[{name!r}] must be in ]0, 0.5[, got {value!r}")
+            if value != CLIP:
+                clips[name] = value
+        object.__setattr__(self, "clip", types.MappingProxyType(dict(sorted(clips.items()))))
 
     # ------------------------------------------------------------------------------ levels
     @property
@@ -177,12 +221,32 @@ class HierarchyParams:
             return self.saliency[name]
         raise ConfigError(f"unknown hierarchy level {name!r}; known: {list(self.levels)}")
 
+    def clip_of(self, name: str) -> float:
+        """The clip of level ``name`` (:attr:`clip`, else :data:`CLIP`)."""
+        self.level(name)  # validates the name
+        return float(self.clip.get(name, CLIP))
+
+    def with_clip(self, **clips: float) -> HierarchyParams:
+        """A copy with the clips of the named levels set (``with_clip(ior=1e-3)``)."""
+        return HierarchyParams(**{**self._fields(), "clip": {**self.clip, **clips}})
+
+    def cap_nats(self, name: str) -> float:
+        """The most level ``name`` can add to one cell's log-posterior, nats (its cap).
+
+        The largest Beta log-density over ``[clip, 1 - clip]``: a density that diverges at 0
+        or 1 (``alpha < 1`` or ``beta < 1``) is capped there by the clip. For the Fig. 5.7
+        baseline: auditory 9.07 nats at ``Q = 1``, face 5.01, optical flow 1.91, exploration
+        1.02 at ``U = 1`` (1.1 above ``U = 0``), inhibition of return 2.54 at ``R = clip``.
+        """
+        return level_cap_nats(self.level(name), self.clip_of(name))
+
     def replace_level(self, name: str, value: Beta) -> HierarchyParams:
         """A copy with level ``name`` set to ``value`` (parameters can change between steps)."""
         self.level(name)  # validates the name
         if name in ("exploration", "ior"):
             return HierarchyParams(**{**self._fields(), name: value})
-        return HierarchyParams(self.exploration, {**self.saliency, name: value}, self.ior)
+        return HierarchyParams(self.exploration, {**self.saliency, name: value}, self.ior,
+                               self.clip)
 
     def switch_off(self, *names: str) -> HierarchyParams:
         """A copy with the named levels replaced by the uniform distribution."""
@@ -200,7 +264,7 @@ class HierarchyParams:
     def with_saliency(self, name: str, alpha: float, beta: float) -> HierarchyParams:
         """A copy with saliency property ``name`` added or replaced (scalability)."""
         return HierarchyParams(self.exploration, {**self.saliency, name: Beta(alpha, beta)},
-                               self.ior)
+                               self.ior, self.clip)
 
     @staticmethod
     def preset(name: str) -> HierarchyParams:
@@ -208,7 +272,8 @@ class HierarchyParams:
         return _preset(name)
 
     def _fields(self) -> dict[str, Any]:
-        return {"exploration": self.exploration, "saliency": self.saliency, "ior": self.ior}
+        return {"exploration": self.exploration, "saliency": self.saliency, "ior": self.ior,
+                "clip": self.clip}
 
     # ------------------------------------------------------------------ vector form (fits)
     def to_vector(self, levels: tuple[str, ...] | None = None) -> np.ndarray:
@@ -231,15 +296,18 @@ class HierarchyParams:
     # ---------------------------------------------------------------------------- pytree
     def tree_flatten(self):
         names = tuple(self.saliency)
-        return (self.exploration, self.ior, *(self.saliency[n] for n in names)), names
+        return ((self.exploration, self.ior, *(self.saliency[n] for n in names)),
+                (names, tuple(self.clip.items())))
 
     @classmethod
-    def tree_unflatten(cls, names, children):
+    def tree_unflatten(cls, aux, children):
+        names, clips = aux
         obj = object.__new__(cls)
         object.__setattr__(obj, "exploration", children[0])
         object.__setattr__(obj, "ior", children[1])
         object.__setattr__(obj, "saliency",
                            types.MappingProxyType(dict(zip(names, children[2:], strict=True))))
+        object.__setattr__(obj, "clip", types.MappingProxyType(dict(clips)))
         return obj
 
 
@@ -265,21 +333,48 @@ PRESETS: tuple[str, ...] = ("baseline", "swapped", "exploration-only", "optical-
 
 
 # ------------------------------------------------------------------------------ densities
-def beta_log_density(x, dist: Beta):
-    """Log-density of ``Beta(alpha, beta)`` at ``x`` clipped to ``[CLIP, 1 - CLIP]``.
+def beta_log_density(x, dist: Beta, clip: float = CLIP):
+    """Log-density of ``Beta(alpha, beta)`` at ``x`` clipped to ``[clip, 1 - clip]``.
 
     ``(alpha - 1) log x + (beta - 1) log(1 - x) - log B(alpha, beta)``; exactly 0 for the
     uniform Beta(1, 1). ``x`` and ``1 - x`` are clipped separately, so that ``1 - x`` near 1 keeps
     its float32 precision (``1 - 1e-6`` itself is not representable in float32).
+
+    Examples
+    --------
+    >>> round(float(beta_log_density(1.0, Beta(1.0, 0.01))), 3)   # 0.99 ln 1e6 - ln 100
+    9.072
     """
     x = jnp.asarray(x, dtype=jnp.float32)
-    log_x = jnp.log(jnp.clip(x, CLIP, 1.0 - CLIP))
-    log_1mx = jnp.log(jnp.clip(1.0 - x, CLIP, 1.0 - CLIP))
+    log_x = jnp.log(jnp.clip(x, clip, 1.0 - clip))
+    log_1mx = jnp.log(jnp.clip(1.0 - x, clip, 1.0 - clip))
     a = jnp.asarray(dist.alpha, dtype=jnp.float32)
     b = jnp.asarray(dist.beta, dtype=jnp.float32)
     uniform = (a == 1.0) & (b == 1.0)
     log_norm = jnp.where(uniform, 0.0, betaln(a, b))  # float32 betaln(1, 1) is 1e-6, not 0
     return (a - 1.0) * log_x + (b - 1.0) * log_1mx - log_norm
+
+
+def level_cap_nats(dist: Beta, clip: float = CLIP) -> float:
+    """The largest log-density of ``dist`` over ``[clip, 1 - clip]``, nats (a level's cap).
+
+    Computed in float64 at both clipped ends and, for ``alpha, beta > 1``, at the mode.
+    Exactly 0 for the uniform Beta(1, 1).
+
+    Examples
+    --------
+    >>> round(level_cap_nats(Beta(1.0, 0.01)), 2), round(level_cap_nats(Beta(0.8, 1.0)), 2)
+    (9.07, 2.54)
+    """
+    a, b = float(dist.alpha), float(dist.beta)
+    if a == 1.0 and b == 1.0:
+        return 0.0
+    log_norm = math.lgamma(a) + math.lgamma(b) - math.lgamma(a + b)
+    points = [clip, 1.0 - clip]
+    if a > 1.0 and b > 1.0:
+        points.append((a - 1.0) / (a + b - 2.0))
+    values = [(a - 1.0) * math.log(x) + (b - 1.0) * math.log1p(-x) - log_norm for x in points]
+    return float(max(values))
 
 
 def _check_maps(params: HierarchyParams, U, Q: Mapping[str, Any], R) -> None:
@@ -297,11 +392,11 @@ def _check_maps(params: HierarchyParams, U, Q: Mapping[str, Any], R) -> None:
 
 @jax.jit
 def _level_log_densities(params: HierarchyParams, U, Q: Mapping[str, Any], R):
-    out = {"exploration": beta_log_density(U, params.exploration)}
+    out = {"exploration": beta_log_density(U, params.exploration, params.clip_of("exploration"))}
     for name in params.saliency:
         if name in Q:
-            out[name] = beta_log_density(Q[name], params.saliency[name])
-    out["ior"] = beta_log_density(R, params.ior)
+            out[name] = beta_log_density(Q[name], params.saliency[name], params.clip_of(name))
+    out["ior"] = beta_log_density(R, params.ior, params.clip_of("ior"))
     return out
 
 
@@ -347,8 +442,9 @@ def gaze_log_posterior(params: HierarchyParams, U, Q: Mapping[str, Any], R):
     Returns
     -------
     jax.Array, float32, shape of ``U``
-        The sum of the Beta log-densities of ``U_C``, each ``Q_C^i`` and ``R_C``, values clipped
-        to ``[1e-6, 1 - 1e-6]``.
+        The sum of the Beta log-densities of ``U_C``, each ``Q_C^i`` and ``R_C``, each value
+        clipped to its level's ``[clip, 1 - clip]`` (:attr:`HierarchyParams.clip`, default
+        1e-6).
     """
     _check_maps(params, U, Q, R)
     return _gaze_log_posterior(params, U, dict(Q), R)
@@ -374,13 +470,19 @@ def gaze_from_posterior(cfg: BVMConfig, log_posterior):
 
 
 # ----------------------------------------------------------------------- inhibition of return
-def ior_distance(cfg: BVMConfig, previous_gaze) -> np.ndarray:
-    """Distance ``d_IoR`` in log-spherical index space from ``previous_gaze`` to every cell.
+def ior_distance(cfg: BVMConfig, previous_gaze, unit_deg: float = IOR_UNIT_DEG) -> np.ndarray:
+    """Distance ``d_IoR`` from the direction of ``previous_gaze`` to every cell (eq. 5.4).
 
-    The distance is Euclidean over the three cell indices ``(k, i, j)`` in units of one cell:
-    ``sqrt(dk^2 + di^2 + dj^2)``, with ``di`` the shorter way round on a 360-degree map. A unit
-    step in any index is one step of the partition of eq. 2.10 (one log-distance partition,
-    ``d_theta`` or ``d_phi``), which is the natural metric of the space Y in which ``G`` lives.
+    The thesis defines ``d_IoR`` as "the distance in Y between ``G^{t-1}`` and each ``C``"
+    (sec. 5.3.3) without a metric. Read here as the **great-circle angle between the cells'
+    centre directions**, in units of ``unit_deg`` (:data:`IOR_UNIT_DEG`, 1 degree):
+
+    * a gaze is a direction: the head turns to "the angles that bisect" the chosen cell
+      (sec. 4.1, step 3) and cannot fixate a distance, so every distance cell of one
+      direction gets the same ``d_IoR`` (the log-distance index is not a length);
+    * one metric for both angles: a cell-index distance would count a 2-degree elevation
+      step as one 1-degree azimuth step, and an azimuth step near the poles as a whole one;
+    * the angle is the shorter way round (on a partial map, the arc between the directions).
 
     Parameters
     ----------
@@ -388,26 +490,55 @@ def ior_distance(cfg: BVMConfig, previous_gaze) -> np.ndarray:
         Map geometry.
     previous_gaze : tuple of int
         The previous fixation cell ``(k, i, j)``.
+    unit_deg : float
+        Degrees of arc per unit of ``d_IoR``, > 0.
 
     Returns
     -------
     ndarray, float32, ``cfg.shape``
+
+    Examples
+    --------
+    >>> cfg = BVMConfig(n_distance=2, rho_min=1.0, rho_max=3.0, d_theta_deg=10, d_phi_deg=10)
+    >>> d = ior_distance(cfg, (0, 18, 9))     # the cell whose centre is (5, 5) degrees
+    >>> float(d[1, 18, 9]), round(float(d[0, 19, 9]), 3), round(float(d[0, 18, 10]), 3)
+    (0.0, 9.962, 10.0)
     """
     k0, i0, j0 = (int(v) for v in previous_gaze)
     for name, index, size in (("k", k0, cfg.n_distance), ("i", i0, cfg.n_theta),
                               ("j", j0, cfg.n_phi)):
         if not 0 <= index < size:
             raise ConfigError(f"previous_gaze {name} must be in [0, {size - 1}], got {index}")
-    dk = np.abs(np.arange(cfg.n_distance) - k0)
-    di = np.abs(np.arange(cfg.n_theta) - i0)
-    if cfg.wraps_azimuth:
-        di = np.minimum(di, cfg.n_theta - di)
-    dj = np.abs(np.arange(cfg.n_phi) - j0)
-    d2 = dk[:, None, None] ** 2 + di[None, :, None] ** 2 + dj[None, None, :] ** 2
-    return np.sqrt(d2).astype(np.float32)
+    if not (isinstance(unit_deg, int | float) and math.isfinite(unit_deg) and unit_deg > 0):
+        raise ConfigError(f"unit_deg must be a finite number > 0, got {unit_deg!r}")
+    theta = cfg.theta_min + (np.arange(cfg.n_theta) + 0.5) * cfg.d_theta
+    phi = cfg.phi_min + (np.arange(cfg.n_phi) + 0.5) * cfg.d_phi
+    # the haversine form: accurate at small angles, where the IoR matters most
+    half = (np.sin((phi[None, :] - phi[j0]) / 2.0) ** 2
+            + np.cos(phi[None, :]) * np.cos(phi[j0]) * np.sin((theta[:, None] - theta[i0]) / 2.0)
+            ** 2)
+    angle = 2.0 * np.arcsin(np.sqrt(np.clip(half, 0.0, 1.0)))
+    d = np.degrees(angle) / float(unit_deg)
+    return np.broadcast_to(d[None], cfg.shape).astype(np.float32)
 
 
-def ior_map(cfg: BVMConfig, previous_gaze) -> np.ndarray:
+def ior_active_distance(clip: float = CLIP, unit_deg: float = IOR_UNIT_DEG) -> float:
+    """How far the inhibition of return reaches, degrees of arc: ``unit_deg * log2(1 / clip)``.
+
+    ``R_C = (1/2)^d_IoR`` falls to the level's clip at ``d_IoR = log2(1 / clip)``; beyond it
+    every cell has ``R_C = clip`` and the same IoR log-density, so the IoR no longer tells
+    them apart. A direction is *inhibited* (its IoR active) while it lies nearer than this to
+    the previous fixation: 19.93 degrees for the default clip of 1e-6 and unit of 1 degree.
+
+    Examples
+    --------
+    >>> round(ior_active_distance(), 2)
+    19.93
+    """
+    return float(unit_deg) * math.log2(1.0 / float(clip))
+
+
+def ior_map(cfg: BVMConfig, previous_gaze, unit_deg: float = IOR_UNIT_DEG) -> np.ndarray:
     """Inhibition of return ``R_C = (1/2)^d_IoR`` (eq. 5.4).
 
     Parameters
@@ -417,15 +548,49 @@ def ior_map(cfg: BVMConfig, previous_gaze) -> np.ndarray:
     previous_gaze : tuple of int or None
         The previous fixation cell ``(k, i, j)``; ``None`` before the first fixation, when every
         cell gets ``R_C = 1`` (a constant factor: nothing is inhibited).
+    unit_deg : float
+        Degrees of arc per unit of ``d_IoR`` (:func:`ior_distance`).
 
     Returns
     -------
     ndarray, float32, ``cfg.shape``
-        1 at the previous fixation, halving with every cell of distance (:func:`ior_distance`).
+        1 in the direction of the previous fixation, halving with every ``unit_deg`` of arc
+        away from it (:func:`ior_distance`).
     """
     if previous_gaze is None:
         return np.ones(cfg.shape, dtype=np.float32)
-    return np.power(np.float32(0.5), ior_distance(cfg, previous_gaze)).astype(np.float32)
+    return np.power(np.float32(0.5), ior_distance(cfg, previous_gaze, unit_deg)).astype(
+        np.float32)
+
+
+def random_tie_break(key, log_posterior, tied):
+    """A uniformly random cell among the ``tied`` ones, and the next key (jit-friendly).
+
+    The hierarchy's argmax (sec. 5.3.4, computed like Fig. 4.8(b)'s exploration argmax with
+    CUDA atomic operations) does not say which of several equal maxima wins; the thesis
+    reports that with the inhibition of return alone -- where most of the reachable field
+    ties -- the head redirected its gaze "to random directions" (sec. 5.4, session 5). So the
+    tie is broken uniformly at random, from an explicit PRNG key.
+
+    Parameters
+    ----------
+    key : jax.Array
+        PRNG key (``jax.random.key``); split here, the unused half is returned.
+    log_posterior : array
+        Only its shape is used.
+    tied : bool array of the same shape
+        The cells that share the maximum (at least one True).
+
+    Returns
+    -------
+    flat : int32 scalar
+        C-order index of the chosen cell.
+    key : jax.Array
+        The key to use next.
+    """
+    key, sub = jax.random.split(key)
+    draw = jax.random.uniform(sub, jnp.shape(log_posterior))
+    return jnp.argmax(jnp.where(tied, draw, -1.0).reshape(-1)), key
 
 
 # ------------------------------------------------------------------------ fitting and logging

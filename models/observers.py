@@ -1001,11 +1001,12 @@ class BistableCoherenceObserver:
     Examples
     --------
     >>> import numpy as np
-    >>> observer = BistableCoherenceObserver(seed=3)
+    >>> rng = np.random.default_rng(3)
+    >>> observer = BistableCoherenceObserver()
     >>> easy = ObserverTrial(orientation_deg=(0, 0), visual_direction="right")
     >>> hard = ObserverTrial(orientation_deg=(-90, 90), visual_direction="right")
     >>> def coherent(trial):
-    ...     runs = [observer.simulate(trial) for _ in range(20)]
+    ...     runs = [observer.simulate(trial, rng) for _ in range(20)]
     ...     return np.mean([sum(i.end_s - i.start_s for i in r if i.state == "A") for r in runs])
     >>> bool(coherent(easy) > coherent(hard))
     True
@@ -1014,24 +1015,24 @@ class BistableCoherenceObserver:
     params_type: ClassVar[type] = BistableCoherenceParams
     reports: ClassVar[tuple[str, ...]] = ("visual_coherence",)
 
-    def __init__(self, params: BistableCoherenceParams | None = None, *,
-                 seed: int | np.random.Generator | None = None):
+    def __init__(self, params: BistableCoherenceParams | None = None):
         self.params = BistableCoherenceParams() if params is None else params
         if not isinstance(self.params, BistableCoherenceParams):
             raise ConfigError("params must be BistableCoherenceParams, got "
                               f"{type(self.params).__name__}")
-        self._rng = _rng(seed)
 
-    def simulate(self, trial: ObserverTrial,
-                 rng: int | np.random.Generator | None = None) -> list[Interval]:
+    def simulate(self, trial: ObserverTrial, rng: int | np.random.Generator) -> list[Interval]:
         """One trial's response time line (covers ``[0, trial.duration_s]``, states A/B/none).
 
         Parameters
         ----------
         trial : ObserverTrial
             A visual-coherence trial.
-        rng : int or numpy.random.Generator, optional
-            Randomness for this trial (default: the observer's own generator).
+        rng : int or numpy.random.Generator
+            The randomness of this trial, passed in (numpy's way: a Generator is advanced in
+            place, so passing the same one to successive trials draws fresh responses, and a
+            seed or a new Generator of the same seed repeats them). The observer holds no
+            random state of its own.
 
         Raises
         ------
@@ -1041,7 +1042,7 @@ class BistableCoherenceObserver:
         if trial.report != "visual_coherence":
             raise ConfigError("BistableCoherenceObserver reports visual coherence only, the trial"
                               f" asks for {trial.report!r}; use AudioVisualDirectionObserver")
-        generator = self._rng if rng is None else _rng(rng)
+        generator = _rng(rng)
         return _simulate_bistable(self.params, coherence_log_odds(self.params, trial),
                                   trial.duration_s, generator)
 
@@ -1149,9 +1150,10 @@ class BistableCoherenceObserver:
         --------
         >>> trials = [ObserverTrial(orientation_deg=(-45, 45), visual_direction=d)
         ...           for d in ("left", "right")]
-        >>> observer = BistableCoherenceObserver(seed=1)
+        >>> rng = np.random.default_rng(1)
+        >>> observer = BistableCoherenceObserver()
         >>> gaps = BistableCoherenceObserver.uninformed_parameters(
-        ...     trials, [observer.simulate(t) for t in trials],
+        ...     trials, [observer.simulate(t, rng) for t in trials],
         ...     ["coherence_bias", "separation_slope", "rightward_bias"])
         >>> list(gaps)
         ['separation_slope']
@@ -1683,26 +1685,26 @@ class AudioVisualDirectionObserver:
     reports: ClassVar[tuple[str, ...]] = ("visual_coherence", "audio_direction")
     bin_s: ClassVar[float] = 0.1
 
-    def __init__(self, params: AudioVisualDirectionParams | None = None, *,
-                 seed: int | np.random.Generator | None = None):
+    def __init__(self, params: AudioVisualDirectionParams | None = None):
         self.params = AudioVisualDirectionParams() if params is None else params
         if not isinstance(self.params, AudioVisualDirectionParams):
             raise ConfigError("params must be AudioVisualDirectionParams, got "
                               f"{type(self.params).__name__}")
-        self._rng = _rng(seed)
 
-    def simulate(self, trial: ObserverTrial,
-                 rng: int | np.random.Generator | None = None) -> list[Interval]:
+    def simulate(self, trial: ObserverTrial, rng: int | np.random.Generator) -> list[Interval]:
         """One trial's response time line (covers ``[0, trial.duration_s]``, states A/B/none).
 
         Parameters
         ----------
         trial : ObserverTrial
             An auditory-direction or a visual-coherence trial.
-        rng : int or numpy.random.Generator, optional
-            Randomness for this trial (default: the observer's own generator).
+        rng : int or numpy.random.Generator
+            The randomness of this trial, passed in (numpy's way: a Generator is advanced in
+            place, so passing the same one to successive trials draws fresh responses, and a
+            seed or a new Generator of the same seed repeats them). The observer holds no
+            random state of its own.
         """
-        generator = self._rng if rng is None else _rng(rng)
+        generator = _rng(rng)
         if trial.report == "visual_coherence":
             return _simulate_bistable(self.params.visual,
                                       coherence_log_odds(self.params.visual, trial),
@@ -1814,9 +1816,10 @@ class AudioVisualDirectionObserver:
         A pre-run alone (visual-coherence trials) informs none of the auditory parameters:
 
         >>> trials = [ObserverTrial(orientation_deg=(-45, 45), visual_direction="left")]
-        >>> observer = AudioVisualDirectionObserver(seed=1)
+        >>> rng = np.random.default_rng(1)
+        >>> observer = AudioVisualDirectionObserver()
         >>> gaps = AudioVisualDirectionObserver.uninformed_parameters(
-        ...     trials, [observer.simulate(t) for t in trials],
+        ...     trials, [observer.simulate(t, rng) for t in trials],
         ...     ["visual_weight", "leftward_bias", "visual.coherence_bias"])
         >>> sorted(gaps)
         ['leftward_bias', 'visual_weight']

@@ -56,11 +56,20 @@ Choices where the thesis is silent (each documented where it is made, and tested
 * **Reach.** The gaze policy chooses only among cells whose centre direction the head can turn
   to (``pan_range_deg``, ``tilt_range_deg`` in the neck frame); cells outside get a
   log-posterior of ``-inf``.
-* **Ties.** Cells whose log-posterior is within :data:`TIE_NATS` of the maximum tie, and the one
-  closest to the current heading wins -- the thesis's tie-break of sec. 4.1, step 2, applied to
-  the full hierarchy (so a flat posterior keeps the gaze where it is).
+* **Ties.** Cells whose log-posterior is within :data:`TIE_NATS` of the maximum tie. The
+  thesis gives two rules: sec. 4.1, step 2 ("In case there is more than one global maximum,
+  choose the cell corresponding to the direction closest to the current heading") for active
+  exploration, and, with the inhibition of return alone, a head "redirecting gaze to random
+  directions at a constant rate" (sec. 5.4, session 5), which only a random choice among the
+  tied cells produces (:func:`impep.models.hierarchy.random_tie_break`). So: while
+  exploration (``pi_A``) is weighted, its heading rule breaks ties (sessions 1-3); with
+  exploration switched off, a tie is broken uniformly at random, from
+  :attr:`PerceptionState.gaze_key` (seeded by ``PerceptionConfig.seed``); and a flat
+  posterior (every reachable cell ties: no level prefers any cell) keeps the gaze nearest the
+  heading in every session (least effort: nothing to look at).
 * **IoR.** ``G^{t-1}`` of eq. 5.4 is the fixated cell (the last commanded gaze), carried along
-  by the egomotion shifts; before the first shift ``R_C = 1`` everywhere.
+  by the egomotion shifts; before the first shift ``R_C = 1`` everywhere. ``d_IoR`` is the
+  angle between directions in degrees (:func:`impep.models.hierarchy.ior_distance`).
 * **Held saliency.** Saliency maps are held (and shifted with the map) between the steps that
   refresh them. Face detection may run on every n-th accepted frame only
   (``SaliencyParams.face_every``; the thesis's detector ran at 6 Hz) and a face map survives
@@ -110,7 +119,12 @@ from impep.models.frontends.saliency import (
     project_to_grid,
 )
 from impep.models.frontends.stereo import METHODS, StereoMatcher, to_grey
-from impep.models.hierarchy import HierarchyParams, ior_map, level_log_densities
+from impep.models.hierarchy import (
+    HierarchyParams,
+    ior_map,
+    level_log_densities,
+    random_tie_break,
+)
 from impep.models.sensors.audition import BinauralCalibration, binaural_loglik, sound_source_map
 from impep.models.sensors.vestibular import (
     SENSOR_TO_EGOCENTRIC,
@@ -151,6 +165,10 @@ STAGES = ("vestibular", "stereo", "vision_model", "saliency", "binaural", "audit
 
 #: Log-posterior values within this many nats of the maximum count as the same maximum.
 TIE_NATS = 1e-4
+
+# The gaze tie-break's PRNG stream: the seed's key folded with this tag, apart from the
+# vestibular filter's stream (which the seed's key itself starts).
+_GAZE_STREAM = 0x6A2E
 
 #: IMU axes of a unit mounted with the head's egocentric axes (X left, Y up, Z forward), as the
 #: simulated IMU of :mod:`impep.hardware.sim` is: the rotation that takes its readings to the
@@ -456,6 +474,9 @@ class PerceptionState:
         Particles of the vestibular filter (None until the first IMU sample).
     key : jax.Array
         PRNG key of the vestibular filter.
+    gaze_key : jax.Array
+        PRNG key of the gaze decision's random tie-break (module docstring, "Ties"); split at
+        every step, so a replay with the same seed draws the same numbers.
     imu_t : float or None
         Time of the last IMU sample used.
     reference_rotation : ndarray (3, 3) or None
@@ -492,6 +513,7 @@ class PerceptionState:
     bvm: BVMState
     vestibular: VestibularState | None
     key: Any
+    gaze_key: Any
     imu_t: float | None
     reference_rotation: np.ndarray | None
     reference_angles: tuple[float, float]
@@ -627,7 +649,9 @@ def init_perception(config: PerceptionConfig) -> PerceptionState:
         raise ConfigError(f"config must be a PerceptionConfig, got {type(config).__name__}")
     return PerceptionState(
         t=None, step=0, bvm=bvm_lib.init_state(config.bvm), vestibular=None,
-        key=jax.random.key(int(config.seed)), imu_t=None, reference_rotation=None,
+        key=jax.random.key(int(config.seed)),
+        gaze_key=jax.random.fold_in(jax.random.key(int(config.seed)), _GAZE_STREAM),
+        imu_t=None, reference_rotation=None,
         reference_angles=(0.0, 0.0), head_direction=(0.0, 0.0), map_offset=(0, 0),
         binaural=None, binaural_config=config.binaural, fixation_cell=None,
         phase="fixating", phase_since=None, saliency_q={}, saliency_t={}, last_right=None,
@@ -771,9 +795,9 @@ def perceive(config: PerceptionConfig, state: PerceptionState,
     theta_axis, phi_axis = _direction_axes(cfg)
     # a switched-off (uniform) saliency level adds 0 everywhere: it is left out of the kernel
     weighted = {n: q for n, q in Q.items() if not config.hierarchy.saliency[n].is_uniform}
-    U, log_posterior, summary = _gaze_kernel(cfg, config.hierarchy, bvm_state, weighted, R,
-                                             reach, theta_axis, phi_axis,
-                                             jnp.asarray(heading, jnp.float32))
+    U, log_posterior, summary, gaze_key = _gaze_kernel(
+        cfg, config.hierarchy, bvm_state, weighted, R, reach, theta_axis, phi_axis,
+        jnp.asarray(heading, jnp.float32), state.gaze_key)
     summary = np.asarray(summary)  # one transfer: flat index, its value, each level's pull
     flat, gaze_value, pulls = int(summary[0]), float(summary[1]), summary[2:]
     gaze_cell = tuple(int(v) for v in np.unravel_index(flat, cfg.shape))
@@ -801,7 +825,8 @@ def perceive(config: PerceptionConfig, state: PerceptionState,
     timings["total"] = _ms(start)
 
     new_state = state.replace(
-        t=t, step=state.step + 1, bvm=bvm_state, vestibular=vestibular, key=key, imu_t=imu_t,
+        t=t, step=state.step + 1, bvm=bvm_state, vestibular=vestibular, key=key,
+        gaze_key=gaze_key, imu_t=imu_t,
         reference_rotation=reference, reference_angles=reference_angles,
         head_direction=direction, map_offset=map_offset, binaural=binaural_state,
         binaural_config=binaural_config, fixation_cell=fixation_cell, phase=phase,
@@ -1082,7 +1107,7 @@ def _level_names(params: HierarchyParams, Q: Mapping[str, Any]) -> tuple[str, ..
 
 
 def _gaze(cfg: BVMConfig, params: HierarchyParams, bvm_state: BVMState, Q, R, reach, theta,
-          phi, heading):
+          phi, heading, key):
     U = uncertainty_interest(cfg, bvm_state)                       # eq. 4.3
     levels = level_log_densities(params, U, Q, R)                  # eqs 5.1-5.4
     total = levels["exploration"]     # eq. 5.5, summed in the order of gaze_log_posterior
@@ -1096,13 +1121,19 @@ def _gaze(cfg: BVMConfig, params: HierarchyParams, bvm_state: BVMState, Q, R, re
                  + jnp.cos(phi)[None, :] * jnp.cos(heading[1])
                  * jnp.cos(theta[:, None] - heading[0]))
     score = jnp.where(tied, jnp.broadcast_to(closeness[None], masked.shape), -jnp.inf)
-    flat = jnp.argmax(score.reshape(-1))
+    nearest = jnp.argmax(score.reshape(-1))
+    # the tie-break (module docstring, "Ties"): the heading rule of sec. 4.1 while exploration
+    # is weighted or when the posterior is flat, else uniformly at random (sec. 5.4, session 5)
+    drawn, key = random_tie_break(key, masked, tied)
+    exploring = ~((params.exploration.alpha == 1.0) & (params.exploration.beta == 1.0))
+    flat_posterior = jnp.all(tied | ~reach[None])
+    flat = jnp.where(exploring | flat_posterior, nearest, drawn)
     # each level's pull at the chosen cell: its log-density there minus its mean over all
     # cells (the advantage of models.hierarchy.dominant_level)
     pulls = [levels[name].reshape(-1)[flat] - jnp.mean(levels[name])
              for name in _level_names(params, Q)]
     summary = jnp.stack([flat.astype(jnp.float32), masked.reshape(-1)[flat], *pulls])
-    return U, masked, summary
+    return U, masked, summary, key
 
 
 _gaze_kernel = jax.jit(_gaze, static_argnums=0)

@@ -224,10 +224,16 @@ def test_the_cycle_check_finds_a_loop_closed_inside_a_function(tmp_path):
 @pytest.mark.slow
 def test_a_wheel_of_the_tree_installs_impep_alone_and_runs(tmp_path):
     """The wheel holds the one import name and its data; installed alone it runs the CLI."""
+    import shutil
     import zipfile
 
+    # built from a copy: setuptools writes build/ and impep.egg-info/ beside the sources
+    source = tmp_path / "source"
+    shutil.copytree(ROOT, source, symlinks=True, ignore=shutil.ignore_patterns(
+        ".git", ".venv", ".lock-venv", "build", "*.egg-info", "__pycache__", "demo-output",
+        "bench-output", ".hypothesis"))
     wheels = tmp_path / "wheels"
-    build = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", str(ROOT),
+    build = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", str(source),
                             "-w", str(wheels)], capture_output=True, text=True, timeout=600)
     assert build.returncode == 0, build.stderr[-2000:]
     (wheel,) = wheels.glob("impep-*.whl")

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 from impep import LOCK_FILE, environment, lock_mismatches, locked_versions, version
 
-__all__ = ["Check", "lock_check", "run_checks", "register"]
+__all__ = ["Check", "lock_check", "portaudio_devices", "run_checks", "register"]
 
 # (import name, distribution name) of what impep needs to run.
 _REQUIRED = (
@@ -97,6 +97,55 @@ def _opencv() -> Check:
         return Check("opencv build", False, str(exc))
 
 
+# Where Debian's ALSA looks for its plugins (the ``pulse`` PCM of libasound2-plugins).
+_ALSA_PLUGIN_GLOBS = ("/usr/lib/*/alsa-lib/libasound_module_pcm_pulse.so",
+                      "/usr/lib/alsa-lib/libasound_module_pcm_pulse.so",
+                      "/usr/lib64/alsa-lib/libasound_module_pcm_pulse.so")
+
+
+def portaudio_devices(sd_module=None, *, plugin_globs=_ALSA_PLUGIN_GLOBS,
+                      which=None) -> Check:
+    """Whether PortAudio has a stereo output and input; where not, the packages that give one.
+
+    PortAudio loading is the ``portaudio`` back end's line; this one says whether it has
+    anything to play to and record from. With no sound card and no sound server, it names what
+    gives PortAudio a device on Debian: ``pulseaudio`` (the server; a null sink needs no
+    hardware) and ``libasound2-plugins`` (ALSA's ``pulse`` device, through which PortAudio
+    reaches it); with the library itself missing, ``libportaudio2``.
+    """
+    import glob
+    import shutil
+
+    which = which or shutil.which
+    name = "portaudio devices"
+    try:
+        if sd_module is None:
+            import sounddevice as sd_module
+        devices = list(sd_module.query_devices())
+    except OSError as exc:  # sounddevice raises OSError when libportaudio is missing
+        return Check(name, False, f"PortAudio cannot be loaded ({exc}); install it: "
+                     "apt-get install libportaudio2", required=False)
+    except Exception as exc:  # noqa: BLE001 - the reason is the report
+        return Check(name, False, f"cannot list the PortAudio devices: {exc}", required=False)
+    outputs = [d["name"] for d in devices if d.get("max_output_channels", 0) >= 2]
+    inputs = [d["name"] for d in devices if d.get("max_input_channels", 0) >= 2]
+    detail = (f"{len(outputs)} stereo output(s){': ' + ', '.join(outputs[:4]) if outputs else ''}"
+              f"; {len(inputs)} stereo input(s)"
+              f"{': ' + ', '.join(inputs[:4]) if inputs else ''}")
+    if outputs and inputs:
+        return Check(name, True, detail, required=False)
+    missing = []
+    if which("pulseaudio") is None and which("pipewire-pulse") is None:
+        missing.append("pulseaudio (a sound server)")
+    if not any(glob.glob(pattern) for pattern in plugin_globs):
+        missing.append("libasound2-plugins (ALSA's pulse device)")
+    hint = (f"install {' and '.join(missing)}: apt-get install "
+            + " ".join(m.split()[0] for m in missing)) if missing else (
+        "no sound card and no sound server running (start pulseaudio, or plug in the "
+        "audio interface)")
+    return Check(name, False, f"{detail}; {hint}", required=False)
+
+
 def run_checks() -> list[Check]:
     """All checks of the report, in the order printed."""
     from impep.hardware.discovery import discover
@@ -109,6 +158,7 @@ def run_checks() -> list[Check]:
     for status in report.backends:
         checks.append(Check(f"backend {status.name}", status.ok,
                             f"{status.detail} [{status.serves}]", required=False))
+    checks.append(portaudio_devices())
     for driver in report.drivers:
         checks.append(Check(f"driver {driver.driver}", driver.ok,
                             f"{driver.kind} via {driver.backend}", required=False))

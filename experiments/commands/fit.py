@@ -262,6 +262,7 @@ def _hierarchy(args: argparse.Namespace) -> int:
     from impep.analysis.compare import MODELS, fit_models, information_criteria
     from impep.analysis.gaze import (
         fit_hierarchy,
+        levels_at_cap,
         load_sequences,
         random_maps,
         save_sequences,
@@ -340,10 +341,16 @@ def _hierarchy(args: argparse.Namespace) -> int:
     group = next(iter(fit.posteriors))
     files += _trace_and_corner(fit.posteriors[group], fit.posteriors[group].names, out,
                                "hierarchy", f"hierarchy ({group})")
+    caps = {group: levels_at_cap(fit, [s for s in sequences if group == "all"
+                                       or (s.subject or "all") == group], group)
+            for group in fit.posteriors}
+    at_cap = sorted({name for by_level in caps.values() for name, v in by_level.items()
+                     if v["at_cap"]})
     record = {"command": "fit hierarchy", "environment": environment(),
               "source": str(source), "model": args.model,
               "levels": list(fit.levels), "seed": args.seed, "n_steps": args.steps,
-              "scheduler": fit.scheduler, "metadata": metadata, "warnings": fit.warnings}
+              "scheduler": fit.scheduler, "metadata": metadata, "warnings": fit.warnings,
+              "levels_at_cap": at_cap, "level_caps": caps}
     if args.compare:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -358,6 +365,13 @@ def _hierarchy(args: argparse.Namespace) -> int:
     files.append(out / "fit.json")
     for message in fit.warnings[:5]:
         console.print(f"[yellow]warning:[/yellow] {message}")
+    for name in at_cap:
+        group, info = next((g, v[name]) for g, v in caps.items() if v.get(name, {}).get("at_cap"))
+        console.print(f"[yellow]level at its cap:[/yellow] {name} ({group}): "
+                      f"{info['share']:.0%} of the fixated cells sit at its clip "
+                      f"{info['clip']:g}, where its pull is capped at {info['cap_nats']:.2f} "
+                      f"nats; its fitted parameters are bounded by the clip, not by the data "
+                      f"(HierarchyParams.clip)")
     console.print(f"wrote {len(files)} files under {out}")
     return 0
 

@@ -1,6 +1,6 @@
 """``impep import eyetracking SRC --format F --data D --participant L --task T --run N``.
 
-Reads a tracker's own log -- EyeLink EDF (through eyelinkio) or ASC, a Tobii Pro Lab / Titta
+Reads a tracker's own log -- EyeLink EDF (through eyelinkio) or ASC, a Tobii Pro Lab
 TSV export, a Pupil Labs Core or Neon export folder -- and writes it into the BIDS dataset D as
 eye-tracking data laid out like impep's own free-viewing recordings
 (``sub-L/ses-S/beh/..._run-N_recording-eye1_physio.tsv.gz`` with its sidecar and
@@ -24,8 +24,7 @@ import re
 import time
 from pathlib import Path
 
-from impep.analysis.eyetrackers import FORMATS, read_tracker_log
-from impep.experiments.eyetracking_import import ScreenOptions, import_tracker_log
+from impep.analysis.tracker_log import FORMATS
 
 __all__ = ["register", "resolution"]
 
@@ -47,6 +46,9 @@ def _positive(text: str) -> float:
 
 
 def _eyetracking(args: argparse.Namespace) -> int:
+    from impep.analysis.eyetrackers import read_tracker_log
+    from impep.experiments.eyetracking_import import ScreenOptions, import_tracker_log
+
     started = time.perf_counter()
     log = read_tracker_log(args.src, args.format)
     parsed = time.perf_counter() - started
@@ -55,11 +57,11 @@ def _eyetracking(args: argparse.Namespace) -> int:
         screen=ScreenOptions(args.screen_width_cm, args.screen_height_cm,
                              args.screen_distance_cm, args.screen_resolution),
         clock_offset_s=args.clock_offset_s)
-    total = sum(result.samples.values())
+    points = log.recordings[0].n_samples  # sample times (one line of an ASC file each)
     eyes = "+".join(r.eye for r in log.recordings)
     print(f"{args.src}: {log.fmt}, {log.manufacturer} {log.model}".rstrip()
-          + f", {log.sampling_frequency_hz:g} Hz, {eyes}; parsed in {parsed:.2f} s "
-          f"({total / max(parsed, 1e-9):,.0f} samples/s)")
+          + f", {log.sampling_frequency_hz:g} Hz, {eyes}; {points} sample times read in "
+          f"{parsed:.2f} s ({points / max(parsed, 1e-9):,.0f}/s)")
     root = Path(args.data)
     for (label, count), recording in zip(result.samples.items(), log.recordings, strict=True):
         physio = next(p for p in result.files

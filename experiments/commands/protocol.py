@@ -24,7 +24,7 @@ __all__ = ["register", "summary"]
 def summary(kind: str, protocol: Any) -> str:
     """What a valid protocol holds, in a few words."""
     if kind == "psychophysics":
-        from impep.experiments.runner import make_trial_list
+        from impep.experiments.trials import make_trial_list
 
         n = len(make_trial_list(protocol, protocol.seed))
         return f"psychophysics, task {protocol.task}, {n} trials"

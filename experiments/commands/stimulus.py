@@ -102,7 +102,7 @@ def resolve_source(source: str, *, trial: int | None = None, display: str | None
 
 def _resolve_protocol(source, number, display, participant, session, seed, orientation):
     from impep.experiments.protocol import load_protocol
-    from impep.experiments.runner import build_stimulus, derive_seed, make_trial_list
+    from impep.experiments.trials import build_stimulus, derive_seed, make_trial_list
     from impep.models.errors import ProtocolError
     from impep.stimuli import gratings
     from impep.stimuli.display import Display, frame_schedule

@@ -228,6 +228,13 @@ class PortAudioOutput:
             log.warning("closing the audio output: %s", exc)
 
 
+def _has_output(sounddevice: Any) -> bool:
+    try:
+        return any(d.get("max_output_channels", 0) > 0 for d in sounddevice.query_devices())
+    except Exception:  # noqa: BLE001 - only decorates an error message
+        return True
+
+
 def open_audio_output(fs: float, *, device: int | str | None = None, channels: int = 2,
                       clock=time.monotonic, require: bool = False):
     """A :class:`PortAudioOutput`, or a :class:`NoAudio` saying why there is none.
@@ -240,13 +247,17 @@ def open_audio_output(fs: float, *, device: int | str | None = None, channels: i
     try:
         import sounddevice
     except (ImportError, OSError) as exc:  # OSError: the PortAudio library is missing
-        reason = f"no audio device: sounddevice/PortAudio unavailable ({exc})"
+        reason = (f"no audio device: sounddevice/PortAudio unavailable ({exc}; "
+                  "apt-get install libportaudio2)")
     else:
         try:
             return PortAudioOutput(sounddevice, fs, channels=channels, device=device,
                                    clock=clock)
         except DeviceError as exc:
             reason = f"no audio device: {exc}"
+            if not _has_output(sounddevice):
+                reason += ("; PortAudio lists no output at all: no sound card and no sound "
+                           "server running (apt-get install pulseaudio libasound2-plugins)")
     if require:
         raise DeviceError(reason + " (the backend option require_audio is set)", device="audio")
     log.warning("%s; trials with sound are presented without it", reason)

@@ -94,7 +94,7 @@ from impep.models.errors import ConfigError, DataError, DeviceError, check_range
 
 if TYPE_CHECKING:
     from impep.experiments.responses import ResponseTimeline
-    from impep.experiments.runner import Trial, TrialStimulus
+    from impep.experiments.trials import Trial, TrialStimulus
 
 __all__ = [
     "BrowserOptions",
@@ -721,12 +721,12 @@ class BrowserBackend(BackendBase):
         self._frames_cache: dict[Any, dict[str, tuple[bytes, str]]] = {}
 
     def start(self, context: SessionContext) -> None:
-        from impep.experiments.data import Dataset, SessionRecorder
+        from impep.experiments.data import DatasetWriter, SessionRecorder
         from impep.stimuli.display import Display
 
         super().start(context)
         self.display = Display.preset(context.protocol.stimulus.display)
-        self._journal = SessionRecorder(Dataset(context.dataset_root), context.participant,
+        self._journal = SessionRecorder(DatasetWriter(context.dataset_root), context.participant,
                                         context.session, context.protocol.task)
         self.server = SessionServer(self.options.port)
         url = self.server.url

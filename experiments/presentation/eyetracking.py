@@ -74,7 +74,7 @@ from impep.analysis.schema import (
     header,
     sidecar,
 )
-from impep.experiments.data import Dataset, SessionRecorder, atomic_write_text
+from impep.experiments.data import DatasetWriter, SessionRecorder, atomic_write_text
 from impep.models.errors import DataError
 from impep.models.files import atomic_write_bytes
 
@@ -261,11 +261,11 @@ class FreeViewingRecorder:
 
     Parameters
     ----------
-    dataset : Dataset
+    dataset : DatasetWriter
     participant, session, task : str
     """
 
-    def __init__(self, dataset: Dataset, participant: str, session: str, task: str):
+    def __init__(self, dataset: DatasetWriter, participant: str, session: str, task: str):
         self.dataset = dataset
         self.session = SessionRecorder(dataset, participant, session, task)
         self.stem = f"sub-{participant}_ses-{session}_task-{task}"

@@ -356,7 +356,7 @@ class VRTrial:
 def make_vr_trials(protocol: FreeViewingProtocol, seed: int) -> list[VRTrial]:
     """The session's trials: every room ``repetitions`` times, each repetition in a seeded
     random order (``randomisation = "shuffle"``) or the file's order."""
-    from impep.experiments.runner import trial_seed
+    from impep.experiments.trials import trial_seed
 
     rng = np.random.default_rng(seed)
     order: list[VRTrialSpec] = []
@@ -697,9 +697,9 @@ def run_free_viewing(protocol: FreeViewingProtocol | str | Path, *, dataset_root
     """
     from impep import environment, version
     from impep.analysis.schema import check_label
-    from impep.experiments.data import Dataset
+    from impep.experiments.data import DatasetWriter
     from impep.experiments.presentation.window import Screen, WindowOptions, parse_options
-    from impep.experiments.runner import derive_seed
+    from impep.experiments.trials import derive_seed
     from impep.stimuli.display import Display
 
     if not isinstance(protocol, FreeViewingProtocol):
@@ -709,7 +709,7 @@ def run_free_viewing(protocol: FreeViewingProtocol | str | Path, *, dataset_root
     check_label("participant", participant)
     check_label("session", session)
     emit = on_event or (lambda kind, info: None)
-    dataset = Dataset(dataset_root)
+    dataset = DatasetWriter(dataset_root)
     dataset.ensure()
     recorder = FreeViewingRecorder(dataset, participant, session, protocol.task)
     session_recorder = recorder.session

@@ -72,7 +72,7 @@ from impep.models.errors import ConfigError, DeviceError, ImpepError, check_rang
 
 if TYPE_CHECKING:
     from impep.experiments.responses import ResponseTimeline
-    from impep.experiments.runner import Trial, TrialStimulus
+    from impep.experiments.trials import Trial, TrialStimulus
     from impep.stimuli.display import Display
 
 __all__ = [
@@ -626,14 +626,14 @@ class WindowBackend(BackendBase):
     # -- lifecycle ---------------------------------------------------------------------------
 
     def start(self, context: SessionContext) -> None:
-        from impep.experiments.data import Dataset, SessionRecorder
+        from impep.experiments.data import DatasetWriter, SessionRecorder
         from impep.stimuli.display import Display
 
         super().start(context)
         protocol = context.protocol
         self.display = Display.preset(protocol.stimulus.display)
         self.keys = KeyRecorder((protocol.response.key_a, protocol.response.key_b))
-        self._journal = SessionRecorder(Dataset(context.dataset_root), context.participant,
+        self._journal = SessionRecorder(DatasetWriter(context.dataset_root), context.participant,
                                         context.session, protocol.task)
         self.screen = self._screen_factory(self.display, self.options, self._key, self._focus)
         fs = (protocol.stimulus.audio.params.get("sample_rate_hz", 44100)

@@ -39,6 +39,46 @@ of the reading. Systematic resampling is applied whenever the effective sample s
 ``1 / sum w^2`` falls below ``resample_threshold * n_particles`` (default one half); the thesis
 resamples at every step, which ``resample_threshold=1`` reproduces.
 
+Gyro bias (opt-in, beyond the thesis)
+-------------------------------------
+The thesis state has no gyro bias, so a bias is integrated into the orientation: yaw drifts
+without bound and pitch and roll are pulled off by about ``bias * tau``, where ``tau`` (a few
+seconds with ``sigma_a = 0.3``) is how fast gravity corrects them. With
+``estimate_gyro_bias=True`` every particle also carries a bias ``B`` (body axes, rad/s):
+
+* sensor: ``Phi = Omega + B + eta_Phi``, so the conditional proposal draws
+  ``Omega ~ N(k_O (Phi - B), k_O sigma_gyro^2)`` for each particle's own ``B``;
+* dynamics: a random walk ``B^t = B^(t - dt) + N(0, sigma_bias^2 dt)`` per axis;
+* prior at the first sample: ``B ~ N(0, sigma_bias_init^2)`` per axis.
+
+The bias is identified through gravity alone: particles whose bias turns them away from the
+accelerometer's vertical lose weight. The predictive density of the gyro reading,
+``N(Phi; B, sigma_omega^2 + sigma_gyro^2)``, is left out of the weights: with the white prior on
+``Omega`` it would read every sustained turn as a bias. The vertical component is observable
+only while the sensor is tilted; yaw still drifts by what remains of it.
+
+Defaults. In-run bias instability of MEMS gyros is of order 1-100 deg/h (5e-6 to 5e-4 rad/s),
+and the bias moves more while the sensor warms up; ``sigma_bias = 1e-4`` rad/s/sqrt(s) lets it
+move by 1e-3 rad/s (0.06 deg/s, 200 deg/h) in 100 s, the fast end of that range, so that warm-up
+drift is followed. ``sigma_bias_init = 0.01`` rad/s (0.57 deg/s) is the order of the zero-rate
+offset left in a factory-calibrated MEMS gyro; raise it for an uncalibrated one.
+
+A nearly static parameter starves a particle filter: after a few resamplings the 200 copies
+share a handful of bias values and the cloud's spread collapses below the posterior's (with
+2,000 particles the collapse does not happen). At each resampling the biases are therefore
+spread by Liu and West's (2001) kernel ``a B_i + (1 - a) mean + h L eps``, with
+``a = (3 delta - 1) / (2 delta)``, ``h^2 = 1 - a^2`` and ``L L^T`` the weighted covariance of the
+biases, which keeps the cloud's mean and covariance; ``bias_discount = delta = 0.7`` (it acts
+only at resamplings, about one step in ten, not at every step as in Liu and West). On pure
+rotations with a bias of (3, -2, 4) mrad/s the filter's tilt error is then below that of ahrs's
+Madgwick, Mahony and EKF at their defaults: 0.8-1.0 times Madgwick's (the best of the three)
+with the thesis's ``sigma_a = 0.3``, 0.6 times with ``sigma_a = 0.1`` (the recordings have no
+linear acceleration; a head whose IMU sits near its rotation axes has little); without the bias
+state it is 4-12 times worse (``impep bench sensors``). The price is yaw: the vertical component
+of the bias is weakly observed, and on an unbiased recording its wandering estimate makes yaw
+drift faster than the thesis filter's. On a short real recording with strong linear
+accelerations the bias state did not help (see issue 21).
+
 Egomotion of the BVM
 --------------------
 :func:`egomotion_shift` turns two orientation estimates into the BVM index shift
@@ -176,8 +216,9 @@ def _orthonormalise(m, iterations: int):
 class VestibularParams:
     """Parameters of the vestibular particle filter (a JAX pytree).
 
-    ``n_particles`` and ``proposal`` fix the shapes and the code (static); the noise levels and
-    the resampling threshold are data, so changing them does not recompile.
+    ``n_particles``, ``proposal`` and ``estimate_gyro_bias`` fix the shapes and the code
+    (static); the noise levels and the resampling threshold are data, so changing them does not
+    recompile.
 
     Parameters
     ----------
@@ -202,6 +243,19 @@ class VestibularParams:
         values given by the first accelerometer reading, > 0.
     gravity : float
         ``|G|`` in m/s^2.
+    estimate_gyro_bias : bool
+        Add a gyro bias ``B`` to every particle (beyond the thesis; see "Gyro bias" in the
+        module docstring). False (the default) is the thesis filter, unchanged bit for bit.
+    sigma_bias : float
+        Random walk of the bias, rad/s/sqrt(s), > 0: over ``dt`` seconds each axis of ``B``
+        moves by ``N(0, sigma_bias^2 dt)``. Default 1e-4 (see "Gyro bias" in the module
+        docstring). Used only with ``estimate_gyro_bias``, like the next two.
+    sigma_bias_init : float
+        Prior standard deviation of each axis of the bias at the first sample, rad/s, > 0.
+        Default 0.01 rad/s (0.57 deg/s).
+    bias_discount : float
+        Liu and West's discount ``delta`` of the kernel that spreads the resampled biases,
+        in ]0.5, 1] (1: no kernel). Default 0.7.
     """
 
     n_particles: int = 200
@@ -213,6 +267,10 @@ class VestibularParams:
     proposal: str = "conditional"
     sigma_init: float = 0.02
     gravity: float = GRAVITY
+    estimate_gyro_bias: bool = False
+    sigma_bias: float = 1e-4
+    sigma_bias_init: float = 0.01
+    bias_discount: float = 0.7
 
     def __post_init__(self) -> None:
         if (isinstance(self.n_particles, bool) or int(self.n_particles) != self.n_particles
@@ -222,8 +280,13 @@ class VestibularParams:
         if self.proposal not in ("conditional", "prior"):
             raise ConfigError(f"proposal must be 'conditional' or 'prior', got "
                               f"{self.proposal!r}")
+        if not isinstance(self.estimate_gyro_bias, bool | np.bool_):
+            raise ConfigError(f"estimate_gyro_bias must be True or False, got "
+                              f"{self.estimate_gyro_bias!r}")
+        object.__setattr__(self, "estimate_gyro_bias", bool(self.estimate_gyro_bias))
         # JAX rebuilds the pytree with traced values inside jit: check concrete numbers only.
-        checks = {"resample_threshold": {"low": 0.0, "high": 1.0}}
+        checks = {"resample_threshold": {"low": 0.0, "high": 1.0},
+                  "bias_discount": {"low": 0.5, "high": 1.0, "low_inclusive": False}}
         for name in _PARAM_DATA:
             value = getattr(self, name)
             if isinstance(value, jax.Array):
@@ -233,9 +296,9 @@ class VestibularParams:
 
 
 _PARAM_DATA = ("sigma_a", "sigma_omega", "sigma_gyro", "sigma_accel", "resample_threshold",
-               "sigma_init", "gravity")
+               "sigma_init", "gravity", "sigma_bias", "sigma_bias_init", "bias_discount")
 jax.tree_util.register_dataclass(VestibularParams, data_fields=list(_PARAM_DATA),
-                                 meta_fields=["n_particles", "proposal"])
+                                 meta_fields=["n_particles", "proposal", "estimate_gyro_bias"])
 
 
 def _pytree(cls):
@@ -258,12 +321,16 @@ class VestibularState:
         Geocentric linear acceleration ``A`` of each particle, m/s^2.
     log_weights : Array, shape (P,)
         Normalised log-weights (``logsumexp == 0``).
+    gyro_bias : Array, shape (P, 3), or None
+        Gyro bias ``B`` of each particle, body axes ``(x, y, z)``, rad/s; None unless
+        ``estimate_gyro_bias``.
     """
 
     rotation: Any
     omega: Any
     accel: Any
     log_weights: Any
+    gyro_bias: Any = None
 
     def replace(self, **changes) -> VestibularState:
         """A copy with some fields replaced."""
@@ -294,6 +361,9 @@ class VestibularEstimate:
         Effective sample size ``1 / sum w^2`` before resampling.
     resampled : Array, bool scalar
         Whether this sample triggered resampling.
+    gyro_bias, gyro_bias_std : Array, shape (3,), or None
+        Weighted mean and standard deviation of the particles' gyro bias (body axes, rad/s);
+        None unless ``estimate_gyro_bias``.
     """
 
     rotation: Any
@@ -304,10 +374,12 @@ class VestibularEstimate:
     angle_spread: Any
     ess: Any
     resampled: Any
+    gyro_bias: Any = None
+    gyro_bias_std: Any = None
 
 
 # ----------------------------------------------------------------------- filter functions
-def _summary(log_weights, rotation, omega, ess, resampled) -> VestibularEstimate:
+def _summary(log_weights, rotation, omega, ess, resampled, bias=None) -> VestibularEstimate:
     w = jnp.exp(log_weights)
     mean = _orthonormalise(jnp.sum(w[:, None, None] * rotation, axis=0), 8)
     ypr = ypr_from_rotation(mean)
@@ -322,9 +394,14 @@ def _summary(log_weights, rotation, omega, ess, resampled) -> VestibularEstimate
         relative[:, 1, 0] - relative[:, 0, 1]], -1), axis=-1)
     angle = jnp.arctan2(sin_angle, cos_angle)
     spread = jnp.sqrt(jnp.sum(w * angle * angle))
+    bias_mean = bias_std = None
+    if bias is not None:
+        bias_mean = jnp.sum(w[:, None] * bias, axis=0)
+        bias_std = jnp.sqrt(jnp.sum(w[:, None] * (bias - bias_mean) ** 2, axis=0))
     return VestibularEstimate(rotation=mean, ypr=ypr, omega=omega_mean, ypr_std=ypr_std,
                               omega_std=omega_std, angle_spread=spread, ess=ess,
-                              resampled=resampled)
+                              resampled=resampled, gyro_bias=bias_mean,
+                              gyro_bias_std=bias_std)
 
 
 def _level_from_accel(accel):
@@ -340,7 +417,9 @@ def vestibular_init(params: VestibularParams, accel, key, yaw: float = 0.0):
 
     The yaw of the geocentric frame is a convention (no magnetometer): ``yaw`` (rad) fixes it,
     0 by default. Pitch and roll of the particles spread by ``params.sigma_init`` around the
-    values that put gravity along ``accel``; ``Omega = A = 0``; equal weights.
+    values that put gravity along ``accel``; ``Omega = A = 0``; equal weights. With
+    ``params.estimate_gyro_bias`` each particle's bias is drawn from ``N(0, sigma_bias_init^2)``
+    per axis.
 
     Parameters
     ----------
@@ -364,15 +443,21 @@ def vestibular_init(params: VestibularParams, accel, key, yaw: float = 0.0):
 def _init(params: VestibularParams, accel, yaw, key):
     n = params.n_particles
     pitch, roll = _level_from_accel(accel)
-    noise = params.sigma_init * jax.random.normal(key, (2, n), jnp.float32)
+    bias = None
+    if params.estimate_gyro_bias:
+        draws = jax.random.normal(key, (5, n), jnp.float32)
+        noise = params.sigma_init * draws[:2]
+        bias = params.sigma_bias_init * draws[2:].T
+    else:  # the thesis filter: exactly its draws
+        noise = params.sigma_init * jax.random.normal(key, (2, n), jnp.float32)
     rotation = rotation_ypr(jnp.full((n,), yaw), pitch + noise[0], roll + noise[1])
     state = VestibularState(
         rotation=rotation.astype(jnp.float32), omega=jnp.zeros((n, 3), jnp.float32),
         accel=jnp.zeros((n, 3), jnp.float32),
-        log_weights=jnp.full((n,), -math.log(n), jnp.float32),
+        log_weights=jnp.full((n,), -math.log(n), jnp.float32), gyro_bias=bias,
     )
     estimate = _summary(state.log_weights, state.rotation, state.omega, jnp.float32(n),
-                        jnp.bool_(False))
+                        jnp.bool_(False), bias)
     return state, estimate
 
 
@@ -393,9 +478,11 @@ def _systematic_indices(offset, log_weights):
 
 def _noise(params: VestibularParams, key, leading=()):
     # All the randomness of a step in one draw (6 N normals for Omega and A, one more whose
-    # normal CDF is the uniform offset of systematic resampling): one threefry call per step, or
-    # per chunk of steps, instead of three, which dominates compile time on CPU.
-    return jax.random.normal(key, tuple(leading) + (6 * params.n_particles + 1,), jnp.float32)
+    # normal CDF is the uniform offset of systematic resampling, and 3 N for the bias walk when
+    # it is estimated): one threefry call per step, or per chunk of steps, instead of three,
+    # which dominates compile time on CPU.
+    size = (12 if params.estimate_gyro_bias else 6) * params.n_particles + 1
+    return jax.random.normal(key, tuple(leading) + (size,), jnp.float32)
 
 
 def _step(params: VestibularParams, state: VestibularState, gyro, accel, dt, noise):
@@ -407,9 +494,14 @@ def _step(params: VestibularParams, state: VestibularState, gyro, accel, dt, noi
     offset = jnp.clip(jax.scipy.special.ndtr(noise[6 * n]), 0.0, 1.0 - 1e-7)
     var_o, var_g = params.sigma_omega ** 2, params.sigma_gyro ** 2
     var_a, var_u = params.sigma_a ** 2, params.sigma_accel ** 2
+    bias, rate = state.gyro_bias, gyro
+    if params.estimate_gyro_bias:  # gyro = Omega + B + noise, B a random walk
+        eps_bias = noise[6 * n + 1: 9 * n + 1].reshape(n, 3)
+        bias = bias + params.sigma_bias * jnp.sqrt(dt) * eps_bias
+        rate = gyro - bias  # (n, 3): the reading less each particle's bias
     if params.proposal == "conditional":
         gain = var_o / (var_o + var_g)
-        omega = gain * gyro + jnp.sqrt(gain * var_g) * eps_omega
+        omega = gain * rate + jnp.sqrt(gain * var_g) * eps_omega
     else:
         omega = params.sigma_omega * eps_omega
     # eq. 2.7: (dy, dp, dr) = (omega_z, omega_y, omega_x) dt
@@ -423,23 +515,54 @@ def _step(params: VestibularParams, state: VestibularState, gyro, accel, dt, noi
     else:
         linear = params.sigma_a * eps_accel
         gravito_inertial = jnp.sum(rotation * (g - linear)[:, :, None], axis=1)  # eq. 2.8
-        log_increment = (_log_normal3(gyro - omega, var_g)
+        log_increment = (_log_normal3(rate - omega, var_g)
                          + _log_normal3(upsilon - gravito_inertial, var_u))
     log_weights = state.log_weights + log_increment
     log_weights = log_weights - jax.scipy.special.logsumexp(log_weights)
     ess = 1.0 / jnp.sum(jnp.exp(2.0 * log_weights))
     resample = ess < params.resample_threshold * n
-    estimate = _summary(log_weights, rotation, omega, ess, resample)
+    estimate = _summary(log_weights, rotation, omega, ess, resample, bias)
     new_state = VestibularState(rotation=rotation, omega=omega, accel=linear,
-                                log_weights=log_weights)
+                                log_weights=log_weights, gyro_bias=bias)
 
     def resampled(state):
         index = _systematic_indices(offset, state.log_weights)
         return VestibularState(rotation=state.rotation[index], omega=state.omega[index],
                                accel=state.accel[index],
-                               log_weights=jnp.full((n,), -math.log(n), jnp.float32))
+                               log_weights=jnp.full((n,), -math.log(n), jnp.float32),
+                               gyro_bias=None if bias is None else _bias_kernel(
+                                   params, state.log_weights, state.gyro_bias, index,
+                                   noise[9 * n + 1: 12 * n + 1].reshape(n, 3)))
 
     return jax.lax.cond(resample, resampled, lambda state: state, new_state), estimate
+
+
+def _cholesky3(c):
+    # Lower Cholesky factor of a symmetric positive definite 3 x 3 matrix, written out.
+    l00 = jnp.sqrt(c[0, 0])
+    l10 = c[1, 0] / l00
+    l20 = c[2, 0] / l00
+    l11 = jnp.sqrt(jnp.maximum(c[1, 1] - l10 * l10, 0.0))
+    l21 = (c[2, 1] - l20 * l10) / l11
+    l22 = jnp.sqrt(jnp.maximum(c[2, 2] - l20 * l20 - l21 * l21, 0.0))
+    zero = jnp.zeros_like(l00)
+    return jnp.stack([jnp.stack([l00, zero, zero]), jnp.stack([l10, l11, zero]),
+                      jnp.stack([l20, l21, l22])])
+
+
+def _bias_kernel(params, log_weights, bias, index, eps):
+    # Liu and West (2001) kernel shrinkage of the resampled biases: a b_i + (1 - a) mean +
+    # h L eps with a = (3 delta - 1) / (2 delta), h^2 = 1 - a^2 and L L^T the weighted
+    # covariance: keeps the cloud's mean and covariance while spreading the copies.
+    w = jnp.exp(log_weights)
+    mean = jnp.sum(w[:, None] * bias, axis=0)
+    centred = bias - mean
+    cov = jnp.sum(w[:, None, None] * centred[:, :, None] * centred[:, None, :], axis=0)
+    cov = cov + 1e-12 * jnp.eye(3, dtype=cov.dtype)
+    delta = params.bias_discount
+    a = (3.0 * delta - 1.0) / (2.0 * delta)
+    h = jnp.sqrt(jnp.maximum(1.0 - a * a, 0.0))
+    return a * bias[index] + (1.0 - a) * mean + h * (eps @ _cholesky3(cov).T)
 
 
 def _keyed(function):
@@ -567,6 +690,9 @@ class VestibularTrack:
     rate_hz : float
     seed : int
         The filter's seed.
+    gyro_bias, gyro_bias_std : ndarray, shape (T, 3), or None
+        Estimated gyro bias and its spread (body axes, rad/s); None unless the filter was made
+        with ``estimate_gyro_bias=True``.
     """
 
     rotation: np.ndarray
@@ -579,6 +705,8 @@ class VestibularTrack:
     resampled: np.ndarray
     rate_hz: float
     seed: int
+    gyro_bias: np.ndarray | None = None
+    gyro_bias_std: np.ndarray | None = None
 
 
 def _check_vector(field: str, value) -> np.ndarray:
@@ -707,9 +835,11 @@ def filter_run(params: VestibularParams, carry: FilterCarry, gyro, accel, rate_h
                                                 accel, 1.0 / rate_hz)
         carry = carry.replace(particles=particles, key=key)
         parts.append(jax.tree_util.tree_map(np.asarray, estimates))
-    joined = {name: np.concatenate([getattr(p, name) for p in parts]) for name in (
-        "rotation", "ypr", "omega", "ypr_std", "omega_std", "angle_spread", "ess",
-        "resampled")}
+    names = ["rotation", "ypr", "omega", "ypr_std", "omega_std", "angle_spread", "ess",
+             "resampled"]
+    if params.estimate_gyro_bias:
+        names += ["gyro_bias", "gyro_bias_std"]
+    joined = {name: np.concatenate([getattr(p, name) for p in parts]) for name in names}
     return carry, VestibularTrack(rate_hz=float(rate_hz), seed=carry.seed, **joined)
 
 
@@ -735,9 +865,12 @@ class VestibularFilter:
         See :class:`VestibularParams` (thesis defaults: 200 particles, 0.3 m/s^2, 1 rad/s).
     seed : int
         Seed of the filter's JAX PRNG key; recorded in every :class:`VestibularTrack`.
+    estimate_gyro_bias : bool
+        Estimate a gyro bias as part of the state (beyond the thesis; "Gyro bias" in the
+        module docstring). False, the default, is the thesis filter.
     **options
         Other :class:`VestibularParams` fields (``resample_threshold``, ``proposal``,
-        ``sigma_init``, ``gravity``, ``estimate_gyro_bias``).
+        ``sigma_init``, ``gravity``, ``sigma_bias``, ``sigma_bias_init``).
 
     Notes
     -----
@@ -748,10 +881,11 @@ class VestibularFilter:
 
     def __init__(self, n_particles: int = 200, sigma_a: float = 0.3, sigma_omega: float = 1.0,
                  sigma_gyro: float = 0.01, sigma_accel: float = 0.02, seed: int = 0,
-                 **options):
+                 estimate_gyro_bias: bool = False, **options):
         self.params = VestibularParams(n_particles=n_particles, sigma_a=sigma_a,
                                        sigma_omega=sigma_omega, sigma_gyro=sigma_gyro,
-                                       sigma_accel=sigma_accel, **options)
+                                       sigma_accel=sigma_accel,
+                                       estimate_gyro_bias=estimate_gyro_bias, **options)
         self.carry = filter_init(seed)
 
     @property

@@ -44,7 +44,7 @@ from impep.models.bvm import (
     step,
     step_into,
 )
-from impep.models.exploration import gaze_target, uncertainty_interest
+from impep.models.exploration import FRONTIER_TOLERANCE, gaze_target, uncertainty_interest
 from impep.reports.bench import BenchCase
 
 __all__ = [
@@ -109,8 +109,12 @@ def reference_step(cfg: BVMConfig, probabilities: np.ndarray, loglik_occupied,
     return (beta / beta.sum(axis=(-2, -1), keepdims=True)).astype(dtype)
 
 
-def reference_interest(cfg: BVMConfig, probabilities: np.ndarray):
+def reference_interest(cfg: BVMConfig, probabilities: np.ndarray,
+                       tolerance: float = FRONTIER_TOLERANCE):
     """Eqs 4.1-4.3 in NumPy: entropy, gradient magnitude, frontier mask and ``U_C``.
+
+    A cell is close-to-empty when ``P(O = 1) < 0.5 - tolerance``
+    (:data:`impep.models.exploration.FRONTIER_TOLERANCE`).
 
     Returns
     -------
@@ -132,7 +136,7 @@ def reference_interest(cfg: BVMConfig, probabilities: np.ndarray):
     mask = np.zeros(cfg.shape, bool)
     for i in range(t):
         for j in range(q):
-            occupied = np.nonzero(occupancy[:, i, j] >= 0.5)[0]
+            occupied = np.nonzero(occupancy[:, i, j] >= 0.5 - tolerance)[0]
             last_free = occupied[0] - 1 if occupied.size else n - 1
             if last_free >= 0:
                 mask[last_free, i, j] = True

@@ -11,8 +11,13 @@
 * The vestibular filter (200 particles, the thesis's number; 2,000): one streaming step
   (target >= 1 kHz at 200) beside one ``ahrs`` Madgwick update, and a 60 s recording at
   100 Hz beside ``ahrs`` Madgwick on the same samples. The metrics are the RMS yaw / pitch /
-  roll errors in degrees of ours, Madgwick and the ``ahrs`` EKF on synthetic rotations with
-  and without a gyro bias (Fig. 2.18: gravity bounds pitch and roll; yaw drifts).
+  roll / tilt errors in degrees (tilt: the angle between the estimated and the true vertical)
+  of ours, ``ahrs`` Madgwick, Mahony and EKF (each at its defaults) on synthetic rotations with
+  and without a gyro bias of (3, -2, 4) mrad/s (Fig. 2.18: gravity bounds pitch and roll; yaw
+  drifts). Ours runs as the thesis filter (``ours``), with the opt-in gyro-bias state
+  (``ours_bias``), and both with ``sigma_a = 0.1`` m/s^2 (``ours_sa01``, ``ours_bias_sa01``;
+  the recordings are pure rotations). The same 200-particle run with the bias state is timed
+  in its own case. No installed registry package ships a real IMU recording, so none is here.
 """
 
 from __future__ import annotations
@@ -33,6 +38,7 @@ from impep.models.sensors.audition import (
 )
 from impep.models.sensors.vestibular import (
     VestibularFilter,
+    rotation_ypr,
     synthetic_rotation_imu,
     ypr_from_rotation,
 )
@@ -158,8 +164,14 @@ def _rms_deg(estimate_ypr, true_ypr) -> np.ndarray:
     return np.degrees(np.sqrt(np.mean(error ** 2, axis=0)))
 
 
+def _tilt_rms_deg(rotation, true_rotation) -> float:
+    """RMS angle (deg) between the estimated and the true vertical in the sensor frame."""
+    cos = np.clip(np.sum(rotation[:, 2] * true_rotation[:, 2], axis=-1), -1.0, 1.0)
+    return float(np.degrees(np.sqrt(np.mean(np.arccos(cos) ** 2))))
+
+
 def _vestibular_cases(quick: bool) -> list[BenchCase]:
-    from ahrs.filters import EKF, Madgwick
+    from ahrs.filters import EKF, Madgwick, Mahony
 
     rate = 100.0
     seconds = 20.0 if quick else 60.0
@@ -169,20 +181,27 @@ def _vestibular_cases(quick: bool) -> list[BenchCase]:
         gyro, accel, _ = synthetic_rotation_imu(true, rate, sigma_gyro=0.01, sigma_accel=0.02,
                                                 gyro_bias=bias, rng=SEED + 1)
         data[label] = (gyro, accel)
+    true_rotation = rotation_ypr(true[:, 0], true[:, 1], true[:, 2])
     gyro, accel = data["unbiased"]
 
-    def ahrs_ypr(quaternions):
-        return ypr_from_rotation(Rotation.from_quat(quaternions, scalar_first=True).as_matrix())
+    def ahrs_rotation(quaternions):
+        return Rotation.from_quat(quaternions, scalar_first=True).as_matrix()
+
+    ours_variants = {"ours": {}, "ours_bias": {"estimate_gyro_bias": True},
+                     "ours_sa01": {"sigma_a": 0.1},
+                     "ours_bias_sa01": {"sigma_a": 0.1, "estimate_gyro_bias": True}}
 
     def comparison():
         out = {}
         for label, (g, a) in data.items():
-            ours = VestibularFilter(seed=SEED).run(g, a, rate)
-            for name, ypr in (("ours", ours.ypr),
-                              ("madgwick", ahrs_ypr(Madgwick(gyr=g, acc=a, frequency=rate).Q)),
-                              ("ekf", ahrs_ypr(EKF(gyr=g, acc=a, frequency=rate).Q))):
-                for axis, value in zip(("yaw", "pitch", "roll"), _rms_deg(ypr, true),
-                                       strict=True):
+            rotations = {name: VestibularFilter(seed=SEED, **options).run(g, a, rate).rotation
+                         for name, options in ours_variants.items()}
+            for name, f in (("madgwick", Madgwick), ("mahony", Mahony), ("ekf", EKF)):
+                rotations[name] = ahrs_rotation(f(gyr=g, acc=a, frequency=rate).Q)
+            for name, rotation in rotations.items():
+                errors = (*_rms_deg(ypr_from_rotation(rotation), true),
+                          _tilt_rms_deg(rotation, true_rotation))
+                for axis, value in zip(("yaw", "pitch", "roll", "tilt"), errors, strict=True):
                     out[f"{label}_{name}_{axis}_rms_deg"] = float(value)
         return out
 
@@ -218,8 +237,22 @@ def _vestibular_cases(quick: bool) -> list[BenchCase]:
         reference_label="ahrs Madgwick, same samples", unit_label=f"{recording} samples",
         metrics=comparison, target_ms=float(recording),
         params={"n_particles": 200, "rate_hz": rate, "samples": recording, "seed": SEED},
-        notes="metrics: RMS angle errors (deg) of ours / ahrs Madgwick / ahrs EKF on "
+        notes="metrics: RMS yaw / pitch / roll / tilt errors (deg) of ours (thesis, with the "
+              "bias state, each also with sigma_a = 0.1) / ahrs Madgwick / Mahony / EKF on "
               "synthetic rotations, unbiased and with a gyro bias of (3, -2, 4) mrad/s",
+    ))
+    biased_gyro, biased_accel = data["biased"]
+    cases.append(BenchCase(
+        f"vestibular run {seconds:g} s at 100 Hz, 200 particles, gyro-bias state", GROUP,
+        run=lambda: VestibularFilter(seed=SEED, estimate_gyro_bias=True).run(
+            biased_gyro, biased_accel, rate),
+        reference=lambda: Mahony(gyr=biased_gyro, acc=biased_accel, frequency=rate),
+        reference_label="ahrs Mahony (estimates a bias), same samples",
+        unit_label=f"{recording} samples", target_ms=float(recording),
+        params={"n_particles": 200, "rate_hz": rate, "samples": recording, "seed": SEED,
+                "estimate_gyro_bias": True},
+        notes="the opt-in estimate_gyro_bias=True state (issue 21); its accuracy is in the "
+              "metrics of the run above",
     ))
     return cases
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import gzip
 import json
 import math
+import re
 import shutil
 import subprocess
 from pathlib import Path
@@ -37,7 +38,10 @@ def write_asc(path: Path, *, rate: int, eyes: tuple[str, ...], n: int, start: in
               blocks: int = 1, velocity: bool = False, unknown: bool = True, seed: int = 1):
     """An EDF2ASC file and what it holds: times, per-eye x/y/pupil, events."""
     rng = np.random.default_rng(seed)
-    step = 1000 // rate
+    step = 1000 / rate  # ms; 0.5 at 2000 Hz (EDF2ASC then writes times such as 2095866.5)
+
+    def ts(value: float) -> str:
+        return str(int(value)) if float(value).is_integer() else f"{value:.1f}"
     letters = {"left": "L", "right": "R"}
     eyes_words = "\t".join(e.upper() for e in eyes)
     lines = [
@@ -57,15 +61,15 @@ def write_asc(path: Path, *, rate: int, eyes: tuple[str, ...], n: int, start: in
         f"MSG\t{start - 100} ELCLCFG BTABLER",
         f"MSG\t{start - 99} GAZE_COORDS 0.00 0.00 1919.00 1079.00",
     ]
-    times: list[int] = []
+    times: list[float] = []
     data = {e: ([], [], []) for e in eyes}
     vel = {e: ([], []) for e in eyes}
     events = []  # (onset, duration, type, eye, x, y)
     messages = []  # (onset, text)
     inputs = []
-    t = start
+    t = float(start)
     for block in range(blocks):
-        lines += [f"START\t{t} \t{eyes_words}\tSAMPLES\tEVENTS",
+        lines += [f"START\t{ts(t)} \t{eyes_words}\tSAMPLES\tEVENTS",
                   "PRESCALER\t1", "VPRESCALER\t1", "PUPIL\tAREA",
                   f"EVENTS\tGAZE\t{eyes_words}\tRATE\t{rate:.2f}\tTRACKING\tCR\tFILTER\t2",
                   f"SAMPLES\tGAZE\t{eyes_words}{chr(9) + 'VEL' if velocity else ''}\tRATE\t"
@@ -74,13 +78,13 @@ def write_asc(path: Path, *, rate: int, eyes: tuple[str, ...], n: int, start: in
         for k in range(n):
             if k == n // 3:
                 text = f"TRIALID {block + 1}"
-                lines.append(f"MSG\t{t} {text}")
+                lines.append(f"MSG\t{ts(t)} {text}")
                 messages.append((t, text))
-                lines.append(f"INPUT\t{t}\t{block + 1}")
-                inputs.append((t, f"INPUT {t} {block + 1}"))
+                lines.append(f"INPUT\t{ts(t)}\t{block + 1}")
+                inputs.append((t, f"INPUT {ts(t)} {block + 1}"))
             if unknown and k == n // 2:
                 lines.append(f"VFRAME {k}\t0\t0")
-            fields = [str(t)]
+            fields = [ts(t)]
             for e in eyes:
                 blink = (e == "left" or len(eyes) == 1) and n // 2 <= k < n // 2 + 5
                 if blink or (k % 97 == 13):
@@ -108,26 +112,26 @@ def write_asc(path: Path, *, rate: int, eyes: tuple[str, ...], n: int, start: in
             if k == n // 4:  # a fixation then a saccade on every eye
                 for e in eyes:
                     x, y = 954.9, 539.9 + block
-                    lines.append(f"SFIX {letters[e]}   {fix_start}")
-                    lines.append(f"EFIX {letters[e]}   {fix_start}\t{t}\t{t - fix_start + step}"
-                                 f"\t{x:7.1f}\t{y:7.1f}\t   1174")
+                    lines.append(f"SFIX {letters[e]}   {ts(fix_start)}")
+                    lines.append(f"EFIX {letters[e]}   {ts(fix_start)}\t{ts(t)}\t"
+                                 f"{ts(t - fix_start + step)}\t{x:7.1f}\t{y:7.1f}\t   1174")
                     events.append((fix_start, t - fix_start + step, "fixation", e, x, y))
             if k == n // 4 + 10:
                 for e in eyes:
                     s0 = t - 9 * step
-                    lines.append(f"SSACC {letters[e]}  {s0}")
-                    lines.append(f"ESACC {letters[e]}  {s0}\t{t}\t{t - s0 + step}\t  955.4\t"
-                                 "  540.4\t  770.8\t  528.6\t   5.98\t    132")
+                    lines.append(f"SSACC {letters[e]}  {ts(s0)}")
+                    lines.append(f"ESACC {letters[e]}  {ts(s0)}\t{ts(t)}\t{ts(t - s0 + step)}"
+                                 "\t  955.4\t  540.4\t  770.8\t  528.6\t   5.98\t    132")
                     events.append((s0, t - s0 + step, "saccade", e, None, None))
             if k == n // 2 + 4:
                 blinkers = ("left",) if len(eyes) == 2 else eyes
                 for e in blinkers:
                     b0 = t - 4 * step
-                    lines.append(f"SBLINK {letters[e]} {b0}")
-                    lines.append(f"EBLINK {letters[e]} {b0}\t{t}\t{t - b0 + step}")
+                    lines.append(f"SBLINK {letters[e]} {ts(b0)}")
+                    lines.append(f"EBLINK {letters[e]} {ts(b0)}\t{ts(t)}\t{ts(t - b0 + step)}")
                     events.append((b0, t - b0 + step, "blink", e, None, None))
             t += step
-        lines.append(f"END\t{t - step} \tSAMPLES\tEVENTS\tRES\t  38.54\t  31.12")
+        lines.append(f"END\t{ts(t - step)} \tSAMPLES\tEVENTS\tRES\t  38.54\t  31.12")
         t += 5000  # a pause between blocks
     path.write_text("\n".join(lines) + "\n")
     return {"times": np.asarray(times, float), "data": data, "vel": vel, "events": events,
@@ -253,6 +257,25 @@ def test_binocular_1000_hz_asc_gives_one_recording_per_eye(tmp_path, capsys):
     assert len(dataset.fixations) == 4  # two blocks x two eyes
 
 
+@pytest.mark.parametrize("rate", [250, 2000])
+def test_asc_at_250_and_2000_hz(rate, tmp_path, capsys):
+    src = tmp_path / f"r{rate}.asc"
+    want = write_asc(src, rate=rate, eyes=("right",), n=240)
+    root = tmp_path / "data"
+    _import(src, "eyelink-asc", root, capsys, *SCREEN)
+    gaze = _gaze(load_dataset(root), "eye1")
+    np.testing.assert_array_equal(gaze["timestamp"].to_numpy(), want["times"])
+    np.testing.assert_array_equal(gaze["x_coordinate"].to_numpy(), want["data"]["right"][0])
+    assert _sidecar(root)["SamplingFrequency"] == float(rate)
+    assert _sidecar(root)["RecordedEye"] == "right"
+    if rate == 2000:
+        assert want["times"][1] - want["times"][0] == 0.5
+    rows = _physioevents(root)
+    assert [(float(r[0]), float(r[1]), r[2]) for r in rows if r[2] in ("fixation", "saccade",
+                                                                         "blink")] \
+        == [(e[0], e[1], e[2]) for e in want["events"]]
+
+
 def test_asc_sampling_rate_change_mid_block_is_refused_with_file_and_line(tmp_path, capsys):
     src = tmp_path / "bad.asc"
     write_asc(src, rate=500, eyes=("left",), n=50)
@@ -281,7 +304,7 @@ def test_truncated_asc_is_refused_with_file_and_line(tmp_path, capsys):
     with pytest.raises(DataError) as caught:
         read_tracker_log(src, "eyelink-asc")
     assert caught.value.line == cut.count("\n") + 1
-    assert "sample has 3 fields" in str(caught.value)
+    assert "sample has 2 fields, the SAMPLES line (line 21) announces 8" in str(caught.value)
     src.write_text(text[:text.index("END\t")])  # whole lines, but no END
     with pytest.raises(DataError, match="ends inside the recording block that starts at "
                                         r"line 16 \(no END line\): truncated"):
@@ -308,7 +331,20 @@ def test_missing_screen_distance_and_mismatched_geometry_are_refused(tmp_path, c
                                           r"1920x1080 but --screen-resolution is 1280x1024"):
         import_tracker_log(log, tmp_path / "d", "01", "1", "freeview", 1,
                            screen=ScreenOptions(53.1, None, 60, (1280, 1024)))
+    with pytest.raises(ConfigError, match=r"mismatched screen geometry: --screen-width-cm "
+                                          r"53.1 x --screen-height-cm 40 is 1.328:1 but the "
+                                          r"ScreenResolution 1920x1080 \(s01.asc line 12 "
+                                          r"\(DISPLAY_COORDS\)\) is 1.778:1"):
+        import_tracker_log(log, tmp_path / "d", "01", "1", "freeview", 1,
+                           screen=ScreenOptions(53.1, 40, 60))
     assert not (tmp_path / "d").exists()
+    bare = tmp_path / "bare.asc"
+    bare.write_text("".join(line + "\n" for line in src.read_text().splitlines()
+                            if "_COORDS" not in line))
+    with pytest.raises(ConfigError, match=r"ScreenResolution is missing: bare.asc does not "
+                                          r"give it; give --screen-resolution"):
+        import_tracker_log(read_tracker_log(bare, "eyelink-asc"), tmp_path / "d", "01", "1",
+                           "freeview", 1, screen=ScreenOptions(53.1, None, 60))
     status, out, err = _cli(["import", "eyetracking", str(src), "--format", "eyelink-asc",
                              "--data", str(tmp_path / "d"), "--participant", "01", "--task",
                              "freeview", "--run", "1", "--screen-width-cm", "53"], capsys)
@@ -450,10 +486,27 @@ def test_tobii_pro_lab_tsv_round_trips(tmp_path, capsys):
         assert [(int(r[0]), int(r[1])) for r in rows if r[2] == "saccade"] == want["saccades"]
         assert [(int(r[0]), r[3]) for r in rows if r[2] == "message"] == want["messages"]
         assert [r[2] for r in rows].count("eyes-not-found") == 1
-    assert np.isnan(_gaze(dataset, "eye2")["x_coordinate"]).sum() == 6 + 3  # k = 5, 36, 98
+    assert np.isnan(_gaze(dataset, "eye2")["x_coordinate"]).sum() == 6 + 4  # k = 5, 36, 67, 98
     with pytest.raises(ConfigError, match="mismatched screen geometry"):
         import_tracker_log(read_tracker_log(src, "tobii-tsv"), tmp_path / "e", "01", "1",
                            "freeview", 1, screen=ScreenOptions(53, None, 60, (1024, 768)))
+
+
+def test_tobii_export_without_units_in_its_header(tmp_path, capsys):
+    """Older Pro Lab versions write ``Recording timestamp`` (μs) and ``Gaze point X`` without
+    units; the timestamps' span against ``Recording duration`` (ms) tells μs from ms."""
+    src = tmp_path / "old.tsv"
+    want = write_tobii(src)
+    text = src.read_text(encoding="utf-8")
+    header, rest = text.split("\n", 1)
+    src.write_text(re.sub(r" \[[^\]]*\]", "", header) + "\n" + rest, encoding="utf-8")
+    root = tmp_path / "data"
+    _import(src, "tobii-tsv", root, capsys, *SCREEN)
+    gaze = _gaze(load_dataset(root), "eye1")
+    np.testing.assert_array_equal(gaze["timestamp"].to_numpy(), want["times"])
+    np.testing.assert_array_equal(gaze["x_coordinate"].to_numpy(), want["left"][0])
+    assert _sidecar(root)["timestamp"]["Units"] == "us"
+    assert _sidecar(root)["SamplingFrequency"] == 600.0
 
 
 # ------------------------------------------------------------------------------- Pupil Labs
@@ -466,7 +519,8 @@ def write_pupil_core(folder: Path, n: int = 90):
     x, y, c = rng.uniform(0, 1, n), rng.uniform(0, 1, n), rng.uniform(0.3, 1, n)
     lines = [header] + [f"{t!r},{i // 7},{ci!r},{xi!r},{yi!r},{t - 0.003!r}-0 {t - 0.002!r}-1,"
                         f"1.0,2.0,300.0" for i, (t, ci, xi, yi) in
-                        enumerate(zip(times.tolist(), c.tolist(), x.tolist(), y.tolist()))]
+                        enumerate(zip(times.tolist(), c.tolist(), x.tolist(), y.tolist(),
+                                      strict=True))]
     (folder / "gaze_positions.csv").write_text("\n".join(lines) + "\n")
     fix = [(float(times[3]), 120.5, 0.41, 0.52), (float(times[40]), 210.25, 0.6, 0.33)]
     (folder / "fixations.csv").write_text(
@@ -525,8 +579,8 @@ def write_neon(folder: Path, n: int = 100):
     (folder / "gaze.csv").write_text(
         f"{ids},timestamp [ns],gaze x [px],gaze y [px],worn,fixation id,blink id,"
         "azimuth [deg],elevation [deg]\n" + "".join(
-            f"{sec},{t},{xi!r},{yi!r},{int(w)},,,1.5,-2.5\n"
-            for t, xi, yi, w in zip(times, x.tolist(), y.tolist(), worn.tolist())))
+            f"{sec},{t},{xi!r},{yi!r},{w!r},,,1.5,-2.5\n"
+            for t, xi, yi, w in zip(times, x.tolist(), y.tolist(), worn.tolist(), strict=True)))
     fixations = [(times[2], times[30], 801.25, 600.5), (times[40], times[55], 300.0, 250.75)]
     (folder / "fixations.csv").write_text(
         f"{ids},fixation id,start timestamp [ns],end timestamp [ns],duration [ms],"
@@ -539,9 +593,10 @@ def write_neon(folder: Path, n: int = 100):
         + "".join(f"{sec},1,{s},{e},{(e - s) / 1e6}\n" for s, e in blinks))
     events = [(times[0] - 10, "recording.begin"), (times[20], "scene office"),
               (times[-1] + 10, "recording.end")]
+    recording = sec.split(",")[1]
     (folder / "events.csv").write_text(
-        f"{ids},timestamp [ns],name,type\n"
-        + "".join(f"{sec},{t},{name},recording\n" for t, name in events))
+        "recording id,timestamp [ns],name,type\n"
+        + "".join(f"{recording},{t},{name},recording\n" for t, name in events))
     (folder / "info.json").write_text(json.dumps({"app_version": "2.8.25-prod",
                                                   "module_serial_number": "841684"}))
     return {"times": times, "x": x, "y": y, "worn": worn, "fixations": fixations,
@@ -587,9 +642,8 @@ def test_bad_pupil_and_tobii_input_names_file_and_line(tmp_path, capsys):
     tobii = tmp_path / "t.tsv"
     write_tobii(tobii)
     lines = tobii.read_text().splitlines()
-    lines[9] = lines[9].replace("\tEye Tracker\t", "\tEye Tracker\t", 1).replace(
-        "Valid\tValid", "Valid\tValid", 1)
-    fields = lines[9].split("\t")
+    fields = lines[9].split("\t")  # line 10: an eye-tracker sample with a valid left eye
+    assert fields[TOBII_HEADER.index("Sensor")] == "Eye Tracker"
     fields[TOBII_HEADER.index("Gaze point left X [DACS px]")] = "12,5x"
     lines[9] = "\t".join(fields)
     tobii.write_text("\n".join(lines) + "\n")
@@ -636,6 +690,7 @@ def test_eyelinkio_shipped_edf_imports_every_sample_and_event(name, tmp_path, ca
         assert sidecar["SamplingFrequency"] == info["sfreq"]
         assert sidecar["RecordedEye"] == eye
         assert sidecar["ScreenResolution"] == [int(v) for v in info["screen_coords"]]
+        assert "area" in sidecar["pupil_size"]["Description"]  # the validator asks for it
         rows = _physioevents(root, label)
         code = index - 1
         for kind, label_ in (("fixations", "fixation"), ("saccades", "saccade"),
@@ -688,11 +743,46 @@ def test_imported_dataset_is_bids_valid(tmp_path, capsys):
     _import(tmp_path / "s02.asc", "eyelink-asc", root, capsys, *SCREEN)
     write_tobii(tmp_path / "t.tsv")
     _import(tmp_path / "t.tsv", "tobii-tsv", root, capsys, *SCREEN, run=2)
+    write_pupil_core(tmp_path / "core")
+    _import(tmp_path / "core", "pupil-csv", root, capsys, run=3)
+    write_neon(tmp_path / "neon")
+    _import(tmp_path / "neon", "pupil-csv", root, capsys, run=4)
     done = subprocess.run([*command, str(root), "--json"], capture_output=True, text=True,
                           timeout=300)
     try:
         report = json.loads(done.stdout)
     except json.JSONDecodeError:
-        pytest.skip(f"bids-validator-deno did not run here: {done.stderr.strip()[-300:]}")
+        pytest.fail(f"bids-validator-deno gave no report (it crashes on some invalid "
+                    f"datasets): {done.stderr.strip()[-300:]}")
     errors = [issue for issue in report["issues"]["issues"] if issue["severity"] == "error"]
     assert errors == [], errors
+
+
+def test_asc_optional_sample_columns_prescaler_and_message_offsets(tmp_path):
+    """VEL, RES and INPUT columns in EDF2ASC's order, CR flags, PRESCALER dividing positions,
+    a message written with an offset, and an unknown line counted (with its first line)."""
+    src = tmp_path / "cols.asc"
+    src.write_text(
+        "MSG\t990 -12 DISPLAY_COORDS 0 0 1023 767\n"
+        "START\t1000 \tLEFT\tSAMPLES\tEVENTS\n"
+        "PRESCALER\t10\nVPRESCALER\t10\n"
+        "SAMPLES\tGAZE\tLEFT\tVEL\tRES\tRATE\t500.00\tTRACKING\tCR\tFILTER\t2\tINPUT\n"
+        "1000\t 5120\t 3840\t 1000.0\t 15\t -25\t 38.5\t 31.0\t 127\tC.R..\n"
+        "1002\t   .\t   .\t    0.0\t   .\t   .\t 38.5\t 31.0\t 127\t.....\n"
+        "HTARGET 3\n"
+        "1004\t 5125\t 3845\t 1001.0\t 20\t -20\t 38.6\t 31.1\t 0\t.....\n"
+        "HTARGET 4\n"
+        "END\t1004 \tSAMPLES\tEVENTS\tRES\t 38.54\t 31.12\n")
+    log = read_tracker_log(src, "eyelink-asc")
+    (eye,) = log.recordings
+    np.testing.assert_array_equal(eye.timestamp, [1000, 1002, 1004])
+    np.testing.assert_array_equal(eye.x, [512.0, NAN, 512.5])
+    np.testing.assert_array_equal(eye.y, [384.0, NAN, 384.5])
+    np.testing.assert_array_equal(eye.pupil, [1000.0, 0.0, 1001.0])
+    np.testing.assert_array_equal(eye.extra["x_velocity"], [1.5, NAN, 2.0])
+    np.testing.assert_array_equal(eye.extra["y_velocity"], [-2.5, NAN, -2.0])
+    np.testing.assert_array_equal(eye.extra["x_resolution"], [38.5, 38.5, 38.6])
+    np.testing.assert_array_equal(eye.extra["input_port"], [127.0, 127.0, 0.0])
+    assert log.screen_resolution == (1024, 768)
+    assert log.unknown_lines == {"HTARGET": 2} and log.unknown_first_line == {"HTARGET": 8}
+    assert log.notes["prescaler"] == 10.0

@@ -116,8 +116,9 @@ def test_hierarchical_recovery_of_a_12_subject_study():
     table = fit.subject_table()
     assert set(table.subject) == set(data) and (table.weights_ess > 50).all(), (
         table.weights_ess.min())
-    # shrinkage itself is checked exactly in test_shrinkage_weights_give_the_normal_normal_
-    # posterior (the spread of 12 shrunk means is below the prior-only one only on average)
+    # shrinkage itself is checked exactly, against the closed form, in
+    # test_shrinkage_weights_give_the_normal_normal_posterior (the spread of 12 shrunk means
+    # is below the prior-only one only on average)
     pivot = table[table.parameter == "coherence_bias"]
     ppc = fit.posterior_predictive
     assert len(ppc) == 12 * 24
@@ -268,9 +269,10 @@ def test_audio_visual_recovery_of_a_12_subject_study():
     # Coverage is random, and the chains are not bit-identical across CPUs, so no single
     # interval is asserted: the counts are bounded below at a 1e-4 binomial tail. The working
     # coverage is 0.8, not the nominal 0.9: issue 23 measured these intervals covering about
-    # 80 % (over 8 seeds of this study: population 0.78, subjects 0.86), so the bounds hold
-    # at that level and keep holding once the fit is calibrated. A broken fit, covering
-    # nothing, still fails them.
+    # 80 % (over 8 seeds of this study: population means 31/40, subjects 412/480; seeds
+    # 21-23: 17-19 of these 20 population intervals, 49-53 of 60 subjects), so the bounds
+    # hold at that level and keep holding once the fit is calibrated. A broken fit,
+    # covering nothing, still fails them.
     population = sum(totals[key][0] for key in ("mu", "sigma", "sample_mu", "sample_sigma"))
     bound = stats.binom.ppf(1e-4, 20, 0.8)  # 8 of 20
     assert population >= bound, (population, bound, report.lines())

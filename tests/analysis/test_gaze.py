@@ -398,7 +398,7 @@ def _write_free_viewing_dataset(root, scene_onset=0.3, duration=1.3):
     the default room (walls at X = +-3 m and Z = 5.5 m), the eyes 5 deg left, the head turning
     35 deg left between the first two fixations, the eyes 12 deg left in the third, all 3 deg
     below the horizon."""
-    from impep.experiments.data import Dataset
+    from impep.experiments.data import DatasetWriter
     from impep.experiments.presentation.eyetracking import (
         FreeViewingRecorder,
         ScreenInfo,
@@ -407,7 +407,7 @@ def _write_free_viewing_dataset(root, scene_onset=0.3, duration=1.3):
     )
     from impep.stimuli.vr.scene import Scene
 
-    dataset = Dataset(root)
+    dataset = DatasetWriter(root)
     dataset.ensure()
     dataset.add_participant("01", observer="human")
     recorder = FreeViewingRecorder(dataset, "01", "1", "fvtest")

@@ -178,7 +178,7 @@ def test_rows_rebuild_exactly_what_the_simulated_observer_saw(tmp_path):
     import numpy as np
 
     from impep.analysis.schema import observer_trial_from_row, response_intervals
-    from impep.experiments.data import Dataset, SessionRecorder
+    from impep.experiments.data import DatasetWriter, SessionRecorder
     from impep.experiments.protocol import load_protocol
     from impep.experiments.runner import Trial, build_stimulus, run_session
     from impep.models.observers import AudioVisualDirectionObserver, AudioVisualDirectionParams
@@ -186,7 +186,7 @@ def test_rows_rebuild_exactly_what_the_simulated_observer_saw(tmp_path):
     protocol = load_protocol("context-visual-on-auditory")
     result = run_session(protocol, dataset_root=tmp_path, participant="01",
                          run_dependencies=True)
-    recorder = SessionRecorder(Dataset(tmp_path), "01", "1", protocol.task)
+    recorder = SessionRecorder(DatasetWriter(tmp_path), "01", "1", protocol.task)
     audio = tomllib.loads(recorder.protocol_path.read_text())["stimulus"]["audio"]["params"]
     rows = recorder.beh_rows()
     events = recorder.events_rows(1) + recorder.events_rows(2)

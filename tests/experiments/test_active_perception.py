@@ -250,9 +250,9 @@ def test_swapped_priorities_deadlock_on_the_first_speakers_face(tmp_path, calibr
     assert fixations[first]["onset"] < 7.0
     # the closed loop is chaotic (one argmax decided otherwise on another CPU changes the
     # rest of the trajectory), so not every later fixation is asserted: the gaze stays on
-    # that speaker at least 90 % of the time from then on. Breaking the deadlock fails it:
-    # the other speaker's turn (7-11 s) is over 40 % of that time, whenever the face caught
-    # the gaze before 7 s
+    # that speaker at least 90 % of the time from then on (here 100 %: caught at 6.55 s, one
+    # fixation to the end). Breaking the deadlock fails it: the other speaker's turn (7-11 s)
+    # is at least 31 % of that time (4 of 13 s), whenever before 7 s the face caught the gaze
     later = fixations[first:]
     on = sum(f["duration"] for f in later if f["target"] == speaker)
     share = on / sum(f["duration"] for f in later)

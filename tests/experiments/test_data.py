@@ -26,7 +26,7 @@ from impep.experiments.backends import (
     register_backend,
 )
 from impep.experiments.data import (
-    Dataset,
+    DatasetWriter,
     SessionRecorder,
     append_durable,
     atomic_write_text,
@@ -74,7 +74,7 @@ def test_a_damaged_journal_line_is_an_error_naming_it(tmp_path, damaged, line):
 
 
 def _recorder(tmp_path) -> SessionRecorder:
-    dataset = Dataset(tmp_path)
+    dataset = DatasetWriter(tmp_path)
     dataset.ensure()
     recorder = SessionRecorder(dataset, "01", "1", "demo")
     plan = {"seed": 5, "protocol": {"hash": "h", "name": "demo"},
@@ -177,7 +177,7 @@ def test_one_process_at_a_time(tmp_path):
 
 
 def test_participants_are_pseudonymous_and_never_reassigned(tmp_path):
-    dataset = Dataset(tmp_path)
+    dataset = DatasetWriter(tmp_path)
     dataset.add_participant("01", observer="human")
     dataset.add_participant("02", observer="bistable-coherence", observer_seed=3,
                             observer_parameters={"mean_dwell_s": 4.0})
@@ -198,7 +198,7 @@ def test_participants_are_pseudonymous_and_never_reassigned(tmp_path):
 def test_ensure_keeps_user_files_and_merges_bidsignore(tmp_path):
     (tmp_path / "README").write_text("our lab\n")
     (tmp_path / ".bidsignore").write_text("notes/\n")
-    dataset = Dataset(tmp_path)
+    dataset = DatasetWriter(tmp_path)
     dataset.ensure()
     dataset.ensure()
     assert (tmp_path / "README").read_text() == "our lab\n"
@@ -237,7 +237,7 @@ def _interrupted(root: Path, trial: int = 5) -> SessionRecorder:
 
 
 def _session(root: Path) -> SessionRecorder:
-    return SessionRecorder(Dataset(root), "01", "1", load_protocol(PRERUN).task)
+    return SessionRecorder(DatasetWriter(root), "01", "1", load_protocol(PRERUN).task)
 
 
 def _resume(root: Path, **kwargs):
@@ -409,7 +409,7 @@ def test_a_failed_backend_start_records_nothing(tmp_path):
             raise DataError("no display")
 
     register_backend("fails-to-start", lambda context, options: FailsToStart(), replace=True)
-    dataset = Dataset(tmp_path)
+    dataset = DatasetWriter(tmp_path)
     for backend, options, error in [
             ("nosuch", {}, ConfigError),                            # a typo
             ("simulated", {"time_scale": "abc"}, ConfigError),      # a bad option
@@ -428,7 +428,7 @@ def test_a_failed_backend_start_records_nothing(tmp_path):
 
 
 def test_participants_tsv_keeps_the_columns_impep_does_not_write(tmp_path):
-    dataset = Dataset(tmp_path)
+    dataset = DatasetWriter(tmp_path)
     dataset.ensure()
     dataset.add_participant("01", observer="human")
     # the lab adds columns BIDS allows (in a spreadsheet), and drops one impep does not need
@@ -447,7 +447,7 @@ def test_participants_tsv_keeps_the_columns_impep_does_not_write(tmp_path):
 
 @pytest.mark.parametrize("age", [-5, 300, 12.5])
 def test_an_impossible_age_is_refused_before_it_reaches_the_file(tmp_path, age):
-    dataset = Dataset(tmp_path)
+    dataset = DatasetWriter(tmp_path)
     with pytest.raises(ConfigError, match="age"):
         dataset.add_participant("01", age=age)
     assert dataset.participant("01") is None
@@ -457,21 +457,21 @@ def test_an_impossible_age_is_refused_before_it_reaches_the_file(tmp_path, age):
 
 _ADD_MANY = """
 import sys
-from impep.experiments.data import Dataset
-dataset = Dataset(sys.argv[1])
+from impep.experiments.data import DatasetWriter
+dataset = DatasetWriter(sys.argv[1])
 for i in range(int(sys.argv[3])):
     dataset.add_participant(f"{sys.argv[2]}{i:02d}", observer="human")
 """
 
 
 def test_participants_of_concurrent_sessions_are_all_kept(tmp_path):
-    Dataset(tmp_path).ensure()
+    DatasetWriter(tmp_path).ensure()
     processes = [subprocess.Popen([sys.executable, "-c", _ADD_MANY, str(tmp_path), booth, "40"],
                                   cwd=ROOT, stderr=subprocess.PIPE, text=True)
                  for booth in ("a", "b")]
     for process in processes:
         assert process.wait(timeout=120) == 0, process.stderr.read()
-    labels = [row["participant_id"] for row in Dataset(tmp_path).participants()]
+    labels = [row["participant_id"] for row in DatasetWriter(tmp_path).participants()]
     assert sorted(labels) == sorted(f"sub-{b}{i:02d}" for b in "ab" for i in range(40))
     ignore = (tmp_path / ".bidsignore").read_text().splitlines()
     assert len(ignore) == len(set(ignore))
@@ -576,13 +576,13 @@ def test_written_files_read_back_through_the_schema(thesis_dataset):
         assert (abs(per_trial - 30.0) < 1e-4).all()
         assert set(per_trial.index) == set(table["trial"])
         assert (events["onset"].diff().dropna() >= -1e-9).all()  # onsets increase in a run
-    participants = Dataset(root).participants()
+    participants = DatasetWriter(root).participants()
     assert participants[0]["observer"] == "audio-visual-direction"
     assert os.path.getsize(root / "participants.json") > 0
 
 
 def test_a_participants_tsv_saved_in_latin_1_is_a_data_error(tmp_path):
-    dataset = Dataset(tmp_path)
+    dataset = DatasetWriter(tmp_path)
     dataset.add_participant("01", observer="human")
     path = dataset.participants_tsv
     path.write_bytes(path.read_bytes().rstrip(b"\n") + "\tgar\xe7on\n".encode("latin-1"))
@@ -906,7 +906,7 @@ _LINES = st.lists(
 @given(lines=_LINES, torn=st.binary(max_size=10).filter(lambda b: b"\n" not in b))
 def test_fuzz_the_journal_reader_parses_or_raises_a_data_error(lines, torn):
     with tempfile.TemporaryDirectory() as root:
-        dataset = Dataset(root)
+        dataset = DatasetWriter(root)
         recorder = SessionRecorder(dataset, "01", "1", "demo")
         recorder.folder.mkdir(parents=True)
         data = b"".join(line + b"\n" for line in lines) + torn
@@ -955,7 +955,7 @@ def _plan(draw):
 @given(plan=_plan())
 def test_fuzz_the_trial_list_reader_parses_or_raises_a_data_error(plan):
     with tempfile.TemporaryDirectory() as root:
-        recorder = SessionRecorder(Dataset(root), "01", "1", "demo")
+        recorder = SessionRecorder(DatasetWriter(root), "01", "1", "demo")
         recorder.beh_folder.mkdir(parents=True)
         recorder.protocol_path.write_text("# protocol\n")
         text = json.dumps(plan, indent=1) + "\n"

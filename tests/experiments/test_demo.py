@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 
 from impep.experiments import demo
-from impep.experiments.data import Dataset, SessionRecorder, read_journal
+from impep.experiments.data import DatasetWriter, SessionRecorder, read_journal
 from impep.experiments.protocol import load_protocol
 
 
@@ -22,7 +22,7 @@ def test_the_study_stage_runs_twice_and_reuses_the_finished_study(tmp_path):
     data = folder / "data"
     assert "6 simulated participants" in first[0] and "reused" not in first[0]
     task = load_protocol(demo.STUDY_PROTOCOL).task
-    rows = {label: SessionRecorder(Dataset(data), label, "1", task).beh_rows()
+    rows = {label: SessionRecorder(DatasetWriter(data), label, "1", task).beh_rows()
             for label in ("01", "06")}
     journals = _journals(data)
     context: dict = {}
@@ -32,11 +32,11 @@ def test_the_study_stage_runs_twice_and_reuses_the_finished_study(tmp_path):
     assert "6 finished session(s) of an earlier demo reused" in second[0]
     assert _journals(data) == journals  # the finished sessions were left alone
     for label, before in rows.items():
-        recorder = SessionRecorder(Dataset(data), label, "1", task)
+        recorder = SessionRecorder(DatasetWriter(data), label, "1", task)
         assert recorder.beh_rows() == before and len(before) == 60
         records, _ = read_journal(recorder.journal_path)
         assert sum(r["event"] == "finished" for r in records) == 1
-    assert len(Dataset(data).participants()) == 6
+    assert len(DatasetWriter(data).participants()) == 6
 
 
 def test_an_interrupted_study_is_completed_by_the_next_demo(tmp_path):
@@ -51,7 +51,7 @@ def test_an_interrupted_study_is_completed_by_the_next_demo(tmp_path):
         path.unlink()
     lines = demo._study(folder, True, {})
     assert "5 finished session(s) of an earlier demo reused" in lines[0]
-    assert len(SessionRecorder(Dataset(data), "06", "1", task).beh_rows()) == 60
+    assert len(SessionRecorder(DatasetWriter(data), "06", "1", task).beh_rows()) == 60
 
 
 def test_the_simulation_stage_replaces_its_run_folder_on_a_second_demo(tmp_path, monkeypatch):

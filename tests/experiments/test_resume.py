@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from impep.analysis.schema import BEH_COLUMNS, EVENTS_COLUMNS, read_table
-from impep.experiments.data import Dataset, SessionRecorder, read_journal
+from impep.experiments.data import DatasetWriter, SessionRecorder, read_journal
 from impep.experiments.protocol import load_protocol
 from impep.experiments.runner import run_session
 
@@ -43,7 +43,7 @@ def _run_to_completion(data: Path) -> subprocess.CompletedProcess:
 
 
 def _session(data: Path) -> SessionRecorder:
-    return SessionRecorder(Dataset(data), "01", "1", load_protocol(PROTOCOL).task)
+    return SessionRecorder(DatasetWriter(data), "01", "1", load_protocol(PROTOCOL).task)
 
 
 def _answers(data: Path) -> list[tuple]:

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 
 from impep.experiments import cli
-from impep.experiments.data import Dataset
+from impep.experiments.data import DatasetWriter
 
 
 def _run(capsys, *argv: str) -> tuple[int, str, str]:
@@ -18,7 +18,7 @@ def _run(capsys, *argv: str) -> tuple[int, str, str]:
 
 
 def _nothing_recorded(data: Path) -> bool:
-    return not (data / "sub-01").exists() and Dataset(data).participant("01") is None
+    return not (data / "sub-01").exists() and DatasetWriter(data).participant("01") is None
 
 
 @pytest.mark.parametrize("age, message", [("-5", "must be in [0, 120] years, got -5"),

@@ -20,7 +20,7 @@ from impep.experiments.backends import (
     make_observer,
     register_backend,
 )
-from impep.experiments.data import Dataset, SessionRecorder, read_journal
+from impep.experiments.data import DatasetWriter, SessionRecorder, read_journal
 from impep.experiments.protocol import load_protocol, parse_protocol, resolve_protocol_path
 from impep.experiments.responses import ResponseTimeline
 from impep.experiments.runner import (
@@ -149,15 +149,15 @@ def test_the_prerun_selects_each_subjects_most_balanced_orientation(tmp_path):
     observer = {"kind": "audio-visual-direction", "parameters": params.flat(), "seed": None}
     result = run_session(CONTEXT, dataset_root=tmp_path, participant="07", observer=observer,
                          run_dependencies=True)
-    recorder = SessionRecorder(Dataset(tmp_path), "07", "1", PRERUN.task)
+    recorder = SessionRecorder(DatasetWriter(tmp_path), "07", "1", PRERUN.task)
     rows = recorder.beh_rows()
     expected, table = select_most_balanced(rows)
     assert result.dependency.level == expected == "-68/+68"
     assert result.dependency.table == table
-    context_rows = SessionRecorder(Dataset(tmp_path), "07", "1", CONTEXT.task).beh_rows()
+    context_rows = SessionRecorder(DatasetWriter(tmp_path), "07", "1", CONTEXT.task).beh_rows()
     assert {r["orientation"] for r in context_rows if r["visual_direction"] != "none"} == {
         "-68/+68"}
-    plan = SessionRecorder(Dataset(tmp_path), "07", "1", CONTEXT.task).load_plan()
+    plan = SessionRecorder(DatasetWriter(tmp_path), "07", "1", CONTEXT.task).load_plan()
     assert plan["dependency"]["level"] == "-68/+68"
     assert resolve_dependency(CONTEXT, tmp_path, "07", "1").level == "-68/+68"
 
@@ -213,7 +213,7 @@ def test_resume_continues_the_same_trial_list_and_marks_the_interrupted_attempt(
                             backend="simulated",
                             observer={"kind": "audio-visual-direction", "parameters": {}})
     _crash_at(tmp_path / "x", PRERUN, "01", trial=5)
-    dataset = Dataset(tmp_path / "x")
+    dataset = DatasetWriter(tmp_path / "x")
     recorder = SessionRecorder(dataset, "01", "1", PRERUN.task)
     assert [r["trial"] for r in recorder.beh_rows()] == [1, 2, 3, 4]
     records, _ = read_journal(recorder.journal_path)
@@ -227,7 +227,7 @@ def test_resume_continues_the_same_trial_list_and_marks_the_interrupted_attempt(
     assert [r["attempt"] for r in rows] == [1, 1, 1, 1, 2, 1, 1, 1]
     assert [r["backend"] for r in rows] == ["crash-at"] * 4 + ["simulated"] * 4
     # the same trials and answers as a session that was never interrupted
-    ref_rows = SessionRecorder(Dataset(tmp_path / "ref"), "01", "1", PRERUN.task).beh_rows()
+    ref_rows = SessionRecorder(DatasetWriter(tmp_path / "ref"), "01", "1", PRERUN.task).beh_rows()
     assert _measures(rows) == _measures(ref_rows)
     assert resumed.interrupted[0]["trial"] == 5
     assert reference.summary.overall == pytest.approx(resumed.summary.overall)
@@ -235,7 +235,7 @@ def test_resume_continues_the_same_trial_list_and_marks_the_interrupted_attempt(
 
 def test_ctrl_c_is_recorded_as_such(tmp_path):
     _crash_at(tmp_path, PRERUN, "01", trial=2, error=KeyboardInterrupt)
-    recorder = SessionRecorder(Dataset(tmp_path), "01", "1", PRERUN.task)
+    recorder = SessionRecorder(DatasetWriter(tmp_path), "01", "1", PRERUN.task)
     records, _ = read_journal(recorder.journal_path)
     assert "Ctrl-C" in records[-1]["reason"] and len(recorder.beh_rows()) == 1
 
@@ -280,7 +280,7 @@ def test_resume_of_a_session_that_never_reached_its_first_trial_starts_it(tmp_pa
     with pytest.raises(DataError, match="no refresh interval"):
         run_session(PRERUN, dataset_root=tmp_path, participant="01",
                     backend="fails-to-calibrate")
-    recorder = SessionRecorder(Dataset(tmp_path), "01", "1", PRERUN.task)
+    recorder = SessionRecorder(DatasetWriter(tmp_path), "01", "1", PRERUN.task)
     assert recorder.exists() and recorder.beh_rows() == []
     plan_trials = recorder.load_plan()["trials"]
     result = run_session(PRERUN, dataset_root=tmp_path, participant="01", resume=True,
@@ -294,7 +294,7 @@ def test_resume_of_a_session_that_never_reached_its_first_trial_starts_it(tmp_pa
 
 def test_resume_without_seed_uses_the_saved_one(tmp_path):
     _crash_at(tmp_path, PRERUN, "01", trial=3, seed=5)  # started with --seed 5
-    recorder = SessionRecorder(Dataset(tmp_path), "01", "1", PRERUN.task)
+    recorder = SessionRecorder(DatasetWriter(tmp_path), "01", "1", PRERUN.task)
     resumed = run_session(PRERUN, dataset_root=tmp_path, participant="01", resume=True,
                           observer={"kind": "audio-visual-direction", "parameters": {}})
     assert resumed.seed == 5 and resumed.recorded_now == 6
@@ -338,13 +338,13 @@ def test_backend_registry_and_a_custom_backend(tmp_path):
     assert {"simulated", "replay", "scripted"} <= set(available_backends())
     result = run_session(PRERUN, dataset_root=tmp_path, participant="01", backend="scripted",
                          participant_info={"age": 30, "sex": "M"})
-    rows = SessionRecorder(Dataset(tmp_path), "01", "1", PRERUN.task).beh_rows()
+    rows = SessionRecorder(DatasetWriter(tmp_path), "01", "1", PRERUN.task).beh_rows()
     assert all(r["percent_a"] == pytest.approx(100 * 10 / 30) for r in rows)
     assert {r["dropped_frames"] for r in rows} == {2} and result.recorded_now == 8
-    events = SessionRecorder(Dataset(tmp_path), "01", "1", PRERUN.task).events_rows(1)
+    events = SessionRecorder(DatasetWriter(tmp_path), "01", "1", PRERUN.task).events_rows(1)
     keys = [e["key"] for e in events if e["trial"] == 1 and e["trial_type"] == "response"]
     assert keys == [None, "q", "q+p", "p"]
-    participant = Dataset(tmp_path).participant("01")
+    participant = DatasetWriter(tmp_path).participant("01")
     assert participant["observer"] == "human" and participant["age"] == 30
     with pytest.raises(ConfigError, match="already registered"):
         register_backend("scripted", lambda c, o: Scripted())
@@ -359,17 +359,17 @@ def test_replay_reproduces_a_recorded_session(tmp_path):
     run_session(CONTEXT, dataset_root=tmp_path / "a", participant="03", run_dependencies=True)
     run_session(PRERUN, dataset_root=tmp_path / "b", participant="03", backend="replay",
                 backend_options={"replay_from": tmp_path / "a"},
-                seed=SessionRecorder(Dataset(tmp_path / "a"), "03", "1",
+                seed=SessionRecorder(DatasetWriter(tmp_path / "a"), "03", "1",
                                      PRERUN.task).load_plan()["seed"])
-    a = SessionRecorder(Dataset(tmp_path / "a"), "03", "1", PRERUN.task)
-    b = SessionRecorder(Dataset(tmp_path / "b"), "03", "1", PRERUN.task)
+    a = SessionRecorder(DatasetWriter(tmp_path / "a"), "03", "1", PRERUN.task)
+    b = SessionRecorder(DatasetWriter(tmp_path / "b"), "03", "1", PRERUN.task)
     # the same answers, to the microsecond resolution of the TSV times
     for got, want in zip(_measures(b.beh_rows()), _measures(a.beh_rows()), strict=True):
         assert got[:2] == want[:2] and got[-1] == want[-1]
         assert got[2:5] == pytest.approx(want[2:5], abs=1e-4)
     assert [(e["trial_type"], e["response"]) for e in b.events_rows(1)] == \
         [(e["trial_type"], e["response"]) for e in a.events_rows(1)]
-    assert Dataset(tmp_path / "b").participant("03")["observer"] == "audio-visual-direction"
+    assert DatasetWriter(tmp_path / "b").participant("03")["observer"] == "audio-visual-direction"
     with pytest.raises(DataError, match="recorded condition"):
         run_session(PRERUN, dataset_root=tmp_path / "c", participant="03", backend="replay",
                     backend_options={"replay_from": tmp_path / "a"}, seed=1)
@@ -384,7 +384,7 @@ def test_replay_reproduces_a_recorded_session(tmp_path):
 def test_simulated_study_draws_each_subject_from_the_population(tmp_path):
     results = run_study(CONTEXT, dataset_root=tmp_path / "s", n_participants=3, seed=11)
     assert [r.participant for r in results] == ["01", "02", "03"]
-    participants = Dataset(tmp_path / "s").participants()
+    participants = DatasetWriter(tmp_path / "s").participants()
     parameters = [json.loads(p["observer_parameters"]) for p in participants]
     assert len({p["visual_weight"] for p in parameters}) == 3
     assert all(p["observer"] == "audio-visual-direction" for p in participants)

@@ -7,12 +7,12 @@ import math
 import numpy as np
 import pytest
 
-from impep.experiments.data import Dataset, SessionRecorder, read_journal
+from impep.experiments.data import DatasetWriter, SessionRecorder, read_journal
 from impep.models.errors import ConfigError
 
 
 def test_rows_the_schema_refuses_are_kept_in_the_journal(tmp_path):
-    recorder = SessionRecorder(Dataset(tmp_path), "01", "1", "prerun")
+    recorder = SessionRecorder(DatasetWriter(tmp_path), "01", "1", "prerun")
     recorder.begin({"seed": 1, "trials": [{}]}, "", events_sidecar={}, beh_sidecar={})
     recorder.start_trial(1, 1, run=1)
     events = [{"onset": 0.0, "duration": 1.0, "trial_type": "fixation", "trial": 1},

@@ -1,8 +1,15 @@
-"""Binaural audio capture through sounddevice, on a fake PortAudio module (PortAudio is not
-installed on this machine; the real import must give a clear DeviceError)."""
+"""Binaural audio capture through sounddevice: the driver's logic on a fake PortAudio module, and
+the unchanged driver through the real PortAudio and a private PulseAudio server (the
+``pulse_audio`` fixture of ``conftest.py``): what is played into the null sink is recorded from
+its monitor sample for sample, with the gains intact, no loss, counted drops and timestamps on
+the host clock. A missing PortAudio library gives a clear DeviceError (checked in a
+subprocess that cannot find it)."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
+import textwrap
 import threading
 import time
 from types import SimpleNamespace
@@ -94,18 +101,27 @@ def _mic(**kwargs):
     return mic, sd, clock
 
 
-def test_portaudio_missing_here_gives_a_clear_error():
-    # PortAudio is not installed on this machine: importing sounddevice raises OSError.
-    try:
-        import sounddevice  # noqa: F401
-    except OSError:
-        pass
-    else:
-        pytest.skip("PortAudio is installed here; its absence cannot be tested")
-    with pytest.raises(DeviceError, match="PortAudio cannot be loaded.*libportaudio2"):
-        load_sounddevice()
-    with pytest.raises(DeviceError, match="PortAudio"):
-        SounddeviceInput().open()
+def test_a_missing_portaudio_gives_a_clear_error_naming_the_package():
+    # a fresh interpreter in which ctypes cannot find libportaudio: sounddevice raises OSError
+    code = textwrap.dedent("""
+        import ctypes.util
+        find = ctypes.util.find_library
+        ctypes.util.find_library = lambda name: None if "portaudio" in name else find(name)
+        from impep.hardware.audio_input import SounddeviceInput, load_sounddevice
+        from impep.models.errors import DeviceError
+        for attempt in (load_sounddevice, SounddeviceInput().open):
+            try:
+                attempt()
+            except DeviceError as exc:
+                print("DeviceError:", exc)
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    lines = out.stdout.splitlines()
+    assert len(lines) == 2, out.stdout
+    assert all("PortAudio cannot be loaded" in line and "apt-get install libportaudio2" in line
+               for line in lines), lines
 
 
 @pytest.mark.parametrize("fs, samples", [(44100.0, 2205), (48000.0, 2400)])
@@ -223,3 +239,196 @@ def test_ear_channels_can_be_chosen():
     sd.streams[0].deliver(block, 1000.0)
     buffer = mic.read(timeout=0.1)
     assert buffer.left.tolist() == [3.0, 7.0] and buffer.right.tolist() == [1.0, 5.0]
+
+
+# ------------------------------------------- the real PortAudio, into a PulseAudio null sink
+
+GAINS = (0.5, 0.25)          # left, right gains played into the null sink
+INDEX_SCALE = float(1 << 20)  # sample k is played as ((k mod 2**20) + 1) / 2**20 x gain
+
+
+def _indexed(start: int, frames: int) -> np.ndarray:
+    """Samples that say which they are: exact in float32, never 0 (0 is silence)."""
+    k = np.arange(start, start + frames)
+    value = ((k % (1 << 20)) + 1) / INDEX_SCALE
+    return np.stack([GAINS[0] * value, GAINS[1] * value], axis=1).astype(np.float32)
+
+
+def _decode(left: np.ndarray) -> np.ndarray:
+    """The played sample index (mod 2**20) of each recorded left sample; -1 for silence."""
+    return np.rint(left.astype(np.float64) / GAINS[0] * INDEX_SCALE).astype(np.int64) - 1
+
+
+class IndexedOutput:
+    """A PortAudio output stream playing :func:`_indexed` samples into the null sink; logs each
+    callback's first index and its DAC time on the host clock."""
+
+    def __init__(self, sd, device, fs):
+        self.fs = fs
+        self.position = 0
+        self.dac: list[tuple[int, float]] = []
+        self.stream = sd.OutputStream(device=device, samplerate=fs, channels=2,
+                                      dtype="float32", callback=self._callback)
+        before = time.monotonic()
+        stream_now = self.stream.time
+        self.offset = (before + time.monotonic()) / 2 - stream_now  # host - stream clock
+        self.stream.start()
+
+    def _callback(self, outdata, frames, time_info, status):
+        outdata[:] = _indexed(self.position, frames)
+        self.dac.append((self.position, float(time_info.outputBufferDacTime) + self.offset))
+        self.position += frames
+
+    def dac_time(self, index: int) -> float:
+        """Host time at which played sample ``index`` reached the (null) DAC."""
+        starts = np.array([p for p, _ in self.dac])
+        j = int(np.searchsorted(starts, index, side="right")) - 1
+        return self.dac[j][1] + (index - self.dac[j][0]) / self.fs
+
+    def close(self):
+        self.stream.stop()
+        self.stream.close()
+
+
+def _settled(mic: SounddeviceInput, *, warm_s: float = 0.5, timeout: float = 20.0) -> None:
+    """Wait for the first buffer (a loaded machine takes seconds to start the stream), then
+    drop ``warm_s`` of them: PulseAudio's latency estimates, hence the ADC times, settle."""
+    end = time.monotonic() + timeout
+    while mic.read(timeout=0.5) is None:
+        if time.monotonic() > end:
+            raise AssertionError(f"no audio buffer within {timeout:g} s: {mic.stats}")
+    for _ in range(int(warm_s / mic.buffer_s)):
+        mic.read(timeout=2.0)
+
+
+def _read(mic: SounddeviceInput, seconds: float) -> list[AudioBuffer]:
+    got = []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        buffer = mic.read(timeout=1.0)
+        if buffer is not None:
+            got.append(buffer)
+    return got
+
+
+def test_the_null_sink_loop_keeps_the_gains_and_has_a_constant_latency(pulse_audio,
+                                                                       record_property):
+    sd = load_sounddevice()
+    fs = pulse_audio.fs
+    played = [0]
+    recorded: list[np.ndarray] = []
+
+    def duplex(indata, outdata, frames, time_info, status):  # one stream: one sample clock
+        outdata[:] = _indexed(played[0], frames)
+        played[0] += frames
+        recorded.append(indata.copy())
+
+    with sd.Stream(device=pulse_audio.device, samplerate=fs, channels=2, dtype="float32",
+                   callback=duplex):
+        deadline = time.monotonic() + 20.0
+        while played[0] < 3 * fs and time.monotonic() < deadline:
+            time.sleep(0.05)
+    audio = np.concatenate(recorded)
+    heard = np.flatnonzero(audio[:, 0] != 0)
+    assert heard.size > fs, f"{heard.size} samples came back of {played[0]} played"
+    first = heard[0]
+    audio = audio[first:]
+    # every sample is back, in order, none lost or repeated: the index is the input position
+    index = _decode(audio[:, 0])
+    np.testing.assert_array_equal(index, np.arange(index[0], index[0] + len(index)) % (1 << 20))
+    # the gains: 0.5/0.25 in, 0.5/0.25 out (bit-exact: float32 sink at unit volume)
+    np.testing.assert_array_equal(audio, _indexed(int(index[0]), len(index)))
+    latency_s = (first - index[0]) / fs   # input position of a sample minus its output position
+    record_property("loop_latency_ms", round(latency_s * 1e3, 2))
+    print(f"null-sink loop latency: {latency_s * 1e3:.2f} ms ({first - index[0]} samples)")
+    assert 0.001 < latency_s < 0.1      # the issue measured about 23 ms on this machine kind
+
+
+def test_the_driver_records_the_monitor_in_50_ms_buffers_without_loss(pulse_audio,
+                                                                      record_property):
+    sd = load_sounddevice()
+    fs = pulse_audio.fs
+    mic = SounddeviceInput(pulse_audio.device, fs=fs, buffer_s=0.05)
+    mic.open()
+    output = IndexedOutput(sd, pulse_audio.device, fs)
+    try:
+        _settled(mic, warm_s=1.0)                         # the output's DAC times settle too
+        buffers = _read(mic, 2.0)
+    finally:
+        mic.close()
+        output.close()
+    assert "pulse" in mic.info.description and len(buffers) >= 30
+    assert all(len(b.left) == len(b.right) == 2400 and b.fs == fs for b in buffers)
+    left = np.concatenate([b.left for b in buffers])
+    right = np.concatenate([b.right for b in buffers])
+    index = _decode(left)
+    assert index[0] >= 0, "the monitor was silent: the output did not reach the null sink"
+    np.testing.assert_array_equal(index, np.arange(index[0], index[0] + len(index)) % (1 << 20))
+    np.testing.assert_array_equal(right, left * (GAINS[1] / GAINS[0]))   # the gains, exact
+    assert mic.stats.overflows == 0 and mic.stats.skipped_packets == 0
+    assert all(b.overflows == 0 for b in buffers)
+    # each buffer's t is the host time of its first sample: the time the same sample reached
+    # the null sink's "DAC" (the sink renders and its monitor captures at one instant)
+    errors = np.array([b.t - output.dac_time(int(k * 2400 + index[0]))
+                       for k, b in enumerate(buffers)])
+    median, p90 = np.median(errors), np.percentile(np.abs(errors), 90)
+    record_property("input_timestamp_error_ms", round(float(median) * 1e3, 3))
+    print(f"input timestamps - output DAC times: median {median * 1e3:.3f} ms, "
+          f"90th percentile of |.| {p90 * 1e3:.3f} ms")
+    # Both sides are PortAudio's estimates from PulseAudio's latency reports: they agree to
+    # within +-5 ms from one stream start to the next and jitter by a few ms per buffer (more
+    # on a loaded machine). 10 ms is under half the loop latency and a fifth of a buffer: a
+    # timestamp that left out the input latency (0.1 s here) or a buffer's length fails.
+    assert abs(median) < 0.010 and p90 < 0.025
+    assert np.median(np.diff([b.t for b in buffers])) == pytest.approx(0.05, abs=5e-4)
+
+
+def test_a_stalled_reader_loses_exactly_the_counted_buffers(pulse_audio):
+    sd = load_sounddevice()
+    fs = pulse_audio.fs
+    mic = SounddeviceInput(pulse_audio.device, fs=fs, buffer_s=0.05, max_queue_s=0.2)
+    mic.open()                                            # room for four 50 ms buffers
+    output = IndexedOutput(sd, pulse_audio.device, fs)
+    try:
+        _settled(mic)
+        buffers = _read(mic, 0.5)
+        time.sleep(1.0)                                   # the consumer stops reading
+        buffers += _read(mic, 0.5)
+    finally:
+        mic.close()
+        output.close()
+    first = _decode(np.array([b.left[0] for b in buffers]))
+    steps = np.diff(first) % (1 << 20)
+    assert mic.stats.skipped_packets >= 10 and len(mic.stats.gaps) == mic.stats.skipped_packets
+    # the only jump in the played index is the dropped buffers, counted one by one
+    assert set(steps.tolist()) == {2400, 2400 * (1 + mic.stats.skipped_packets)}, steps
+    assert mic.stats.overflows == 0
+
+
+# ------------------------------------------------------------ impep doctor's PortAudio line
+
+def test_doctor_names_the_packages_that_give_portaudio_a_device(tmp_path):
+    from impep.experiments.commands.doctor import portaudio_devices
+
+    class NoLibrary:
+        def query_devices(self):
+            raise OSError("PortAudio library not found")
+
+    check = portaudio_devices(NoLibrary())
+    assert not check.ok and "apt-get install libportaudio2" in check.detail
+    no_devices = SimpleNamespace(query_devices=lambda: [])
+    check = portaudio_devices(no_devices, plugin_globs=(str(tmp_path / "*.so"),),
+                              which=lambda name: None)
+    assert not check.ok and "0 stereo output(s)" in check.detail
+    assert "apt-get install pulseaudio libasound2-plugins" in check.detail
+    (tmp_path / "libasound_module_pcm_pulse.so").write_bytes(b"")
+    check = portaudio_devices(no_devices, plugin_globs=(str(tmp_path / "*.so"),),
+                              which=lambda name: None)
+    assert "apt-get install pulseaudio" in check.detail and "plugins" not in check.detail
+
+
+def test_doctor_finds_the_pulse_device_of_a_running_server(pulse_audio):
+    from impep.experiments.commands.doctor import portaudio_devices
+
+    check = portaudio_devices()       # the real PortAudio, pointed at the private server
+    assert check.ok and "pulse" in check.detail, check

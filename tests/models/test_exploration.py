@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from impep.models.bvm import BVMConfig, from_joint, init_state, occupancy, step
 from impep.models.errors import ConfigError
 from impep.models.exploration import (
+    FRONTIER_TOLERANCE,
     entropy,
     entropy_gradient,
     frontier,
@@ -260,3 +261,56 @@ def test_jit_and_eager_agree(use_jit):
             gaze = gaze_target(PARTIAL, state, (0.3, 0.2))
     np.testing.assert_allclose(ours, expected, atol=1e-6)
     assert [float(v) for v in gaze] == pytest.approx(expected_gaze, abs=1e-6)
+
+
+# ------------------------------------------------------- frontier on genuinely unknown maps
+def _partly_seen_map(cfg: BVMConfig, drift_nats: float, steps: int = 30):
+    """Vision saw free space out to k = 2 in one direction and an object at k = 3 in another;
+    every other cell was never seen, only nudged by weak evidence of emptiness at every step
+    (the binaural looks' far-field likelihood) until it drifts a little below 0.5."""
+    seen_free = _direction(cfg, 15, 15)
+    seen_object = _direction(cfg, -45, 15)
+    l1 = np.zeros(cfg.shape, np.float32)
+    l0 = np.full(cfg.shape, drift_nats, np.float32)
+    state = init_state(cfg)
+    for n in range(steps):
+        o, e = l1.copy(), l0.copy()
+        if n == steps - 1:
+            e[:3][(slice(None), *seen_free)] = 3.0          # free out to k = 2, then unknown
+            e[:3][(slice(None), *seen_object)] = 3.0        # free in front of the object
+            o[(3, *seen_object)] = 3.0
+        state = step(cfg, state, o, e)
+    return state, seen_free, seen_object
+
+
+@pytest.mark.parametrize("drift_nats", [1e-4, 5e-4, 2e-3])
+def test_the_frontier_is_where_known_empty_meets_unknown(drift_nats):
+    state, seen_free, seen_object = _partly_seen_map(CFG, drift_nats)
+    p = np.asarray(occupancy(state))
+    unseen = np.ones(CFG.shape[1:], bool)
+    unseen[seen_free] = unseen[seen_object] = False
+    # the unknown drifted below 0.5 (the strict rule's trap), but by less than the tolerance
+    drifted = p[:, unseen]
+    assert drifted.max() < 0.5 and drifted.min() > 0.5 - FRONTIER_TOLERANCE
+    mask = np.asarray(frontier(CFG, state))
+    assert mask[:, seen_free[0], seen_free[1]].tolist() == [False, False, True, False, False]
+    assert mask[:, seen_object[0], seen_object[1]].tolist() == [False, False, True, False,
+                                                                  False]
+    assert not mask[:, unseen].any()          # no frontier at the far end of unexplored rays
+    # the strict P < .5 of the thesis's text reads every drifted ray as seen empty
+    strict = np.asarray(frontier(CFG, state, tolerance=0.0))
+    assert strict[-1][unseen].all()
+    # U_C lives on the two frontier cells only, and the gaze goes to one of them
+    interest = np.asarray(uncertainty_interest(CFG, state))
+    assert set(zip(*np.nonzero(interest), strict=True)) <= {(2, *seen_free), (2, *seen_object)}
+    assert interest.max() > 0.0
+    theta, phi = gaze_target(CFG, state, (0.0, 0.0))
+    direction = _direction(CFG, math.degrees(float(theta)), math.degrees(float(phi)))
+    assert direction in (seen_free, seen_object)
+
+
+def test_frontier_tolerance_is_checked():
+    state = init_state(CFG)
+    for bad in (-0.1, 0.5, "x"):
+        with pytest.raises(ConfigError, match="tolerance"):
+            frontier(CFG, state, tolerance=bad)

@@ -26,9 +26,11 @@ from impep.models.hierarchy import (
     gaze_from_posterior,
     gaze_log_posterior,
     gaze_sequence_loglik,
+    ior_active_distance,
     ior_distance,
     ior_map,
     level_log_densities,
+    random_tie_break,
 )
 
 CFG = BVMConfig(n_distance=4, rho_min=1.0, rho_max=3.0, d_theta_deg=30, d_phi_deg=30)
@@ -147,35 +149,114 @@ def test_swapped_preset_exchanges_auditory_and_face():
         HierarchyParams.preset("nope")
 
 
-def test_ior_map_is_eq_5_4_with_wrapping_azimuth():
+def test_ior_map_is_eq_5_4_over_the_angle_between_directions():
+    # CFG: 30-degree cells; (1, 0, 2) points at theta = -165, phi = -15 degrees
     R = ior_map(CFG, (1, 0, 2))
-    assert R[1, 0, 2] == 1.0
-    assert R[1, 1, 2] == 0.5 and R[1, 11, 2] == 0.5  # azimuth wraps: 11 is next to 0
-    assert R[2, 0, 2] == 0.5 and R[1, 0, 3] == 0.5
-    assert R[2, 1, 2] == pytest.approx(0.5 ** math.sqrt(2))
     d = ior_distance(CFG, (1, 0, 2))
-    assert d[1, 6, 2] == 6.0  # the far side of the circle
-    assert np.allclose(R, 0.5 ** d)
+    assert R[1, 0, 2] == 1.0 and np.all(d[:, 0, 2] == 0.0)   # every distance of the direction
+    # one azimuth cell away at phi = -15: 2 asin(cos 15 sin 15) = 2 asin(0.25) = 28.955 deg
+    side = math.degrees(2 * math.asin(0.25))
+    assert side == pytest.approx(28.955, abs=1e-3)
+    assert d[0, 1, 2] == pytest.approx(side, abs=1e-3)
+    assert d[3, 11, 2] == pytest.approx(side, abs=1e-3)        # azimuth wraps: 11 is next to 0
+    assert d[2, 0, 3] == pytest.approx(30.0, abs=1e-3)         # one elevation cell: 30 degrees
+    assert d[1, 6, 2] == pytest.approx(150.0, abs=1e-3)        # over the pole: 180 - 15 - 15
+    np.testing.assert_allclose(R, 0.5 ** d.astype(np.float64), rtol=1e-5, atol=1e-30)
+    np.testing.assert_allclose(ior_distance(CFG, (1, 0, 2), unit_deg=10.0), d / 10.0, rtol=1e-6)
     assert np.all(ior_map(CFG, None) == 1.0)
     partial = BVMConfig(n_distance=2, rho_min=1, rho_max=2, d_theta_deg=10, d_phi_deg=10,
                         theta_range_deg=(-30, 30), phi_range_deg=(-10, 10))
-    assert ior_distance(partial, (0, 0, 0))[0, 5, 0] == 5.0  # no wrap on a partial map
+    assert ior_distance(partial, (0, 0, 0))[0, 5, 0] == pytest.approx(
+        math.degrees(2 * math.asin(math.cos(math.radians(5)) * math.sin(math.radians(25)))),
+        abs=1e-3)                                              # 50 degrees of azimuth, no wrap
     with pytest.raises(ConfigError, match="previous_gaze i"):
         ior_map(CFG, (0, 12, 0))
+    with pytest.raises(ConfigError, match="unit_deg"):
+        ior_distance(CFG, (0, 0, 0), unit_deg=0.0)
 
 
-def test_ior_only_never_fixates_the_same_cell_twice_in_a_row():
+def test_ior_is_active_within_log2_of_one_over_the_clip_degrees():
+    assert ior_active_distance() == pytest.approx(math.log2(1e6), rel=1e-12)   # 19.93 deg
+    assert ior_active_distance(1e-3, unit_deg=2.0) == pytest.approx(2 * math.log2(1e3))
+    fine = BVMConfig(n_distance=2, rho_min=1.0, rho_max=2.0, d_theta_deg=1.0, d_phi_deg=2.0,
+                     phi_range_deg=(-30, 30))
+    p = HierarchyParams.preset("ior-only")
+    d = ior_distance(fine, (0, 180, 15))
+    density = np.asarray(level_log_densities(p, np.zeros(fine.shape, np.float32), {},
+                                             ior_map(fine, (0, 180, 15)))["ior"])
+    # beyond the active distance R is at the clip: one value, the IoR cap
+    far = d > ior_active_distance() + 1e-3
+    assert np.ptp(density[far]) == 0.0
+    assert density[far][0] == pytest.approx(p.cap_nats("ior"), abs=1e-4)
+    # nearer, the IoR still tells cells apart: a smaller pull the nearer the cell
+    near = d < ior_active_distance() - 1.0
+    assert density[near].max() < density[far][0]
+
+
+def test_ior_only_gaze_leaves_the_inhibited_neighbourhood():
     p = HierarchyParams.preset("ior-only")
     U = np.zeros(CFG.shape, np.float32)
     gaze = (0, 0, 0)
-    visited = [gaze]
     for _ in range(8):
         cell, _ = gaze_from_posterior(CFG, gaze_log_posterior(p, U, {}, ior_map(CFG, gaze)))
-        assert cell != gaze
-        assert ior_distance(CFG, gaze)[cell] == ior_distance(CFG, gaze).max()
+        assert ior_distance(CFG, gaze)[cell] >= ior_active_distance()
         gaze = cell
-        visited.append(cell)
-    assert len(set(visited)) >= 2
+
+
+def test_level_caps_are_explicit_and_reproduce_the_default_clip():
+    p = HierarchyParams()
+    # hand-computed: (1 - beta) ln(1 / clip) - ln B(1, beta), B(1, b) = 1 / b
+    assert p.cap_nats("auditory") == pytest.approx(0.99 * math.log(1e6) + math.log(0.01))
+    assert p.cap_nats("auditory") == pytest.approx(9.0722, abs=1e-4)
+    assert p.cap_nats("exploration") == pytest.approx(0.08 * math.log(1e6) + math.log(0.92))
+    above_zero = p.cap_nats("exploration") - float(beta_log_density(0.0, p.exploration))
+    assert above_zero == pytest.approx(0.08 * math.log(1e6), abs=1e-4)      # 1.1 nats
+    assert p.cap_nats("ior") == pytest.approx(0.2 * math.log(1e6) + math.log(0.8))
+    assert HierarchyParams().switch_off("face").cap_nats("face") == 0.0
+    x = np.linspace(0.0, 1.0, 100001, dtype=np.float32)
+    for name in p.levels:
+        assert p.clip_of(name) == CLIP
+        density = np.asarray(beta_log_density(x, p.level(name)))
+        assert density.max() == pytest.approx(p.cap_nats(name), abs=2e-3), name
+    # an explicit clip moves the cap, in the densities the hierarchy sums
+    loose = p.with_clip(auditory=1e-3)
+    assert loose.cap_nats("auditory") == pytest.approx(0.99 * math.log(1e3) + math.log(0.01))
+    U = np.zeros(CFG.shape, np.float32)
+    Q = {"auditory": np.zeros(CFG.shape, np.float32)}
+    Q["auditory"][1, 2, 3] = 1.0
+    levels = level_log_densities(loose, U, Q, ior_map(CFG, None))
+    assert float(levels["auditory"][1, 2, 3]) == pytest.approx(loose.cap_nats("auditory"),
+                                                                abs=1e-3)
+    # the clip is static structure: it survives jit, tree maps and level replacement
+    same = jax.tree_util.tree_map(lambda v: v, loose)
+    assert same.clip_of("auditory") == 1e-3 and same.clip_of("face") == CLIP
+    assert loose.replace_level("face", Beta(1.0, 0.5)).clip_of("auditory") == 1e-3
+    assert loose.from_vector([1.0, 0.5], ("auditory",)).clip_of("auditory") == 1e-3
+    assert loose.with_saliency("colour", 1.0, 0.5).clip_of("auditory") == 1e-3
+    with pytest.raises(ConfigError, match="clip"):
+        p.with_clip(auditory=0.0)
+    with pytest.raises(ConfigError, match="unknown level"):
+        p.with_clip(smell=1e-3)
+
+
+def test_random_tie_break_is_uniform_over_the_tied_cells_and_keyed():
+    tied = np.zeros(CFG.shape, bool)
+    cells = [(0, 1, 2), (1, 5, 0), (3, 11, 5), (2, 7, 3)]
+    for cell in cells:
+        tied[cell] = True
+    flat_cells = {int(np.ravel_multi_index(c, CFG.shape)) for c in cells}
+    posterior = np.zeros(CFG.shape, np.float32)
+    pick = jax.jit(random_tie_break)
+    for seed in (0, 1, 2):
+        key = jax.random.key(seed)
+        counts = dict.fromkeys(flat_cells, 0)
+        for _ in range(800):
+            flat, key = pick(key, posterior, tied)
+            counts[int(flat)] += 1                  # KeyError if an untied cell were chosen
+        assert all(150 <= c <= 250 for c in counts.values()), counts   # 200 +- 3.5 sigma
+    first, _ = pick(jax.random.key(3), posterior, tied)
+    again, _ = pick(jax.random.key(3), posterior, tied)
+    assert int(first) == int(again)                 # the key decides: no hidden state
 
 
 def test_shape_and_name_errors_are_config_errors():

@@ -206,10 +206,11 @@ def test_bistable_coherent_share_and_dwells_match_the_parameters():
     Every bound is in standard errors computed from the simulated runs, not a fixed margin on
     one seed's draw."""
     params = BistableCoherenceParams(mean_dwell_s=2.0)
-    observer = BistableCoherenceObserver(params, seed=2)
+    rng = np.random.default_rng(2)
+    observer = BistableCoherenceObserver(params)
     trial = ObserverTrial(duration_s=300.0, orientation_deg=(-45, 45), visual_direction="right")
     eta = coherence_log_odds(params, trial)
-    runs = [observer.simulate(trial) for _ in range(20)]
+    runs = [observer.simulate(trial, rng) for _ in range(20)]
     # after a pause the next percept is A with probability p, not the other one, so A percepts
     # are more than half (pi_a of the embedded chain) and the share is above sigmoid(eta):
     # 0.615, not 0.599, here
@@ -241,11 +242,12 @@ def test_bistable_coherent_share_and_dwells_match_the_parameters():
 
 
 def test_bistable_simulated_groups_show_the_thesis_effects():
-    observer = BistableCoherenceObserver(seed=5)
+    rng = np.random.default_rng(5)
+    observer = BistableCoherenceObserver()
 
     def coherent(orientation, direction, n=30):
         trial = ObserverTrial(orientation_deg=orientation, visual_direction=direction)
-        return np.mean([percent(observer.simulate(trial), "A") for _ in range(n)])
+        return np.mean([percent(observer.simulate(trial, rng), "A") for _ in range(n)])
 
     by_angle = [coherent(o, "left") for o in [(0, 0), (-23, 23), (-45, 45), (-68, 68)]]
     assert all(a > b + 5 for a, b in zip(by_angle, by_angle[1:], strict=False))  # Fig. 3.1b
@@ -255,7 +257,7 @@ def test_bistable_simulated_groups_show_the_thesis_effects():
     assert coherent((-45, 45), "right", 60) > coherent((-45, 45), "left", 60)
     # more "no answer" at ambiguity than for the unambiguous single orientation
     none = {o: np.mean([percent(observer.simulate(ObserverTrial(orientation_deg=o,
-                                                                visual_direction="left")),
+                                                                visual_direction="left"), rng),
                                 "none") for _ in range(30)]) for o in [(0, 0), (-45, 45)]}
     assert none[(-45, 45)] > none[(0, 0)]
 
@@ -296,11 +298,12 @@ def test_bistable_loglik_equals_the_hand_computed_value():
 
 def test_bistable_loglik_recovers_parameters_from_simulated_data():
     truth = BistableCoherenceParams()
-    observer = BistableCoherenceObserver(truth, seed=21)
+    rng = np.random.default_rng(21)
+    observer = BistableCoherenceObserver(truth)
     trials = [ObserverTrial(orientation_deg=o, visual_direction=d)
               for o in [(-23, 23), (-45, 45), (-68, 68), (-23, 45), (0, 0), (-90, 90)]
               for d in DIRECTIONS for _ in range(3)]
-    data = observer.prepare(trials, [observer.simulate(t) for t in trials])
+    data = observer.prepare(trials, [observer.simulate(t, rng) for t in trials])
     for name, low, high in [("coherence_bias", 0.5, 3.5), ("mean_dwell_s", 2.0, 8.0),
                             ("horizontal_bias", -0.5, 1.5), ("separation_slope", 1.0, 4.0)]:
         def nll(x, name=name):
@@ -331,15 +334,16 @@ def _av_trials(visual, first, repetitions):
 
 
 def test_audio_direction_follows_the_sound_without_visual_context():
-    observer = AudioVisualDirectionObserver(seed=4)
+    rng = np.random.default_rng(4)
+    observer = AudioVisualDirectionObserver()
     trial = _av_trials(None, "lr", 1)[0]
-    timeline = observer.simulate(trial)
+    timeline = observer.simulate(trial, rng)
     check_timeline(timeline)
     assert timeline[0] == Interval(0.0, 0.5, "none")  # reaction time
     # over many trials, the report matches the sound's direction (lagged by the reaction time)
     correct = answered = 0.0
     for _ in range(30):
-        for start, end, state in observer.simulate(trial):
+        for start, end, state in observer.simulate(trial, rng):
             if state not in ("A", "B"):
                 continue
             mids = np.linspace(start, end, 20, endpoint=False) + (end - start) / 40
@@ -352,13 +356,14 @@ def test_audio_direction_follows_the_sound_without_visual_context():
 def test_visual_context_biases_auditory_direction_and_not_the_reverse():
     """Fig. 3.4: (%L - %R)/(%L + %R) moves toward the visual direction; Fig. 3.6: no auditory
     effect on visual coherence by default."""
-    observer = AudioVisualDirectionObserver(seed=8)
+    rng = np.random.default_rng(8)
+    observer = AudioVisualDirectionObserver()
 
     def index(visual):
         values = []
         for first in ("lr", "rl"):
             for trial in _av_trials(visual, first, 25):
-                r = observer.simulate(trial)
+                r = observer.simulate(trial, rng)
                 left, right = percent(r, "A"), percent(r, "B")
                 values.append((left - right) / (left + right))
         return np.array(values)
@@ -399,9 +404,10 @@ def test_chain_product_equals_the_sequential_forward_recursion():
 
 def test_audio_direction_loglik_recovers_the_visual_weight():
     truth = AudioVisualDirectionParams()
-    observer = AudioVisualDirectionObserver(truth, seed=13)
+    rng = np.random.default_rng(13)
+    observer = AudioVisualDirectionObserver(truth)
     trials = [t for v in ("left", "right", None) for f in ("lr", "rl") for t in _av_trials(v, f, 8)]
-    data = observer.prepare(trials, [observer.simulate(t) for t in trials])
+    data = observer.prepare(trials, [observer.simulate(t, rng) for t in trials])
     total = observer.loglik_prepared(truth, data)
     assert np.isfinite(total)
     pointwise = observer.loglik_prepared(truth, data, pointwise=True)
@@ -424,11 +430,12 @@ def test_audio_direction_loglik_recovers_the_visual_weight():
 
 
 def test_audio_visual_loglik_mixes_both_reports():
-    observer = AudioVisualDirectionObserver(seed=1)
+    rng = np.random.default_rng(1)
+    observer = AudioVisualDirectionObserver()
     visual = ObserverTrial(orientation_deg=(-45, 45), visual_direction="left")
     audio = _av_trials("left", "lr", 1)[0]
     trials = [visual, audio]
-    responses = [observer.simulate(t) for t in trials]
+    responses = [observer.simulate(t, rng) for t in trials]
     both = observer.loglik(observer.params, trials, responses, pointwise=True)
     assert both[0] == pytest.approx(BistableCoherenceObserver.loglik(
         observer.params.visual, [visual], [responses[0]]))
@@ -507,8 +514,9 @@ def _mixed_study(seed: int):
                                 audio_times_s=t, audio_ild_db=ild))
     trials.append(ObserverTrial(report="audio_direction", orientation_deg=(-45, 45),
                                 visual_direction="right"))
-    observer = AudioVisualDirectionObserver(seed=seed)
-    responses = [observer.simulate(trial) for trial in trials]
+    rng = np.random.default_rng(seed)
+    observer = AudioVisualDirectionObserver()
+    responses = [observer.simulate(trial, rng) for trial in trials]
     start, end, _ = responses[4][1]
     responses[4][1] = Interval(start, end, "both")  # a recorded both-keys interval
     return trials, responses
@@ -596,8 +604,9 @@ def test_batch_gives_minus_infinity_outside_the_parameter_ranges():
 def test_bistable_batch_equals_the_scalar_loglik():
     trials = [ObserverTrial(orientation_deg=o, visual_direction=d)
               for o in [(-23, 45), (-45, 45), (-90, 90)] for d in ("left", "right", "up")]
-    observer = BistableCoherenceObserver(seed=8)
-    data = BistableCoherenceObserver.prepare(trials, [observer.simulate(t) for t in trials])
+    rng = np.random.default_rng(8)
+    observer = BistableCoherenceObserver()
+    data = BistableCoherenceObserver.prepare(trials, [observer.simulate(t, rng) for t in trials])
     rows = BistableCoherenceObserver.population().draw(7, rng=2)
     batch = BistableCoherenceObserver.loglik_batch(rows, data)
     for n, params in enumerate(rows):
@@ -696,3 +705,17 @@ def test_one_registry_names_every_observer_once_with_its_cli_aliases():
     assert observer_kind(AudioVisualDirectionObserver()).name == "audio-visual-direction"
     with pytest.raises(ConfigError, match="unknown observer 'ideal'.*bistable-coherence"):
         observer_kind("ideal")
+
+
+@pytest.mark.parametrize("cls", [BistableCoherenceObserver, AudioVisualDirectionObserver])
+def test_observers_hold_no_random_state(cls):
+    """Randomness is an argument (STYLE.md): an observer is its parameters and nothing else,
+    so the same generator state gives the same time line whichever observer object draws it."""
+    trial = ObserverTrial(orientation_deg=(-45, 45), visual_direction="left")
+    observer = cls()
+    assert set(vars(observer)) == {"params"}
+    with pytest.raises(TypeError):
+        observer.simulate(trial)  # no hidden default generator
+    one, other = np.random.default_rng(4), np.random.default_rng(4)
+    assert observer.simulate(trial, one) == cls().simulate(trial, other)
+    assert observer.simulate(trial, one) != observer.simulate(trial, np.random.default_rng(4))

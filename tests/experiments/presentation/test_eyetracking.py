@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from impep.experiments.data import Dataset
+from impep.experiments.data import DatasetWriter
 from impep.experiments.presentation.eyetracking import (
     EYE_COLUMNS,
     FreeViewingRecorder,
@@ -177,7 +177,7 @@ def _record(trial: int, run: int, start: float, *, x_right: bool,
 
 
 def _recorder(root: Path) -> FreeViewingRecorder:
-    dataset = Dataset(root)
+    dataset = DatasetWriter(root)
     dataset.ensure()
     dataset.add_participant("01")
     recorder = FreeViewingRecorder(dataset, "01", "1", "freeview")

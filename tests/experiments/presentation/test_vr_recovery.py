@@ -11,7 +11,7 @@ import pytest
 
 import impep.experiments.presentation.eyetracking as eyetracking
 from impep.analysis.schema import VIEWING_BEH_COLUMNS, read_table
-from impep.experiments.data import Dataset, read_journal
+from impep.experiments.data import DatasetWriter, read_journal
 from impep.experiments.presentation.eyetracking import (
     FreeViewingRecorder,
     ScreenInfo,
@@ -52,7 +52,7 @@ def _record(trial: int = 1, attempt: int = 1) -> TrialRecord:
 
 
 def _recorder(root) -> FreeViewingRecorder:
-    dataset = Dataset(root)
+    dataset = DatasetWriter(root)
     dataset.ensure()
     recorder = FreeViewingRecorder(dataset, "01", "1", "freeview")
     recorder.session.folder.mkdir(parents=True, exist_ok=True)

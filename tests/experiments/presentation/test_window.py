@@ -5,6 +5,7 @@ pause/quit and resume (thesis Fig. 3.3, sec. 3.2.2)."""
 from __future__ import annotations
 
 import subprocess
+import sys
 import time
 
 import numpy as np
@@ -313,27 +314,7 @@ class FakeScreen:
         pass
 
 
-class FakeAudio:
-    def __init__(self):
-        from impep.experiments.presentation.audio import AudioStatus
-
-        self.status = AudioStatus(True, "", "fake", 0.01)
-        self.played = []
-
-    def play_at(self, signal, fs, start):
-        self.played.append((signal.shape, fs, start))
-
-    def onset(self, timeout=0.0):
-        return self.played[-1][2] + 0.004 if self.played else None
-
-    def stop_sound(self):
-        pass
-
-    def close(self):
-        pass
-
-
-def _backend(tmp_path, helpers, *, late=(), audio=False):
+def _backend(tmp_path, helpers, *, late=(), audio=False, screen_class=None, **options):
     from impep.experiments.backends import SessionContext
     from impep.experiments.presentation.window import WindowBackend, WindowOptions
     from impep.experiments.protocol import load_protocol
@@ -341,14 +322,15 @@ def _backend(tmp_path, helpers, *, late=(), audio=False):
 
     protocol = load_protocol(helpers.write_protocol(
         tmp_path, name="fake-window", display="crt-62.5hz", fixation_s=0.5, stimulus_s=2.0,
-        exact=True, extra=AUDIO if audio else ""))
+        exact=True, extra=audio if isinstance(audio, str) else AUDIO if audio else ""))
     screens = []
 
     def factory(display, options, on_key, on_focus):
-        screens.append(FakeScreen(display, options, on_key, on_focus, late=late))
+        screens.append((screen_class or FakeScreen)(display, options, on_key, on_focus,
+                                                    late=late))
         return screens[-1]
 
-    backend = WindowBackend(WindowOptions(), screen_factory=factory)
+    backend = WindowBackend(WindowOptions(**options), screen_factory=factory)
     backend.start(SessionContext(protocol, "01", "1", tmp_path / "data", 1))
     calibration = backend.calibrate()
     trial = make_trial_list(protocol, 1)[0]
@@ -398,9 +380,9 @@ def test_keys_on_the_flip_clock_both_focus_and_repeats(tmp_path, helpers):
     backend.stop()
 
 
-def test_sound_starts_with_the_first_stimulus_frame_or_is_logged_missing(tmp_path, helpers):
-    backend, screen, trial, stimulus, calibration = _backend(tmp_path, helpers, audio=True)
-    # this machine has no PortAudio: a clear, logged state, and the trial goes on
+def test_a_missing_audio_output_is_logged_and_the_trial_goes_on(tmp_path, helpers):
+    backend, screen, trial, stimulus, calibration = _backend(
+        tmp_path, helpers, audio=True, audio_device="impep-no-such-device")
     audio = calibration["measured"]["audio"]
     assert audio["available"] is False and "no audio device" in audio["reason"]
     screen.at(0.0, "space", True)
@@ -411,12 +393,7 @@ def test_sound_starts_with_the_first_stimulus_frame_or_is_logged_missing(tmp_pat
                                         "sub-01_ses-1_task-fakewindow_journal.jsonl")
              if r.get("event") == "presentation"]
     assert "no audio device" in notes[-1]["audio"]["status"]["reason"]
-    # with an output: scheduled at the predicted onset, the measured offset reported
-    backend.audio = FakeAudio()
-    timeline = backend.present(trial, stimulus)
-    shape, fs, start = backend.audio.played[-1]
-    assert fs == 8000 and shape == (16000, 2)
-    assert timeline.meta["audio_onset_offset"] == pytest.approx(0.004)
+    assert "impep-no-such-device" in notes[-1]["audio"]["status"]["reason"]
     backend.stop()
 
 
@@ -424,13 +401,21 @@ def test_no_audio_output_and_require_audio():
     from impep.experiments.presentation.audio import NoAudio, open_audio_output
     from impep.models.errors import DeviceError
 
-    output = open_audio_output(44100.0)
-    if not isinstance(output, NoAudio):
-        output.close()
-        pytest.skip("this machine has an audio output")
-    assert output.onset() is None and "PortAudio" in output.status.reason
+    output = open_audio_output(44100.0, device="impep-no-such-device")
+    assert isinstance(output, NoAudio) and output.onset() is None
+    assert "no audio device" in output.status.reason
+    assert "impep-no-such-device" in output.status.reason
     with pytest.raises(DeviceError, match="require_audio"):
-        open_audio_output(44100.0, require=True)
+        open_audio_output(44100.0, device="impep-no-such-device", require=True)
+    # without the PortAudio library (a fresh interpreter whose ctypes cannot find it)
+    code = ("import ctypes.util; find = ctypes.util.find_library; "
+            "ctypes.util.find_library = lambda n: None if 'portaudio' in n else find(n); "
+            "from impep.experiments.presentation.audio import open_audio_output; "
+            "print(open_audio_output(44100.0).status.reason)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "PortAudio unavailable" in out.stdout and "libportaudio2" in out.stdout, out.stdout
 
 
 def test_the_portaudio_callback_starts_at_the_scheduled_sample():
@@ -475,6 +460,138 @@ def test_the_portaudio_callback_starts_at_the_scheduled_sample():
     assert np.flatnonzero(played)[0] == 105 and played.sum() == 50
     assert output.onset() == pytest.approx(100.105)
     assert output.status.device == "fake output"
+
+
+# A sweep of the panned noise wide enough to test eq. 3.1's gains: +-15 deg (theta0 = 37.9 deg),
+# at the null sink's rate (no resampling: the samples come back bit for bit)
+AUDIO_SWEEP = """
+[fixed]
+audio_motion = "alternating-lr"
+[stimulus.audio]
+generator = "panned_noise"
+[stimulus.audio.params]
+segment_s = 1.0
+speed_deg_s = 30.0
+sample_rate_hz = 48000
+"""
+
+
+class PacedScreen(FakeScreen):
+    """The fake screen on the host's monotonic clock: each flip waits for the next refresh of
+    a fixed grid (a vsync'ed screen; a refresh already past is skipped)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.t = time.monotonic()
+
+    def clock(self):
+        return time.monotonic()
+
+    def flip(self):
+        behind = max(0.0, time.monotonic() - self.t)
+        self.t += self.period * max(1, int(np.ceil(behind / self.period)))
+        time.sleep(max(0.0, self.t - time.monotonic()))
+        self.flips.append((self.t, self.current))
+        return self.t
+
+
+def test_the_panned_noise_plays_through_portaudio_and_comes_back_with_the_tangent_law(
+        tmp_path, helpers, pulse_audio, record_property):
+    """The window backend's sound (eq. 3.1 tangent law, g_l + g_r = 1) played by PortAudio
+    into a PulseAudio null sink and recorded from its monitor by the binaural input driver:
+    the recorded gains follow the tangent law over the sweep, and the sound starts in the
+    recording when the journal says it reached the DAC."""
+    from impep.hardware.audio_input import SounddeviceInput
+    from impep.stimuli.audio import broadband_noise, tangent_law_gains
+
+    fs = pulse_audio.fs
+    mic = SounddeviceInput(pulse_audio.device, fs=fs, buffer_s=0.05, max_queue_s=60.0)
+    mic.open()
+    buffers = []
+    backend = None
+    try:
+        deadline = time.monotonic() + 20.0
+        while mic.read(timeout=0.5) is None:     # a loaded machine takes seconds to start
+            assert time.monotonic() < deadline, f"the monitor records nothing: {mic.stats}"
+        backend, screen, trial, stimulus, calibration = _backend(
+            tmp_path, helpers, audio=AUDIO_SWEEP, screen_class=PacedScreen,
+            require_audio=True, audio_device="pulse")
+        status = calibration["measured"]["audio"]
+        assert status["available"] is True and status["device"] == "pulse", status
+        time.sleep(1.0)     # PulseAudio's latency estimates (the DAC times) settle
+        screen.at(0.0, "space", True)
+        backend.instruct("hello")
+        backend.present(trial, stimulus)
+        end = time.monotonic() + 0.5
+        while not buffers or buffers[-1].t < end:
+            buffer = mic.read(timeout=5.0)
+            assert buffer is not None, f"the recording stopped: {mic.stats}"
+            buffers.append(buffer)
+    finally:
+        if backend is not None:
+            backend.stop()
+        mic.close()
+    assert mic.stats.skipped_packets == 0 and mic.stats.overflows == 0
+    note = [r for r in journal_records(tmp_path / "data" / "sub-01" / "ses-1" /
+                                       "sub-01_ses-1_task-fakewindow_journal.jsonl")
+            if r.get("event") == "presentation"][-1]
+    offset = note["audio"]["onset_offset_s"]
+    assert offset is not None, note["audio"]
+    logged_dac_onset = note["stimulus_onset"] + offset
+
+    sound = stimulus.audio_signal()
+    params, n = sound.params, len(sound.signal)
+    assert sound.fs == fs
+    # the source before panning, rebuilt from the trial's seed
+    noise = broadband_noise(params.duration_s, fs, sound.seed, color=params.noise,
+                            band_hz=params.band_hz, rms=params.rms, ramp_s=params.ramp_s)
+    left = np.concatenate([b.left for b in buffers]).astype(np.float64)
+    right = np.concatenate([b.right for b in buffers]).astype(np.float64)
+    from scipy.signal import correlate
+
+    match = correlate(left + right, noise[: int(fs) // 4], mode="valid", method="fft")
+    start = int(np.argmax(match))
+    assert start + n <= len(left), "the recording ends before the sound does"
+    heard_l, heard_r = left[start:start + n], right[start:start + n]
+    assert np.all(left[max(0, start - int(fs) // 10):start] == 0)   # silence before it
+
+    # the gains, sample by sample where the noise is not near a zero crossing
+    t = np.arange(n) / fs
+    phi = params.trajectory().azimuth(t)
+    strong = np.abs(noise) > 0.02
+    g_l, g_r = heard_l[strong] / noise[strong], heard_r[strong] / noise[strong]
+    np.testing.assert_allclose(g_l + g_r, 1.0, atol=1e-5)             # g_l + g_r = 1
+    # eq. 3.1: (g_l - g_r) / (g_l + g_r) = tan(phi) / tan(theta0)
+    np.testing.assert_allclose((g_l - g_r) / (g_l + g_r),
+                               np.tan(phi[strong]) / np.tan(params.theta0), atol=1e-5)
+    law_l, law_r = tangent_law_gains(phi[strong], params.theta0)
+    np.testing.assert_allclose(g_l, law_l, atol=1e-5)
+    np.testing.assert_allclose(g_r, law_r, atol=1e-5)
+    assert g_l.max() > 0.66 and g_l.min() < 0.34                     # the sweep, both ends
+    record_property("gain_left_range", [round(float(g_l.min()), 4), round(float(g_l.max()), 4)])
+    record_property("gain_max_error", float(np.max(np.abs(g_l - law_l))))
+
+    # the onset: the host time of the recorded sound's first sample (the buffers' ADC times,
+    # the median over the two seconds around it of each buffer's time minus its position, as
+    # one buffer's time jitters by a few ms) against the DAC time the backend logged. Both are
+    # PortAudio's estimates from PulseAudio's latency reports (the null sink renders and its
+    # monitor records at one instant, so they should agree): they do to within +-5 ms from
+    # one stream start to the next. 10 ms is under half the loop latency and under the 16 ms
+    # refresh: a DAC time that left out the output latency (35 ms here), or a sound started a
+    # refresh late, fails.
+    block = mic.block_size
+    near = range(max(0, start // block - 20), min(len(buffers), start // block + 20))
+    zero = np.median([buffers[k].t - k * block / fs for k in near])  # time of sample 0
+    recorded_onset = zero + start / fs
+    error = recorded_onset - logged_dac_onset
+    record_property("onset_error_ms", round(error * 1e3, 3))
+    print(f"gains: g_l {g_l.min():.4f}..{g_l.max():.4f}, max |g_l - eq. 3.1| "
+          f"{np.max(np.abs(g_l - law_l)):.2e}; onset: recorded - logged DAC "
+          f"{error * 1e3:.3f} ms; logged DAC - first flip {offset * 1e3:.3f} ms")
+    assert abs(error) < 0.010
+    # the sound was scheduled at the predicted flip: it starts there to the sample
+    predicted = note["audio"]["predicted_onset_error_s"]
+    assert offset == pytest.approx(-predicted, abs=1.5 / fs)
 
 
 def test_the_software_pacer_keeps_its_grid_and_skips_missed_refreshes():

@@ -298,3 +298,119 @@ def test_the_filter_is_a_carry_and_a_pure_step_driven_by_a_thin_class():
     assert driven.state is None
     with pytest.raises(ConfigError, match="seed must be an integer"):
         filter_init(1.5)
+
+
+# ---------------------------------------------------------- opt-in gyro-bias state (issue 21)
+BIAS = (0.003, -0.002, 0.004)  # rad/s, as in the thesis-era measurement against Madgwick
+
+
+def _tilt_rms_deg(rotation, true_rotation) -> float:
+    """RMS angle between the estimated and the true vertical in the sensor frame (yaw-free)."""
+    cos = np.clip(np.sum(rotation[:, 2] * true_rotation[:, 2], axis=-1), -1.0, 1.0)
+    return float(np.degrees(np.sqrt(np.mean(np.arccos(cos) ** 2))))
+
+
+def _ahrs_rotation(quaternions) -> np.ndarray:
+    return Rotation.from_quat(quaternions, scalar_first=True).as_matrix()
+
+
+def test_gyro_bias_state_is_opt_in_and_the_thesis_filter_is_unchanged_bit_for_bit():
+    gyro, accel, _ = synthetic_rotation_imu(_motion(4.0), RATE, sigma_gyro=0.01,
+                                            sigma_accel=0.02, gyro_bias=BIAS, rng=7)
+    assert VestibularParams().estimate_gyro_bias is False
+    thesis = VestibularFilter(seed=2)
+    track = thesis.run(gyro, accel, RATE)
+    # the bias parameters are data of the params pytree: they must not reach the thesis filter
+    other = VestibularFilter(seed=2, estimate_gyro_bias=False, sigma_bias=0.05,
+                             sigma_bias_init=0.3, bias_discount=0.9)
+    again = other.run(gyro, accel, RATE)
+    for name in ("rotation", "ypr", "omega", "ypr_std", "omega_std", "angle_spread", "ess",
+                 "resampled"):
+        np.testing.assert_array_equal(getattr(again, name), getattr(track, name))
+    assert track.gyro_bias is None and track.gyro_bias_std is None
+    assert thesis.state.gyro_bias is None
+    np.testing.assert_array_equal(np.asarray(other.state.rotation),
+                                  np.asarray(thesis.state.rotation))
+    step = VestibularFilter(seed=2).step(gyro[0], accel[0], 1 / RATE)
+    assert step.gyro_bias is None
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_bias_state_beats_madgwick_mahony_and_ekf_on_tilt_with_a_gyro_bias(seed):
+    from ahrs.filters import EKF, Madgwick, Mahony
+
+    gyro, accel, true_rotation = synthetic_rotation_imu(
+        _motion(30.0), RATE, sigma_gyro=0.01, sigma_accel=0.02, gyro_bias=BIAS, rng=seed)
+    theirs = {name: _tilt_rms_deg(_ahrs_rotation(f(gyr=gyro, acc=accel, frequency=RATE).Q),
+                                  true_rotation)
+              for name, f in (("madgwick", Madgwick), ("mahony", Mahony), ("ekf", EKF))}
+    # sigma_a = 0.1 m/s^2: the recording is a pure rotation (A = 0), as a head whose IMU sits
+    # near its pan and tilt axes; the same sigma_a without the bias state is far behind
+    ours = _tilt_rms_deg(VestibularFilter(n_particles=200, sigma_a=0.1, seed=seed,
+                                          estimate_gyro_bias=True).run(gyro, accel,
+                                                                       RATE).rotation,
+                         true_rotation)
+    thesis = _tilt_rms_deg(VestibularFilter(sigma_a=0.1, seed=seed).run(gyro, accel,
+                                                                        RATE).rotation,
+                           true_rotation)
+    assert ours < 0.8 * min(theirs.values()), (ours, theirs)  # measured <= 0.62 x
+    assert thesis > 3.0 * ours, (thesis, ours)  # measured >= 6 x
+    # with the thesis's sigma_a = 0.3 the bias state brings it level with Madgwick
+    level = _tilt_rms_deg(VestibularFilter(seed=seed, estimate_gyro_bias=True).run(
+        gyro, accel, RATE).rotation, true_rotation)
+    assert level < 1.2 * theirs["madgwick"], (level, theirs)
+
+
+def test_the_bias_estimate_is_exposed_and_converges_on_the_observable_axes():
+    gyro, accel, _ = synthetic_rotation_imu(_motion(30.0), RATE, sigma_gyro=0.01,
+                                            sigma_accel=0.02, gyro_bias=BIAS, rng=4)
+    track = VestibularFilter(sigma_a=0.1, seed=4, estimate_gyro_bias=True).run(gyro, accel,
+                                                                                RATE)
+    n = len(gyro)
+    assert track.gyro_bias.shape == track.gyro_bias_std.shape == (n, 3)
+    assert np.all(np.isfinite(track.gyro_bias)) and np.all(track.gyro_bias_std > 0)
+    # the prior (0.01 rad/s per axis) narrows; x and y (mostly horizontal) converge to the
+    # truth, z (near the vertical, observable only while tilted) more loosely
+    assert np.allclose(track.gyro_bias_std[0], 0.01, rtol=0.3)
+    assert np.all(track.gyro_bias_std[-1, :2] < 0.1 * track.gyro_bias_std[0, :2])
+    error = np.abs(track.gyro_bias[-500:].mean(axis=0) - np.asarray(BIAS))
+    assert np.all(error[:2] < 1.2e-3) and error[2] < 4e-3, error
+    # Omega is the rate less the bias: the mean body rate follows gyro - bias
+    residual = (gyro[1:] - track.gyro_bias[1:]) - track.omega[1:]
+    assert np.abs(residual[-1000:].mean(axis=0)).max() < 1e-3
+
+
+def test_bias_state_keeps_the_pure_keyed_step():
+    from impep.models.sensors.vestibular import filter_init, filter_run, filter_step
+
+    params = VestibularParams(estimate_gyro_bias=True)
+    key = jax.random.key(3)
+    state, first = vestibular_init(params, [0.0, 0.0, 9.81], key)
+    assert state.gyro_bias.shape == (200, 3) and first.gyro_bias.shape == (3,)
+    bias_before = np.asarray(state.gyro_bias).copy()
+    a = vestibular_step(params, state, [0.01, 0.0, 0.3], [0.0, 0.0, 9.81], 0.01, key)
+    b = vestibular_step(params, state, [0.01, 0.0, 0.3], [0.0, 0.0, 9.81], 0.01, key)
+    np.testing.assert_array_equal(np.asarray(a[0].gyro_bias), np.asarray(b[0].gyro_bias))
+    np.testing.assert_array_equal(np.asarray(state.gyro_bias), bias_before)  # not mutated
+    # one step of the random walk: sigma_bias sqrt(dt) = 1e-5 rad/s (before any resampling)
+    moved = np.asarray(a[0].gyro_bias) - bias_before
+    if not bool(a[1].resampled):
+        assert np.std(moved) == pytest.approx(1e-4 * math.sqrt(0.01), rel=0.2)
+    # streaming and batch give the same kind of output and the class drives the pure functions
+    gyro, accel, _ = synthetic_rotation_imu(_motion(1.0), RATE, gyro_bias=BIAS)
+    _, track = filter_run(params, filter_init(6), gyro, accel, RATE)
+    driven = VestibularFilter(seed=6, estimate_gyro_bias=True)
+    np.testing.assert_array_equal(driven.run(gyro, accel, RATE).gyro_bias, track.gyro_bias)
+    carry, estimate = filter_step(params, filter_init(6), gyro[0], accel[0], 1 / RATE)
+    carry, estimate = filter_step(params, carry, gyro[1], accel[1], 1 / RATE)
+    assert estimate.gyro_bias.shape == estimate.gyro_bias_std.shape == (3,)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [({"estimate_gyro_bias": "yes"}, "estimate_gyro_bias"), ({"sigma_bias": 0.0}, "sigma_bias"),
+     ({"sigma_bias_init": -1.0}, "sigma_bias_init"), ({"bias_discount": 0.4}, "bias_discount")],
+)
+def test_bias_params_are_validated(kwargs, match):
+    with pytest.raises(ConfigError, match=match):
+        VestibularParams(**kwargs)
