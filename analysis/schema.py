@@ -83,6 +83,7 @@ __all__ = [
     "read_table",
     "read_utf8",
     "check_label",
+    "MAX_LABEL_LENGTH",
     "subject_dir",
     "session_dir",
     "beh_dir",
@@ -113,6 +114,13 @@ REPORTS = ("visual_coherence", "audio_direction")
 
 _ORIENTATION = re.compile(r"^\s*([+-]?\d+(?:\.\d+)?)\s*/\s*([+-]?\d+(?:\.\d+)?)\s*$")
 _LABEL = re.compile(r"^[A-Za-z0-9]+$")
+
+#: The longest participant, session or task label, characters. With three labels this long the
+#: longest file name impep writes (``sub-..._ses-..._task-..._run-N_recording-eye1_physioevents
+#: .tsv.gz``, a kept raw recording) stays far below the 255-byte file-name limit of Linux,
+#: macOS and Windows file systems, so a label is refused before anything is written rather than
+#: failing with "File name too long" halfway through a session's first files.
+MAX_LABEL_LENGTH = 32
 
 #: The characters a TSV cell cannot hold verbatim and the two-character escapes written for
 #: them (the backslash itself is doubled, so that :func:`decode_text` undoes
@@ -714,7 +722,8 @@ def read_table(path: str | Path, columns: Sequence[Column], *,
 
 
 def check_label(kind: str, label: str) -> str:
-    """Return ``label`` if it is a valid pseudonymous BIDS label (letters and digits only).
+    """Return ``label`` if it is a valid pseudonymous BIDS label (letters and digits only, at
+    most :data:`MAX_LABEL_LENGTH` characters).
 
     Raises
     ------
@@ -734,6 +743,9 @@ got 'Jane Doe'
     if not isinstance(label, str) or not _LABEL.fullmatch(label):
         raise ConfigError(f"{kind} label must be letters and digits only (a pseudonym such as "
                           f"01 or P07, no spaces, dashes, underscores or names), got {label!r}")
+    if len(label) > MAX_LABEL_LENGTH:
+        raise ConfigError(f"{kind} label must be at most {MAX_LABEL_LENGTH} characters (file "
+                          f"names hold it), got {len(label)}: {label[:12]}...")
     return label
 
 

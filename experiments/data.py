@@ -374,6 +374,9 @@ class DatasetWriter:
     """
 
     def __init__(self, root: str | Path, *, name: str = "impep behavioural dataset"):
+        if not str(root).strip():  # Path("") would be the current folder
+            raise ConfigError("the dataset folder (--data) must be named, got an empty path; "
+                              "give a folder such as --data data")
         self.root = Path(root)
         self.name = name
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-__all__ = ["positive_int", "seed"]
+__all__ = ["dataset_folder", "positive_int", "seed"]
 
 
 def positive_int(text: str) -> int:
@@ -22,3 +22,11 @@ def seed(text: str) -> int:
     if not 0 <= value < 2**63:
         raise argparse.ArgumentTypeError(f"must be in [0, 2**63), got {value}")
     return value
+
+
+def dataset_folder(text: str) -> str:
+    """A dataset folder named by the user: refused when empty (``--data ''`` would otherwise be
+    the current folder, and a dataset would be written wherever the command was started)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("must name a folder (such as data), got an empty path")
+    return text

@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 from impep.analysis.tracker_log import FORMATS
+from impep.experiments.commands._types import dataset_folder
 
 __all__ = ["register", "resolution"]
 
@@ -92,7 +93,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                           formatter_class=argparse.RawDescriptionHelpFormatter)
     eye.add_argument("src", metavar="SRC", help="the log file (a folder for pupil-csv)")
     eye.add_argument("--format", required=True, choices=FORMATS)
-    eye.add_argument("--data", required=True, metavar="DATASET", help="BIDS dataset root")
+    eye.add_argument("--data", required=True, metavar="DATASET", type=dataset_folder,
+                     help="BIDS dataset root")
     eye.add_argument("--participant", required=True, metavar="LABEL")
     eye.add_argument("--session", default="1", metavar="LABEL", help="default: 1")
     eye.add_argument("--task", required=True, metavar="TASK")

@@ -21,7 +21,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from impep.experiments.commands._types import positive_int, seed
+from impep.experiments.commands._types import dataset_folder, positive_int, seed
 
 __all__ = ["register"]
 
@@ -318,7 +318,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--backend", metavar="NAME",
                         help="presentation backend: simulated, replay, or a registered one "
                              "(see --list-backends; default: window when installed)")
-    parser.add_argument("--data", default="data", metavar="DIR",
+    parser.add_argument("--data", default="data", metavar="DIR", type=dataset_folder,
                         help="BIDS dataset root (default: ./data)")
     parser.add_argument("--seed", type=seed, metavar="N",
                         help="session seed (a study's base seed with --participants); default:"

@@ -74,10 +74,11 @@ rotations with a bias of (3, -2, 4) mrad/s the filter's tilt error is then below
 Madgwick, Mahony and EKF at their defaults: 0.8-1.0 times Madgwick's (the best of the three)
 with the thesis's ``sigma_a = 0.3``, 0.6 times with ``sigma_a = 0.1`` (the recordings have no
 linear acceleration; a head whose IMU sits near its rotation axes has little); without the bias
-state it is 4-12 times worse (``impep bench sensors``). The price is yaw: the vertical component
+state it is 6-14 times worse (``impep bench sensors``). The price is yaw: the vertical component
 of the bias is weakly observed, and on an unbiased recording its wandering estimate makes yaw
 drift faster than the thesis filter's. On a short real recording with strong linear
-accelerations the bias state did not help (see issue 21).
+accelerations (19 s of a hand-held Xsens, 50 Hz) the bias state did not help: tilt 3.7 deg
+against 2.2 deg for the thesis filter, measured against the Xsens's own orientation output.
 
 Egomotion of the BVM
 --------------------
@@ -538,11 +539,12 @@ def _step(params: VestibularParams, state: VestibularState, gyro, accel, dt, noi
 
 
 def _cholesky3(c):
-    # Lower Cholesky factor of a symmetric positive definite 3 x 3 matrix, written out.
-    l00 = jnp.sqrt(c[0, 0])
+    # Lower Cholesky factor of a symmetric positive definite 3 x 3 matrix, written out (no
+    # LAPACK call in the step); the floors keep a degenerate cloud finite.
+    l00 = jnp.sqrt(jnp.maximum(c[0, 0], 1e-30))
     l10 = c[1, 0] / l00
     l20 = c[2, 0] / l00
-    l11 = jnp.sqrt(jnp.maximum(c[1, 1] - l10 * l10, 0.0))
+    l11 = jnp.sqrt(jnp.maximum(c[1, 1] - l10 * l10, 1e-30))
     l21 = (c[2, 1] - l20 * l10) / l11
     l22 = jnp.sqrt(jnp.maximum(c[2, 2] - l20 * l20 - l21 * l21, 0.0))
     zero = jnp.zeros_like(l00)

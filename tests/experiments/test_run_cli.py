@@ -137,3 +137,33 @@ def _scripted_person():
                                                    stimulus.duration_s)
 
     register_backend("scripted-person", lambda context, options: Scripted(), replace=True)
+
+
+def test_labels_too_long_for_file_names_and_an_empty_data_folder_leave_no_trace(tmp_path):
+    """A failed start writes nothing: a 200-character participant, a 300-character session,
+    ``--data ''`` (which would be the current folder)."""
+    import subprocess
+    import sys
+
+    from impep.analysis.schema import MAX_LABEL_LENGTH
+
+    def impep(*args):
+        return subprocess.run([sys.executable, "-m", "impep.experiments.cli", "run",
+                               "prerun-ambiguity", "--backend", "simulated", *args],
+                              cwd=tmp_path, capture_output=True, text=True, timeout=300)
+
+    data = tmp_path / "data"
+    for args, word in (
+            (["--participant", "a" * 200, "--data", str(data)], "participant label"),
+            (["--participant", "01", "--session", "b" * 300, "--data", str(data)],
+             "session label"),
+            (["--participant", "01", "--data", ""], "--data")):
+        out = impep(*args)
+        assert out.returncode == 2, out.stderr
+        assert word in out.stderr and "Traceback" not in out.stderr
+        assert len(out.stderr.strip().splitlines()) <= 10  # usage + one error line at most
+        assert sorted(p.name for p in tmp_path.iterdir()) == []  # nothing written anywhere
+    ok = impep("--participant", "c" * MAX_LABEL_LENGTH, "--data", str(data), "--no-progress")
+    assert ok.returncode == 0, ok.stderr
+    longest = max(len(p.name) for p in data.rglob("*"))
+    assert longest < 200  # the longest name impep wrote, with a label of the longest length
