@@ -23,12 +23,12 @@ from impep.models.observers import (
     Interval,
     ObserverTrial,
     PopulationDistribution,
-    _chain_loglik,
     audio_visual_congruence,
     coherence_log_odds,
     ild_rate,
     orientation_features,
 )
+from impep.models.observers._direction import _chain_loglik
 
 THETA0 = math.atan2(28.0, 36.0)  # the thesis rig: loudspeakers 56 cm apart at 36 cm
 
