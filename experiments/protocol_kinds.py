@@ -8,7 +8,7 @@ own pydantic schema beside the code that runs it:
     run by ``impep run``); a file without a ``kind`` field is of this kind;
 ``free-viewing-vr``
     the gaze-contingent virtual-room free viewing of sec. 6.2.1
-    (:class:`impep.experiments.presentation.vr_trials.FreeViewingProtocol`, ``impep run``);
+    (:class:`impep.experiments.free_viewing.FreeViewingProtocol`, ``impep run``);
 ``active-perception``
     the ch. 5 sessions on the IMPEP head
     (:class:`impep.experiments.active_perception.SessionProtocol`, ``impep simulate``).
@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from impep.experiments.active_perception import SessionProtocol, load_session
-from impep.experiments.presentation.vr_trials import FreeViewingProtocol, load_free_viewing_protocol
+from impep.experiments.free_viewing import FreeViewingProtocol, load_free_viewing_protocol
 from impep.experiments.protocol import (
     PROTOCOL_KINDS,
     Protocol,

@@ -102,7 +102,7 @@ class QuitRequested(ImpepError):
     exit_status = 130
 
 
-class _Paused(Exception):
+class Paused(Exception):
     """Escape was pressed: abandon what is on screen and ask."""
 
     def __init__(self, t: float):
@@ -706,7 +706,7 @@ class WindowBackend(BackendBase):
     def _check_pause(self) -> None:
         if self._pause_at is not None:
             t, self._pause_at = self._pause_at, None
-            raise _Paused(t)
+            raise Paused(t)
 
     def _wait_for(self, keys: tuple[str, ...], *, min_s: float = 0.0) -> str:
         """Flip the current screen until one of ``keys`` goes down (after ``min_s``)."""
@@ -730,7 +730,7 @@ class WindowBackend(BackendBase):
         while True:
             try:
                 return action()
-            except _Paused:
+            except Paused:
                 if self._pause_dialog() == "quit":
                     raise QuitRequested("the experimenter quit with Escape; finished trials "
                                         "are saved (continue with impep run ... --resume)"
@@ -807,7 +807,7 @@ class WindowBackend(BackendBase):
         while True:
             try:
                 return self._present_once(trial, stimulus)
-            except _Paused as paused:
+            except Paused as paused:
                 self._note({"event": "presentation-aborted", "trial": trial.number,
                             "reason": "paused with Escape", "t": paused.t})
                 if self.audio is not None:

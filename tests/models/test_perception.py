@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from impep.models.bvm import BVMConfig, occupancy
 from impep.models.camera import StereoCameraModel
 from impep.models.errors import ConfigError
-from impep.models.hierarchy import HierarchyParams, ior_map
+from impep.models.hierarchy import HierarchyParams, ior_active_distance, ior_distance, ior_map
 from impep.models.perception import (
     HEAD_AXES_IMU,
     Measurements,
@@ -188,7 +188,9 @@ def test_a_decision_waits_for_the_fixation_and_a_shift_for_the_head():
         assert not maps.decision
     state, second = perceive(cfg, state, Measurements(t=0.75, head=head(*first.command)))
     assert second.decision and second.command is not None and second.dominant == "ior"
-    assert np.linalg.norm(np.subtract(second.gaze_cell, fixated)) >= 10
+    # outside the inhibited neighbourhood: the IoR is active within 19.93 deg of the fixation
+    away = float(ior_distance(GRID, fixated)[tuple(second.gaze_cell)])
+    assert away >= ior_active_distance(), (away, second.gaze_cell, fixated)
 
 
 def test_gaze_stays_within_reach_and_flat_posteriors_keep_the_heading():
