@@ -1,6 +1,6 @@
 """Active-perception sessions on the IMPEP head: the closed loop of Fig. 4.5 (thesis chs 4-5).
 
-:func:`run_session` runs the loop at a constant BVM rate set by the fastest visuoauditory
+:func:`run_active_session` runs the loop at a constant BVM rate set by the fastest visuoauditory
 modality (sec. 2.3.2, "Dealing with sensory synchronisation": the 50 ms audio buffers, 20 Hz;
 frames arrive at 15 Hz and IMU samples at 100 Hz into the measurement buffers of each step):
 
@@ -32,7 +32,7 @@ seed, drives it with the logged commands and feeds the measurements through ``pe
 ``run.json``) and :func:`replay_measurements` replays them without any simulator, as for a
 real-head run.
 
-A run folder holds one run. :func:`run_session` refuses a folder that is not empty
+A run folder holds one run. :func:`run_active_session` refuses a folder that is not empty
 (:func:`check_run_folder`); with ``overwrite=True`` it replaces an earlier run -- only when the
 folder holds nothing but the files a run writes -- by writing the new run into a fresh sibling
 folder (``<name>.partial-*``) and swapping it in when the run has ended, so the earlier run is
@@ -109,13 +109,13 @@ __all__ = [
     "RunLog",
     "check_run_folder",
     "SessionProtocol",
-    "SessionResult",
+    "ActiveSessionResult",
     "load_session",
     "perception_config",
     "replay_measurements",
     "replay_run",
     "read_tsv",
-    "run_session",
+    "run_active_session",
     "session_names",
     "simulated_rig",
     "simulator_calibration",
@@ -671,8 +671,8 @@ def _replace_run(folder: Path, earlier: list[Path], new: Path) -> None:
 
 # ===================================================================================== loop
 @dataclass
-class SessionResult:
-    """Outcome of :func:`run_session`.
+class ActiveSessionResult:
+    """Outcome of :func:`run_active_session`.
 
     Attributes
     ----------
@@ -698,12 +698,12 @@ class SessionResult:
     fixations: list = field(default_factory=list)
 
 
-def run_session(protocol: SessionProtocol, rig: Rig, config: PerceptionConfig, out: Path, *,
+def run_active_session(protocol: SessionProtocol, rig: Rig, config: PerceptionConfig, out: Path, *,
                 seconds: float | None = None, record: bool = False,
                 rerun: Path | None = None, fixation_tolerance_deg: float | None = None,
                 progress: Callable[[float, float], None] | None = None,
                 command_script: Sequence[tuple[float, float, float]] | None = None,
-                overwrite: bool = False) -> SessionResult:
+                overwrite: bool = False) -> ActiveSessionResult:
     """Run the active-perception loop of Fig. 4.5 on a rig (module docstring).
 
     Parameters
@@ -737,7 +737,7 @@ def run_session(protocol: SessionProtocol, rig: Rig, config: PerceptionConfig, o
 
     Returns
     -------
-    SessionResult
+    ActiveSessionResult
 
     Raises
     ------
@@ -845,7 +845,7 @@ def run_session(protocol: SessionProtocol, rig: Rig, config: PerceptionConfig, o
                                              indent=2, default=str) + "\n")
     if earlier:
         _replace_run(target, earlier, out)
-    return SessionResult(folder=target, summary=summary, state=state, last_maps=maps,
+    return ActiveSessionResult(folder=target, summary=summary, state=state, last_maps=maps,
                          gaze=gaze_rows, fixations=fixations)
 
 
@@ -1105,7 +1105,7 @@ def replay_run(folder: Path, config: PerceptionConfig) -> tuple[list[dict], list
     import tempfile
 
     with tempfile.TemporaryDirectory() as scratch:
-        result = run_session(protocol, rig, config, Path(scratch) / "replay",
+        result = run_active_session(protocol, rig, config, Path(scratch) / "replay",
                              seconds=record["seconds"], command_script=commands)
     replayed = [{k: _cell(v) for k, v in row.items()} for row in result.gaze]
     return logged, replayed

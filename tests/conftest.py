@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import os
 
+import pytest
 from hypothesis import HealthCheck, settings
 
 _EXAMPLES = int(os.environ.get("IMPEP_HYPOTHESIS_EXAMPLES", "60"))
@@ -50,3 +51,22 @@ _CHOSEN = os.environ.get("IMPEP_HYPOTHESIS_PROFILE", "impep")
 if _CHOSEN not in _PROFILES:
     raise ValueError(f"IMPEP_HYPOTHESIS_PROFILE must be one of {_PROFILES}, got {_CHOSEN!r}")
 settings.load_profile(_CHOSEN)
+
+
+def _plain(value):
+    """A recorded property as plain Python values (NumPy scalars and arrays converted)."""
+    if hasattr(value, "tolist") and callable(value.tolist):  # NumPy scalars and arrays
+        return value.tolist()
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """pytest-xdist sends reports through execnet, which serialises plain values only."""
+    outcome = yield
+    report = outcome.get_result()
+    report.user_properties = [(name, _plain(value)) for name, value in report.user_properties]

@@ -35,7 +35,7 @@ def _run(args: argparse.Namespace) -> int:
         check_run_folder,
         load_session,
         perception_config,
-        run_session,
+        run_active_session,
         simulated_rig,
         simulator_calibration,
     )
@@ -75,7 +75,7 @@ def _run(args: argparse.Namespace) -> int:
         progress.update(task, description="active perception", completed=0, total=seconds)
         rig = simulated_rig(protocol)
         config = perception_config(protocol, calibration=calibration)
-        result = run_session(protocol, rig, config, out, seconds=seconds, record=args.record,
+        result = run_active_session(protocol, rig, config, out, seconds=seconds, record=args.record,
                              rerun=args.rerun, overwrite=args.overwrite,
                              progress=lambda done, total: progress.update(task,
                                                                           completed=done))

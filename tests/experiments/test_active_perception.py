@@ -22,7 +22,7 @@ from impep.experiments.active_perception import (
     read_tsv,
     replay_measurements,
     replay_run,
-    run_session,
+    run_active_session,
     session_names,
     simulated_rig,
     simulator_calibration,
@@ -55,7 +55,7 @@ def session(name, scenario, seconds, out, calibration, **changes):
     rig = simulated_rig(protocol)
     config = perception_config(protocol,
                                calibration=calibration if protocol.stages.audition else None)
-    return protocol, rig, config, run_session(protocol, rig, config, out, seconds=seconds)
+    return protocol, rig, config, run_active_session(protocol, rig, config, out, seconds=seconds)
 
 
 def neck_truth(rig, cfg, name, map_offset):
@@ -205,7 +205,7 @@ def test_recorded_measurements_replay_through_perceive(tmp_path, calibration):
     protocol = load_session("1", scenario="two-speakers", seconds=1.5, **FAST)
     rig = simulated_rig(protocol)
     config = perception_config(protocol, calibration=calibration)
-    result = run_session(protocol, rig, config, tmp_path / "run", record=True)
+    result = run_active_session(protocol, rig, config, tmp_path / "run", record=True)
     maps = replay_measurements(tmp_path / "run", config)
     assert [m.gaze_cell for m in maps] == [
         (int(r["cell_k"]), int(r["cell_i"]), int(r["cell_j"])) for r in result.gaze]
@@ -335,7 +335,7 @@ def test_a_camera_that_fails_mid_run_leaves_a_logged_gap(tmp_path, calibration):
     rig = simulated_rig(protocol)
     rig.cameras = _FailingCamera(rig.cameras, fail_at=1.0)
     config = perception_config(protocol, calibration=calibration)
-    result = run_session(protocol, rig, config, tmp_path / "run")
+    result = run_active_session(protocol, rig, config, tmp_path / "run")
     gaps = result.summary["device_gaps"]
     assert len(gaps) == 1 and gaps[0]["device"] == "stereo-camera"
     assert gaps[0]["from"] == pytest.approx(1.0) and "unplugged" in gaps[0]["error"]

@@ -19,7 +19,7 @@ import pytest
 from impep.experiments.active_perception import (
     load_session,
     perception_config,
-    run_session,
+    run_active_session,
     simulated_rig,
 )
 from impep.models.hierarchy import ior_active_distance
@@ -46,7 +46,7 @@ def runs(tmp_path_factory):
         rig = simulated_rig(protocol)
         config = perception_config(protocol, calibration=None)
         folder = tmp_path_factory.mktemp(f"session5-seed{seed}") / "run"
-        out[seed] = (protocol, run_session(protocol, rig, config, folder, seconds=SECONDS))
+        out[seed] = (protocol, run_active_session(protocol, rig, config, folder, seconds=SECONDS))
     return out
 
 
@@ -111,7 +111,7 @@ def test_ior_only_runs_differ_between_seeds_and_repeat_with_one(runs, tmp_path):
                  in runs.items()}
     assert len({tuple(s[1:6]) for s in sequences.values()}) == len(SEEDS)
     protocol, _ = runs[0]
-    again = run_session(protocol, simulated_rig(protocol),
+    again = run_active_session(protocol, simulated_rig(protocol),
                         perception_config(protocol, calibration=None), tmp_path / "run",
                         seconds=4.0)
     repeated = [(f[0], f[1]) for f in _fixations(again)]

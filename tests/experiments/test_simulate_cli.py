@@ -60,12 +60,12 @@ def _run(out, seconds, **kwargs):
     from impep.experiments.active_perception import (
         load_session,
         perception_config,
-        run_session,
+        run_active_session,
         simulated_rig,
     )
 
     protocol = load_session("5", scenario="session-1", seconds=seconds, **FAST)
-    return run_session(protocol, simulated_rig(protocol), perception_config(protocol), out,
+    return run_active_session(protocol, simulated_rig(protocol), perception_config(protocol), out,
                        seconds=seconds, **kwargs)
 
 

@@ -339,7 +339,7 @@ def test_the_null_sink_loop_keeps_the_gains_and_has_a_constant_latency(pulse_aud
     # the gains: 0.5/0.25 in, 0.5/0.25 out (bit-exact: float32 sink at unit volume)
     np.testing.assert_array_equal(audio, _indexed(int(index[0]), len(index)))
     latency_s = (first - index[0]) / fs   # input position of a sample minus its output position
-    record_property("loop_latency_ms", round(latency_s * 1e3, 2))
+    record_property("loop_latency_ms", round(float(latency_s) * 1e3, 2))
     print(f"null-sink loop latency: {latency_s * 1e3:.2f} ms ({first - index[0]} samples)")
     assert 0.001 < latency_s < 0.1      # the issue measured about 23 ms on this machine kind
 

@@ -584,7 +584,7 @@ def test_the_panned_noise_plays_through_portaudio_and_comes_back_with_the_tangen
     zero = np.median([buffers[k].t - k * block / fs for k in near])  # time of sample 0
     recorded_onset = zero + start / fs
     error = recorded_onset - logged_dac_onset
-    record_property("onset_error_ms", round(error * 1e3, 3))
+    record_property("onset_error_ms", round(float(error) * 1e3, 3))
     print(f"gains: g_l {g_l.min():.4f}..{g_l.max():.4f}, max |g_l - eq. 3.1| "
           f"{np.max(np.abs(g_l - law_l)):.2e}; onset: recorded - logged DAC "
           f"{error * 1e3:.3f} ms; logged DAC - first flip {offset * 1e3:.3f} ms")
