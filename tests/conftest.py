@@ -19,7 +19,10 @@ Hypothesis's own built-in ``ci`` profile is left as it is (it is the parent of `
 
 from __future__ import annotations
 
+import importlib.util
 import os
+import sys
+from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, settings
@@ -70,3 +73,20 @@ def pytest_runtest_makereport(item, call):
     outcome = yield
     report = outcome.get_result()
     report.user_properties = [(name, _plain(value)) for name, value in report.user_properties]
+
+
+def _pulseaudio():
+    """tests/_pulseaudio.py, imported once by its path (the test folders are not packages)."""
+    name = "impep_tests_pulseaudio"
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(
+            name, Path(__file__).resolve().with_name("_pulseaudio.py"))
+        sys.modules[name] = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(sys.modules[name])
+    return sys.modules[name]
+
+
+# a private PulseAudio server (null sink ``impep_null``, its monitor the default source)
+# reached by this process's PortAudio through ALSA's ``pulse`` device; a skip with the reason
+# where it cannot be set up (tests/hardware, tests/experiments/presentation)
+pulse_audio = pytest.fixture(scope="module", name="pulse_audio")(_pulseaudio().serve)

@@ -39,8 +39,9 @@ def test_the_profile_does_not_depend_on_the_ci_variable(tmp_path):
     probe = tmp_path / "test_probe.py"
     probe.write_text("from hypothesis import settings\n"
                      "def test_p():\n    assert settings.default.derandomize is True\n")
-    here = Path(__file__).with_name("conftest.py")
-    (tmp_path / "conftest.py").write_text(here.read_text(encoding="utf-8"), encoding="utf-8")
+    for name in ("conftest.py", "_pulseaudio.py"):  # the conftest and what it loads
+        here = Path(__file__).with_name(name)
+        (tmp_path / name).write_text(here.read_text(encoding="utf-8"), encoding="utf-8")
     for ci in ("", "true"):
         env = {k: v for k, v in os.environ.items()
                if k not in {"CI", "IMPEP_HYPOTHESIS_PROFILE", "PYTEST_XDIST_WORKER"}}

@@ -41,11 +41,6 @@ here); this module is the presentation: the window, the gaze-following head, the
 
 Examples
 --------
->>> p = load_free_viewing_protocol("free-viewing-vr")
->>> p.kind, len(p.trials), p.response.end_key
-('free-viewing-vr', 4, 'space')
->>> [t.scene for t in make_vr_trials(p, seed=1)] == [t.scene for t in make_vr_trials(p, 1)]
-True
 >>> pan, tilt = follow_gaze(0.0, 0.0, gaze_azimuth=0.5, gaze_elevation=0.0, dt=0.1,
 ...                         dead_zone=0.2, gain_per_s=2.0, max_speed=2.0)
 >>> round(pan, 9), tilt          # 2/s x (0.5 - 0.2) rad x 0.1 s, toward the gaze (left)

@@ -44,8 +44,6 @@ class BistableCoherenceObserver:
     ----------
     params : BistableCoherenceParams, optional
         This observer's parameters (default: the typical subject).
-    seed : int or numpy.random.Generator, optional
-        Source of randomness of :meth:`simulate` when no ``rng`` is passed there.
 
     Examples
     --------

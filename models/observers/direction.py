@@ -66,8 +66,6 @@ class AudioVisualDirectionObserver:
     ----------
     params : AudioVisualDirectionParams, optional
         This observer's parameters (default: the typical subject).
-    seed : int or numpy.random.Generator, optional
-        Source of randomness of :meth:`simulate` when no ``rng`` is passed there.
     """
 
     params_type: ClassVar[type] = AudioVisualDirectionParams

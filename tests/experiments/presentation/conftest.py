@@ -156,20 +156,3 @@ def helpers():
 
     return types.SimpleNamespace(write_protocol=write_protocol, journal_records=journal_records,
                                  wait_for=wait_for, impep_command=impep_command)
-
-
-def _pulseaudio():
-    """tests/_pulseaudio.py, imported once by its path (the test folders are not packages)."""
-    import importlib.util
-
-    name = "impep_tests_pulseaudio"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(
-            name, Path(__file__).resolve().parents[2] / "_pulseaudio.py")
-        sys.modules[name] = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(sys.modules[name])
-    return sys.modules[name]
-
-
-# a private PulseAudio server with a null sink, reached by this process's PortAudio
-pulse_audio = pytest.fixture(scope="module", name="pulse_audio")(_pulseaudio().serve)
