@@ -230,11 +230,11 @@ def _run(args: argparse.Namespace) -> int:
     from impep.models.errors import ConfigError
 
     console = make_console()
-    from impep.experiments.presentation.vr_trials import (
+    from impep.experiments.free_viewing import (
         is_free_viewing_protocol,
         load_free_viewing_protocol,
-        run_from_cli,
     )
+    from impep.experiments.free_viewing_session import run_from_cli
 
     if args.list_protocols:
         for name in shipped_protocols():

@@ -22,9 +22,10 @@ Modules: :mod:`~impep.experiments.presentation.timing` (flip statistics, dropped
 pacing), :mod:`~impep.experiments.presentation.keys` (held keys, key repeat, focus loss ->
 response time line), :mod:`~impep.experiments.presentation.audio` (scheduled PortAudio output, or a
 logged "no audio device"), :mod:`~impep.experiments.presentation.eyetracking` (BIDS eye-tracking
-files), :mod:`~impep.experiments.presentation.vr_trials` (the ``free-viewing-vr`` protocol of
-sec. 6.2.1), :mod:`~impep.experiments.presentation.measure` (frame-interval and key-timestamp
-measurements of both backends, run by ``impep bench presentation``). The eye trackers
+files), :mod:`~impep.experiments.presentation.vr_trials` (the rooms of the ``free-viewing-vr``
+protocol of sec. 6.2.1 on screen), :mod:`~impep.experiments.presentation.measure`
+(frame-interval and key-timestamp measurements of both backends, run by
+``impep bench presentation``). The eye trackers
 themselves (``mouse``, log replay) are in :mod:`impep.hardware.eyetrackers`.
 """
 
