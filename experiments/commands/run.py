@@ -225,28 +225,24 @@ def _print_study(console, results, protocol, dataset_root: Path) -> None:
 def _run(args: argparse.Namespace) -> int:
     from impep.experiments.backends import available_backends
     from impep.experiments.commands._console import console as make_console
-    from impep.experiments.protocol import load_protocol, protocol_kind, shipped_protocols
+    from impep.experiments.free_viewing import FreeViewingProtocol
+    from impep.experiments.free_viewing_session import run_from_cli
+    from impep.experiments.protocol import PROTOCOL_KINDS, Protocol, shipped_protocols
+    from impep.experiments.protocol_kinds import load_any_protocol
     from impep.experiments.runner import run_session, run_study
     from impep.models.errors import ConfigError
 
     console = make_console()
-    from impep.experiments.free_viewing import (
-        is_free_viewing_protocol,
-        load_free_viewing_protocol,
-    )
-    from impep.experiments.free_viewing_session import run_from_cli
 
     if args.list_protocols:
         for name in shipped_protocols():
             try:
-                kind = protocol_kind(name)
-                if kind == "free-viewing-vr":  # sec. 6.2.1: its own schema and runner
-                    console.print(f"{name}: {load_free_viewing_protocol(name).title}")
-                elif kind == "active-perception":  # ch. 5 sessions on the IMPEP head
+                loaded = load_any_protocol(name)  # dispatched on the file's kind
+                if isinstance(loaded, Protocol | FreeViewingProtocol):
+                    console.print(f"{name}: {loaded.title}")
+                else:  # ch. 5 sessions on the IMPEP head
                     console.print(f"{name}: active-perception session; run it with "
                                   f"`impep simulate SCENARIO --protocol {name}`")
-                else:
-                    console.print(f"{name}: {load_protocol(name).title}")
             except Exception as exc:  # noqa: BLE001 - listing must go on; the reason is shown
                 console.print(f"{name}: [red]invalid[/red] ({exc})")
         return 0
@@ -264,9 +260,12 @@ def _run(args: argparse.Namespace) -> int:
     if (args.participant is None) == (args.participants is None):
         raise ConfigError("give either --participant LABEL (one session) or --participants N "
                           "(a simulated study)")
-    if is_free_viewing_protocol(args.protocol):
+    protocol = load_any_protocol(args.protocol)  # one loader, dispatched on the file's kind
+    if isinstance(protocol, FreeViewingProtocol):  # sec. 6.2.1: its own session
         return run_from_cli(args, console)
-    protocol = load_protocol(args.protocol)
+    if not isinstance(protocol, Protocol):
+        raise ConfigError(f"{args.protocol} is an active-perception session; run it with "
+                          f"`{PROTOCOL_KINDS['active-perception']}`")
     backend = args.backend or ("simulated" if args.participants else _default_backend())
     options = _options(args)
     info = {"age": args.age, "sex": args.sex}
