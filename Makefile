@@ -54,11 +54,13 @@ lock:
 	rm -rf $(LOCK_VENV)
 	@echo "lock: $(LOCK) rewritten; run make test before committing it"
 
-# --- system tools of the presentation tests (tests/experiments/presentation) ----------------
+# --- system tools of the presentation and hardware tests ------------------------------------
 # The window backend is tested under Debian's Xvfb with keys from xdotool, the browser backend
-# in Debian's chromium (driven by Playwright). `make test` installs them with apt-get when one
-# is missing (CI runs as root on a fresh machine): a no-op when all are there; when apt-get is
-# not available (or fails) it says so and the tests that need them are skipped with the reason.
+# in Debian's chromium (driven by Playwright), audio through PortAudio into a private
+# PulseAudio null sink (libportaudio2, pulseaudio, ALSA's pulse plugin), USB discovery with
+# libusb. `make test` installs them with apt-get when a tool is missing (CI runs as root on a
+# fresh machine): a no-op when all are there; when apt-get is not available (or fails) it says
+# so and the tests that need them are skipped with the reason.
 SYSTEM_TOOLS    := Xvfb xdotool chromium pulseaudio
 SYSTEM_PACKAGES := xvfb xauth xdotool chromium libgl1-mesa-dri libglx-mesa0 fonts-dejavu-core \
                    libportaudio2 pulseaudio libasound2-plugins libusb-1.0-0
