@@ -55,6 +55,7 @@ from typing import Any
 
 import numpy as np
 
+from impep.analysis.schema import read_bytes
 from impep.analysis.tracker_log import EyeSamples, TrackerEvent, TrackerLog
 from impep.models.errors import DataError
 
@@ -311,12 +312,7 @@ def _segment_columns(layout: _Layout, prescaler: float, vprescaler: float,
 
 
 def _decode(path: Path) -> tuple[str, str]:
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise DataError("file not found", path=str(path)) from None
-    except OSError as exc:
-        raise DataError(f"cannot read: {exc.strerror or exc}", path=str(path)) from None
+    data = read_bytes(path)
     try:
         return data.decode("utf-8"), "utf-8"
     except UnicodeDecodeError:  # messages written by Windows experiment code

@@ -58,7 +58,7 @@ from typing import Any
 import numpy as np
 
 from impep.analysis.eyelink_asc import read_eyelink_asc
-from impep.analysis.schema import read_utf8
+from impep.analysis.schema import read_bytes, read_utf8
 from impep.analysis.tracker_log import (
     EVENT_TYPES,
     FORMATS,
@@ -111,12 +111,7 @@ def read_eyelink_edf(path: str | Path) -> TrackerLog:
         the EDF API sees it: that library crashes on a file cut inside its preamble).
     """
     path = Path(path)
-    try:
-        head = path.read_bytes()[:65536]
-    except FileNotFoundError:
-        raise DataError("file not found", path=str(path)) from None
-    except OSError as exc:
-        raise DataError(f"cannot read: {exc.strerror or exc}", path=str(path)) from None
+    head = read_bytes(path)[:65536]
     if not head.startswith(b"SR_RESEARCH"):
         raise DataError("not an EyeLink EDF file (it does not start with SR_RESEARCH)",
                         path=str(path), line=1)

@@ -79,6 +79,7 @@ __all__ = [
     "header",
     "format_row",
     "parse_row",
+    "read_bytes",
     "read_rows",
     "read_table",
     "read_utf8",
@@ -564,6 +565,17 @@ def parse_row(columns: Sequence[Column], fields: Sequence[str],
             for name, text in zip(header_names, fields, strict=True)}
 
 
+def read_bytes(path: str | Path) -> bytes:
+    """The bytes of a recorded file, or a :class:`impep.models.errors.DataError` naming it
+    (``file not found``; ``cannot read``: permission, a directory, other OS errors)."""
+    try:
+        return Path(path).read_bytes()
+    except FileNotFoundError:
+        raise DataError("file not found", path=str(path)) from None
+    except OSError as exc:
+        raise DataError(f"cannot read: {exc.strerror or exc}", path=str(path)) from None
+
+
 def read_utf8(path: str | Path) -> str:
     """The text of a UTF-8 file (gzip-decompressed first when the name ends in ``.gz``).
 
@@ -593,12 +605,7 @@ def read_utf8(path: str | Path) -> str:
     import zlib
 
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise DataError("file not found", path=str(path)) from None
-    except OSError as exc:
-        raise DataError(f"cannot read: {exc.strerror or exc}", path=str(path)) from None
+    data = read_bytes(path)
     if path.suffix == ".gz":
         try:
             data = gzip.decompress(data)
