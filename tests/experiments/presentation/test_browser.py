@@ -74,6 +74,32 @@ def server():
     srv.close()
 
 
+def _start_browser_session(protocol_path, data):
+    """``run_session`` with the browser backend in a thread, its page not opened; returns the
+    thread, the session URL (a one-item list once ready) and the outcome dict the thread fills
+    (``result`` or ``error``)."""
+    urls: list[str] = []
+    ready = threading.Event()
+    outcome: dict = {}
+
+    def session():
+        from impep.experiments.runner import run_session
+
+        try:
+            outcome["result"] = run_session(
+                protocol_path, dataset_root=data, participant="01", backend="browser",
+                backend_options={"open_browser": False, "disconnect_timeout_s": 60,
+                                 "on_ready": lambda url: (urls.append(url), ready.set())})
+        except BaseException as exc:  # noqa: BLE001 - reported by the tests
+            outcome["error"] = exc
+            ready.set()
+
+    runner = threading.Thread(target=session, daemon=True)
+    runner.start()
+    assert ready.wait(60) and urls, outcome
+    return runner, urls, outcome
+
+
 def test_the_server_needs_its_token_and_serves_nothing_else(server):
     prefix = f"/s/{server.token}/"
     assert server.httpd.server_address[0] == "127.0.0.1"       # loopback only
@@ -264,25 +290,7 @@ def test_a_whole_protocol_in_headless_chromium(tmp_path, helpers):
                                            extra=AUDIO)
     protocol = load_protocol(protocol_path)
     data = tmp_path / "data"
-    urls: list[str] = []
-    ready = threading.Event()
-    outcome: dict = {}
-
-    def session():
-        from impep.experiments.runner import run_session
-
-        try:
-            outcome["result"] = run_session(
-                protocol_path, dataset_root=data, participant="01", backend="browser",
-                backend_options={"open_browser": False, "disconnect_timeout_s": 60,
-                                 "on_ready": lambda url: (urls.append(url), ready.set())})
-        except BaseException as exc:  # noqa: BLE001 - reported by the test below
-            outcome["error"] = exc
-            ready.set()
-
-    runner = threading.Thread(target=session, daemon=True)
-    runner.start()
-    assert ready.wait(60) and urls, outcome
+    runner, urls, outcome = _start_browser_session(protocol_path, data)
     injected: dict[int, list] = {1: [], 2: []}
     with sync_playwright() as playwright:
         context = _launch(playwright, tempfile.mkdtemp(dir=tmp_path))
@@ -416,25 +424,7 @@ def test_a_second_chromium_page_is_refused_and_the_first_keeps_the_trial(tmp_pat
                                            display="thesis-crt", fixation_s=0.5,
                                            stimulus_s=5.0, exact=False)
     data = tmp_path / "data"
-    urls: list[str] = []
-    ready = threading.Event()
-    outcome: dict = {}
-
-    def session():
-        from impep.experiments.runner import run_session
-
-        try:
-            outcome["result"] = run_session(
-                protocol_path, dataset_root=data, participant="01", backend="browser",
-                backend_options={"open_browser": False, "disconnect_timeout_s": 60,
-                                 "on_ready": lambda url: (urls.append(url), ready.set())})
-        except BaseException as exc:  # noqa: BLE001 - reported by the test below
-            outcome["error"] = exc
-            ready.set()
-
-    runner = threading.Thread(target=session, daemon=True)
-    runner.start()
-    assert ready.wait(60) and urls, outcome
+    runner, urls, outcome = _start_browser_session(protocol_path, data)
     with sync_playwright() as playwright:
         context = _launch(playwright, tempfile.mkdtemp(dir=tmp_path))
         try:
